@@ -1,0 +1,53 @@
+# One-command set-up: every target that needs the environment depends on the stamp.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+DATA    ?= fixtures/captures/default
+OUT     ?= runs/$(notdir $(patsubst %/,%,$(DATA)))
+LLVM19  := /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
+export DRJIT_LIBLLVM_PATH ?= $(LLVM19)
+
+.PHONY: setup setup-fixtures run test bench fixtures clean
+
+setup: $(STAMP)
+
+# open3d links libusb-1.0 at import time; install it from apt when it is missing.
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  SUDO=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
+	  $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || \
+	  { $$SUDO apt-get update -q >/dev/null && $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }; \
+	fi
+	@[ -x $(BIN)/python ] || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+# Mitsuba's llvm variants need LLVM 19 (Debian's libllvm19).
+$(VENV)/.fixtures: $(STAMP)
+	@if [ ! -e $(LLVM19) ]; then \
+	  SUDO=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
+	  $$SUDO apt-get install -y -q libllvm19 >/dev/null 2>&1 || \
+	  { $$SUDO apt-get update -q >/dev/null && $$SUDO apt-get install -y -q libllvm19 >/dev/null; }; \
+	fi
+	$(BIN)/python -m pip install -q -e '.[dev,fixtures]'
+	@touch $@
+
+setup-fixtures: $(VENV)/.fixtures
+
+run: $(STAMP)
+	$(BIN)/python -m pipeline run $(DATA) --out $(OUT)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(VENV)/.fixtures
+	$(BIN)/python -m bench
+
+fixtures: $(VENV)/.fixtures
+	$(BIN)/python -m fixtures.generate
+
+clean:
+	rm -rf runs bench/results.json .pytest_cache

@@ -1,0 +1,1 @@
+"""Camera calibration: intrinsics (ChArUco), colour (ColorChecker), light probe, flat field."""

@@ -1,0 +1,293 @@
+"""The capture directory of ../shared/CAPTURE.md: `capture.toml` parsed into frozen
+dataclasses, with every key checked and every path held inside DATA.
+
+An unknown key, a wrong type or a path that escapes the capture is a `CaptureError`
+naming capture.toml and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob as globlib
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import CaptureError
+
+RAW_SUFFIXES = (
+    ".dng", ".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".raf", ".orf",
+    ".rw2", ".pef", ".srw", ".x3f", ".3fr", ".fff", ".iiq", ".mef", ".mos", ".erf", ".kdc",
+    ".dcr", ".mrw", ".rwl", ".raw",
+)
+LINEAR_SUFFIXES = (".exr", ".tif", ".tiff")
+PHOTO_SUFFIXES = RAW_SUFFIXES + LINEAR_SUFFIXES
+
+
+@dataclass(frozen=True)
+class ObjectConf:
+    mesh: str = "object.ply"
+    """The scanned mesh being measured (PLY or OBJ), relative to DATA."""
+    context: tuple[str, ...] = ()
+    """Other known surfaces (markers, supports): used for registration and occlusion, never measured."""
+
+
+@dataclass(frozen=True)
+class PhotosConf:
+    glob: str = "photos/**/*"
+    """RAW files, relative to DATA; a sub-folder per view means an exposure bracket."""
+
+
+@dataclass(frozen=True)
+class CameraConf:
+    model: str | None = None
+    """COLMAP camera model name; absent: calib/charuco if present, else self-calibrated by COLMAP."""
+    params: tuple[float, ...] | None = None
+    """The model's parameters, in pixels of the full sensor image."""
+    refine: bool = False
+    """Let COLMAP refine given intrinsics (default: hold them fixed)."""
+
+
+@dataclass(frozen=True)
+class PosesConf:
+    path: str | None = None
+    """A cameras.json (same schema as the output) that skips pose and register."""
+
+
+@dataclass(frozen=True)
+class LightingConf:
+    envmap: str | None = None
+    """Measured distant lighting, lat-long EXR in photo units."""
+    probe: str | None = None
+    """A calib/probe folder whose mirror ball gives the known lighting."""
+    scale: float = 1.0
+    """Multiplies the map into photo units."""
+    rotation_deg: float = 0.0
+    """Turns the map's content about +Z, counter-clockwise seen from above."""
+
+
+MATERIAL_MODELS = ("auto", "lambert", "lambert+beckmann")
+
+
+@dataclass(frozen=True)
+class MaterialConf:
+    model: str = "auto"
+    """auto | lambert | lambert+beckmann."""
+    textured: str = "auto"
+    """auto | true | false."""
+
+
+@dataclass(frozen=True)
+class CaptureConf:
+    object: ObjectConf = field(default_factory=ObjectConf)
+    photos: PhotosConf = field(default_factory=PhotosConf)
+    camera: CameraConf = field(default_factory=CameraConf)
+    poses: PosesConf = field(default_factory=PosesConf)
+    lighting: LightingConf = field(default_factory=LightingConf)
+    material: MaterialConf = field(default_factory=MaterialConf)
+
+
+def _check_type(value: Any, annotation: Any, where: str) -> Any:
+    """Check `value` against a simple annotation; convert lists to tuples."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(annotation)
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                if value is None:
+                    return None
+                continue
+            try:
+                return _check_type(value, arg, where)
+            except CaptureError as exc:
+                errors.append(str(exc))
+        raise CaptureError(errors[0] if errors else f"{where}: unexpected value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise CaptureError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        (item,) = [a for a in typing.get_args(annotation) if a is not Ellipsis]
+        return tuple(_check_type(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CaptureError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise CaptureError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            raise CaptureError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported annotation {annotation!r}")
+
+
+def dataclass_from_dict(cls: type, data: dict[str, Any], where: str):
+    """Build frozen dataclass `cls` from a dict, refusing unknown keys and wrong types.
+
+    `where` prefixes every error (e.g. "capture.toml [camera]"). Nested dataclass
+    fields take nested dicts (TOML tables).
+    """
+    if not isinstance(data, dict):
+        raise CaptureError(f"{where}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise CaptureError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; valid keys are {', '.join(fields)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = dataclass_from_dict(hint, value, f"{where} [{name}]".replace("] [", "."))
+        else:
+            kwargs[name] = _check_type(value, hint, f"{where} {name}")
+    return cls(**kwargs)
+
+
+def load_capture_conf(data_dir: Path) -> CaptureConf:
+    """Parse DATA/capture.toml (every key has a default) and validate it."""
+    path = Path(data_dir) / "capture.toml"
+    if not path.is_file():
+        raise CaptureError(
+            f"{path}: missing. Every capture needs a capture.toml (it may be empty); see CAPTURE.md"
+        )
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CaptureError(f"{path}: not valid TOML ({exc})") from None
+    conf = dataclass_from_dict(CaptureConf, raw, str(path))
+    if conf.material.model not in MATERIAL_MODELS:
+        raise CaptureError(
+            f"{path} [material] model: {conf.material.model!r} is not one of {', '.join(MATERIAL_MODELS)}"
+        )
+    if conf.material.textured not in ("auto", "true", "false"):
+        raise CaptureError(f"{path} [material] textured: {conf.material.textured!r} is not auto, true or false")
+    if conf.lighting.envmap and conf.lighting.probe:
+        raise CaptureError(f"{path} [lighting]: give envmap or probe, not both")
+    if (conf.camera.model is None) != (conf.camera.params is None):
+        raise CaptureError(f"{path} [camera]: give both model and params, or neither")
+    return conf
+
+
+def inside(data_dir: Path, rel: str, what: str) -> Path:
+    """Resolve `rel` against DATA and refuse anything that escapes it (../, absolute paths, symlinks out)."""
+    root = Path(data_dir).resolve()
+    path = (root / rel).resolve()
+    if path != root and root not in path.parents:
+        raise CaptureError(
+            f"{Path(data_dir) / 'capture.toml'}: {what} = {rel!r} points outside the capture directory "
+            f"{root}; every path must lie inside it"
+        )
+    return path
+
+
+@dataclass(frozen=True)
+class View:
+    """One camera position: a single photo, or an exposure bracket (a sub-folder)."""
+
+    name: str
+    """The photo's file stem, or the bracket's folder name: names linear/<name>.exr."""
+    files: tuple[Path, ...]
+    """The RAW (or linear) files of this view, sorted."""
+    photo: str
+    """The path written to cameras.json, relative to DATA (the folder for a bracket)."""
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A validated capture directory: its configuration and resolved paths."""
+
+    root: Path
+    conf: CaptureConf
+    mesh: Path
+    context: tuple[Path, ...]
+    views: tuple[View, ...]
+    envmap: Path | None
+    probe: Path | None
+    poses: Path | None
+    charuco: Path | None
+    colorchecker: Path | None
+    flatfield: Path | None
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+
+def find_views(root: Path, pattern: str) -> tuple[View, ...]:
+    """Group the files matched by `pattern` (relative to the resolved DATA `root`) into
+    views: a file directly in the glob's base folder is one view named after its stem; the
+    files of a sub-folder form one exposure bracket named after the folder."""
+    base = pattern.split("*", 1)[0].rstrip("/")
+    base_dir = inside(root, base or ".", "[photos] glob")
+    files = sorted(
+        p.resolve() for p in (Path(s) for s in globlib.glob(str(root / pattern), recursive=True))
+        if p.is_file() and not p.name.startswith(".")
+    )
+    groups: dict[str, tuple[Path, list[Path]]] = {}
+    for p in files:
+        inside(root, str(p), "[photos] glob")
+        rel = p.relative_to(base_dir) if base_dir in p.parents else Path(p.name)
+        if len(rel.parts) > 1:
+            key, photo = rel.parts[0], base_dir / rel.parts[0]
+        else:
+            key, photo = p.stem, p
+        if key in groups and groups[key][0] != photo:
+            raise CaptureError(
+                f"{photo}: two views are both named {key!r} (a photo and a bracket folder, or two "
+                f"photos with the same stem); rename one"
+            )
+        groups.setdefault(key, (photo, []))[1].append(p)
+    return tuple(
+        View(name=key, files=tuple(group), photo=str(photo.relative_to(root)))
+        for key, (photo, group) in sorted(groups.items())
+    )
+
+
+def load_capture(data_dir: str | Path) -> Capture:
+    """Validate a capture directory per CAPTURE.md and resolve its paths."""
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise CaptureError(f"{root}: not a directory; give the capture directory (see CAPTURE.md)")
+    conf = load_capture_conf(root)
+    mesh = inside(root, conf.object.mesh, "[object] mesh")
+    if not mesh.is_file():
+        raise CaptureError(f"{mesh}: the object mesh is missing; set [object] mesh in capture.toml")
+    if mesh.suffix.lower() not in (".ply", ".obj"):
+        raise CaptureError(f"{mesh}: the object mesh must be PLY or OBJ")
+    context = tuple(inside(root, c, "[object] context") for c in conf.object.context)
+    for c in context:
+        if not c.is_file():
+            raise CaptureError(f"{c}: context mesh listed in capture.toml is missing")
+    views = find_views(root.resolve(), conf.photos.glob)
+    if not views:
+        raise CaptureError(
+            f"{root / conf.photos.glob}: no photos found; put RAW files in photos/ or set [photos] glob"
+        )
+    envmap = inside(root, conf.lighting.envmap, "[lighting] envmap") if conf.lighting.envmap else None
+    if envmap is not None and not envmap.is_file():
+        raise CaptureError(f"{envmap}: the lighting map named in capture.toml is missing")
+    probe = inside(root, conf.lighting.probe, "[lighting] probe") if conf.lighting.probe else None
+    if probe is not None and not probe.is_dir():
+        raise CaptureError(f"{probe}: the probe folder named in capture.toml is missing")
+    poses = inside(root, conf.poses.path, "[poses] path") if conf.poses.path else None
+    if poses is not None and not poses.is_file():
+        raise CaptureError(f"{poses}: the poses file named in capture.toml is missing")
+
+    def optional_dir(rel: str) -> Path | None:
+        p = root.resolve() / rel
+        return p if p.is_dir() else None
+
+    return Capture(
+        root=root.resolve(), conf=conf, mesh=mesh, context=context, views=views,
+        envmap=envmap, probe=probe, poses=poses,
+        charuco=optional_dir("calib/charuco"), colorchecker=optional_dir("calib/colorchecker"),
+        flatfield=optional_dir("calib/flatfield"),
+    )

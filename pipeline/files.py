@@ -1,0 +1,140 @@
+"""File I/O shared by every stage: atomic writes, JSON, and float EXR images.
+
+Every output is written under a temporary name in the same folder and renamed when
+complete, so a killed run never leaves a file that looks finished.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from .errors import CaptureError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; rename it onto `path` on success.
+
+    The temporary name keeps the suffix, so libraries that pick a format from the
+    extension (OpenImageIO, numpy) still work.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def write_json(path: str | os.PathLike, data: Any) -> Path:
+    """Write `data` as indented JSON, atomically. numpy arrays and scalars are converted."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=True) + "\n")
+    return path
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Read a JSON file; a missing or malformed file is a `CaptureError` naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CaptureError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise CaptureError(f"{path}: not valid JSON ({exc}); fix or regenerate it") from None
+
+
+def write_exr(
+    path: str | os.PathLike,
+    image: np.ndarray,
+    channels: Sequence[str] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+    half: bool = False,
+) -> Path:
+    """Write an (H, W, C) float image as OpenEXR with OpenImageIO, atomically.
+
+    `channels` names the C channels (default R, G, B[, A]); `metadata` values are
+    stored as EXR attributes (str, int, float; other values as JSON strings).
+    """
+    import OpenImageIO as oiio
+
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim == 2:
+        image = image[:, :, None]
+    h, w, c = image.shape
+    if channels is None:
+        channels = ["Y"] if c == 1 else ["R", "G", "B", "A"][:c] if c <= 4 else [f"c{i}" for i in range(c)]
+    if len(channels) != c:
+        raise ValueError(f"{len(channels)} channel names for {c} channels")
+    spec = oiio.ImageSpec(w, h, c, oiio.HALF if half else oiio.FLOAT)
+    spec.channelnames = tuple(channels)
+    spec.attribute("compression", "zip")
+    for key, value in (metadata or {}).items():
+        if isinstance(value, (bool, np.bool_)):
+            spec.attribute(key, int(value))
+        elif isinstance(value, (int, np.integer)):
+            spec.attribute(key, int(value))
+        elif isinstance(value, (float, np.floating)):
+            spec.attribute(key, float(value))
+        elif isinstance(value, str):
+            spec.attribute(key, value)
+        else:
+            spec.attribute(key, json.dumps(value, default=_json_default))
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None or not out.open(str(tmp), spec):
+            raise OSError(f"{path}: cannot write EXR ({oiio.geterror()})")
+        ok = out.write_image(image)
+        out.close()
+        if not ok:
+            raise OSError(f"{path}: cannot write EXR ({oiio.geterror()})")
+    return path
+
+
+def read_exr(path: str | os.PathLike) -> tuple[np.ndarray, list[str], dict[str, Any]]:
+    """Read a float image with OpenImageIO: (H, W, C) float32, channel names, metadata.
+
+    A missing or unreadable file is a `CaptureError` naming it.
+    """
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: file not found")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise CaptureError(f"{path}: cannot read as an image ({oiio.geterror()}); is it a valid EXR/TIFF?")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        if pixels is None:
+            raise CaptureError(f"{path}: truncated or corrupt image ({inp.geterror()})")
+        image = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+        meta = {a.name: a.value for a in spec.extra_attribs}
+        return image, list(spec.channelnames), meta
+    finally:
+        inp.close()

@@ -1,0 +1,106 @@
+"""What every stage shares: its result record, the skip-if-unchanged fingerprint,
+progress bars and the logger.
+
+A stage writes `<stage dir>/<stage>.json` last (atomically) with the fingerprint of
+its inputs and options; `up_to_date` trusts the outputs only when that record exists,
+matches, and every output it lists is on disk. A run killed mid-stage therefore redoes
+that stage, and nothing else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, TypeVar
+
+from .files import read_json, write_json
+
+log = logging.getLogger("pipeline")
+T = TypeVar("T")
+
+
+@dataclass
+class StageResult:
+    """What a stage's `run` returns; pipeline/run.py folds these into run.json."""
+
+    stage: str
+    outputs: dict[str, str] = field(default_factory=dict)
+    """Named output paths, relative to OUT where possible."""
+    counts: dict[str, Any] = field(default_factory=dict)
+    """Sample counts, photos registered, iterations: numbers a reader checks."""
+    metrics: dict[str, Any] = field(default_factory=dict)
+    """Errors and residuals in physical units (RMS px, mesh units, relative %)."""
+    warnings: list[str] = field(default_factory=list)
+    skipped: bool = False
+    """True when the outputs were already up to date and nothing was recomputed."""
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "StageResult":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def _hash_file(h: "hashlib._Hash", path: Path) -> None:
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            h.update(chunk)
+
+
+def fingerprint(conf: Any, inputs: Iterable[str | Path], extra: Any = None) -> str:
+    """Content hash of a stage's options, its input files (contents) and `extra` (JSON-able)."""
+    h = hashlib.blake2b(digest_size=16)
+    conf_data = dataclasses.asdict(conf) if dataclasses.is_dataclass(conf) else conf
+    h.update(json.dumps(conf_data, sort_keys=True, default=str).encode())
+    h.update(json.dumps(extra, sort_keys=True, default=str).encode())
+    for p in sorted(Path(p) for p in inputs):
+        h.update(str(p.name).encode())
+        if p.is_dir():
+            for q in sorted(x for x in p.rglob("*") if x.is_file()):
+                h.update(str(q.relative_to(p)).encode())
+                _hash_file(h, q)
+        elif p.is_file():
+            _hash_file(h, p)
+        else:
+            h.update(b"<missing>")
+    return h.hexdigest()
+
+
+def up_to_date(record: Path, fp: str, out_dir: Path | None = None) -> StageResult | None:
+    """The stored result when `record` matches fingerprint `fp` and its outputs all exist."""
+    record = Path(record)
+    if not record.is_file():
+        return None
+    try:
+        data = read_json(record)
+    except Exception:
+        return None
+    if data.get("fingerprint") != fp:
+        return None
+    base = Path(out_dir) if out_dir is not None else record.parent
+    for p in data.get("result", {}).get("outputs", {}).values():
+        if not (base / p).exists():
+            return None
+    result = StageResult.from_json(data["result"])
+    result.skipped = True
+    return result
+
+
+def write_record(record: Path, fp: str, result: StageResult, **info: Any) -> Path:
+    """Write the stage's record last, so that its presence means the stage completed."""
+    return write_json(record, {"fingerprint": fp, "result": result.to_json(), **info})
+
+
+def progress(iterable: Iterable[T], desc: str, total: int | None = None, unit: str = "it") -> Iterator[T]:
+    """A tqdm progress bar on stderr, silent when stderr is not a terminal or logging is quiet."""
+    from tqdm import tqdm
+
+    disable = not sys.stderr.isatty() or log.getEffectiveLevel() > logging.INFO
+    yield from tqdm(iterable, desc=desc, total=total, unit=unit, disable=disable, leave=False)

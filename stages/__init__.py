@@ -1,0 +1,1 @@
+"""The pipeline's stages, each a module with one entry function `run(...)`."""
