@@ -14,7 +14,7 @@ setup: $(STAMP)
 
 # open3d links libusb-1.0 at import time; install it from apt when it is missing.
 $(STAMP): pyproject.toml
-	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	@if [ "$$($(PY) -c 'import ctypes.util; print(ctypes.util.find_library("usb-1.0") or "")')" = "" ]; then \
 	  echo "installing libusb-1.0-0 (needed by open3d)"; \
 	  SUDO=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
 	  $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || \
