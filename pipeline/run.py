@@ -1,0 +1,818 @@
+"""Chaining the stages: stage options, the run loop, run.json and the summary table.
+
+hloc's shape (STYLE.md): a whole run is plain Python calling each stage's
+`run(conf, capture, out_dir, force)` in order. Each stage skips itself when its record
+matches (pipeline.stage.up_to_date), so a run killed at any moment and started again
+redoes only the stage that was interrupted; this module adds nothing that could go
+stale: run.json is rewritten (atomically) after every stage from what the stages return.
+
+Stage options come in layers, later ones winning:
+  1. the stage's `Conf()` defaults;
+  2. capture.toml `[stages.<stage>]` tables;
+  3. a named preset (`--preset NAME`): the fields where `PRESETS[NAME]` differs from
+     the defaults, for every stage that defines that preset;
+  4. flags: `--set <stage>.<key>=<value>` (and, for one-stage commands, `--<key> <value>`).
+Every layer is checked against the Conf dataclass's field types on its own, so an
+unknown key or a wrong type is an error naming the layer (capture.toml table, preset
+or flag) and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import enum
+import importlib
+import importlib.metadata
+import logging
+import platform
+import re
+import resource
+import sys
+import time
+import tomllib
+import traceback
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from . import __version__
+from .capture import (
+    Capture, CaptureConf, MATERIAL_MODELS, dataclass_from_dict, find_views, inside, load_capture,
+)
+from .errors import CaptureError, StageError
+from .files import read_json, write_json
+from .stage import StageResult, fingerprint, up_to_date, write_record
+
+log = logging.getLogger("pipeline.run")
+
+STAGES = ("linearize", "pose", "register", "gather", "estimate")
+"""The stages of a run, in order; each is the module stages.<name>."""
+
+CALIB_KINDS = ("intrinsics", "colour", "probe", "flatfield")
+"""The calibrations, each the module calib.<kind> with `calibrate(...)`."""
+
+PROJECT = "brdf-pipeline"
+
+
+class StageMissing(Exception):
+    """A stage module is absent or lacks the DESIGN.md interface: an installation fault
+    (exit 1), reported with the module's name rather than an import traceback."""
+
+
+# ---------------------------------------------------------------------------
+# Stage modules
+
+
+def stage_module(name: str) -> types.ModuleType:
+    """Import stages.<name> lazily (so `--help` stays fast) and check its interface."""
+    if name not in STAGES:
+        raise CaptureError(f"unknown stage {name!r}; the stages are {', '.join(STAGES)}")
+    try:
+        module = importlib.import_module(f"stages.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name in ("stages", f"stages.{name}"):
+            raise StageMissing(
+                f"stage {name!r} is not installed: stages/{name}.py is missing from this checkout "
+                f"(reinstall with `make setup`, or run the stages that exist one by one)"
+            ) from None
+        raise
+    missing = [a for a in ("Conf", "PRESETS", "run") if not hasattr(module, a)]
+    if missing:
+        raise StageMissing(
+            f"stages/{name}.py lacks {', '.join(missing)}: every stage needs a Conf dataclass, "
+            f"a PRESETS dict and run(conf, capture, out_dir, force) (docs/DESIGN.md)"
+        )
+    return module
+
+
+# ---------------------------------------------------------------------------
+# Option values checked against a dataclass's field types
+
+
+def _type_name(annotation: Any) -> str:
+    return getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
+
+
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    """`value` checked against `annotation`; lists become tuples, integral floats ints.
+
+    Supports the types a stage option uses: bool, int, float, str, Path, Literal,
+    Optional/Union, tuple[T, ...], fixed tuples, list[T], dict, Enum and nested
+    dataclasses (as tables, returned as checked dicts so that layers merge per key).
+    """
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if annotation is Any:
+        return value
+    if origin is typing.Literal:
+        if value not in args:
+            raise CaptureError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except CaptureError as exc:
+                errors.append(str(exc))
+        raise CaptureError(errors[0] if errors else f"{where}: unexpected value {value!r}")
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise CaptureError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise CaptureError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
+            items = [_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        else:
+            item = args[0] if args else Any
+            items = [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or annotation is dict:
+        if not isinstance(value, dict):
+            raise CaptureError(f"{where}: expected a table, got {value!r}")
+        return dict(value)
+    if dataclasses.is_dataclass(annotation):
+        return check_options(annotation, value, where)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise CaptureError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise CaptureError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CaptureError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise CaptureError(f"{where}: expected a string, got {value!r}")
+        return value
+    if annotation is Path:
+        if not isinstance(value, (str, Path)):
+            raise CaptureError(f"{where}: expected a path string, got {value!r}")
+        return Path(value)
+    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+        try:
+            return value if isinstance(value, annotation) else annotation(value)
+        except ValueError:
+            valid = ", ".join(repr(m.value) for m in annotation)
+            raise CaptureError(f"{where}: {value!r} is not one of {valid}") from None
+    if isinstance(annotation, type) and isinstance(value, annotation):
+        return value
+    raise CaptureError(f"{where}: expected {_type_name(annotation)}, got {value!r}")
+
+
+def check_options(cls: type, data: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Check a (possibly partial) table of options for dataclass `cls`.
+
+    Returns the checked values (nested dataclasses as dicts). An unknown key names the
+    valid ones. pipeline.capture.dataclass_from_dict does the same for capture.toml,
+    but stage options also need int, Literal and fixed-length tuples.
+    """
+    if isinstance(data, dict) is False:
+        raise CaptureError(f"{where}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise CaptureError(
+            f"{where}: unknown option(s) {', '.join(unknown)}; valid options are {', '.join(names)}"
+        )
+    return {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+
+
+def _build(cls: type, base: Any, values: Mapping[str, Any]) -> Any:
+    """`base` (an instance of `cls`) with `values` replaced, nested tables recursively."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for k, v in values.items():
+        if dataclasses.is_dataclass(hints[k]) and isinstance(v, dict):
+            kwargs[k] = _build(hints[k], getattr(base, k), v)
+        else:
+            kwargs[k] = v
+    return dataclasses.replace(base, **kwargs)
+
+
+def _diff(default: Any, other: Any) -> dict[str, Any]:
+    """The fields of dataclass `other` that differ from `default` (nested: per key)."""
+    out = {}
+    for f in dataclasses.fields(other):
+        a, b = getattr(default, f.name), getattr(other, f.name)
+        if dataclasses.is_dataclass(b) and type(a) is type(b):
+            sub = _diff(a, b)
+            if sub:
+                out[f.name] = sub
+        elif a != b:
+            out[f.name] = b
+    return out
+
+
+def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_value(text: str) -> Any:
+    """A flag's value read as a TOML value (1e5, true, [1, 2], "x"); else the bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_sets(items: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """`--set stage.key=value` flags -> {stage: {key: value}}; dotted keys nest."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or len(parts) < 2 or not all(parts):
+            raise CaptureError(
+                f"--set {item!r}: expected <stage>.<option>=<value>, e.g. --set gather.budget=100000"
+            )
+        if parts[0] not in STAGES:
+            raise CaptureError(f"--set {item!r}: unknown stage {parts[0]!r}; the stages are {', '.join(STAGES)}")
+        node = out.setdefault(parts[0], {})
+        for p in parts[1:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = parse_value(text.strip())
+    return out
+
+
+@dataclass(frozen=True)
+class Options:
+    """Stage options from the command line, before they meet a stage's Conf."""
+
+    preset: str | None = None
+    """A preset name looked up in every stage's PRESETS (stages without it keep their defaults)."""
+    flags: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """{stage: {option: value}} from --set and per-option flags; they win over everything."""
+
+
+def resolve_conf(name: str, module: types.ModuleType, capture_options: Mapping[str, Any],
+                 options: Options, where_toml: str = "capture.toml") -> tuple[Any, dict[str, str]]:
+    """A stage's Conf from its layers (module docstring), and where each changed key came from."""
+    cls = module.Conf
+    default = cls()
+    layers: list[tuple[str, dict[str, Any]]] = []
+    if name in capture_options:
+        layers.append((f"{where_toml} [stages.{name}]", capture_options[name]))
+    if options.preset is not None and options.preset in module.PRESETS:
+        layers.append((f"preset {options.preset!r}", _diff(default, module.PRESETS[options.preset])))
+    if name in options.flags:
+        layers.append((f"--set {name}", dict(options.flags[name])))
+    merged: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    for where, data in layers:
+        checked = check_options(cls, data, where)
+        merged = _merge(merged, checked)
+        sources.update({k: where for k in checked})
+    try:
+        return _build(cls, default, merged), sources
+    except (TypeError, ValueError) as exc:
+        # A Conf may check ranges in __post_init__; its message is about the user's values.
+        layers_named = "; ".join(w for w, _ in layers) or "defaults"
+        raise CaptureError(f"options of stage {name} ({layers_named}): {exc}") from None
+
+
+def check_preset(preset: str | None, modules: Mapping[str, types.ModuleType]) -> None:
+    """A preset that no stage defines is a typo: refuse it, listing the presets that exist."""
+    if preset is None:
+        return
+    if not any(preset in m.PRESETS for m in modules.values()):
+        known = sorted({p for m in modules.values() for p in m.PRESETS})
+        raise CaptureError(f"--preset {preset!r}: no stage defines it; presets are {', '.join(known) or 'none'}")
+
+
+# ---------------------------------------------------------------------------
+# The capture, with its [stages] option tables
+
+
+def _capture_knows_stages() -> bool:
+    return "stages" in {f.name for f in dataclasses.fields(CaptureConf)}
+
+
+def load_capture_and_options(data_dir: str | Path) -> tuple[Capture, dict[str, dict[str, Any]]]:
+    """The validated capture and its capture.toml `[stages.<stage>]` option tables.
+
+    pipeline/capture.py does not know the `[stages]` table yet (it refuses unknown
+    tables, rightly); until it does, a capture.toml that has one is validated here by
+    `_load_capture_private`, which follows pipeline.capture.load_capture step by step.
+    """
+    root = Path(data_dir)
+    path = root / "capture.toml"
+    raw: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            raw = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError:
+            raw = {}  # load_capture reports the decode error with its position
+    tables = raw.get("stages", {})
+    if "stages" not in raw or _capture_knows_stages():
+        capture = load_capture(root)
+    else:
+        capture = _load_capture_private(root, {k: v for k, v in raw.items() if k != "stages"})
+    if not isinstance(tables, dict):
+        raise CaptureError(f"{path} stages: expected tables [stages.<stage>], got {tables!r}")
+    for key, table in tables.items():
+        if key not in STAGES:
+            raise CaptureError(f"{path} [stages.{key}]: unknown stage {key!r}; the stages are {', '.join(STAGES)}")
+        if not isinstance(table, dict):
+            raise CaptureError(f"{path} [stages.{key}]: expected a table of options, got {table!r}")
+    return capture, {k: dict(v) for k, v in tables.items()}
+
+
+def _load_capture_private(root: Path, raw: dict[str, Any]) -> Capture:
+    """pipeline.capture.load_capture for a capture.toml whose [stages] table was removed."""
+    path = root / "capture.toml"
+    if not root.is_dir():
+        raise CaptureError(f"{root}: not a directory; give the capture directory (see CAPTURE.md)")
+    conf = dataclass_from_dict(CaptureConf, raw, str(path))
+    if conf.material.model not in MATERIAL_MODELS:
+        raise CaptureError(
+            f"{path} [material] model: {conf.material.model!r} is not one of {', '.join(MATERIAL_MODELS)}"
+        )
+    if conf.material.textured not in ("auto", "true", "false"):
+        raise CaptureError(f"{path} [material] textured: {conf.material.textured!r} is not auto, true or false")
+    if conf.lighting.envmap and conf.lighting.probe:
+        raise CaptureError(f"{path} [lighting]: give envmap or probe, not both")
+    if (conf.camera.model is None) != (conf.camera.params is None):
+        raise CaptureError(f"{path} [camera]: give both model and params, or neither")
+    mesh = inside(root, conf.object.mesh, "[object] mesh")
+    if not mesh.is_file():
+        raise CaptureError(f"{mesh}: the object mesh is missing; set [object] mesh in capture.toml")
+    if mesh.suffix.lower() not in (".ply", ".obj"):
+        raise CaptureError(f"{mesh}: the object mesh must be PLY or OBJ")
+    context = tuple(inside(root, c, "[object] context") for c in conf.object.context)
+    for c in context:
+        if not c.is_file():
+            raise CaptureError(f"{c}: context mesh listed in capture.toml is missing")
+    views = find_views(root.resolve(), conf.photos.glob)
+    if not views:
+        raise CaptureError(
+            f"{root / conf.photos.glob}: no photos found; put RAW files in photos/ or set [photos] glob"
+        )
+
+    def existing(rel: str | None, what: str, is_ok: Callable[[Path], bool], noun: str) -> Path | None:
+        if not rel:
+            return None
+        p = inside(root, rel, what)
+        if not is_ok(p):
+            raise CaptureError(f"{p}: the {noun} named in capture.toml is missing")
+        return p
+
+    def optional_dir(rel: str) -> Path | None:
+        p = root.resolve() / rel
+        return p if p.is_dir() else None
+
+    return Capture(
+        root=root.resolve(), conf=conf, mesh=mesh, context=context, views=views,
+        envmap=existing(conf.lighting.envmap, "[lighting] envmap", Path.is_file, "lighting map"),
+        probe=existing(conf.lighting.probe, "[lighting] probe", Path.is_dir, "probe folder"),
+        poses=existing(conf.poses.path, "[poses] path", Path.is_file, "poses file"),
+        charuco=optional_dir("calib/charuco"), colorchecker=optional_dir("calib/colorchecker"),
+        flatfield=optional_dir("calib/flatfield"),
+    )
+
+
+# ---------------------------------------------------------------------------
+# Measuring a stage: wall time and peak resident memory
+
+
+_STATUS = Path("/proc/self/status")
+_CLEAR_REFS = Path("/proc/self/clear_refs")
+
+
+def _status_kb(key: str) -> int | None:
+    try:
+        m = re.search(rf"^{key}:\s+(\d+)\s+kB", _STATUS.read_text(), re.MULTILINE)
+    except OSError:
+        return None
+    return int(m.group(1)) if m else None
+
+
+def _reset_peak() -> bool:
+    """Reset the kernel's high-water mark VmHWM to the current RSS (Linux >= 4.0:
+    writing 5 to /proc/self/clear_refs), so the next VmHWM is this stage's own peak."""
+    try:
+        _CLEAR_REFS.write_text("5")
+    except OSError:
+        return False
+    return True
+
+
+@dataclass
+class Measure:
+    """Wall time and peak RSS of a block of code.
+
+    Peak memory is the process's resident high-water mark over the block: VmHWM from
+    /proc/self/status after resetting it through /proc/self/clear_refs. tracemalloc
+    is not used: it slows numpy-heavy code and misses memory allocated by C++
+    libraries (COLMAP, Open3D, OpenImageIO). Where the reset is not allowed, the peak is
+    getrusage's ru_maxrss, a lifetime maximum: then `peak_method` says so and a stage
+    that stays below an earlier stage's peak reports that earlier peak.
+    """
+
+    wall_s: float = 0.0
+    peak_rss_mb: float | None = None
+    start_rss_mb: float | None = None
+    peak_method: str = ""
+
+    def __enter__(self) -> "Measure":
+        self._reset = _reset_peak()
+        rss = _status_kb("VmRSS")
+        self.start_rss_mb = None if rss is None else rss / 1024
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.wall_s = time.perf_counter() - self._t0
+        hwm = _status_kb("VmHWM") if self._reset else None
+        if hwm is not None:
+            self.peak_rss_mb, self.peak_method = hwm / 1024, "VmHWM after clear_refs reset"
+        else:
+            self.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            self.peak_method = "ru_maxrss (lifetime maximum of the process)"
+
+
+# ---------------------------------------------------------------------------
+# run.json
+
+
+def dependency_versions() -> dict[str, str]:
+    """Python and the installed version of every package this project depends on,
+    directly or through its dependencies (importlib.metadata, extras included)."""
+    versions = {"python": platform.python_version(), PROJECT: __version__}
+    seen: set[str] = set()
+    todo = [PROJECT]
+    while todo:
+        name = todo.pop()
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            dist = importlib.metadata.distribution(name)
+        except importlib.metadata.PackageNotFoundError:
+            if name != PROJECT:
+                versions[name] = "not installed"
+            continue
+        versions[dist.metadata["Name"]] = dist.version
+        for req in dist.requires or []:
+            m = re.match(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)", req)
+            # A requirement behind an extra of a third-party package is optional: skip it unless installed.
+            optional = "extra ==" in req and name != PROJECT
+            if m and (not optional or _installed(m.group(1))):
+                todo.append(m.group(1))
+    return dict(sorted(versions.items(), key=lambda kv: kv[0].lower()))
+
+
+def _installed(name: str) -> bool:
+    try:
+        importlib.metadata.distribution(name)
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return True
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _plain(obj: Any) -> Any:
+    """Dataclasses, tuples, paths and enums as JSON-able values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    return obj
+
+
+def run_json_path(out_dir: Path) -> Path:
+    return Path(out_dir) / "run.json"
+
+
+class RunLog:
+    """run.json as it grows: rewritten atomically after every stage, so that it always
+    describes the stages that have finished (and the one that failed, if any)."""
+
+    def __init__(self, out_dir: Path, capture: Capture, command: Sequence[str], keep: bool):
+        self.path = run_json_path(out_dir)
+        previous = {}
+        if self.path.is_file():
+            try:
+                previous = read_json(self.path)
+            except CaptureError:
+                previous = {}
+        self.data: dict[str, Any] = {
+            "pipeline": PROJECT, "version": __version__,
+            "capture": str(capture.root), "out": str(Path(out_dir).resolve()),
+            "command": list(command), "started": _now(), "finished": None, "status": "running",
+            "stages": previous.get("stages", {}) if keep else {},
+            "warnings": [], "errors": [],
+            "config": {"capture": _plain(capture.conf), "preset": None, "flags": {},
+                       "stages": previous.get("config", {}).get("stages", {}) if keep else {}},
+            "versions": dependency_versions(),
+        }
+        # A skipped stage costs nothing now; what it cost when it ran is kept beside.
+        self._computed = {name: s.get("computed", s) for name, s in previous.get("stages", {}).items()
+                          if s.get("status") == "ran" or "computed" in s}
+        if keep:
+            self.data["errors"] = list(previous.get("errors", []))
+
+    def set_options(self, options: Options) -> None:
+        self.data["config"]["preset"] = options.preset
+        self.data["config"]["flags"] = _plain(options.flags)
+
+    def stage_conf(self, name: str, conf: Any, sources: Mapping[str, str]) -> None:
+        self.data["config"]["stages"][name] = {"conf": _plain(conf), "sources": dict(sources)}
+
+    def stage_done(self, name: str, result: StageResult, measure: Measure) -> None:
+        self.data["stages"][name] = {
+            "status": "skipped" if result.skipped else "ran",
+            "wall_s": round(measure.wall_s, 3),
+            "peak_rss_mb": None if measure.peak_rss_mb is None else round(measure.peak_rss_mb, 1),
+            "start_rss_mb": None if measure.start_rss_mb is None else round(measure.start_rss_mb, 1),
+            "peak_method": measure.peak_method,
+            "outputs": result.outputs, "counts": result.counts, "metrics": result.metrics,
+            "warnings": list(result.warnings),
+        }
+        before = self._computed.get(name)
+        if result.skipped and before is not None:
+            self.data["stages"][name]["computed"] = {
+                k: before.get(k) for k in ("wall_s", "peak_rss_mb", "peak_method", "finished") if k in before
+            }
+        elif not result.skipped:
+            self.data["stages"][name]["finished"] = _now()
+        self.data["errors"] = [e for e in self.data["errors"] if e.get("stage") != name]
+        self.write()
+
+    def stage_failed(self, name: str, exc: BaseException, measure: Measure, internal: bool) -> None:
+        entry = {"stage": name, "type": type(exc).__name__, "message": str(exc), "internal": internal}
+        if internal:
+            entry["traceback"] = traceback.format_exception(exc)
+        self.data["stages"][name] = {
+            "status": "failed", "wall_s": round(measure.wall_s, 3),
+            "peak_rss_mb": None if measure.peak_rss_mb is None else round(measure.peak_rss_mb, 1),
+            "peak_method": measure.peak_method, "error": str(exc),
+        }
+        self.data["errors"] = [e for e in self.data["errors"] if e.get("stage") != name] + [entry]
+        self.data["status"] = "failed"
+        self.write()
+
+    def finish(self, status: str) -> None:
+        self.data["status"] = status
+        self.data["finished"] = _now()
+        self.write()
+
+    def write(self) -> None:
+        self.data["warnings"] = [
+            f"{name}: {w}" for name, s in self.data["stages"].items() for w in s.get("warnings", [])
+        ]
+        self.data["total_wall_s"] = round(sum(s.get("wall_s", 0.0) for s in self.data["stages"].values()), 3)
+        write_json(self.path, self.data)
+
+
+# ---------------------------------------------------------------------------
+# Calibration inside a run
+
+
+CALIB_OUTPUTS = {"intrinsics": "intrinsics.json", "colour": "colour.json", "probe": "probe.exr",
+                 "flatfield": "flatfield.exr"}
+"""What `make run` writes under OUT/calib/ per calibration (CAPTURE.md, DESIGN.md)."""
+
+
+def calib_module(kind: str) -> types.ModuleType:
+    """Import calib.<kind> lazily and check it has calibrate()."""
+    if kind not in CALIB_KINDS:
+        raise CaptureError(f"unknown calibration {kind!r}; the calibrations are {', '.join(CALIB_KINDS)}")
+    try:
+        module = importlib.import_module(f"calib.{kind}")
+    except ModuleNotFoundError as exc:
+        if exc.name in ("calib", f"calib.{kind}"):
+            raise StageMissing(f"calibration {kind!r} is not installed: calib/{kind}.py is missing") from None
+        raise
+    if not hasattr(module, "calibrate"):
+        raise StageMissing(f"calib/{kind}.py lacks calibrate(input_dir, out_path)")
+    return module
+
+
+def capture_calibrations(capture: Capture) -> dict[str, Path]:
+    """The calibration folders a capture carries, by kind (CAPTURE.md calib/)."""
+    found = {"intrinsics": capture.charuco, "colour": capture.colorchecker, "flatfield": capture.flatfield}
+    probe = capture.probe if capture.probe is not None else capture.root / "calib" / "probe"
+    found["probe"] = probe if probe.is_dir() else None
+    return {k: v for k, v in found.items() if v is not None}
+
+
+def calibrate_one(kind: str, input_dir: Path, out_path: Path) -> dict[str, Any]:
+    """Run calib.<kind>.calibrate(input_dir, out_path); its summary dict (or {})."""
+    result = calib_module(kind).calibrate(Path(input_dir), Path(out_path))
+    return result if isinstance(result, dict) else {}
+
+
+def run_calibrations(capture: Capture, out_dir: Path, force: bool = False) -> StageResult | None:
+    """OUT/calib/<kind>.* for every calibration folder the capture has; skipped when the
+    folders' contents are unchanged (record OUT/calib/calib.json). None when there are none."""
+    found = capture_calibrations(capture)
+    if not found:
+        return None
+    record = Path(out_dir) / "calib" / "calib.json"
+    fp = fingerprint({"kinds": sorted(found)}, list(found.values()))
+    if not force and (done := up_to_date(record, fp, out_dir)) is not None:
+        return done
+    result = StageResult(stage="calib")
+    for kind, folder in sorted(found.items()):
+        target = Path(out_dir) / "calib" / CALIB_OUTPUTS[kind]
+        summary = calibrate_one(kind, folder, target)
+        result.outputs[kind] = str(target.relative_to(out_dir))
+        for key in ("rms_px", "delta_e2000_mean", "coverage"):
+            if key in summary:
+                result.metrics[f"{kind}.{key}"] = summary[key]
+        result.warnings.extend(f"{kind}: {w}" for w in summary.get("warnings", []))
+    write_record(record, fp, result)
+    return result
+
+
+# ---------------------------------------------------------------------------
+# Running stages
+
+
+def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mapping[str, Any],
+              options: Options, force: bool, runlog: RunLog,
+              module: types.ModuleType | None = None) -> StageResult:
+    """Resolve one stage's options, run it with measurement, and record it in run.json."""
+    module = module or stage_module(name)
+    conf, sources = resolve_conf(name, module, capture_options, options)
+    runlog.stage_conf(name, conf, sources)
+    log.info("%s: %s", name, "forced" if force else "starting")
+    measure = Measure()
+    try:
+        with measure:
+            result = module.run(conf, capture, Path(out_dir), force=force)
+    except (CaptureError, StageError) as exc:
+        runlog.stage_failed(name, exc, measure, internal=False)
+        raise
+    except Exception as exc:
+        runlog.stage_failed(name, exc, measure, internal=True)
+        raise
+    if not isinstance(result, StageResult):
+        exc = TypeError(f"stages/{name}.py run() returned {type(result).__name__}, not a StageResult")
+        runlog.stage_failed(name, exc, measure, internal=True)
+        raise exc
+    runlog.stage_done(name, result, measure)
+    for w in result.warnings:
+        log.warning("%s: %s", name, w)
+    log.info("%s: %s in %.1f s", name, "up to date" if result.skipped else "done", measure.wall_s)
+    return result
+
+
+def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = Options(),
+                 force: bool = False, stages: Sequence[str] = STAGES, report: bool = True,
+                 command: Sequence[str] = ()) -> dict[str, Any]:
+    """Calibrate (when the capture carries calib/), run `stages` in order, write run.json
+    and report.html into `out_dir`. Returns run.json's content."""
+    capture, capture_options = load_capture_and_options(data_dir)
+    out = Path(out_dir)
+    _refuse_out_inside_data(capture, out)
+    modules = {name: stage_module(name) for name in stages}
+    check_preset(options.preset, modules)
+    # Check every stage's options before the first one runs: a typo in the last
+    # stage's flag should not cost a whole run.
+    for name, module in modules.items():
+        resolve_conf(name, module, capture_options, options)
+    out.mkdir(parents=True, exist_ok=True)
+    runlog = RunLog(out, capture, command, keep=False)
+    runlog.set_options(options)
+    runlog.write()
+    try:
+        measure = Measure()
+        with measure:
+            calib = run_calibrations(capture, out, force=force)
+        if calib is not None:
+            runlog.stage_done("calib", calib, measure)
+        for name, module in modules.items():
+            run_stage(name, capture, out, capture_options, options, force, runlog, module)
+    except BaseException:
+        runlog.finish("failed")
+        raise
+    runlog.finish("complete")
+    if report:
+        from .report import write_report
+
+        measure = Measure()
+        with measure:
+            write_report(out)
+        runlog.data["report_s"] = round(measure.wall_s, 3)
+        runlog.write()
+    return runlog.data
+
+
+def run_single_stage(name: str, data_dir: str | Path, out_dir: str | Path, options: Options = Options(),
+                     force: bool = False, command: Sequence[str] = ()) -> dict[str, Any]:
+    """One stage on the previous stages' outputs in `out_dir`; run.json is updated in place."""
+    capture, capture_options = load_capture_and_options(data_dir)
+    out = Path(out_dir)
+    _refuse_out_inside_data(capture, out)
+    module = stage_module(name)
+    check_preset(options.preset, {name: module})
+    resolve_conf(name, module, capture_options, options)
+    out.mkdir(parents=True, exist_ok=True)
+    runlog = RunLog(out, capture, command, keep=True)
+    runlog.set_options(options)
+    try:
+        run_stage(name, capture, out, capture_options, options, force, runlog, module)
+    except BaseException:
+        runlog.finish("failed")
+        raise
+    done = all(runlog.data["stages"].get(s, {}).get("status") in ("ran", "skipped") for s in STAGES)
+    runlog.finish("complete" if done else "partial")
+    return runlog.data
+
+
+def _refuse_out_inside_data(capture: Capture, out: Path) -> None:
+    """OUT inside DATA would make the run change its own inputs (photos/**/* globs it)."""
+    out_r, root = out.resolve(), capture.root
+    if out_r == root or root in out_r.parents:
+        raise CaptureError(
+            f"--out {out}: the run directory lies inside the capture {root}; put it elsewhere "
+            f"(default: runs/{capture.name})"
+        )
+
+
+# ---------------------------------------------------------------------------
+# The summary table
+
+
+def _fmt_vec(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt_num(x) for x in v) + "]"
+    return _fmt_num(v)
+
+
+def _fmt_num(x: Any) -> str:
+    if isinstance(x, bool) or x is None:
+        return str(x)
+    if isinstance(x, (int, float)):
+        return f"{x:.4g}"
+    return str(x)
+
+
+def summary_table(run: Mapping[str, Any], out_dir: Path) -> str:
+    """The table printed at the end of `make run`: per stage, status, time, peak memory,
+    counts and warnings; then the material and where the outputs are."""
+    rows = [("stage", "status", "time", "peak RSS", "warn", "counts")]
+    for name, s in run.get("stages", {}).items():
+        counts = ", ".join(f"{k}={_fmt_num(v)}" for k, v in (s.get("counts") or {}).items()
+                           if isinstance(v, (int, float, str, bool)))
+        peak = s.get("peak_rss_mb")
+        rows.append((name, s.get("status", "?"), f"{s.get('wall_s', 0.0):.1f} s",
+                     "-" if peak is None else f"{peak:.0f} MB", str(len(s.get("warnings", []))),
+                     counts[:70]))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    lines.append(f"total {run.get('total_wall_s', 0.0):.1f} s, status {run.get('status')}")
+    material = Path(out_dir) / "material.json"
+    if material.is_file():
+        try:
+            m = read_json(material)
+            unc = m.get("uncertainty", {})
+            parts = [f"material {m.get('model')}"]
+            for key in ("kd", "ks", "roughness", "ior"):
+                if key in m:
+                    flag = "" if m.get("identifiable", {}).get(key, True) else " (not identifiable)"
+                    err = f" +- {_fmt_vec(unc[key])}" if key in unc else ""
+                    parts.append(f"  {key} = {_fmt_vec(m[key])}{err}{flag}")
+            if m.get("scale_known") is False:
+                parts.append("  (lighting estimated: one scale per channel is shared with the lighting)")
+            lines.extend(parts)
+        except CaptureError as exc:
+            lines.append(f"material.json unreadable: {exc}")
+    n_warn = len(run.get("warnings", []))
+    if n_warn:
+        lines.append(f"{n_warn} warning(s), listed in run.json and report.html")
+    for e in run.get("errors", []):
+        lines.append(f"error in {e.get('stage')}: {e.get('message')}")
+    report = Path(out_dir) / "report.html"
+    lines.append(f"outputs in {out_dir}" + (f"; open {report}" if report.is_file() else ""))
+    return "\n".join(lines)
