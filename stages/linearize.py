@@ -10,7 +10,27 @@ E = t (ISO / 100) / N^2.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+import warnings as pywarnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
 import numpy as np
+
+from pipeline.capture import LINEAR_SUFFIXES, Capture
+from pipeline.errors import CaptureError
+from pipeline.files import read_exr, read_json, write_exr, write_json
+from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
+
+log = logging.getLogger("pipeline.linearize")
 
 # CIE 1931 chromaticities of the Rec.709 / sRGB primaries and of the D65 white
 # point (ITU-R BT.709-6 table 1; IEC 61966-2-1).
@@ -77,3 +97,961 @@ def photo_exposure(time_s: float | None, f_number: float | None, iso: float | No
     if any(v is None or not np.isfinite(v) or v <= 0 for v in values):
         return None
     return float(time_s) * (float(iso) / 100.0) / float(f_number) ** 2
+
+
+# ---------------------------------------------------------------------------
+# Demosaicing: linear filters on the normalized CFA, so that linearity is exact.
+
+def _bayer_planes(colours: np.ndarray) -> np.ndarray:
+    """(H, W) colour index per CFA site -> (3, H, W) float32 0/1 indicator planes."""
+    return np.stack([(colours == c) for c in range(3)]).astype(np.float32)
+
+
+def _filter(image: np.ndarray, kernel: np.ndarray, border: int) -> np.ndarray:
+    import cv2
+
+    # Every kernel here is symmetric, so OpenCV's correlation is the convolution.
+    return cv2.filter2D(image, cv2.CV_32F, kernel.astype(np.float32), borderType=border)
+
+
+_BILINEAR_RB = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float32) / 4
+_BILINEAR_G = np.array([[0, 1, 0], [1, 4, 1], [0, 1, 0]], np.float32) / 4
+
+
+def demosaic_bilinear(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray | None = None):
+    """Bilinear demosaic by normalized convolution.
+
+    Args:
+        cfa: (H, W) float, linear CFA values (any units).
+        colours: (H, W) int, colour index 0 R, 1 G, 2 B of each site.
+        variance: optional (H, W) noise variance of each site (independent sites).
+
+    Returns:
+        (rgb (H, W, 3) float32, variance (H, W, 3) float32 or None). At a site, its own
+        colour is kept; a missing colour is the mean of its nearest same-colour sites
+        (2 or 4), with the weights renormalized at the image border. The output
+        variance is sum_k w_k^2 var_k, exact for a linear filter of independent sites.
+    """
+    import cv2
+
+    planes = _bayer_planes(colours)
+    rgb = np.empty(cfa.shape + (3,), np.float32)
+    var = None if variance is None else np.empty_like(rgb)
+    cfa = cfa.astype(np.float32)
+    for c in range(3):
+        k = _BILINEAR_G if c == 1 else _BILINEAR_RB
+        norm = _filter(planes[c], k, cv2.BORDER_CONSTANT)
+        rgb[:, :, c] = _filter(cfa * planes[c], k, cv2.BORDER_CONSTANT) / norm
+        if var is not None:
+            var[:, :, c] = _filter(variance.astype(np.float32) * planes[c], k * k, cv2.BORDER_CONSTANT) / norm ** 2
+    return rgb, var
+
+
+# Malvar, He and Cutler, "High-quality linear interpolation for demosaicing of
+# Bayer-patterned color images", ICASSP 2004, figure 2 (coefficients / 8).
+_MHC_G_AT_RB = np.array([[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1],
+                         [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]], np.float32) / 8
+_MHC_AT_G_ROW = np.array([[0, 0, 0.5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1],
+                          [0, -1, 0, -1, 0], [0, 0, 0.5, 0, 0]], np.float32) / 8
+_MHC_AT_G_COL = _MHC_AT_G_ROW.T.copy()
+_MHC_RB_AT_BR = np.array([[0, 0, -1.5, 0, 0], [0, 2, 0, 2, 0], [-1.5, 0, 6, 0, -1.5],
+                          [0, 2, 0, 2, 0], [0, 0, -1.5, 0, 0]], np.float32) / 8
+
+
+def demosaic_malvar(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray | None = None):
+    """Malvar-He-Cutler gradient-corrected linear demosaic (ICASSP 2004, fig. 2).
+
+    Same arguments and returns as `demosaic_bilinear`. Linear in the CFA (so exactly
+    linear in radiance) but not positive: near edges it can over- and undershoot.
+    Borders mirror the CFA (reflect-101 keeps the Bayer phase). Variance through the
+    squared kernels, as for any linear filter of independent sites.
+    """
+    import cv2
+
+    border = cv2.BORDER_REFLECT_101
+    cfa = cfa.astype(np.float32)
+    h, w = cfa.shape
+    rgb = np.empty((h, w, 3), np.float32)
+    var = None if variance is None else np.empty_like(rgb)
+    v32 = None if variance is None else variance.astype(np.float32)
+    # A G site "in an R row" has R sites left and right of it.
+    left = np.roll(colours, 1, axis=1)
+    left[:, 0] = colours[:, 1]
+    for c in range(3):
+        own = colours == c
+        rgb[:, :, c] = np.where(own, cfa, 0)
+        if var is not None:
+            var[:, :, c] = np.where(own, v32, 0)
+    cases = []
+    for c in (0, 2):
+        other = 2 - c
+        cases.append((c, (colours == 1) & (left == c), _MHC_AT_G_ROW))
+        cases.append((c, (colours == 1) & (left == other), _MHC_AT_G_COL))
+        cases.append((c, colours == other, _MHC_RB_AT_BR))
+    cases.append((1, colours != 1, _MHC_G_AT_RB))
+    for c, where, k in cases:
+        rgb[:, :, c] = np.where(where, _filter(cfa, k, border), rgb[:, :, c])
+        if var is not None:
+            var[:, :, c] = np.where(where, _filter(v32, k * k, border), var[:, :, c])
+    return rgb, var
+
+
+DEMOSAIC_METHODS = {"bilinear": demosaic_bilinear, "malvar": demosaic_malvar}
+"""Demosaic name -> function(cfa, colours, variance) -> (rgb, variance)."""
+DEMOSAIC_FOOTPRINT = {"bilinear": 1, "malvar": 2}
+"""Demosaic name -> the radius in sites of its kernels: how far a clipped site spoils."""
+
+
+# ---------------------------------------------------------------------------
+# Options
+
+
+@dataclass(frozen=True)
+class Conf:
+    """Options of the linearize stage."""
+
+    demosaic: str = "bilinear"
+    """A key of DEMOSAIC_METHODS: "bilinear" (positive, 3x3) or "malvar" (sharper, 5x5, can overshoot)."""
+    max_size: int = 0
+    """Downscale by an integer factor, area averaging in linear space, until the longer side is
+    at most this many pixels; 0 keeps the full sensor size."""
+    clip_fraction: float = 0.98
+    """A CFA site at or above black + clip_fraction (white - black) counts as clipped."""
+    dead_sigma: float = 8.0
+    """A CFA site this many read-noise sigmas below the black level is dead (LibRaw zeroes bad pixels)."""
+    black_snr: float = 0.0
+    """A pixel is masked as black when no channel exceeds black_snr times its noise sigma;
+    0 masks only pixels that recorded no light at all. Higher values bias dark regions
+    upward (the mask then selects on the noisy value itself)."""
+    default_gain_e_per_dn: float = 1.0
+    """Noise model when a file has no DNG NoiseProfile: electrons per DN at ISO 100 (scales as 100/ISO)."""
+    default_read_noise_dn: float = 3.0
+    """Noise model when a file has no DNG NoiseProfile: read noise sigma in DN."""
+    skip_bad: bool = False
+    """Skip (and list) unreadable or inconsistent photos instead of stopping with an error."""
+    workers: int = 2
+    """Views linearized concurrently (threads; each holds one view's bracket in memory)."""
+
+
+PRESETS: dict[str, Conf] = {
+    "default": Conf(),
+    "fast": Conf(max_size=1024),
+    "sharp": Conf(demosaic="malvar"),
+}
+"""Named option sets: "fast" writes linear/<view>.exr downscaled to <= 1024 px, "sharp" uses Malvar."""
+
+
+def _check_conf(conf: Conf) -> None:
+    if conf.demosaic not in DEMOSAIC_METHODS:
+        raise CaptureError(f"linearize demosaic: {conf.demosaic!r} is not one of {', '.join(DEMOSAIC_METHODS)}")
+    if not 0.0 < conf.clip_fraction <= 1.0:
+        raise CaptureError(f"linearize clip_fraction: {conf.clip_fraction} must be in (0, 1]")
+    if conf.max_size < 0 or conf.workers < 1:
+        raise CaptureError("linearize: max_size must be >= 0 and workers >= 1")
+    if conf.default_gain_e_per_dn <= 0 or conf.default_read_noise_dn < 0:
+        raise CaptureError("linearize: default_gain_e_per_dn must be > 0 and default_read_noise_dn >= 0")
+
+
+# ---------------------------------------------------------------------------
+# Reading one file
+
+
+@dataclass
+class LinearImage:
+    """One view in photo units: the stage's output and what calib and gather consume."""
+
+    rgb: np.ndarray
+    """(H, W, 3) float32 linear Rec.709 radiance, photo units (CAPTURE.md)."""
+    mask: np.ndarray
+    """(H, W) bool, True where the pixel is valid (not clipped, dead or black)."""
+    variance: np.ndarray
+    """(H, W, 3) float32 noise variance of rgb (photo units squared)."""
+    meta: dict = field(default_factory=dict)
+    """Metadata: exposure, downscale, source files, dynamic range, camera, warnings."""
+
+
+@dataclass
+class Shot:
+    """One file's metadata, read without decoding the pixels."""
+
+    path: Path
+    kind: str
+    """"raw" (LibRaw) or "linear" (TIFF/EXR already in linear units)."""
+    width: int
+    height: int
+    make: str
+    model: str
+    time_s: float | None
+    f_number: float | None
+    iso: float | None
+    xyz_to_camera: np.ndarray | None
+    """(3, 3) ColorMatrix (XYZ -> camera) of the file, None when it has none."""
+    noise_profile: tuple[float, float] | None
+    """DNG NoiseProfile (S, O) for normalized values, None when absent."""
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def camera(self) -> str:
+        return f"{self.make} {self.model}".strip()
+
+    @property
+    def exposure(self) -> float:
+        e = photo_exposure(self.time_s, self.f_number, self.iso)
+        return 1.0 if e is None else e
+
+
+class BadFile(CaptureError):
+    """A CaptureError about one photo; `path` lets --skip-bad drop just that file."""
+
+    def __init__(self, path: Path, message: str):
+        super().__init__(message)
+        self.path = Path(path)
+
+
+_JPEG_SUFFIXES = (".jpg", ".jpeg", ".jpe", ".png", ".heic", ".heif", ".webp", ".gif", ".bmp")
+
+
+def _exif_tags(path: Path) -> dict:
+    import exifread
+
+    try:
+        with open(path, "rb") as f:
+            return exifread.process_file(f, details=False, debug=False)
+    except Exception:
+        # Metadata is optional (E = 1 and a warning); LibRaw decides whether the file is readable.
+        return {}
+
+
+def _tag(tags: dict, *names: str):
+    for name in names:
+        if name in tags:
+            return tags[name].values
+    return None
+
+
+def _tag_float(tags: dict, *names: str) -> float | None:
+    values = _tag(tags, *names)
+    if values is None or isinstance(values, str) or len(values) == 0:
+        return None
+    v = values[0]
+    try:
+        v = float(np.ravel(v)[0]) if isinstance(v, (list, tuple)) else float(v)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return v if np.isfinite(v) and v > 0 else None
+
+
+def _tag_floats(tags: dict, *names: str) -> np.ndarray | None:
+    values = _tag(tags, *names)
+    if values is None or isinstance(values, str):
+        return None
+    try:
+        return np.array([float(np.ravel(v)[0]) if isinstance(v, (list, tuple)) else float(v) for v in values])
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+
+
+def _dng_colour_matrix(tags: dict) -> np.ndarray | None:
+    """The DNG ColorMatrix calibrated for D65 (illuminant 21) when there is one, else
+    ColorMatrix2 (conventionally the daylight one), else ColorMatrix1."""
+    matrices = {}
+    for i, (cm, ill) in enumerate((("0xC621", "0xC65A"), ("0xC622", "0xC65B")), start=1):
+        m = _tag_floats(tags, f"Image Tag {cm}", f"Image ColorMatrix{i}")
+        if m is not None and m.size >= 9:
+            illum = _tag_floats(tags, f"Image Tag {ill}", f"Image CalibrationIlluminant{i}")
+            matrices[i] = (m[:9].reshape(3, 3), None if illum is None else int(illum[0]))
+    for m, illum in matrices.values():
+        if illum == 21:
+            return m
+    for i in (2, 1):
+        if i in matrices:
+            return matrices[i][0]
+    return None
+
+
+def inspect_file(path: Path) -> Shot:
+    """Open one photo and read its metadata (not its pixels).
+
+    Raises CaptureError naming the file for a JPEG (or other display-referred image), a
+    file LibRaw cannot read (corrupt, truncated, not RAW) and an unreadable TIFF/EXR.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in _JPEG_SUFFIXES:
+        raise BadFile(
+            path, f"{path}: a {suffix[1:].upper()} image is tone-mapped and gamma-encoded, not a measurement; "
+            f"give the camera's RAW file (DNG, CR2, NEF, ...) or a linear 16-bit TIFF / float EXR"
+        )
+    tags = _exif_tags(path)
+    make = str(tags.get("Image Make", "")).strip()
+    model = str(tags.get("Image Model", "")).strip()
+    time_s = _tag_float(tags, "EXIF ExposureTime", "Image ExposureTime")
+    f_number = _tag_float(tags, "EXIF FNumber", "Image FNumber")
+    iso = _tag_float(tags, "EXIF ISOSpeedRatings", "Image ISOSpeedRatings", "EXIF PhotographicSensitivity",
+                     "Image PhotographicSensitivity")
+    if suffix in LINEAR_SUFFIXES:
+        import OpenImageIO as oiio
+
+        inp = oiio.ImageInput.open(str(path))
+        if inp is None:
+            raise BadFile(path, f"{path}: cannot read as a linear TIFF/EXR ({oiio.geterror()}); re-export it")
+        spec = inp.spec()
+        inp.close()
+        time_s = time_s or _positive(spec.getattribute("ExposureTime"))
+        f_number = f_number or _positive(spec.getattribute("FNumber"))
+        iso = iso or _positive(spec.getattribute("Exif:PhotographicSensitivity")) \
+            or _positive(spec.getattribute("Exif:ISOSpeedRatings"))
+        shot = Shot(path, "linear", spec.width, spec.height, make or str(spec.getattribute("Make") or ""),
+                    model or str(spec.getattribute("Model") or ""), time_s, f_number, iso, None, None)
+    else:
+        import rawpy
+
+        try:
+            with rawpy.imread(str(path)) as raw:
+                sizes = raw.sizes
+                other = raw.other
+                cam_xyz = np.array(raw.rgb_xyz_matrix)[:3]
+                if raw.num_colors != 3 or raw.raw_pattern is None or raw.raw_pattern.shape != (2, 2):
+                    raise BadFile(
+                        path, f"{path}: not a 2x2 Bayer RAW (LibRaw reports {raw.num_colors} colours, pattern "
+                        f"{None if raw.raw_pattern is None else raw.raw_pattern.shape}); X-Trans, Foveon and "
+                        f"linear DNGs are not supported: convert it to a linear 16-bit TIFF"
+                    )
+        except rawpy.LibRawError as exc:
+            raise BadFile(
+                path, f"{path}: LibRaw cannot read this file ({type(exc).__name__}: {exc}); it is corrupt, truncated "
+                f"or not a RAW photo. Copy it again from the camera card, or remove it (--skip-bad skips it)"
+            ) from None
+        # LibRaw reads DNG exposure from the EXIF IFD only; EXIF tags in IFD0 come from exifread.
+        time_s = time_s or _positive(other.shutter_speed)
+        f_number = f_number or _positive(other.aperture)
+        iso = iso or _positive(other.iso_speed)
+        matrix = _dng_colour_matrix(tags)
+        if matrix is None and np.any(cam_xyz):
+            matrix = cam_xyz
+        profile = _tag_floats(tags, "Image Tag 0xC761", "Image NoiseProfile")
+        noise = (float(profile[0]), float(profile[1])) if profile is not None and profile.size >= 2 else None
+        shot = Shot(path, "raw", int(sizes.width), int(sizes.height), make, model, time_s, f_number, iso,
+                    matrix, noise)
+    if photo_exposure(shot.time_s, shot.f_number, shot.iso) is None:
+        missing = [n for n, v in (("exposure time", shot.time_s), ("f-number", shot.f_number), ("ISO", shot.iso))
+                   if v is None]
+        shot.warnings.append(f"{path.name}: no {', '.join(missing)} in the metadata: exposure E = 1 "
+                             f"(photo units are then relative to this file only)")
+    return shot
+
+
+def _positive(value: Any) -> float | None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if np.isfinite(v) and v > 0 else None
+
+
+# ---------------------------------------------------------------------------
+# One exposure -> camera RGB (normalized, before exposure, white balance and colour)
+
+
+@dataclass
+class CameraFrame:
+    """One exposure demosaiced in camera space, normalized to [0, 1] of (white - black)."""
+
+    camera: np.ndarray
+    """(H, W, 3) float32 camera RGB, normalized raw units (not yet divided by E)."""
+    variance: np.ndarray
+    """(H, W, 3) float32 its noise variance, from the noise model at the measured value."""
+    valid: np.ndarray
+    """(H, W) bool: no clipped or dead CFA site within the demosaic's footprint."""
+    clipped: np.ndarray
+    """(H, W) bool: the part of ~valid due to clipping."""
+    colours: np.ndarray | None
+    """(H, W) CFA colour index (RAW only), to re-evaluate the noise at a better estimate."""
+    noise: tuple[float, float]
+    """(S, O): site variance S x + O for normalized value x."""
+    neutral: np.ndarray
+    """(3,) camera RGB of a neutral (white balance divisor), green = 1."""
+    rgb_cam: np.ndarray | None
+    """LibRaw's camera -> sRGB matrix, the fallback when the file has no ColorMatrix."""
+    levels: dict
+    """Black (per channel) and white levels, as read."""
+
+
+def _default_noise(conf: Conf, iso: float | None, scale: float) -> tuple[float, float]:
+    gain = conf.default_gain_e_per_dn * 100.0 / (iso or 100.0)
+    return 1.0 / (gain * scale), (conf.default_read_noise_dn / scale) ** 2
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    import cv2
+
+    if radius == 0 or not mask.any():
+        return mask
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
+    """Decode and demosaic one RAW file explicitly (no LibRaw post-processing).
+
+    The CFA is normalized per site, x = (raw - black_c) / (white - black_c), with the
+    per-channel black levels of LibRaw (which has already mapped a DNG
+    LinearizationTable); sites at or above `clip_fraction` of the range are clipped and
+    spoil every pixel within the demosaic's footprint.
+    """
+    import rawpy
+
+    path = shot.path
+    try:
+        with rawpy.imread(str(path)) as raw:
+            data = raw.raw_image_visible.astype(np.float32)
+            colours = raw.raw_colors_visible.astype(np.int8)
+            desc = raw.color_desc.decode(errors="replace")
+            black_c = np.array(raw.black_level_per_channel, dtype=np.float32)
+            white = float(raw.white_level)
+            wb = np.array(raw.camera_whitebalance[:4], dtype=np.float64)
+            day = np.array(raw.daylight_whitebalance[:3], dtype=np.float64)
+            rgb_cam = np.array(raw.color_matrix)[:, :3]
+    except rawpy.LibRawError as exc:
+        raise BadFile(
+            path, f"{path}: LibRaw cannot decode the pixels ({type(exc).__name__}: {exc}); the file is truncated or "
+            f"corrupt. Copy it again from the camera card, or remove it (--skip-bad skips it)"
+        ) from None
+    warnings = []
+    # LibRaw numbers the second green of RGBG as colour 3; both greens are G here.
+    black = black_c[colours]
+    channel = np.array([{"R": 0, "G": 1, "B": 2}.get(ch, 1) for ch in desc[:4]], dtype=np.int8)[colours]
+    scale = white - black
+    if np.any(scale <= 0):
+        raise BadFile(path, f"{path}: white level {white} is not above the black levels {black_c.tolist()}; "
+                           f"the file's levels are wrong")
+    cfa = (data - black) / scale
+    mean_scale = float(white - black_c[:3].mean())
+    if shot.noise_profile is not None:
+        s_noise, o_noise = shot.noise_profile
+    else:
+        s_noise, o_noise = _default_noise(conf, shot.iso, mean_scale)
+        warnings.append(f"{path.name}: no DNG NoiseProfile: noise from the default model "
+                        f"({conf.default_gain_e_per_dn} e-/DN at ISO 100, read noise {conf.default_read_noise_dn} DN)")
+    # Rounding to integer DN adds 1/12 DN^2.
+    o_noise = o_noise + 1.0 / (12.0 * mean_scale ** 2)
+    read_sigma_dn = math.sqrt(o_noise) * mean_scale
+    clipped_sites = data >= black + conf.clip_fraction * scale
+    dead_sites = (black > 0) & (data <= black - conf.dead_sigma * read_sigma_dn)
+    demosaic = DEMOSAIC_METHODS[conf.demosaic]
+    site_var = s_noise * np.maximum(cfa, 0) + o_noise
+    camera, variance = demosaic(cfa, channel, site_var)
+    radius = DEMOSAIC_FOOTPRINT[conf.demosaic]
+    clipped = _dilate(clipped_sites, radius)
+    valid = ~(clipped | _dilate(dead_sites, radius))
+    g = wb[1] if wb[1] > 0 else 0.0
+    if g > 0 and np.all(wb[:3] > 0):
+        neutral = g / wb[:3]
+    else:
+        neutral = day[1] / day if np.all(day > 0) else np.ones(3)
+        warnings.append(f"{path.name}: no as-shot white balance: daylight balance used")
+    shot.warnings.extend(warnings)
+    levels = {"black": black_c.tolist(), "white": white, "channels": desc[:4]}
+    return CameraFrame(camera, variance, valid, clipped, channel, (s_noise, o_noise), neutral, rgb_cam, levels)
+
+
+def _read_linear_file(shot: Shot, conf: Conf) -> CameraFrame:
+    """A linear TIFF or EXR, taken as linear Rec.709 already white-balanced (neutral 1)."""
+    import OpenImageIO as oiio
+
+    path = shot.path
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise BadFile(path, f"{path}: cannot read as a linear TIFF/EXR ({oiio.geterror()}); re-export it")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        fmt = str(spec.format)
+    finally:
+        inp.close()
+    if pixels is None:
+        raise BadFile(path, f"{path}: truncated or corrupt image; re-export it")
+    image = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    names = list(spec.channelnames)
+    if all(c in names for c in "RGB"):
+        rgb = image[:, :, [names.index(c) for c in "RGB"]]
+    elif spec.nchannels >= 3:
+        rgb = image[:, :, :3]
+    else:
+        raise BadFile(path, f"{path}: {spec.nchannels} channel(s) ({', '.join(names)}); a photo needs R, G, B")
+    integer = fmt in ("uint16", "uint8")
+    if fmt == "uint8":
+        raise BadFile(path, f"{path}: an 8-bit image is display-encoded, not linear; give the RAW file "
+                           f"or a 16-bit linear TIFF")
+    levels = 65535.0 if integer else 1.0
+    valid = np.all(np.isfinite(rgb), axis=2)
+    rgb = np.where(valid[:, :, None], rgb, 0)
+    clipped = np.any(rgb >= conf.clip_fraction, axis=2) if integer else np.zeros(valid.shape, bool)
+    if "mask" in names:
+        valid &= image[:, :, names.index("mask")] > 0.5
+    valid &= ~clipped
+    s_noise, o_noise = _default_noise(conf, shot.iso, levels if integer else 16383.0)
+    if integer:
+        o_noise += 1.0 / (12.0 * levels ** 2)
+    if all(f"var.{c}" in names for c in "RGB"):
+        variance = image[:, :, [names.index(f"var.{c}") for c in "RGB"]].astype(np.float32)
+    else:
+        variance = (s_noise * np.maximum(rgb, 0) + o_noise).astype(np.float32)
+        shot.warnings.append(f"{path.name}: linear input without variance: noise from the default model")
+    shot.warnings.append(f"{path.name}: linear input taken as white-balanced linear Rec.709")
+    return CameraFrame(rgb.astype(np.float32), variance, valid, clipped, None, (s_noise, o_noise), np.ones(3),
+                       np.eye(3), {"black": [0.0], "white": levels, "channels": "RGB"})
+
+
+def _remosaic_variance(frame: CameraFrame, expected: np.ndarray, conf: Conf) -> np.ndarray:
+    """Variance of `frame` if its camera values were `expected` (H, W, 3): the noise
+    model at each CFA site's expected value, through the demosaic's squared weights."""
+    s_noise, o_noise = frame.noise
+    if frame.colours is None:
+        return (s_noise * np.maximum(expected, 0) + o_noise).astype(np.float32)
+    x = np.take_along_axis(expected, frame.colours[:, :, None].astype(np.intp), axis=2)[:, :, 0]
+    site_var = s_noise * np.maximum(x, 0) + o_noise
+    _, var = DEMOSAIC_METHODS[conf.demosaic](np.zeros_like(x), frame.colours, site_var)
+    return var
+
+
+# ---------------------------------------------------------------------------
+# A view: exposures merged to HDR, colour, downscale
+
+
+def merge_exposures(values: Sequence[np.ndarray], variances: Sequence[np.ndarray],
+                    valid: Sequence[np.ndarray], fallback: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse-variance weighted mean of K exposures of one scene, per channel.
+
+    Args:
+        values: K arrays (H, W, C), each already divided by its exposure (same units).
+        variances: K arrays (H, W, C), their noise variances.
+        valid: K arrays (H, W) bool, False where that exposure is clipped or dead.
+        fallback: the exposure used where none is valid (give the shortest: least clipped).
+
+    Returns:
+        (merged (H, W, C), variance (H, W, C) = 1 / sum of weights, any_valid (H, W)).
+        Where no exposure is valid the merge takes exposure `fallback`, with its variance.
+    """
+    num = np.zeros_like(values[0], dtype=np.float64)
+    den = np.zeros_like(num)
+    for v, var, ok in zip(values, variances, valid):
+        w = np.where(ok[:, :, None], 1.0 / np.maximum(var, np.finfo(np.float32).tiny), 0.0)
+        num += w * v
+        den += w
+    any_valid = np.any(np.stack(valid), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        merged = np.where(den > 0, num / den, values[fallback])
+        variance = np.where(den > 0, 1.0 / den, variances[fallback])
+    return merged.astype(np.float32), variance.astype(np.float32), any_valid
+
+
+def downscale_area(rgb: np.ndarray, variance: np.ndarray, mask: np.ndarray, factor: int):
+    """Average `factor` x `factor` blocks in linear space.
+
+    Args:
+        rgb, variance: (H, W, C); mask: (H, W) bool.
+        factor: integer >= 1; trailing rows/columns that do not fill a block are dropped,
+            so output pixel (i, j) covers full-size pixels [f i, f i + f) x [f j, f j + f)
+            and pixel centres map as u_full = f u (COLMAP's +0.5 convention).
+
+    Returns:
+        (rgb, variance, mask) at (H // f, W // f). The variance of a mean of f^2
+        independent pixels is their sum / f^4 (demosaic correlations neglected, which
+        underestimates it by up to the demosaic's smoothing); a block is valid only when
+        all its pixels are.
+    """
+    if factor == 1:
+        return rgb, variance, mask
+    h, w = (rgb.shape[0] // factor) * factor, (rgb.shape[1] // factor) * factor
+
+    def blocks(a):
+        a = a[:h, :w]
+        return a.reshape(h // factor, factor, w // factor, factor, *a.shape[2:])
+
+    out_rgb = blocks(rgb.astype(np.float64)).mean(axis=(1, 3))
+    out_var = blocks(variance.astype(np.float64)).sum(axis=(1, 3)) / factor ** 4
+    out_mask = blocks(mask).all(axis=(1, 3))
+    return out_rgb.astype(np.float32), out_var.astype(np.float32), out_mask
+
+
+def downscale_factor(height: int, width: int, max_size: int) -> int:
+    """The smallest integer factor bringing max(height, width) to <= max_size (0: none)."""
+    if max_size <= 0 or max(height, width) <= max_size:
+        return 1
+    return int(math.ceil(max(height, width) / max_size))
+
+
+def _check_consistent(shots: Sequence[Shot], what: str) -> None:
+    first = shots[0]
+    for s in shots[1:]:
+        if s.camera != first.camera:
+            raise BadFile(
+                s.path, f"{s.path}: taken with {s.camera or 'an unknown camera'!r} but {first.path} with "
+                f"{first.camera or 'an unknown camera'!r}; {what} must come from one camera "
+                f"(one set of intrinsics and one colour response): remove the odd photos (--skip-bad skips them)"
+            )
+        if (s.width, s.height) != (first.width, first.height):
+            raise BadFile(
+                s.path, f"{s.path}: {s.width}x{s.height} pixels but {first.path} is {first.width}x{first.height}; "
+                f"{what} must all have the sensor's full size (no crops or resized copies): "
+                f"remove the odd photos (--skip-bad skips them)"
+            )
+
+
+def _colour_for(shot: Shot, frame: CameraFrame, colour_matrix) -> tuple[np.ndarray, str]:
+    if shot.kind == "linear":
+        return np.eye(3), "identity (linear Rec.709 input)"
+    if colour_matrix is not None:
+        m = np.asarray(colour_matrix, dtype=np.float64)
+        if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+            raise CaptureError(f"colour matrix from calib must be a finite 3x3 matrix, got {m.tolist()}; "
+                               f"re-run `python -m pipeline calib colour`")
+        return m, "calibrated (ColorChecker)"
+    if shot.xyz_to_camera is not None:
+        return camera_to_rec709_matrix(shot.xyz_to_camera, frame.neutral), "file ColorMatrix"
+    shot.warnings.append(f"{shot.path.name}: no colour matrix in the file: LibRaw's built-in camera matrix used")
+    return np.asarray(frame.rgb_cam, dtype=np.float64), "LibRaw rgb_cam"
+
+
+def _load_flatfield(flatfield, height: int, width: int) -> np.ndarray | None:
+    if flatfield is None:
+        return None
+    if isinstance(flatfield, (str, os.PathLike)):
+        image, channels, _ = read_exr(flatfield)
+        names = [c for c in "RGB" if c in channels]
+        ff = image[:, :, [channels.index(c) for c in names]] if len(names) == 3 else image[:, :, :1]
+        where = str(flatfield)
+    else:
+        ff = np.asarray(flatfield, dtype=np.float32)
+        ff = ff[:, :, None] if ff.ndim == 2 else ff
+        where = "flat field"
+    if ff.shape[:2] != (height, width):
+        raise CaptureError(f"{where}: {ff.shape[1]}x{ff.shape[0]} but the photos are {width}x{height}; "
+                           f"the flat field must be at full sensor size: re-run `python -m pipeline calib flatfield`")
+    return ff.astype(np.float32)
+
+
+def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=None, flatfield=None) -> LinearImage:
+    """One view (a photo, or an exposure bracket of one camera position) -> LinearImage.
+
+    Args:
+        files: the view's RAW (or linear TIFF/EXR) files; more than one is a bracket.
+        conf: options.
+        colour_matrix: optional (3, 3) ColorChecker matrix (white-balanced camera RGB ->
+            linear Rec.709, neutral -> neutral); replaces the file's colour matrix.
+        flatfield: optional (H, W[, 3]) gain or path to an EXR, at full sensor size;
+            camera RGB is divided by it before white balance.
+
+    Returns:
+        LinearImage in photo units, ((raw - black)/(white - black)) / E, white-balanced
+        (as shot) and in linear Rec.709; the bracket's exposures merged by inverse
+        variance with clipped pixels left out; downscaled when conf.max_size asks.
+    """
+    _check_conf(conf)
+    files = [Path(f) for f in files]
+    if not files:
+        raise CaptureError("linearize: a view with no files; give at least one photo")
+    shots = [inspect_file(f) for f in files]
+    _check_consistent(shots, "the photos of a bracket")
+    frames = [(_read_linear_file if s.kind == "linear" else decode_raw)(s, conf) for s in shots]
+    exposures = [s.exposure for s in shots]
+    ff = _load_flatfield(flatfield, shots[0].height, shots[0].width)
+    values, variances = [], []
+    for frame, e in zip(frames, exposures):
+        v, var = frame.camera / e, frame.variance / e ** 2
+        if ff is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                v, var = v / ff, var / ff ** 2
+            frame.valid &= np.all(ff > 0, axis=2)
+        values.append(v)
+        variances.append(var)
+    valid = [f.valid for f in frames]
+    shortest = int(np.argmin(exposures))
+    merged, merged_var, any_valid = merge_exposures(values, variances, valid, shortest)
+    if len(frames) > 1:
+        # Weights from each exposure's own noisy value favour its low outliers; weigh
+        # again with every exposure's noise evaluated at the merged estimate.
+        variances = []
+        for frame, e in zip(frames, exposures):
+            expected = merged * e if ff is None else merged * ff * e
+            var = _remosaic_variance(frame, expected, conf) / e ** 2
+            variances.append(var if ff is None else var / ff ** 2)
+        merged, merged_var, any_valid = merge_exposures(values, variances, valid, shortest)
+    neutral = frames[0].neutral
+    m, colour_source = _colour_for(shots[0], frames[0], colour_matrix)
+    wb = merged / neutral.astype(np.float32)
+    rgb = wb @ m.T.astype(np.float32)
+    # The colour matrix mixes channels; per-pixel covariances are dropped (diagonal
+    # approximation): var_i = sum_j M_ij^2 var_j.
+    variance = (merged_var / (neutral ** 2).astype(np.float32)) @ (m ** 2).T.astype(np.float32)
+    sigma = np.sqrt(variance)
+    black = ~np.any(rgb > conf.black_snr * sigma, axis=2)
+    mask = any_valid & ~black & np.all(np.isfinite(rgb), axis=2)
+    clipped_all = np.all(np.stack([f.clipped for f in frames]), axis=0)
+    # Dynamic range: brightest valid green over the noise floor at zero signal of the
+    # longest exposure (its read noise in photo units).
+    longest = int(np.argmax(exposures))
+    floor = math.sqrt(frames[longest].noise[1]) / exposures[longest] / float(neutral[1])
+    peak = float(rgb[:, :, 1][mask].max()) if mask.any() else 0.0
+    stops = math.log2(peak / floor) if peak > 0 and floor > 0 else 0.0
+    factor = downscale_factor(rgb.shape[0], rgb.shape[1], conf.max_size)
+    rgb, variance, mask = downscale_area(rgb, variance, mask, factor)
+    warnings = []
+    for s in shots:
+        warnings.extend(s.warnings)
+    meta = {
+        "pipeline:exposure": float(exposures[longest]),
+        "pipeline:exposures": [float(e) for e in exposures],
+        "pipeline:downscale": int(factor),
+        "pipeline:source": [str(f) for f in files],
+        "pipeline:dynamic_range_stops": round(stops, 3),
+        "pipeline:make": shots[0].make,
+        "pipeline:model": shots[0].model,
+        "pipeline:colour_matrix": np.round(m, 8).tolist(),
+        "pipeline:colour_source": colour_source,
+        "pipeline:neutral": np.round(neutral, 8).tolist(),
+        "pipeline:levels": frames[0].levels,
+        "pipeline:noise_profile": [list(f.noise) for f in frames],
+        "pipeline:clipped_fraction": float(clipped_all.mean()),
+        "pipeline:valid_fraction": float(mask.mean()),
+        "pipeline:sensor_size": [shots[0].width, shots[0].height],
+        "pipeline:settings": [{"file": s.path.name, "time_s": s.time_s, "f_number": s.f_number, "iso": s.iso}
+                              for s in shots],
+        "pipeline:warnings": warnings,
+    }
+    return LinearImage(rgb.astype(np.float32), mask, variance.astype(np.float32), meta)
+
+
+LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
+
+
+def write_linear(path: str | os.PathLike, image: LinearImage) -> Path:
+    """linear/<view>.exr: float32 channels R, G, B, mask, var.R, var.G, var.B, and the
+    metadata (lists and dicts as JSON strings), atomically."""
+    data = np.concatenate([image.rgb, image.mask[:, :, None].astype(np.float32), image.variance], axis=2)
+    return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta)
+
+
+def read_linear(path: str | os.PathLike) -> LinearImage:
+    """Read a linear/<view>.exr written by write_linear (CaptureError naming it when not)."""
+    image, channels, meta = read_exr(path)
+    missing = [c for c in LINEAR_CHANNELS if c not in channels]
+    if missing:
+        raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
+                           f"it was not written by linearize: re-run `python -m pipeline linearize`")
+    idx = [channels.index(c) for c in LINEAR_CHANNELS]
+    decoded = {}
+    for k, v in meta.items():
+        if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
+            try:
+                v = json.loads(v)
+            except json.JSONDecodeError:
+                pass
+        decoded[k] = v
+    return LinearImage(
+        rgb=np.ascontiguousarray(image[:, :, idx[:3]]),
+        mask=image[:, :, idx[3]] > 0.5,
+        variance=np.ascontiguousarray(image[:, :, idx[4:]]),
+        meta=decoded,
+    )
+
+
+# ---------------------------------------------------------------------------
+# The stage
+
+SIDECAR_SUFFIXES = (".xmp",)
+"""Files beside the photos that hold edits, not pixels: ignored with a warning."""
+
+
+def _view_files(capture: Capture, result: StageResult) -> list[tuple[str, list[Path]]]:
+    """The capture's views with their photo files; sidecars dropped, empty bracket
+    folders refused."""
+    from pipeline.capture import PHOTO_SUFFIXES
+
+    base = capture.root / capture.conf.photos.glob.split("*", 1)[0].rstrip("/")
+    if base.is_dir():
+        for sub in sorted(p for p in base.rglob("*") if p.is_dir() and not p.name.startswith(".")):
+            if not any(q.is_file() and not q.name.startswith(".") for q in sub.rglob("*")):
+                raise CaptureError(f"{sub}: an empty folder among the photos; put the bracket's RAW files in it "
+                                   f"or remove it")
+    views = []
+    for view in capture.views:
+        files = []
+        for f in view.files:
+            if f.suffix.lower() in SIDECAR_SUFFIXES:
+                result.warnings.append(f"{f.name}: sidecar file ignored")
+            elif f.suffix.lower() in PHOTO_SUFFIXES or f.suffix.lower() in _JPEG_SUFFIXES:
+                files.append(f)
+            else:
+                raise CaptureError(f"{f}: not a photo ({f.suffix or 'no suffix'}); the photos folder holds RAW "
+                                   f"files ({', '.join(PHOTO_SUFFIXES[:5])}, ...) or linear TIFF/EXR: move it out")
+        views.append((view.name, files))
+    return views
+
+
+def _inspect_all(views, conf: Conf, skipped: list[dict]) -> list[tuple[str, list[Path]]]:
+    """Open every file once before any pixel is decoded, so that a bad file stops the
+    stage before anything is written; with skip_bad, drop it (and photos from another
+    camera or of another size than the majority)."""
+    shots: dict[Path, Shot] = {}
+    for name, files in views:
+        for f in files:
+            try:
+                shots[f] = inspect_file(f)
+            except BadFile as exc:
+                if not conf.skip_bad:
+                    raise
+                skipped.append({"file": str(f), "reason": str(exc)})
+    if not shots:
+        raise CaptureError(f"no readable photos: {skipped[0]['reason'] if skipped else 'none given'}")
+    ordered = list(shots.values())
+    if conf.skip_bad:
+        common = collections.Counter((s.camera, s.width, s.height) for s in ordered).most_common(1)[0][0]
+        for s in ordered:
+            if (s.camera, s.width, s.height) != common:
+                skipped.append({"file": str(s.path), "reason": f"{s.camera!r} {s.width}x{s.height} differs from "
+                                f"the other photos' {common[0]!r} {common[1]}x{common[2]}"})
+                del shots[s.path]
+    else:
+        _check_consistent(ordered, "all photos of a capture")
+    kept = [(name, [f for f in files if f in shots]) for name, files in views]
+    for name, files in kept:
+        if not files:
+            skipped.append({"file": name, "reason": "view dropped: none of its photos is usable"})
+    return [(name, files) for name, files in kept if files]
+
+
+def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flatfield, staging: Path,
+                   skipped: list[dict]) -> dict:
+    """Linearize one view into staging/<name>.exr; its summary for linearize.json."""
+    import time
+
+    files = list(files)
+    while True:
+        start = time.perf_counter()
+        try:
+            image = linearize_view(files, conf, colour_matrix=colour_matrix, flatfield=flatfield)
+            break
+        except BadFile as exc:
+            if not conf.skip_bad or exc.path not in files or len(files) == 1:
+                raise
+            skipped.append({"file": str(exc.path), "reason": str(exc)})
+            files.remove(exc.path)
+    write_linear(staging / f"{name}.exr", image)
+    seconds = time.perf_counter() - start
+    meta = image.meta
+    w, h = meta["pipeline:sensor_size"]
+    return {
+        "files": [str(f) for f in files],
+        "make": meta["pipeline:make"], "model": meta["pipeline:model"],
+        "levels": meta["pipeline:levels"], "exposure": meta["pipeline:exposures"],
+        "settings": meta["pipeline:settings"],
+        "colour_matrix": meta["pipeline:colour_matrix"], "colour_source": meta["pipeline:colour_source"],
+        "neutral": meta["pipeline:neutral"], "noise_profile": meta["pipeline:noise_profile"],
+        "downscale": meta["pipeline:downscale"], "size": [image.rgb.shape[1], image.rgb.shape[0]],
+        "dynamic_range_stops": meta["pipeline:dynamic_range_stops"],
+        "valid_fraction": round(meta["pipeline:valid_fraction"], 6),
+        "clipped_fraction": round(meta["pipeline:clipped_fraction"], 6),
+        "seconds": round(seconds, 4), "mpixels": w * h * len(files) / 1e6,
+        "warnings": meta["pipeline:warnings"],
+    }
+
+
+def _calibration(out_dir: Path):
+    """The ColorChecker matrix and flat field written by calib into OUT/calib/, if any."""
+    colour_json = out_dir / "calib" / "colour.json"
+    flat = out_dir / "calib" / "flatfield.exr"
+    matrix = None
+    if colour_json.is_file():
+        data = read_json(colour_json)
+        if not isinstance(data, dict) or "matrix" not in data:
+            raise CaptureError(f"{colour_json}: no 'matrix' key; re-run `python -m pipeline calib colour`")
+        matrix = np.asarray(data["matrix"], dtype=np.float64)
+    return matrix, (flat if flat.is_file() else None), [p for p in (colour_json, flat) if p.is_file()]
+
+
+def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
+    """Linearize every view of `capture` into OUT/linear/<view>.exr and linear/linearize.json.
+
+    All files are opened before any is decoded, and the EXRs are written to a staging
+    folder moved into place only when every view succeeded, so a bad file never leaves
+    a half-written output.
+    """
+    import dataclasses
+    import time
+
+    _check_conf(conf)
+    out_dir = Path(out_dir)
+    lin_dir = out_dir / "linear"
+    record = lin_dir / "linearize.json"
+    result = StageResult(stage="linearize")
+    views = _view_files(capture, result)
+    colour_matrix, flatfield, calib_inputs = _calibration(out_dir)
+    inputs = [f for _, files in views for f in files] + calib_inputs
+    # Worker count changes nothing in the output.
+    fp = fingerprint(dataclasses.replace(conf, workers=1), inputs,
+                     extra={"views": [[n, [str(f) for f in files]] for n, files in views]})
+    if not force and (done := up_to_date(record, fp, out_dir)) is not None:
+        return done
+    skipped: list[dict] = []
+    views = _inspect_all(views, conf, skipped)
+    lin_dir.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=lin_dir))
+    summaries: dict[str, dict] = {}
+    start = time.perf_counter()
+    try:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=min(conf.workers, len(views))) as pool:
+            futures = {pool.submit(_linearize_one, name, files, conf, colour_matrix, flatfield, staging, skipped):
+                       name for name, files in views}
+            for fut in progress(concurrent.futures.as_completed(futures), desc="linearize", total=len(futures),
+                                unit="view"):
+                summaries[futures[fut]] = fut.result()
+        for name, _ in views:
+            os.replace(staging / f"{name}.exr", lin_dir / f"{name}.exr")
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    wall = time.perf_counter() - start
+    for name, _ in views:
+        result.outputs[name] = f"linear/{name}.exr"
+        result.warnings.extend(f"{name}: {w}" for w in summaries[name]["warnings"])
+    result.warnings.extend(f"skipped {s['file']}: {s['reason']}" for s in skipped)
+    mpix = sum(s["mpixels"] for s in summaries.values())
+    result.counts.update(views=len(views), photos=sum(len(s["files"]) for s in summaries.values()),
+                         skipped_files=len(skipped))
+    result.metrics.update(
+        dynamic_range_stops={n: s["dynamic_range_stops"] for n, s in sorted(summaries.items())},
+        valid_fraction={n: s["valid_fraction"] for n, s in sorted(summaries.items())},
+        mpixel_per_s=round(mpix / wall, 3) if wall > 0 else None,
+    )
+    views_info = {n: summaries[n] for n, _ in views}
+    write_record(record, fp, result, views=views_info, skipped=skipped, conf=dataclasses.asdict(conf))
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m stages.linearize DATA OUT [--max-size N] [--skip-bad]`: the stage alone."""
+    import argparse
+    import sys
+
+    from pipeline.capture import load_capture
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("data", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--max-size", type=int, default=0)
+    parser.add_argument("--skip-bad", action="store_true")
+    parser.add_argument("--force", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        result = run(Conf(max_size=args.max_size, skip_bad=args.skip_bad), load_capture(args.data), args.out,
+                     force=args.force)
+    except CaptureError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result.to_json(), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
