@@ -1,0 +1,532 @@
+"""Stage gather: the reflected light field B(n, wo) as per-normal radiance samples.
+
+For every registered photo, one ray per pixel goes through the camera model (with its
+distortion, `Camera.pixel_rays`) into an open3d RaycastingScene holding the object mesh
+and the context meshes (pipeline.raycast). A pixel whose first hit is the object is seen
+directly by the photo; it becomes a sample unless a mask rejects it:
+
+- clipped: linearize's validity mask is 0 there, or its radiance/variance is not finite;
+- grazing: the shading normal's n.v is below `Conf.min_cos_view`, or the hit triangle
+  faces away from the camera (its geometric n.v <= 0);
+- edge: the pixel's 3x3 neighbourhood crosses the object's boundary: a neighbour ray
+  misses the object (it hits nothing or the context), or a neighbour's depth jumps by more
+  than `Conf.edge_depth_jump` pixel footprints (self-occlusion).
+
+Samples are organised by normal in an equal-area binning of the sphere and by photo, and
+stratified to `Conf.sample_budget` while streaming photo by photo (`SampleReservoir`), so
+memory is bounded by one photo's maps plus the budget. Visibility (which of D Fibonacci
+directions each kept sample sees unoccluded by the context or the object itself) is cast
+last, for the kept samples only: it depends on the point, not on the photo.
+
+Normal bins (equal-area latitude-longitude). With n_z = `Conf.normal_bands`, the sphere
+is cut into n_z bands of equal height in z (band 0 at +Z) and each band into 2 n_z equal
+sectors of azimuth phi = atan2(y, x) in [0, 2 pi) from +X towards +Y; by Archimedes'
+hat-box theorem every cell has solid angle 4 pi / nbins, nbins = 2 n_z^2. Bin index =
+band * 2 n_z + sector (`normal_bin`, `bin_centres`).
+
+Stratification. Cell (b, p) holds the n_bp valid samples of normal bin b in photo p. The
+budget is shared out by water-filling: first between normal bins (a bin with fewer
+samples than the common level keeps them all), then within each bin between photos;
+integer counts by largest remainder. Each cell keeps a uniform random subset (the k
+smallest of i.i.d. uniform keys), and a kept sample's weight is n_bp / k_bp, so sums of
+weight over any union of cells equal the gathered counts. When everything fits the budget
+all samples are kept with weight 1.
+
+Output OUT/gather/samples.npz (np.savez_compressed). N samples, P photos, D visibility
+directions; float32 unless said; rows sorted by bin, then photo, then pixel:
+
+    position   (N, 3)            world position of the hit (mesh units)
+    normal     (N, 3)            unit shading normal (interpolated vertex normals, else geometric)
+    view       (N, 3)            unit direction from the surface point towards the camera
+    radiance   (N, 3)            linear Rec.709 radiance, photo units
+    variance   (N, 3)            its noise variance (from linearize)
+    uv         (N, 2)            texture coordinates, NaN when the mesh has none
+    photo      (N,) int32        index into `photos`
+    pixel      (N, 2) int32      (row, col) in linear/<view>.exr
+    face       (N,) int32        triangle index in the object mesh
+    bin        (N,) int32        equal-area bin of the normal (`nbins` bins)
+    weight     (N,)              how many gathered samples this one stands for
+    vis_dirs   (D, 3)            unit directions (Fibonacci sphere) of the visibility test
+    visibility (N, ceil(D/8)) uint8   np.packbits over D (bit order big): 1 = unoccluded;
+                                 directions below the hit triangle's plane are 0
+    photos     (P,) str          view names
+    nbins      () int            number of normal bins
+
+OUT/gather/maps/<view>.npz: per-pixel geometry of the view at linear resolution (H, W):
+position, normal, geometric (unit face normal), view (H, W, 3) float32, NaN off the
+object (view is defined everywhere); uv (H, W, 2) float32; face (H, W) int32, -1 off the
+object; depth (H, W) float32 ray length to the first hit, inf for none; bool masks hit
+(any mesh), object (the object is the first hit), edge, clipped, grazing, valid (a
+sample candidate: object and none of the three); downscale () float, linear's factor.
+
+OUT/gather/gather.json: the stage record with counts per mask, totals and per view.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Camera, intrinsic_matrix, load_cameras
+from pipeline.capture import Capture
+from pipeline.errors import CaptureError, StageError
+from pipeline.files import atomic_path, read_exr
+from pipeline.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
+from pipeline.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
+
+STAGE = "gather"
+
+
+@dataclass(frozen=True)
+class Conf:
+    """Options of the gather stage."""
+
+    stride: int = 1
+    """Take every stride-th pixel in rows and columns as a sample candidate (maps stay full size)."""
+    min_cos_view: float = 0.2
+    """Grazing mask: samples with shading n.v below this (0.2 = 78.5 deg from the normal) are dropped."""
+    edge_depth_jump: float = 8.0
+    """Edge mask: a neighbour's depth differing by more than this many pixel footprints
+    (depth / focal length) is a discontinuity; 8 footprints is a surface slope of 83 deg."""
+    visibility_dirs: int = 128
+    """D, the number of Fibonacci directions of the per-sample visibility test."""
+    shadow_offset: float = 1e-4
+    """Shadow rays start this far along the normal, as a fraction of the object's bounding-box diagonal."""
+    normal_bands: int = 16
+    """n_z of the equal-area normal binning: nbins = 2 n_z^2 (16 -> 512 bins of 0.0245 sr)."""
+    sample_budget: int = 200_000
+    """Most samples kept, stratified by normal bin then photo; at least nbins."""
+    seed: int = 0
+    """Seed of the stratified subsample's random keys."""
+    ray_chunk: int = 1 << 20
+    """Rays cast per batch: bounds the temporary memory of a 24 MP photo."""
+
+
+PRESETS: dict[str, Conf] = {
+    "default": Conf(),
+    "fast": Conf(stride=2, visibility_dirs=64, sample_budget=50_000, normal_bands=12),
+    "full": Conf(visibility_dirs=256, sample_budget=1_000_000, normal_bands=24),
+}
+
+
+def check_conf(conf: Conf) -> None:
+    """Refuse options that cannot work, naming the option."""
+    where = "gather options"
+    if conf.stride < 1:
+        raise CaptureError(f"{where}: stride must be >= 1, got {conf.stride}")
+    if not -1.0 <= conf.min_cos_view < 1.0:
+        raise CaptureError(f"{where}: min_cos_view must lie in [-1, 1), got {conf.min_cos_view}")
+    if conf.edge_depth_jump <= 0:
+        raise CaptureError(f"{where}: edge_depth_jump must be > 0, got {conf.edge_depth_jump}")
+    if conf.visibility_dirs < 1:
+        raise CaptureError(f"{where}: visibility_dirs must be >= 1, got {conf.visibility_dirs}")
+    if conf.shadow_offset <= 0:
+        raise CaptureError(f"{where}: shadow_offset must be > 0, got {conf.shadow_offset}")
+    if conf.normal_bands < 1:
+        raise CaptureError(f"{where}: normal_bands must be >= 1, got {conf.normal_bands}")
+    if conf.sample_budget < 2 * conf.normal_bands ** 2:
+        raise CaptureError(f"{where}: sample_budget {conf.sample_budget} is below the number of normal bins "
+                           f"{2 * conf.normal_bands ** 2}; raise it or lower normal_bands")
+    if conf.ray_chunk < 1:
+        raise CaptureError(f"{where}: ray_chunk must be >= 1, got {conf.ray_chunk}")
+
+
+# --- normal bins ---------------------------------------------------------------------------
+
+def _bands(nbins: int) -> int:
+    n_z = int(round(np.sqrt(nbins / 2)))
+    if 2 * n_z * n_z != nbins:
+        raise ValueError(f"nbins must be 2 n_z^2 for an integer n_z, got {nbins}")
+    return n_z
+
+
+def normal_bin(normals: np.ndarray, nbins: int) -> np.ndarray:
+    """Equal-area bin of unit normals (..., 3) -> (...) int32 in [0, nbins) (module docstring)."""
+    n_z = _bands(nbins)
+    z = np.clip(normals[..., 2], -1.0, 1.0)
+    band = np.minimum((0.5 * (1.0 - z) * n_z).astype(np.int64), n_z - 1)
+    phi = np.mod(np.arctan2(normals[..., 1], normals[..., 0]), 2 * np.pi)
+    sector = np.minimum((phi / (2 * np.pi) * 2 * n_z).astype(np.int64), 2 * n_z - 1)
+    return (band * 2 * n_z + sector).astype(np.int32)
+
+
+def bin_centres(nbins: int) -> np.ndarray:
+    """(nbins, 3) unit directions at the middle of each bin (mid-z, mid-phi)."""
+    n_z = _bands(nbins)
+    z = 1.0 - (np.arange(n_z) + 0.5) * 2.0 / n_z
+    phi = (np.arange(2 * n_z) + 0.5) * np.pi / n_z
+    z, phi = np.meshgrid(z, phi, indexing="ij")
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1).reshape(nbins, 3)
+
+
+# --- stratified allocation -------------------------------------------------------------------
+
+def water_fill(counts: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Per row m, the level mu_m with sum_k min(counts[m, k], mu_m) = targets[m].
+
+    counts (M, K) >= 0, targets (M,) with 0 <= target <= row sum. Returns (M,) float64.
+    """
+    c = np.sort(np.asarray(counts, dtype=np.float64), axis=1)
+    m, k = c.shape
+    targets = np.asarray(targets, dtype=np.float64)
+    below = np.concatenate([np.zeros((m, 1)), np.cumsum(c, axis=1)[:, :-1]], axis=1)
+    filled = below + (k - np.arange(k)) * c  # sum of min(counts, c[:, i]) for each i
+    i = np.minimum((filled < targets[:, None]).sum(axis=1), k - 1)
+    rows = np.arange(m)
+    level = (targets - below[rows, i]) / (k - i)
+    return np.maximum(level, c[rows, i - 1] * (i > 0))
+
+
+def _largest_remainder(shares: np.ndarray, totals: np.ndarray, caps: np.ndarray) -> np.ndarray:
+    """Integers (M, K) near `shares` with row sums `totals`, none above `caps`."""
+    base = np.floor(shares)
+    deficit = np.maximum(totals - base.sum(axis=1), 0).astype(np.int64)
+    frac = np.where(base < caps, shares - base, -1.0)
+    order = np.argsort(-frac, axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(shares.shape[1])[None, :].repeat(len(shares), 0), axis=1)
+    extra = (rank < deficit[:, None]) & (base < caps)
+    return (base + extra).astype(np.int64)
+
+
+def stratified_allocation(counts: np.ndarray, budget: int) -> np.ndarray:
+    """How many samples each (bin, photo) cell keeps: counts (nbins, P) int -> (nbins, P) int.
+
+    Water-filling between bins, then between the photos of each bin (module docstring);
+    the result sums to min(budget, counts.sum()) and never exceeds counts.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.sum() <= budget:
+        return counts.copy()
+    per_bin = counts.sum(axis=1)
+    level = water_fill(per_bin[None, :], np.array([budget]))[0]
+    bin_alloc = _largest_remainder(np.minimum(per_bin, level)[None, :], np.array([budget]), per_bin[None, :])[0]
+    mu = water_fill(counts, bin_alloc)
+    return _largest_remainder(np.minimum(counts, mu[:, None]), bin_alloc, counts)
+
+
+class SampleReservoir:
+    """Bottom-k random-key reservoirs per (normal bin, photo) cell, bounded by the budget.
+
+    After each photo the store is cut to the current allocation. An allocation below a
+    cell's count can only shrink as more photos arrive (more samples lower every water
+    level), so keeping the k smallest keys is exactly a uniform random subset of the
+    final size; largest-remainder rounding may ask a cell for one more sample than it
+    still holds, and the weight then uses the number actually kept.
+    """
+
+    def __init__(self, nbins: int, nphotos: int, budget: int, seed: int = 0):
+        self.nbins, self.nphotos, self.budget = nbins, nphotos, budget
+        self.counts = np.zeros((nbins, nphotos), dtype=np.int64)
+        self.store: dict[str, np.ndarray] = {}
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, photo: int, samples: dict[str, np.ndarray]) -> None:
+        """Add one photo's samples: a dict of equal-length arrays with at least `bin`."""
+        n = len(samples["bin"])
+        self.counts[:, photo] += np.bincount(samples["bin"], minlength=self.nbins)
+        new = dict(samples, photo=np.full(n, photo, dtype=np.int32), key=self.rng.random(n))
+        if self.store:
+            new = {k: np.concatenate([self.store[k], new[k]]) for k in new}
+        self.store = self._cut(new, stratified_allocation(self.counts, self.budget))
+
+    def _cut(self, store: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+        cell = store["bin"].astype(np.int64) * self.nphotos + store["photo"]
+        order = np.lexsort((store["key"], cell))
+        sorted_cell = cell[order]
+        rank = np.arange(len(order)) - np.searchsorted(sorted_cell, sorted_cell, side="left")
+        chosen = order[rank < keep.ravel()[sorted_cell]]
+        return {k: v[chosen] for k, v in store.items()}
+
+    def result(self) -> dict[str, np.ndarray]:
+        """The kept samples with `weight` = cell count / cell samples kept."""
+        if not self.store:
+            return {}
+        cell = self.store["bin"].astype(np.int64) * self.nphotos + self.store["photo"]
+        kept = np.bincount(cell, minlength=self.nbins * self.nphotos)
+        out = {k: v for k, v in self.store.items() if k != "key"}
+        out["weight"] = (self.counts.ravel()[cell] / kept[cell]).astype(np.float32)
+        return out
+
+
+# --- tracing ---------------------------------------------------------------------------------
+
+def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: float = 8.0,
+               chunk_rays: int = 1 << 20) -> dict[str, np.ndarray]:
+    """Per-pixel geometry of one view: one ray per pixel centre (every stride-th pixel).
+
+    camera: its width/height/params must be those of the image the pixels index.
+    Returns arrays over the (h, w) grid rows = arange(0, H, stride), cols likewise:
+    position, normal (shading), geometric, view (h, w, 3) float32 (NaN off the object;
+    view, towards the camera, everywhere), uv (h, w, 2) float32, face (h, w) int32 (-1),
+    depth (h, w) float32 (inf: no hit), bool hit, object, edge (module docstring), and
+    rows (h,), cols (w,) int64: the pixel indices of the grid.
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    rows = np.arange(0, camera.height, stride)
+    cols = np.arange(0, camera.width, stride)
+    h, w = len(rows), len(cols)
+    out = {
+        "position": np.full((h, w, 3), np.nan, np.float32),
+        "normal": np.full((h, w, 3), np.nan, np.float32),
+        "geometric": np.full((h, w, 3), np.nan, np.float32),
+        "view": np.empty((h, w, 3), np.float32),
+        "uv": np.full((h, w, 2), np.nan, np.float32),
+        "face": np.full((h, w), -1, np.int32),
+        "depth": np.full((h, w), np.inf, np.float32),
+        "hit": np.zeros((h, w), bool),
+        "object": np.zeros((h, w), bool),
+    }
+    rows_per_chunk = max(1, chunk_rays // max(w, 1))
+    for r0 in range(0, h, rows_per_chunk):
+        rr = rows[r0:r0 + rows_per_chunk]
+        u, v = np.meshgrid(cols + 0.5, rr + 0.5)
+        origin, dirs = camera.pixel_rays(np.stack([u, v], axis=-1).reshape(-1, 2))
+        hits = cast_rays(scene, origin, dirs)
+        block = (slice(r0, r0 + len(rr)), slice(None))
+        shape = (len(rr), w)
+        out["view"][block] = (-dirs).reshape(*shape, 3)
+        out["depth"][block] = hits["t"].reshape(shape)
+        out["hit"][block] = (hits["geometry"] >= 0).reshape(shape)
+        on = hits["geometry"] == scene.object_id
+        out["object"][block] = on.reshape(shape)
+        if not on.any():
+            continue
+        attrs = surface_attributes(scene.mesh, hits["face"][on], hits["bary"][on])
+        sub_r, sub_c = np.nonzero(on.reshape(shape))
+        sub_r = sub_r + r0
+        for key in ("position", "normal", "geometric", "uv"):
+            out[key][sub_r, sub_c] = attrs[key]
+        out["face"][sub_r, sub_c] = hits["face"][on]
+    focal = float(np.mean(np.diag(intrinsic_matrix(camera.model, camera.params))[:2]))
+    out["edge"] = boundary_pixels(out["object"], out["depth"], edge_depth_jump * stride / focal)
+    out["rows"], out["cols"] = rows, cols
+    return out
+
+
+def boundary_pixels(on_object: np.ndarray, depth: np.ndarray, relative_jump: float) -> np.ndarray:
+    """Object pixels (h, w) whose 3x3 neighbourhood leaves the object or jumps in depth.
+
+    on_object (h, w) bool; depth (h, w) ray length; a neighbour is a discontinuity when
+    |depth_nb - depth| > relative_jump * depth. Outside the image counts as a copy of the
+    border pixel (the footprint there is unknown, not known to cross the boundary).
+    """
+    obj = np.pad(on_object, 1, mode="edge")
+    dep = np.pad(np.where(on_object, depth, np.inf), 1, mode="edge")
+    h, w = on_object.shape
+    edge = np.zeros((h, w), bool)
+    centre = dep[1:-1, 1:-1]
+    limit = relative_jump * centre
+    with np.errstate(invalid="ignore"):
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr == 0 and dc == 0:
+                    continue
+                nb_obj = obj[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                nb_dep = dep[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                edge |= ~nb_obj | (np.abs(nb_dep - centre) > limit)
+    return edge & on_object
+
+
+# --- inputs ------------------------------------------------------------------------------------
+
+@dataclass
+class _Linear:
+    rgb: np.ndarray
+    mask: np.ndarray
+    variance: np.ndarray
+    downscale: float
+
+
+def read_linear_view(path: Path) -> _Linear:
+    """linear/<view>.exr -> radiance, validity mask, variance and downscale factor.
+
+    Private reader of the channels fixed by docs/DESIGN.md (R, G, B, mask, var.R, var.G,
+    var.B), used because stages.linearize.read_linear has not landed yet.
+    """
+    image, names, meta = read_exr(path)
+    need = ["R", "G", "B", "mask", "var.R", "var.G", "var.B"]
+    missing = [c for c in need if c not in names]
+    if missing:
+        raise CaptureError(f"{path}: missing channel(s) {', '.join(missing)} (has {', '.join(names)}); "
+                           f"re-run the linearize stage")
+    ch = {c: image[..., names.index(c)] for c in need}
+    try:
+        downscale = float(meta.get("pipeline:downscale", 1))
+    except (TypeError, ValueError):
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {meta.get('pipeline:downscale')!r} is not a "
+                           f"number; re-run the linearize stage") from None
+    if not downscale > 0:
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
+    return _Linear(np.stack([ch["R"], ch["G"], ch["B"]], -1), ch["mask"] > 0.5,
+                   np.stack([ch["var.R"], ch["var.G"], ch["var.B"]], -1), downscale)
+
+
+def match_views(capture: Capture, cameras: list[Camera]) -> tuple[list[tuple[str, Camera]], list[str]]:
+    """Pair registered cameras with the capture's views (by photo path, else by name)."""
+    by_photo = {v.photo: v.name for v in capture.views}
+    names = {v.name for v in capture.views}
+    pairs, warnings, seen = [], [], set()
+    for cam in cameras:
+        name = by_photo.get(cam.photo)
+        if name is None:
+            stem = Path(cam.photo)
+            name = stem.stem if stem.stem in names else stem.name if stem.name in names else None
+        if name is None:
+            warnings.append(f"cameras.json: photo {cam.photo!r} is not a view of the capture; ignored")
+            continue
+        if not cam.registered:
+            warnings.append(f"view {name}: not registered; not gathered")
+            continue
+        if name in seen:
+            raise CaptureError(f"cameras.json: view {name!r} appears twice; keep one entry per photo")
+        seen.add(name)
+        pairs.append((name, cam))
+    return pairs, warnings
+
+
+# --- the stage ---------------------------------------------------------------------------------
+
+_SAMPLE_KEYS = ("position", "normal", "view", "radiance", "variance", "uv", "photo", "pixel", "face", "bin",
+                "weight")
+
+
+def _view_masks(tr: dict[str, np.ndarray], lin: _Linear, min_cos_view: float) -> dict[str, np.ndarray]:
+    obj = tr["object"]
+    finite = np.isfinite(lin.rgb).all(-1) & np.isfinite(lin.variance).all(-1)
+    clipped = obj & ~(lin.mask & finite)
+    with np.errstate(invalid="ignore"):
+        cos_view = np.einsum("ijk,ijk->ij", tr["normal"], tr["view"])
+        cos_geo = np.einsum("ijk,ijk->ij", tr["geometric"], tr["view"])
+    grazing = obj & ~((cos_view >= min_cos_view) & (cos_geo > 0))
+    valid = obj & ~clipped & ~grazing & ~tr["edge"]
+    return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~(cos_geo > 0)}
+
+
+def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
+    """Gather samples.npz, maps/<view>.npz and gather.json under out_dir/gather."""
+    check_conf(conf)
+    out_dir = Path(out_dir)
+    gather_dir = out_dir / "gather"
+    cameras_path = out_dir / "cameras.json"
+    if not cameras_path.is_file():
+        raise CaptureError(f"{cameras_path}: missing; run the pose and register stages first "
+                           f"(or give [poses] path in capture.toml)")
+    pairs, warnings = match_views(capture, load_cameras(cameras_path))
+    if not pairs:
+        raise StageError(f"{cameras_path}: no registered camera matches a view of {capture.root}; "
+                         f"nothing to gather")
+    linear_paths = [out_dir / "linear" / f"{name}.exr" for name, _ in pairs]
+    for path in linear_paths:
+        if not path.is_file():
+            raise CaptureError(f"{path}: missing; run the linearize stage first")
+    fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths])
+    record = gather_dir / f"{STAGE}.json"
+    if not force:
+        done = up_to_date(record, fp, out_dir)
+        if done is not None:
+            return done
+
+    scene = load_scene(capture.mesh, capture.context)
+    warnings += scene.notes
+    nbins = 2 * conf.normal_bands ** 2
+    names = [name for name, _ in pairs]
+    reservoir = SampleReservoir(nbins, len(pairs), conf.sample_budget, conf.seed)
+    totals = dict.fromkeys(("pixels", "object", "clipped", "grazing", "edge", "valid", "candidates",
+                            "backfacing"), 0)
+    per_view, outputs = [], {}
+    trace_seconds = 0.0
+    for p, ((name, cam), path) in enumerate(progress(list(zip(pairs, linear_paths)), "gather", unit="view")):
+        lin = read_linear_view(path)
+        view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
+        if (view_cam.height, view_cam.width) != lin.rgb.shape[:2]:
+            raise CaptureError(
+                f"{path}: image is {lin.rgb.shape[1]}x{lin.rgb.shape[0]} but cameras.json gives "
+                f"{cam.width}x{cam.height} for {cam.photo} (downscale {lin.downscale:g} -> "
+                f"{view_cam.width}x{view_cam.height}); re-run linearize or fix cameras.json")
+        t0 = time.perf_counter()
+        tr = trace_view(view_cam, scene, 1, conf.edge_depth_jump, conf.ray_chunk)
+        trace_seconds += time.perf_counter() - t0
+        masks = _view_masks(tr, lin, conf.min_cos_view)
+        map_path = gather_dir / "maps" / f"{name}.npz"
+        with atomic_path(map_path) as tmp:
+            np.savez_compressed(tmp, **{k: tr[k] for k in ("position", "normal", "geometric", "view", "uv", "face",
+                                                           "depth", "hit", "object", "edge")},
+                                clipped=masks["clipped"], grazing=masks["grazing"], valid=masks["valid"],
+                                downscale=np.float64(lin.downscale))
+        outputs[f"maps/{name}"] = str(map_path.relative_to(out_dir))
+        candidates = masks["valid"].copy()
+        if conf.stride > 1:
+            grid = np.zeros_like(candidates)
+            grid[::conf.stride, ::conf.stride] = True
+            candidates &= grid
+        r, c = np.nonzero(candidates)
+        normal = tr["normal"][r, c]
+        reservoir.add(p, {
+            "position": tr["position"][r, c], "normal": normal, "geometric": tr["geometric"][r, c],
+            "view": tr["view"][r, c], "radiance": lin.rgb[r, c].astype(np.float32),
+            "variance": lin.variance[r, c].astype(np.float32), "uv": tr["uv"][r, c],
+            "pixel": np.stack([r, c], -1).astype(np.int32), "face": tr["face"][r, c],
+            "bin": normal_bin(normal.astype(np.float64), nbins),
+        })
+        counts = {"pixels": int(tr["object"].size), "object": int(tr["object"].sum()),
+                  "clipped": int(masks["clipped"].sum()), "grazing": int(masks["grazing"].sum()),
+                  "edge": int(tr["edge"].sum()), "valid": int(masks["valid"].sum()), "candidates": int(len(r)),
+                  "backfacing": int(masks["backfacing"].sum())}
+        for k in totals:
+            totals[k] += counts[k]
+        per_view.append({"view": name, "photo": cam.photo, "downscale": lin.downscale, **counts})
+        del tr, masks, lin
+
+    samples = reservoir.result()
+    if not samples or len(samples["bin"]) == 0:
+        raise StageError(f"gather: no valid samples in {len(pairs)} photo(s) (object pixels {totals['object']}, "
+                         f"clipped {totals['clipped']}, grazing {totals['grazing']}, edge {totals['edge']}); "
+                         f"check the poses (cameras.json) and linearize's masks")
+    order = np.lexsort((samples["pixel"][:, 1], samples["pixel"][:, 0], samples["photo"], samples["bin"]))
+    samples = {k: v[order] for k, v in samples.items()}
+    dirs = fibonacci_sphere(conf.visibility_dirs)
+    t0 = time.perf_counter()
+    vis = visibility(scene, samples["position"].astype(np.float64), samples["geometric"].astype(np.float64),
+                     dirs, conf.shadow_offset * scene.mesh.diagonal, conf.ray_chunk)
+    vis_seconds = time.perf_counter() - t0
+    n = len(samples["bin"])
+    samples_path = gather_dir / "samples.npz"
+    with atomic_path(samples_path) as tmp:
+        np.savez_compressed(
+            tmp, **{k: samples[k].astype(np.float32) if samples[k].dtype.kind == "f" else
+                    samples[k].astype(np.int32) for k in _SAMPLE_KEYS},
+            vis_dirs=dirs.astype(np.float32), visibility=vis, photos=np.array(names, dtype=str),
+            nbins=np.array(nbins))
+    outputs["samples"] = str(samples_path.relative_to(out_dir))
+
+    free = np.unpackbits(vis, axis=1, count=conf.visibility_dirs).astype(bool)
+    above = samples["geometric"].astype(np.float64) @ dirs.T > 0
+    occluded = (above & ~free).any(axis=1)
+    bins_gathered = int((reservoir.counts.sum(1) > 0).sum())
+    bins_kept = int(np.unique(samples["bin"]).size)
+    if totals["object"] and totals["backfacing"] > 0.5 * totals["object"]:
+        warnings.append(f"{capture.mesh}: {totals['backfacing']} of {totals['object']} object pixels see the back "
+                        f"of their triangle; the mesh's winding looks inward (CAPTURE.md wants outward normals)")
+    result = StageResult(
+        stage=STAGE, outputs=outputs,
+        counts={**totals, "photos": len(pairs), "samples": n, "occluded_samples": int(occluded.sum()),
+                "normal_bins": nbins, "normal_bins_gathered": bins_gathered, "normal_bins_kept": bins_kept},
+        metrics={"trace_seconds": trace_seconds, "rays_per_second": totals["pixels"] / max(trace_seconds, 1e-9),
+                 "visibility_seconds": vis_seconds,
+                 "shadow_rays_per_second": float(above.sum()) / max(vis_seconds, 1e-9),
+                 "max_weight": float(samples["weight"].max()), "mean_weight": float(samples["weight"].mean())},
+        warnings=warnings)
+    if bins_kept < bins_gathered:
+        raise StageError(f"gather: {bins_gathered - bins_kept} normal bins lost all their samples in the "
+                         f"subsample; raise sample_budget")
+    write_record(record, fp, result, conf=dataclasses.asdict(conf), views=per_view)
+    log.info("gather: %d samples from %d photos (%d valid of %d object pixels)", n, len(pairs),
+             totals["valid"], totals["object"])
+    return result

@@ -1,0 +1,485 @@
+"""Stage gather on synthetic scenes with analytic truth: a unit sphere (icosphere mesh with
+exact vertex normals) above a context plane, cameras around it, linear EXRs written here.
+
+References: the closed-form ray-sphere and ray-plane intersections; a brute-force
+Moller-Trumbore loop over every triangle (independent of open3d); bisection for the
+water-filling levels; Monte Carlo over uniform directions for the equal-area bins.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pipeline.camera import Camera, save_cameras
+from pipeline.capture import load_capture
+from pipeline.errors import CaptureError
+from pipeline.files import write_exr
+from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, visibility
+from stages.gather import (Conf, SampleReservoir, bin_centres, normal_bin, run, stratified_allocation,
+                           trace_view, water_fill)
+
+TOL = {
+    # Interpolated vertex normals of a sphere mesh are exactly p/|p| at the flat-triangle hit;
+    # the analytic sphere hit lies along the ray within the sagitta (2e-4 at subdivision 5:
+    # triangles of circumradius 0.02 rad) over n.v, i.e. an angle of 2e-4 tan(78.5 deg) =
+    # 0.057 deg at n.v = 0.2 for average triangles (measured max 0.075 deg: midpoint
+    # subdivision leaves some triangles 1.3x larger). The issue's requirement is 0.1 deg.
+    "normal_deg": 0.1,
+    # Position vs the analytic sphere: sagitta / n.v = 2e-4 / 0.2 = 1e-3, plus float32 rays.
+    "position": 1.2e-3,
+    # open3d casts in float32 and we interpolate in float64: the brute-force float64 loop
+    # agrees to float32 rounding of coordinates of size ~5.
+    "loop_float32": 2e-5,
+    # Monte Carlo bin counts: 2e6 uniform directions over 512 bins, 3906 expected per bin,
+    # sigma = 62.5; 5 sigma over 512 bins is exceeded with probability < 1e-3.
+    "bin_sigma": 5.0,
+    # Fibonacci lattice: counts in a spherical cap match its area to within a few points
+    # (discrepancy of the lattice, Gonzalez 2010): 1.5 % of D=2000 at worst for caps here.
+    "fib_cap_fraction": 0.015,
+    # n.v of the mesh vs the analytic sphere: the 0.057 deg normal error moves n.v by < 0.001.
+    "cos_margin": 0.002,
+    # Water-filling level by bisection to 1e-10 of the largest count.
+    "level": 1e-6,
+}
+SPHERE_SUBDIV = 5
+PLANE_Z, PLANE_HALF = -1.2, 3.0
+
+
+def icosphere(subdiv: int, centre=(0.0, 0.0, 0.0), radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    mesh = o3d.geometry.TriangleMesh.create_icosahedron(1.0).subdivide_midpoint(subdiv)
+    v = np.asarray(mesh.vertices)
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return v * radius + np.asarray(centre), np.asarray(mesh.triangles).astype(np.int64)
+
+
+def plane(z: float = PLANE_Z, half: float = PLANE_HALF) -> tuple[np.ndarray, np.ndarray]:
+    v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]], float)
+    return v, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def write_ply(path, vertices, faces, normals=None):
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
+    if normals is not None:
+        mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False)
+
+
+def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, t) for a camera at `eye` looking at `target` (x right, y down, z forward)."""
+    eye = np.asarray(eye, float)
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ eye
+
+
+def make_camera(eye, width=160, height=120, focal=200.0, distortion=(-0.05, 0.01, 0.0005, -0.0003), name="v"):
+    R, t = look_at(eye)
+    params = [focal, focal * 1.01, width / 2 + 1.3, height / 2 - 0.7, *distortion]
+    return Camera(f"photos/{name}.dng", "OPENCV", width, height, params, R.tolist(), t.tolist())
+
+
+def sphere_hit(origin, dirs, centre=np.zeros(3), radius=1.0):
+    """Closed-form first intersection of rays with a sphere: t (N,) (nan: miss)."""
+    oc = origin - centre
+    b = dirs @ oc
+    c = oc @ oc - radius ** 2
+    disc = b * b - c
+    with np.errstate(invalid="ignore"):
+        return np.where(disc >= 0, -b - np.sqrt(disc), np.nan)
+
+
+def sphere_scene(subdiv=SPHERE_SUBDIV, with_plane=True):
+    v, f = icosphere(subdiv)
+    context = [TriMesh(*plane())] if with_plane else []
+    return build_scene(TriMesh(v, f, v.copy()), context)
+
+
+def write_capture(tmp_path, cameras, downscale=1, clip_fraction=0.05, seed=1):
+    """A capture dir and an OUT dir with cameras.json and linear EXRs of known values."""
+    data, out = tmp_path / "data", tmp_path / "out"
+    (data / "photos").mkdir(parents=True)
+    (data / "capture.toml").write_text('[object]\nmesh = "object.ply"\ncontext = ["context/plane.ply"]\n')
+    v, f = icosphere(SPHERE_SUBDIV)
+    write_ply(data / "object.ply", v, f, v)
+    write_ply(data / "context" / "plane.ply", *plane())
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for cam in cameras:
+        name = cam.photo.split("/")[-1][:-4]
+        (data / "photos" / f"{name}.dng").write_bytes(b"")
+        h, w = int(round(cam.height / downscale)), int(round(cam.width / downscale))
+        rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+        rgb = np.stack([rows, cols, rows * w + cols], -1) + rng.uniform(0, 0.5, (h, w, 3)).astype(np.float32)
+        var = rgb * 1e-3
+        mask = (rng.random((h, w)) > clip_fraction).astype(np.float32)
+        rgb[3, 5] = np.inf  # a non-finite value must be caught even where the mask says valid
+        write_exr(out / "linear" / f"{name}.exr", np.concatenate([rgb, mask[..., None], var], -1),
+                  ["R", "G", "B", "mask", "var.R", "var.G", "var.B"], {"pipeline:downscale": downscale})
+        truth[name] = (rgb, mask > 0.5, var)
+    save_cameras(out / "cameras.json", cameras)
+    return load_capture(data), out, truth
+
+
+def four_cameras(width=160, height=120, focal=200.0):
+    eyes = [(4, 0, 0.5), (0, 4, 1.5), (-3, -2.5, -0.5), (0.3, 0.2, 4)]
+    return [make_camera(e, width, height, focal, name=f"v{i}") for i, e in enumerate(eyes)]
+
+
+def angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))
+
+
+# --- geometry --------------------------------------------------------------------------------
+
+def test_sphere_normals_match_analytic():
+    scene = sphere_scene()
+    cam = make_camera((3.0, -2.0, 1.5))
+    tr = trace_view(cam, scene)
+    rows, cols = np.meshgrid(tr["rows"], tr["cols"], indexing="ij")
+    origin, dirs = cam.pixel_rays(np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 2))
+    t = sphere_hit(origin, dirs).reshape(rows.shape)
+    p_true = origin + t[..., None] * dirs.reshape(*rows.shape, 3)
+    cos_true = -np.sum(p_true * dirs.reshape(*rows.shape, 3), -1)
+    judged = tr["object"] & (cos_true > 0.2)
+    assert judged.sum() > 5000
+    err = angle_deg(tr["normal"][judged].astype(float), p_true[judged])
+    assert err.max() < TOL["normal_deg"], f"max normal error {err.max():.4f} deg"
+    print(f"sphere normals: max {err.max():.4f} deg, median {np.median(err):.4f} deg over {judged.sum()} px")
+    assert np.abs(tr["position"][judged] - p_true[judged]).max() < TOL["position"]
+    # View directions are unit and point back along the ray.
+    assert np.allclose(np.linalg.norm(tr["view"], axis=-1), 1, atol=1e-6)
+    # The object mask differs from the analytic disc only at the silhouette (faceting).
+    analytic = np.isfinite(t)
+    assert not (tr["object"] & ~analytic).any()
+    assert ((analytic & ~tr["object"]) & (cos_true > 0.05)).sum() == 0
+
+
+def moller_trumbore(origin, d, tri):
+    """Brute force over all triangles (T, 3, 3): nearest t, index and barycentrics (b1, b2)."""
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        s = origin - tri[:, 0]
+        b1 = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        b2 = (q @ d) * inv
+        t = np.einsum("ij,ij->i", e2, q) * inv
+    ok = (np.abs(det) > 1e-12) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0)
+    if not ok.any():
+        return np.inf, -1, None
+    i = np.flatnonzero(ok)[np.argmin(t[ok])]
+    return t[i], i, (b1[i], b2[i])
+
+
+def test_vectorized_equals_slow_loop():
+    v, f = icosphere(2)
+    pv, pf = plane()
+    scene = build_scene(TriMesh(v, f, v.copy()), [TriMesh(pv, pf)])
+    cam = make_camera((2.6, 1.1, 0.4), width=16, height=12, focal=16.0, distortion=(-0.2, 0.05, 0.002, -0.001))
+    tr = trace_view(cam, scene)
+    tris = np.concatenate([v[f], pv[pf]])
+    checked = 0
+    for i in range(cam.height):
+        for j in range(cam.width):
+            origin, d = cam.pixel_rays(np.array([j + 0.5, i + 0.5]))
+            t, k, bary = moller_trumbore(origin, d, tris)
+            on_object = 0 <= k < len(f)
+            assert tr["object"][i, j] == on_object, (i, j)
+            assert tr["hit"][i, j] == (k >= 0), (i, j)
+            assert np.allclose(tr["view"][i, j], -d, atol=1e-6)
+            if not on_object:
+                assert tr["face"][i, j] == -1 and np.isnan(tr["normal"][i, j]).all()
+                continue
+            b1, b2 = bary
+            corners = f[k]
+            n = (1 - b1 - b2) * v[corners[0]] + b1 * v[corners[1]] + b2 * v[corners[2]]
+            assert tr["face"][i, j] == k
+            assert np.abs(tr["position"][i, j] - (origin + t * d)).max() < TOL["loop_float32"] * 5
+            assert np.abs(tr["normal"][i, j] - n / np.linalg.norm(n)).max() < TOL["loop_float32"]
+            g = np.cross(v[corners[1]] - v[corners[0]], v[corners[2]] - v[corners[0]])
+            assert np.abs(tr["geometric"][i, j] - g / np.linalg.norm(g)).max() < TOL["loop_float32"]
+            assert abs(tr["depth"][i, j] - t) < TOL["loop_float32"] * 5
+            checked += 1
+    assert checked > 20
+
+
+def test_geometric_normal_when_mesh_has_none_and_outward_orientation():
+    v, f = icosphere(3)
+    inward = build_scene(TriMesh(v, f[:, ::-1].copy(), -v))  # wound inward, normals inward
+    assert any("winding was reversed" in n for n in inward.notes)
+    assert any("vertex normals pointed inward" in n for n in inward.notes)
+    plain = build_scene(TriMesh(v, f[:, ::-1].copy()))  # no vertex normals
+    cam = make_camera((0.0, -3.0, 0.5))
+    for scene in (inward, plain):
+        tr = trace_view(cam, scene)
+        on = tr["object"]
+        assert (np.sum(tr["normal"][on] * tr["position"][on], -1) > 0).all()
+    tr = trace_view(cam, plain)
+    assert np.array_equal(tr["normal"][tr["object"]], tr["geometric"][tr["object"]])
+
+
+def test_silhouette_edge_pixels():
+    scene = sphere_scene()
+    cam = make_camera((0.0, 3.5, 0.0), distortion=(0, 0, 0, 0))
+    tr = trace_view(cam, scene)
+    obj = tr["object"]
+    # Every object pixel with a non-object 8-neighbour is an edge pixel (brute-force neighbourhood).
+    h, w = obj.shape
+    for i, j in zip(*np.nonzero(obj)):
+        nb = obj[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2]
+        if not nb.all():
+            assert tr["edge"][i, j]
+    # Pixels well inside the disc are not edges.
+    centre = cam.world_to_pixel(np.zeros(3))[0]
+    r_px = np.hypot(*np.meshgrid(tr["cols"] + 0.5 - centre[0], tr["rows"] + 0.5 - centre[1]))
+    disc_px = cam.params[0] * np.tan(np.arcsin(1 / 3.5))
+    assert not tr["edge"][r_px < 0.8 * disc_px].any()
+
+
+# --- visibility --------------------------------------------------------------------------------
+
+def surface_point(scene, direction):
+    """The mesh point and face normal hit by a ray from just outside the unit sphere towards
+    its centre along -direction (starting above the plane, so that the plane is not hit)."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    hits = scene.raycaster.cast_rays(o3d.core.Tensor(np.r_[1.05 * d, -d][None].astype(np.float32)))
+    assert int(hits["geometry_ids"].numpy()[0]) == scene.object_id
+    face = int(hits["primitive_ids"].numpy()[0])
+    b1, b2 = hits["primitive_uvs"].numpy()[0].astype(float)
+    tri = scene.mesh.vertices[scene.mesh.faces[face]]
+    return (1 - b1 - b2) * tri[0] + b1 * tri[1] + b2 * tri[2], scene.mesh.face_normals[face]
+
+
+@pytest.mark.parametrize("polar_deg", [180.0, 150.0, 120.0, 60.0])
+def test_visibility_plane_occludes_directions_towards_it(polar_deg):
+    scene = sphere_scene(4)
+    th = np.radians(polar_deg)
+    p, n = surface_point(scene, [np.sin(th), 0.3 * np.sin(th), np.cos(th)])
+    dirs = fibonacci_sphere(256)
+    free = np.unpackbits(visibility(scene, p[None], n[None], dirs, 1e-5), axis=1, count=256)[0].astype(bool)
+    above = dirs @ n > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (PLANE_Z - p[2]) / dirs[:, 2]
+    q = p + t[:, None] * dirs
+    onplane = (t > 0) & (np.abs(q[:, 0]) <= PLANE_HALF) & (np.abs(q[:, 1]) <= PLANE_HALF)
+    truth = above & ~onplane  # a convex object does not shadow itself from above its tangent plane
+    clear = (np.abs(dirs @ n) > 0.03) & ~(np.isclose(np.abs(q[:, :2]), PLANE_HALF, atol=0.1).any(-1) & (t > 0))
+    assert np.array_equal(free[clear], truth[clear])
+    assert not free[~above].any()
+    if polar_deg == 180.0:
+        assert (~free[above]).mean() > 0.9  # the bottom sees mostly plane
+    assert free[above & (dirs[:, 2] > 0)].all()  # nothing is above the sphere
+
+
+def test_visibility_object_shadows_itself():
+    va, fa = icosphere(3, (0, 0, 0), 1.0)
+    vb, fb = icosphere(3, (2.5, 0, 0), 0.8)
+    scene = build_scene(TriMesh(np.r_[va, vb], np.r_[fa, fb + len(va)]))
+    p, n = surface_point(scene, [1.0, 0.05, 0.02])  # on sphere A, facing sphere B
+    dirs = fibonacci_sphere(512)
+    free = np.unpackbits(visibility(scene, p[None], n[None], dirs, 1e-5), axis=1, count=512)[0].astype(bool)
+    t_b = sphere_hit(p, dirs, np.array([2.5, 0, 0]), 0.8)
+    # Leave out directions grazing sphere B's outline, where faceting decides.
+    oc = p - np.array([2.5, 0, 0])
+    miss_margin = np.abs((dirs @ oc) ** 2 - (oc @ oc - 0.8 ** 2)) > 0.05
+    above = dirs @ n > 0.03
+    judged = above & miss_margin
+    assert np.array_equal(free[judged], ~np.isfinite(t_b)[judged] | (t_b[judged] < 0))
+    assert (~free[above & np.isfinite(t_b)]).sum() > 10
+
+
+def test_fibonacci_sphere_is_uniform():
+    d = fibonacci_sphere(2000)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1)
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(20, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    for axis in axes:
+        for cos_a in (0.9, 0.5, 0.0, -0.4):
+            frac = np.mean(d @ axis > cos_a)
+            assert abs(frac - (1 - cos_a) / 2) < TOL["fib_cap_fraction"]  # cap area / 4 pi
+
+
+# --- bins and stratification ---------------------------------------------------------------------
+
+def test_normal_bins_are_equal_area():
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(2_000_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    counts = np.bincount(normal_bin(d, 512), minlength=512)
+    expected = len(d) / 512
+    assert np.abs(counts - expected).max() < TOL["bin_sigma"] * np.sqrt(expected)
+    assert np.array_equal(normal_bin(bin_centres(512), 512), np.arange(512))
+    with pytest.raises(ValueError):
+        normal_bin(d[:3], 100)
+
+
+def test_water_fill_matches_bisection():
+    rng = np.random.default_rng(5)
+    counts = rng.integers(0, 50, (30, 7)) * (rng.random((30, 7)) > 0.3)
+    targets = rng.random(30) * counts.sum(1)
+    level = water_fill(counts, targets)
+    for c, target, mu in zip(counts, targets, level):
+        lo, hi = 0.0, float(c.max()) + 1
+        for _ in range(100):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.minimum(c, mid).sum() < target else (lo, mid)
+        assert abs(np.minimum(c, mu).sum() - target) < TOL["level"]
+        assert abs(mu - hi) < TOL["level"] or np.minimum(c, hi).sum() == np.minimum(c, mu).sum()
+
+
+def test_stratified_allocation():
+    rng = np.random.default_rng(6)
+    counts = rng.integers(0, 400, (50, 6)) * (rng.random((50, 6)) > 0.4)
+    counts[0] = [5000, 0, 0, 0, 0, 1]  # a crowded bin must not crowd out others
+    k = stratified_allocation(counts, 3000)
+    assert k.sum() == 3000 and (k <= counts).all()
+    assert ((k.sum(1) > 0) == (counts.sum(1) > 0)).all()  # every bin keeps samples
+    assert k[0, 5] == 1  # a photo's lone sample in a bin is kept when the bin is not starved
+    assert np.array_equal(stratified_allocation(counts, counts.sum() + 5), counts)
+
+
+def test_reservoir_streams_exactly():
+    """Streaming cut-after-every-photo keeps, per cell, the smallest keys of all its samples."""
+    rng = np.random.default_rng(7)
+    nbins, nphotos, budget, seed = 8, 5, 300, 11
+    photos = [rng.integers(0, nbins, rng.integers(50, 400)).astype(np.int32) for _ in range(nphotos)]
+    res = SampleReservoir(nbins, nphotos, budget, seed)
+    ids = []
+    start = 0
+    for p, bins in enumerate(photos):
+        ident = np.arange(start, start + len(bins))
+        start += len(bins)
+        ids.append(ident)
+        res.add(p, {"bin": bins, "id": ident})
+    out = res.result()
+    keys_rng = np.random.default_rng(seed)
+    keys = np.concatenate([keys_rng.random(len(b)) for b in photos])
+    all_bins, all_photos = np.concatenate(photos), np.concatenate([np.full(len(b), p) for p, b in enumerate(photos)])
+    counts = np.zeros((nbins, nphotos), int)
+    np.add.at(counts, (all_bins, all_photos), 1)
+    final = stratified_allocation(counts, budget)
+    assert len(out["bin"]) <= budget
+    for b in range(nbins):
+        for p in range(nphotos):
+            cell = (all_bins == b) & (all_photos == p)
+            got = np.sort(out["id"][(out["bin"] == b) & (out["photo"] == p)])
+            if counts[b, p] == 0:
+                assert got.size == 0
+                continue
+            assert final[b, p] - 1 <= got.size <= final[b, p] + 1
+            smallest = np.flatnonzero(cell)[np.argsort(keys[cell])][:got.size]
+            assert np.array_equal(got, np.sort(smallest))
+            w = out["weight"][(out["bin"] == b) & (out["photo"] == p)]
+            assert np.isclose(w.sum(), counts[b, p], rtol=1e-6)
+
+
+# --- the stage ------------------------------------------------------------------------------------
+
+SCHEMA = {  # key: (dtype kind/name, shape builder from N, D, P)
+    "position": ("float32", lambda n, d, p: (n, 3)), "normal": ("float32", lambda n, d, p: (n, 3)),
+    "view": ("float32", lambda n, d, p: (n, 3)), "radiance": ("float32", lambda n, d, p: (n, 3)),
+    "variance": ("float32", lambda n, d, p: (n, 3)), "uv": ("float32", lambda n, d, p: (n, 2)),
+    "photo": ("int32", lambda n, d, p: (n,)), "pixel": ("int32", lambda n, d, p: (n, 2)),
+    "face": ("int32", lambda n, d, p: (n,)), "bin": ("int32", lambda n, d, p: (n,)),
+    "weight": ("float32", lambda n, d, p: (n,)), "vis_dirs": ("float32", lambda n, d, p: (d, 3)),
+    "visibility": ("uint8", lambda n, d, p: (n, (d + 7) // 8)), "photos": ("U", lambda n, d, p: (p,)),
+    "nbins": ("int", lambda n, d, p: ()),
+}
+
+
+def test_stage_samples_schema_radiance_and_masks(tmp_path):
+    cams = four_cameras(width=320, height=240, focal=400.0)  # full sensor; linear is downscaled by 2
+    capture, out, truth = write_capture(tmp_path, cams, downscale=2)
+    conf = Conf(visibility_dirs=60, sample_budget=10**6, normal_bands=8)
+    result = run(conf, capture, out)
+    with np.load(out / "gather" / "samples.npz", allow_pickle=False) as z:
+        s = {k: z[k] for k in z.files}
+    n, d, p = len(s["bin"]), 60, len(cams)
+    assert set(s) == set(SCHEMA)
+    for key, (dtype, shape) in SCHEMA.items():
+        assert s[key].shape == shape(n, d, p), key
+        assert (s[key].dtype.kind == "U") if dtype == "U" else (s[key].dtype.kind == "i") if dtype == "int" \
+            else s[key].dtype == dtype, key
+    assert list(s["photos"]) == ["v0", "v1", "v2", "v3"] and int(s["nbins"]) == 128
+    assert np.all(s["weight"] == 1)  # everything fits the budget
+    record = json.loads((out / "gather" / "gather.json").read_text())
+    maps = {name: dict(np.load(out / "gather" / "maps" / f"{name}.npz")) for name in s["photos"]}
+    total = {"clipped": 0, "grazing": 0, "valid": 0}
+    for i, name in enumerate(s["photos"]):
+        rgb, mask, var = truth[name]
+        m = maps[name]
+        assert m["object"].shape == rgb.shape[:2] and float(m["downscale"]) == 2
+        sel = s["photo"] == i
+        r, c = s["pixel"][sel, 0], s["pixel"][sel, 1]
+        # A sample's radiance and variance are the linearized photo's at that pixel, bit for bit.
+        assert np.array_equal(s["radiance"][sel], rgb[r, c]) and np.array_equal(s["variance"][sel], var[r, c])
+        assert np.array_equal(s["normal"][sel], m["normal"][r, c])
+        # Every clipped or non-finite object pixel is masked and never a sample.
+        bad = m["object"] & (~mask | ~np.isfinite(rgb).all(-1))
+        assert np.array_equal(m["clipped"], bad) and not (m["valid"] & bad).any()
+        # Every grazing pixel (analytic sphere n.v below the threshold) is masked.
+        cam = cams[i].scaled(2)
+        rows, cols = np.mgrid[0:cam.height, 0:cam.width]
+        origin, dirs = cam.pixel_rays(np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 2))
+        t = sphere_hit(origin, dirs)
+        cos_true = (-np.sum((origin + t[:, None] * dirs) * dirs, -1)).reshape(rows.shape)
+        grazing_true = m["object"] & (cos_true < conf.min_cos_view - TOL["cos_margin"])
+        assert grazing_true.any() and m["grazing"][grazing_true].all() and not m["valid"][grazing_true].any()
+        assert (np.sum(s["normal"][sel] * s["view"][sel], -1) >= conf.min_cos_view).all()
+        # With stride 1 and a budget that fits everything, the samples are exactly the valid pixels.
+        valid_r, valid_c = np.nonzero(m["valid"])
+        assert np.array_equal(np.sort(r * rgb.shape[1] + c), valid_r * rgb.shape[1] + valid_c)
+        for k in total:
+            total[k] += int(m[k].sum())
+    for k, v in total.items():
+        assert record["result"]["counts"][k] == v == result.counts[k]
+    assert result.counts["samples"] == n == total["valid"]
+    assert np.array_equal(s["bin"], normal_bin(s["normal"].astype(float), 128))
+    assert np.all(np.diff(s["bin"]) >= 0)
+    # Samples near the bottom of the sphere see the plane in some of their upper directions.
+    free = np.unpackbits(s["visibility"], axis=1, count=d).astype(bool)
+    low = s["normal"][:, 2] < -0.5
+    assert low.any() and (~free[low] & (s["normal"][low] @ s["vis_dirs"].T > 0.1)).any(axis=1).all()
+    # A second run is skipped; force recomputes.
+    assert run(conf, capture, out).skipped and not run(conf, capture, out, force=True).skipped
+
+
+def test_stage_stratifies_to_budget(tmp_path):
+    capture, out, _ = write_capture(tmp_path, four_cameras(), clip_fraction=0.0)
+    full = run(Conf(visibility_dirs=8, sample_budget=10**6, normal_bands=6), capture, out)
+    budget = 2000
+    result = run(Conf(visibility_dirs=8, sample_budget=budget, normal_bands=6), capture, out)
+    with np.load(out / "gather" / "samples.npz") as z:
+        bins, photo, weight = z["bin"], z["photo"], z["weight"]
+    assert full.counts["samples"] > 3 * budget
+    assert len(bins) == budget == result.counts["samples"]
+    assert result.counts["normal_bins_kept"] == result.counts["normal_bins_gathered"]
+    assert np.isclose(weight.sum(), full.counts["samples"], rtol=1e-5)
+
+
+def test_stage_refuses_bad_inputs(tmp_path):
+    cams = four_cameras()
+    capture, out, _ = write_capture(tmp_path, cams)
+    (out / "linear" / "v2.exr").unlink()
+    with pytest.raises(CaptureError, match=r"v2\.exr: missing; run the linearize stage"):
+        run(Conf(), capture, out)
+    wrong = [Camera(c.photo, c.model, 100, 100, c.params, c.R, c.t) for c in cams]
+    capture, out, _ = write_capture(tmp_path / "b", cams)
+    save_cameras(out / "cameras.json", wrong)
+    with pytest.raises(CaptureError, match=r"v0\.exr: image is 160x120 but cameras.json gives 100x100"):
+        run(Conf(), capture, out)
+    with pytest.raises(CaptureError, match="sample_budget"):
+        run(Conf(sample_budget=10), capture, out)
