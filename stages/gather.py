@@ -68,6 +68,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -226,22 +227,29 @@ class SampleReservoir:
         self.store: dict[str, np.ndarray] = {}
         self.rng = np.random.default_rng(seed)
 
-    def add(self, photo: int, samples: dict[str, np.ndarray]) -> None:
-        """Add one photo's samples: a dict of equal-length arrays with at least `bin`."""
-        n = len(samples["bin"])
-        self.counts[:, photo] += np.bincount(samples["bin"], minlength=self.nbins)
-        new = dict(samples, photo=np.full(n, photo, dtype=np.int32), key=self.rng.random(n))
+    def add(self, photo: int, bins: np.ndarray, fetch: Callable[[np.ndarray], dict[str, np.ndarray]]) -> None:
+        """Add one photo's candidates: their normal bins (n,) int, and `fetch(index)` giving
+        the other per-sample arrays for the candidates at `index` (only the survivors are
+        fetched, so a 24 MP photo never holds all its samples' attributes at once)."""
+        bins = np.asarray(bins, dtype=np.int32)
+        self.counts[:, photo] += np.bincount(bins, minlength=self.nbins)
+        keep = stratified_allocation(self.counts, self.budget)
+        keys = self.rng.random(len(bins))
+        photos = np.full(len(bins), photo, dtype=np.int32)
+        chosen = self._bottom_k(bins, photos, keys, keep)
+        new = dict(fetch(chosen), bin=bins[chosen], photo=photos[chosen], key=keys[chosen])
         if self.store:
             new = {k: np.concatenate([self.store[k], new[k]]) for k in new}
-        self.store = self._cut(new, stratified_allocation(self.counts, self.budget))
+            new = {k: v[self._bottom_k(new["bin"], new["photo"], new["key"], keep)] for k, v in new.items()}
+        self.store = new
 
-    def _cut(self, store: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
-        cell = store["bin"].astype(np.int64) * self.nphotos + store["photo"]
-        order = np.lexsort((store["key"], cell))
+    def _bottom_k(self, bins: np.ndarray, photos: np.ndarray, keys: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        """Indices of the keep[bin, photo] smallest keys of every cell."""
+        cell = bins.astype(np.int64) * self.nphotos + photos
+        order = np.lexsort((keys, cell))
         sorted_cell = cell[order]
         rank = np.arange(len(order)) - np.searchsorted(sorted_cell, sorted_cell, side="left")
-        chosen = order[rank < keep.ravel()[sorted_cell]]
-        return {k: v[chosen] for k, v in store.items()}
+        return np.sort(order[rank < keep.ravel()[sorted_cell]])
 
     def result(self) -> dict[str, np.ndarray]:
         """The kept samples with `weight` = cell count / cell samples kept."""
@@ -467,14 +475,16 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             grid[::conf.stride, ::conf.stride] = True
             candidates &= grid
         r, c = np.nonzero(candidates)
-        normal = tr["normal"][r, c]
-        reservoir.add(p, {
-            "position": tr["position"][r, c], "normal": normal, "geometric": tr["geometric"][r, c],
-            "view": tr["view"][r, c], "radiance": lin.rgb[r, c].astype(np.float32),
-            "variance": lin.variance[r, c].astype(np.float32), "uv": tr["uv"][r, c],
-            "pixel": np.stack([r, c], -1).astype(np.int32), "face": tr["face"][r, c],
-            "bin": normal_bin(normal.astype(np.float64), nbins),
-        })
+
+        def fetch(index: np.ndarray) -> dict[str, np.ndarray]:  # called right away, inside this iteration
+            ri, ci = r[index], c[index]
+            return {"position": tr["position"][ri, ci], "normal": tr["normal"][ri, ci],
+                    "geometric": tr["geometric"][ri, ci], "view": tr["view"][ri, ci],
+                    "radiance": lin.rgb[ri, ci].astype(np.float32),
+                    "variance": lin.variance[ri, ci].astype(np.float32), "uv": tr["uv"][ri, ci],
+                    "pixel": np.stack([ri, ci], -1).astype(np.int32), "face": tr["face"][ri, ci]}
+
+        reservoir.add(p, normal_bin(tr["normal"][r, c].astype(np.float64), nbins), fetch)
         counts = {"pixels": int(tr["object"].size), "object": int(tr["object"].sum()),
                   "clipped": int(masks["clipped"].sum()), "grazing": int(masks["grazing"].sum()),
                   "edge": int(tr["edge"].sum()), "valid": int(masks["valid"].sum()), "candidates": int(len(r)),

@@ -363,7 +363,7 @@ def test_reservoir_streams_exactly():
         ident = np.arange(start, start + len(bins))
         start += len(bins)
         ids.append(ident)
-        res.add(p, {"bin": bins, "id": ident})
+        res.add(p, bins, lambda index, ident=ident: {"id": ident[index]})
     out = res.result()
     keys_rng = np.random.default_rng(seed)
     keys = np.concatenate([keys_rng.random(len(b)) for b in photos])
