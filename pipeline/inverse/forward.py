@@ -1,0 +1,309 @@
+"""The forward model on samples: B = kd/pi E(n) + ks S(n, wo; roughness, ior).
+
+Known lighting is split (`Environment.from_latlong`) into
+- a few compact bright sources (the brightest pixels of the map at `lights_height`
+  rows), kept as point lights of power L Omega at their pixel centres, evaluated
+  exactly in both terms, and
+- the remainder map with those pixels removed, whose dynamic range is then low.
+
+The irradiance E(n) is tabulated once on a lat-long grid of normals by direct angular
+summation over the (downsampled) remainder plus the point lights, and looked up
+bilinearly per sample; a cosine-convolved map is smooth, so the table is exact to
+interpolation error. (Frequency space, SH to order 2, is what a Lambertian object lets
+one *recover*; rendering to 0.5 % under a sun needs the exact integral, see issue 7.)
+
+The specular term integrates the remainder in angular space with a fixed,
+deterministic quadrature of the Beckmann lobe: half vectors at Gauss-Laguerre nodes of
+u = tan^2(theta_h) / alpha^2 (whose density under D(h) cos(theta_h) d omega_h is
+exactly e^-u) times uniform azimuths, so the quadrature weights sum to one and
+the estimator of S is F G (wo.h) / (n.wo n.h) L(wi) per node (Walter et al. 2007,
+eq. 38-40, with the sampling made deterministic).
+
+Visibility (samples.npz `visibility` over `vis_dirs`): a direction is occluded when
+its nearest visibility direction is; occluded point lights and lobe nodes contribute
+nothing, and the irradiance loses the remainder power of every occluded visibility
+cell (power-weighted cell centroid, clamped cosine).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import basis
+
+
+@dataclass(frozen=True)
+class ForwardConf:
+    """Resolution of the forward model (bench/estimate.py measures time against error)."""
+
+    lobe_radial: int = 8
+    """Gauss-Laguerre nodes in tan^2(theta_h)/alpha^2 per lobe."""
+    lobe_azimuth: int = 12
+    """Uniform azimuth nodes per radial node (lobe nodes = radial x azimuth)."""
+    lights_height: int = 128
+    """Rows of the map from which point lights are taken (pixel 180/rows degrees)."""
+    max_lights: int = 48
+    """At most this many brightest pixels become point lights."""
+    light_fraction: float = 2e-3
+    """A pixel becomes a point light when it holds at least this fraction of the total power."""
+    remainder_height: int = 64
+    """Rows of the remainder map looked up by the lobe nodes."""
+    irradiance_height: int = 128
+    """Rows of the normal grid on which E(n) is tabulated."""
+    irradiance_source_height: int = 64
+    """Rows of the remainder map summed (directly, per pixel) into the irradiance table."""
+
+
+@dataclass(frozen=True)
+class Visibility:
+    """Per-sample visibility bits over a set of directions (samples.npz schema)."""
+
+    dirs: np.ndarray
+    """(D, 3) unit directions."""
+    bits: np.ndarray
+    """(N, ceil(D/8)) uint8, np.packbits over D: 1 = unoccluded."""
+    table: np.ndarray
+    """(h, 2h) int: index of the nearest of `dirs` for each lat-long cell, for fast lookup."""
+
+    @classmethod
+    def build(cls, dirs: np.ndarray, bits: np.ndarray, table_height: int = 64) -> "Visibility":
+        dirs = np.asarray(dirs, dtype=np.float64)
+        grid = basis.latlong_directions(table_height, 2 * table_height).reshape(-1, 3)
+        nearest = np.empty(len(grid), dtype=np.int32)
+        for s in range(0, len(grid), 4096):
+            nearest[s:s + 4096] = np.argmax(grid[s:s + 4096] @ dirs.T, axis=1)
+        return cls(dirs=dirs, bits=np.asarray(bits, dtype=np.uint8),
+                   table=nearest.reshape(table_height, 2 * table_height))
+
+    def subset(self, index: np.ndarray) -> "Visibility":
+        return Visibility(self.dirs, self.bits[index], self.table)
+
+    def nearest(self, dirs: np.ndarray) -> np.ndarray:
+        """(...,) index of the visibility direction nearest each of `dirs` (..., 3) (table resolution)."""
+        h, w = self.table.shape
+        row, col = basis.direction_to_latlong(dirs, h, w)
+        r = np.clip(row.astype(np.int64), 0, h - 1)
+        c = np.mod(col.astype(np.int64), w)
+        return self.table[r, c]
+
+    def visible(self, rows: np.ndarray, dir_index: np.ndarray) -> np.ndarray:
+        """Bit of sample `rows` (broadcast against `dir_index`) for visibility direction `dir_index`."""
+        byte = self.bits[rows, dir_index >> 3]
+        return (byte >> (7 - (dir_index & 7))) & 1
+
+    def occluded_matrix(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), D) float32: 1 where the direction is occluded for that sample."""
+        d = len(self.dirs)
+        return 1.0 - np.unpackbits(self.bits[rows], axis=1, count=d).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Environment:
+    """Known distant lighting, prepared for the forward model (see module docstring)."""
+
+    light_dirs: np.ndarray
+    """(P, 3) directions of the point lights."""
+    light_power: np.ndarray
+    """(P, 3) their power, radiance x solid angle."""
+    remainder: np.ndarray
+    """(h, 2h, 3) radiance of the map without the point lights."""
+    irradiance_table: np.ndarray
+    """(g, 2g, 3) irradiance E(n) of the whole lighting on a lat-long grid of normals."""
+    cell_power: np.ndarray | None = None
+    """(D, 3) remainder power in each visibility cell (set by `with_visibility`)."""
+    cell_dirs: np.ndarray | None = None
+    """(D, 3) power-weighted centroid direction of each visibility cell."""
+
+    @classmethod
+    def from_latlong(cls, image: np.ndarray, conf: ForwardConf = ForwardConf()) -> "Environment":
+        """Prepare a lat-long radiance map (H, W, 3), H a multiple of the conf's heights."""
+        image = np.maximum(np.asarray(image, dtype=np.float64)[..., :3], 0.0)
+        h0 = image.shape[0]
+        hl = min(conf.lights_height, h0)
+        mid = basis.downsample_latlong(image, hl, 2 * hl) if hl < h0 else image.copy()
+        om = basis.latlong_solid_angles(hl, 2 * hl)
+        power = mid * om[..., None]
+        lum = power.mean(axis=-1).ravel()
+        order = np.argsort(lum)[::-1][: conf.max_lights]
+        order = order[lum[order] >= conf.light_fraction * max(lum.sum(), 1e-300)]
+        dirs = basis.latlong_directions(hl, 2 * hl).reshape(-1, 3)
+        light_dirs = dirs[order]
+        light_power = power.reshape(-1, 3)[order]
+        rem = mid.reshape(-1, 3).copy()
+        rem[order] = 0.0
+        rem = rem.reshape(mid.shape)
+        rh = min(conf.remainder_height, hl)
+        remainder = basis.downsample_latlong(rem, rh, 2 * rh) if rh < hl else rem
+        sh_ = min(conf.irradiance_source_height, hl)
+        irr_src = basis.downsample_latlong(rem, sh_, 2 * sh_) if sh_ < hl else rem
+        src_dirs = np.concatenate([basis.latlong_directions(sh_, 2 * sh_).reshape(-1, 3), light_dirs])
+        src_power = np.concatenate([(irr_src * basis.latlong_solid_angles(sh_, 2 * sh_)[..., None]).reshape(-1, 3),
+                                    light_power])
+        gh = conf.irradiance_height
+        normals = basis.latlong_directions(gh, 2 * gh).reshape(-1, 3)
+        table = np.empty((len(normals), 3))
+        for s in range(0, len(normals), 2048):
+            table[s:s + 2048] = np.maximum(normals[s:s + 2048] @ src_dirs.T, 0.0) @ src_power
+        return cls(light_dirs=light_dirs, light_power=light_power,
+                   remainder=remainder.astype(np.float32),
+                   irradiance_table=table.reshape(gh, 2 * gh, 3).astype(np.float32))
+
+    def with_visibility(self, vis: Visibility) -> "Environment":
+        """Assign the remainder's power to visibility cells (for the occluded irradiance)."""
+        h = min(32, self.remainder.shape[0])
+        rem = basis.downsample_latlong(self.remainder, h, 2 * h) if self.remainder.shape[0] > h else self.remainder
+        dirs = basis.latlong_directions(rem.shape[0], rem.shape[1]).reshape(-1, 3)
+        power = (rem * basis.latlong_solid_angles(rem.shape[0], rem.shape[1])[..., None]).reshape(-1, 3)
+        cell = vis.nearest(dirs)
+        d = len(vis.dirs)
+        cell_power = np.zeros((d, 3))
+        np.add.at(cell_power, cell, power)
+        lum = power.mean(axis=1)
+        centroid = np.zeros((d, 3))
+        np.add.at(centroid, cell, dirs * lum[:, None])
+        empty = np.linalg.norm(centroid, axis=1) < 1e-30
+        centroid[empty] = vis.dirs[empty]
+        centroid /= np.linalg.norm(centroid, axis=1, keepdims=True)
+        return Environment(self.light_dirs, self.light_power, self.remainder, self.irradiance_table,
+                           cell_power, centroid)
+
+    def irradiance(self, normals: np.ndarray, vis: Visibility | None = None,
+                   rows: np.ndarray | None = None) -> np.ndarray:
+        """E(n) (N, 3) for unit normals (N, 3); with `vis`, occluded light is removed
+        (`rows` index vis.bits, default 0..N-1; call `with_visibility` first)."""
+        e = basis.latlong_lookup(self.irradiance_table, normals).astype(np.float64)
+        if vis is None:
+            return e
+        if self.cell_power is None:
+            raise ValueError("Environment.with_visibility(vis) must be called before an occluded irradiance")
+        rows = np.arange(len(normals)) if rows is None else rows
+        occ = vis.occluded_matrix(rows)
+        any_occ = occ.any(axis=1)
+        if any_occ.any():
+            idx = np.nonzero(any_occ)[0]
+            cosd = np.maximum(normals[idx] @ self.cell_dirs.T, 0.0) * occ[idx]
+            e[idx] -= cosd @ self.cell_power
+            if len(self.light_dirs):
+                li = vis.nearest(self.light_dirs)
+                occ_l = 1 - vis.visible(rows[idx][:, None], li[None, :])
+                e[idx] -= (np.maximum(normals[idx] @ self.light_dirs.T, 0.0) * occ_l) @ self.light_power
+        return np.maximum(e, 0.0)
+
+
+def lobe_nodes(conf: ForwardConf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fixed quadrature of D(h) cos(theta_h) d omega_h: (u (K,), phi (K,), weight (K,)), weights sum to 1.
+
+    u = tan^2(theta_h)/alpha^2 at Gauss-Laguerre nodes (numpy.polynomial.laguerre),
+    phi uniform and offset by half a step per radial ring to spread the nodes.
+    """
+    u, w = np.polynomial.laguerre.laggauss(conf.lobe_radial)
+    na = conf.lobe_azimuth
+    phi = 2 * math.pi * (np.arange(na)[None, :] + 0.5 * (np.arange(conf.lobe_radial)[:, None] % 2) + 0.5) / na
+    uu = np.repeat(u[:, None], na, axis=1)
+    ww = np.repeat(w[:, None], na, axis=1) / na
+    return uu.ravel(), phi.ravel(), ww.ravel()
+
+
+@dataclass
+class SpecularTerms:
+    """Everything of S(n, wo; alpha, ior) that does not depend on ior, for a fixed alpha.
+
+    S_c = sum_k F(cos_k; ior) weight_k radiance_kc over lobe nodes and point lights.
+    """
+
+    alpha: float
+    cos_dh: np.ndarray
+    """(N, K) wo.h of each node (the Fresnel angle)."""
+    weight: np.ndarray
+    """(N, K) quadrature weight x G x Jacobian (0 where occluded or below the horizon)."""
+    radiance: np.ndarray
+    """(N, K, 3) float32 incident radiance of each node (point lights: their power)."""
+    wi: np.ndarray | None = None
+    """(N, K, 3) node directions (kept only when a lighting basis needs them)."""
+
+    def evaluate(self, ior: float) -> np.ndarray:
+        """S (N, 3) for the given relative index."""
+        f = basis.fresnel_dielectric(self.cos_dh, ior) * self.weight
+        return np.einsum("nk,nkc->nc", f.astype(np.float32), self.radiance, optimize=True).astype(np.float64)
+
+
+def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: ForwardConf
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lobe-node incident directions and weights without Fresnel.
+
+    Returns wi (N, K, 3), cos_dh = wo.h (N, K), weight (N, K) = w_k G1(n.wi) G1(n.wo) (wo.h)/(n.wo n.h),
+    zero where wi is below the horizon.
+    """
+    u, phi, w = lobe_nodes(conf)
+    t, b = basis.tangent_frames(normals)
+    tan_h = alpha * np.sqrt(u)
+    cos_h = 1.0 / np.sqrt(1.0 + tan_h * tan_h)
+    sin_h = tan_h * cos_h
+    hl = np.stack([sin_h * np.cos(phi), sin_h * np.sin(phi), cos_h], axis=-1)  # (K, 3) local
+    h = t[:, None, :] * hl[None, :, 0:1] + b[:, None, :] * hl[None, :, 1:2] + normals[:, None, :] * hl[None, :, 2:3]
+    cos_dh = np.einsum("nkc,nc->nk", h, wo)
+    wi = 2.0 * cos_dh[..., None] * h - wo[:, None, :]
+    cos_i = np.einsum("nkc,nc->nk", wi, normals)
+    cos_o = np.sum(normals * wo, axis=-1)
+    g = basis.smith_g1_beckmann(cos_i, alpha) * basis.smith_g1_beckmann(cos_o, alpha)[:, None]
+    weight = np.where((cos_i > 0) & (cos_dh > 0), w[None, :] * g * cos_dh / (np.maximum(cos_o, 1e-6)[:, None] * cos_h[None, :]), 0.0)
+    return wi, cos_dh, weight
+
+
+def specular_terms(env: Environment | None, normals: np.ndarray, wo: np.ndarray, alpha: float,
+                   conf: ForwardConf = ForwardConf(), vis: Visibility | None = None,
+                   rows: np.ndarray | None = None, keep_dirs: bool = False) -> SpecularTerms:
+    """SpecularTerms for samples (normals, wo: (N, 3)) under `env` (None: directions only, no radiance)."""
+    normals = np.asarray(normals, dtype=np.float64)
+    wo = np.asarray(wo, dtype=np.float64)
+    rows = np.arange(len(normals)) if rows is None else rows
+    wi, cos_dh, weight = lobe_directions(normals, wo, alpha, conf)
+    if vis is not None:
+        weight = weight * vis.visible(rows[:, None], vis.nearest(wi))
+    if env is None:
+        return SpecularTerms(alpha, cos_dh, weight, np.zeros(weight.shape + (3,), np.float32), wi)
+    radiance = basis.latlong_lookup(env.remainder, wi).astype(np.float32)
+    if len(env.light_dirs):
+        lw = env.light_dirs
+        cos_i = normals @ lw.T  # (N, P)
+        h = lw[None, :, :] + wo[:, None, :]
+        h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+        cos_h = np.einsum("npc,nc->np", h, normals)
+        cos_dhl = np.einsum("npc,pc->np", h, lw)
+        cos_o = np.sum(normals * wo, axis=-1)
+        # f_s cos_i without Fresnel: D G / (4 n.wo), times the light's power.
+        wl = (basis.beckmann_d(cos_h, alpha) * basis.smith_g1_beckmann(cos_i, alpha)
+              * basis.smith_g1_beckmann(cos_o, alpha)[:, None] / (4.0 * np.maximum(cos_o, 1e-6)[:, None]))
+        wl = np.where((cos_i > 0) & (cos_o[:, None] > 0), wl, 0.0)
+        if vis is not None:
+            wl = wl * vis.visible(rows[:, None], vis.nearest(lw)[None, :])
+        cos_dh = np.concatenate([cos_dh, cos_dhl], axis=1)
+        weight = np.concatenate([weight, wl], axis=1)
+        radiance = np.concatenate([radiance, np.broadcast_to(env.light_power.astype(np.float32)[None],
+                                                            (len(normals),) + env.light_power.shape)], axis=1)
+    return SpecularTerms(alpha, cos_dh, weight, radiance, wi if keep_dirs else None)
+
+
+def render(env: Environment, normals: np.ndarray, wo: np.ndarray, kd: np.ndarray, ks: np.ndarray,
+           roughness: float, ior: float, conf: ForwardConf = ForwardConf(),
+           vis: Visibility | None = None, chunk: int = 65536) -> np.ndarray:
+    """Radiance B (N, 3) of lambert+beckmann under known lighting.
+
+    kd: (3,) or (N, 3) albedo (per-sample for textured objects); ks: (3,). With `vis`
+    call env.with_visibility(vis) first. Evaluated in chunks of `chunk` samples.
+    """
+    n = len(normals)
+    kd = np.broadcast_to(np.asarray(kd, dtype=np.float64), (n, 3))
+    ks = np.asarray(ks, dtype=np.float64)
+    out = np.empty((n, 3))
+    for s in range(0, n, chunk):
+        rows = np.arange(s, min(n, s + chunk))
+        e = env.irradiance(normals[rows], vis, rows)
+        out[rows] = kd[rows] / math.pi * e
+        if np.any(ks > 0):
+            st = specular_terms(env, normals[rows], wo[rows], roughness, conf, vis, rows)
+            out[rows] += ks * st.evaluate(ior)
+    return out
