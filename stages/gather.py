@@ -40,7 +40,8 @@ directions; float32 unless said; rows sorted by bin, then photo, then pixel:
     view       (N, 3)            unit direction from the surface point towards the camera
     radiance   (N, 3)            linear Rec.709 radiance, photo units
     variance   (N, 3)            its noise variance (from linearize)
-    uv         (N, 2)            texture coordinates, NaN when the mesh has none
+    uv         (N, 2)            texture coordinates as in the OBJ (v = 0 at the image bottom),
+                                 NaN when the mesh has none
     photo      (N,) int32        index into `photos`
     pixel      (N, 2) int32      (row, col) in linear/<view>.exr
     face       (N,) int32        triangle index in the object mesh
@@ -75,9 +76,10 @@ import numpy as np
 from pipeline.camera import Camera, intrinsic_matrix, load_cameras
 from pipeline.capture import Capture
 from pipeline.errors import CaptureError, StageError
-from pipeline.files import atomic_path, read_exr
+from pipeline.files import atomic_path
 from pipeline.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
 from pipeline.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
+from stages.linearize import read_linear
 
 STAGE = "gather"
 
@@ -353,27 +355,17 @@ class _Linear:
 
 
 def read_linear_view(path: Path) -> _Linear:
-    """linear/<view>.exr -> radiance, validity mask, variance and downscale factor.
-
-    Private reader of the channels fixed by docs/DESIGN.md (R, G, B, mask, var.R, var.G,
-    var.B), used because stages.linearize.read_linear has not landed yet.
-    """
-    image, names, meta = read_exr(path)
-    need = ["R", "G", "B", "mask", "var.R", "var.G", "var.B"]
-    missing = [c for c in need if c not in names]
-    if missing:
-        raise CaptureError(f"{path}: missing channel(s) {', '.join(missing)} (has {', '.join(names)}); "
-                           f"re-run the linearize stage")
-    ch = {c: image[..., names.index(c)] for c in need}
+    """linear/<view>.exr (stages.linearize.read_linear) with its downscale factor checked."""
+    image = read_linear(path)
+    value = image.meta.get("pipeline:downscale", 1)
     try:
-        downscale = float(meta.get("pipeline:downscale", 1))
+        downscale = float(value)
     except (TypeError, ValueError):
-        raise CaptureError(f"{path}: metadata pipeline:downscale = {meta.get('pipeline:downscale')!r} is not a "
-                           f"number; re-run the linearize stage") from None
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {value!r} is not a number; "
+                           f"re-run the linearize stage") from None
     if not downscale > 0:
         raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
-    return _Linear(np.stack([ch["R"], ch["G"], ch["B"]], -1), ch["mask"] > 0.5,
-                   np.stack([ch["var.R"], ch["var.G"], ch["var.B"]], -1), downscale)
+    return _Linear(image.rgb, image.mask, image.variance, downscale)
 
 
 def match_views(capture: Capture, cameras: list[Camera]) -> tuple[list[tuple[str, Camera]], list[str]]:
