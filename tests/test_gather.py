@@ -19,8 +19,8 @@ from pipeline.camera import Camera, save_cameras
 from pipeline.capture import load_capture
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr
-from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, visibility
-from stages.gather import (Conf, SampleReservoir, bin_centres, normal_bin, run, stratified_allocation,
+from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, load_scene, visibility
+from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run, stratified_allocation,
                            trace_view, water_fill)
 
 TOL = {
@@ -246,6 +246,54 @@ def test_silhouette_edge_pixels():
     r_px = np.hypot(*np.meshgrid(tr["cols"] + 0.5 - centre[0], tr["rows"] + 0.5 - centre[1]))
     disc_px = cam.params[0] * np.tan(np.arcsin(1 / 3.5))
     assert not tr["edge"][r_px < 0.8 * disc_px].any()
+
+
+def test_self_occlusion_depth_jump_is_an_edge():
+    """A small sphere in front of a big one (one object mesh): where the small one's outline
+    crosses the big one, both sides are object pixels, and the depth jump marks them."""
+    va, fa = icosphere(4, (0, 0, 0), 1.0)
+    vb, fb = icosphere(4, (0, -1.8, 0.3), 0.4)
+    scene = build_scene(TriMesh(np.r_[va, vb], np.r_[fa, fb + len(va)], np.r_[va, (vb - [0, -1.8, 0.3]) / 0.4]))
+    cam = make_camera((0.0, -4.0, 0.0), distortion=(0, 0, 0, 0))
+    tr = trace_view(cam, scene)
+    small = tr["object"] & (tr["face"] >= len(fa))
+    big = tr["object"] & (tr["face"] < len(fa)) & (tr["face"] >= 0)
+    # Brute force: an object pixel whose 8-neighbourhood holds pixels of both spheres.
+    h, w = small.shape
+    crossing = np.zeros_like(small)
+    for i, j in zip(*np.nonzero(tr["object"])):
+        win = (slice(max(i - 1, 0), i + 2), slice(max(j - 1, 0), j + 2))
+        crossing[i, j] = small[win].any() and big[win].any()
+    assert crossing.sum() > 20
+    assert tr["edge"][crossing].all()
+    # The depth test is what catches them: with an infinite allowed jump, some are missed.
+    assert not boundary_pixels(tr["object"], tr["depth"], np.inf)[crossing].all()
+
+
+def test_obj_uvs_are_interpolated(tmp_path):
+    """On a flat OBJ grid whose uv is an affine function of position, barycentric
+    interpolation reproduces that function exactly at every hit."""
+    n = 6
+    x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+    verts = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], -1)
+    uv = np.stack([0.25 + 0.3 * verts[:, 0] - 0.1 * verts[:, 1], 0.5 + 0.2 * verts[:, 1]], -1)
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j
+            faces += [(a, b, c), (a, c, d)]
+    lines = [f"v {p[0]} {p[1]} {p[2]}" for p in verts] + [f"vt {u} {v}" for u, v in uv]
+    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in faces]
+    (tmp_path / "grid.obj").write_text("\n".join(lines) + "\n")
+    scene = load_scene(tmp_path / "grid.obj")
+    cam = make_camera((0.3, 0.2, 3.0))
+    tr = trace_view(cam, scene)
+    on = tr["object"]
+    p = tr["position"][on].astype(float)
+    expect = np.stack([0.25 + 0.3 * p[:, 0] - 0.1 * p[:, 1], 0.5 + 0.2 * p[:, 1]], -1)
+    assert on.sum() > 1000 and np.abs(tr["uv"][on] - expect).max() < TOL["loop_float32"]
+    # No vertex normals in the file: geometric normals, facing the camera above the grid.
+    assert np.allclose(tr["normal"][on], [0, 0, 1])
 
 
 # --- visibility --------------------------------------------------------------------------------
