@@ -624,30 +624,45 @@ def capture_calibrations(capture: Capture) -> dict[str, Path]:
     return {k: v for k, v in found.items() if v is not None}
 
 
-def calibrate_one(kind: str, input_dir: Path, out_path: Path) -> dict[str, Any]:
-    """Run calib.<kind>.calibrate(input_dir, out_path); its summary dict (or {})."""
-    result = calib_module(kind).calibrate(Path(input_dir), Path(out_path))
+def calibrate_one(kind: str, input_dir: Path, out_path: Path, linearize_conf: Any = None) -> dict[str, Any]:
+    """Run calib.<kind>.calibrate(input_dir, out_path[, linearize_conf=...]); its summary dict (or {})."""
+    Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+    kwargs = {} if linearize_conf is None else {"linearize_conf": linearize_conf}
+    result = calib_module(kind).calibrate(Path(input_dir), Path(out_path), **kwargs)
     return result if isinstance(result, dict) else {}
 
 
-def run_calibrations(capture: Capture, out_dir: Path, force: bool = False) -> StageResult | None:
+def _calib_metrics(kind: str, summary: Mapping[str, Any]) -> dict[str, Any]:
+    """The numbers of a calibration a reader checks first (CAPTURE.md's calib outputs)."""
+    out = {}
+    if isinstance(summary.get("rms_px"), (int, float)):
+        out[f"{kind}.rms_px"] = summary["rms_px"]
+    de = summary.get("delta_e2000")
+    if isinstance(de, list) and de and all(isinstance(v, (int, float)) for v in de):
+        out[f"{kind}.delta_e2000_mean"] = sum(de) / len(de)
+        out[f"{kind}.delta_e2000_max"] = max(de)
+    return out
+
+
+def run_calibrations(capture: Capture, out_dir: Path, force: bool = False,
+                     linearize_conf: Any = None) -> StageResult | None:
     """OUT/calib/<kind>.* for every calibration folder the capture has; skipped when the
-    folders' contents are unchanged (record OUT/calib/calib.json). None when there are none."""
+    folders' contents and the linearize options are unchanged (record OUT/calib/calib.json).
+    None when the capture has no calibration folder."""
     found = capture_calibrations(capture)
     if not found:
         return None
     record = Path(out_dir) / "calib" / "calib.json"
-    fp = fingerprint({"kinds": sorted(found)}, list(found.values()))
+    fp = fingerprint({"kinds": sorted(found), "linearize": _plain(linearize_conf)}, list(found.values()))
     if not force and (done := up_to_date(record, fp, out_dir)) is not None:
         return done
     result = StageResult(stage="calib")
     for kind, folder in sorted(found.items()):
         target = Path(out_dir) / "calib" / CALIB_OUTPUTS[kind]
-        summary = calibrate_one(kind, folder, target)
+        log.info("calib %s: %s -> %s", kind, folder, target)
+        summary = calibrate_one(kind, folder, target, linearize_conf)
         result.outputs[kind] = str(target.relative_to(out_dir))
-        for key in ("rms_px", "delta_e2000_mean", "coverage"):
-            if key in summary:
-                result.metrics[f"{kind}.{key}"] = summary[key]
+        result.metrics.update(_calib_metrics(kind, summary))
         result.warnings.extend(f"{kind}: {w}" for w in summary.get("warnings", []))
     write_record(record, fp, result)
     return result
@@ -698,8 +713,7 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
     check_preset(options.preset, modules)
     # Check every stage's options before the first one runs: a typo in the last
     # stage's flag should not cost a whole run.
-    for name, module in modules.items():
-        resolve_conf(name, module, capture_options, options)
+    confs = {name: resolve_conf(name, module, capture_options, options)[0] for name, module in modules.items()}
     out.mkdir(parents=True, exist_ok=True)
     runlog = RunLog(out, capture, command, keep=False)
     runlog.set_options(options)
@@ -707,7 +721,7 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
     try:
         measure = Measure()
         with measure:
-            calib = run_calibrations(capture, out, force=force)
+            calib = run_calibrations(capture, out, force=force, linearize_conf=confs.get("linearize"))
         if calib is not None:
             runlog.stage_done("calib", calib, measure)
         for name, module in modules.items():
