@@ -497,7 +497,8 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
     The CFA is normalized per site, x = (raw - black_c) / (white - black_c), with the
     per-channel black levels of LibRaw (which has already mapped a DNG
     LinearizationTable); sites at or above `clip_fraction` of the range are clipped and
-    spoil every pixel within the demosaic's footprint.
+    spoil every pixel within the demosaic's footprint, as do dead sites; the outer rim
+    of footprint width is masked too.
     """
     import rawpy
 
@@ -544,6 +545,10 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
     radius = DEMOSAIC_FOOTPRINT[conf.demosaic]
     clipped = _dilate(clipped_sites, radius)
     valid = ~(clipped | _dilate(dead_sites, radius))
+    # Where the demosaic's footprint leaves the image it extrapolates, which is biased
+    # on gradients (up to ~2% on smooth scenes): those rim pixels are not measurements.
+    valid[:radius] = valid[-radius:] = False
+    valid[:, :radius] = valid[:, -radius:] = False
     g = wb[1] if wb[1] > 0 else 0.0
     if g > 0 and np.all(wb[:3] > 0):
         neutral = g / wb[:3]
@@ -916,9 +921,6 @@ def _inspect_all(views, conf: Conf, skipped: list[dict]) -> list[tuple[str, list
     else:
         _check_consistent(ordered, "all photos of a capture")
     kept = [(name, [f for f in files if f in shots]) for name, files in views]
-    for name, files in kept:
-        if not files:
-            skipped.append({"file": name, "reason": "view dropped: none of its photos is usable"})
     return [(name, files) for name, files in kept if files]
 
 
@@ -995,7 +997,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     if not force and (done := up_to_date(record, fp, out_dir)) is not None:
         return done
     skipped: list[dict] = []
+    names = [name for name, _ in views]
     views = _inspect_all(views, conf, skipped)
+    dropped = sorted(set(names) - {name for name, _ in views})
+    result.warnings.extend(f"view {name} dropped: none of its photos is usable" for name in dropped)
     lin_dir.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=lin_dir))
     summaries: dict[str, dict] = {}
@@ -1018,14 +1023,15 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     result.warnings.extend(f"skipped {s['file']}: {s['reason']}" for s in skipped)
     mpix = sum(s["mpixels"] for s in summaries.values())
     result.counts.update(views=len(views), photos=sum(len(s["files"]) for s in summaries.values()),
-                         skipped_files=len(skipped))
+                         skipped_files=len(skipped), dropped_views=len(dropped))
     result.metrics.update(
         dynamic_range_stops={n: s["dynamic_range_stops"] for n, s in sorted(summaries.items())},
         valid_fraction={n: s["valid_fraction"] for n, s in sorted(summaries.items())},
         mpixel_per_s=round(mpix / wall, 3) if wall > 0 else None,
     )
     views_info = {n: summaries[n] for n, _ in views}
-    write_record(record, fp, result, views=views_info, skipped=skipped, conf=dataclasses.asdict(conf))
+    write_record(record, fp, result, views=views_info, skipped=skipped, dropped_views=dropped,
+                 conf=dataclasses.asdict(conf))
     return result
 
 
