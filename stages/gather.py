@@ -13,7 +13,7 @@ directly by the photo; it becomes a sample unless a mask rejects it:
   than `Conf.edge_depth_jump` pixel footprints (self-occlusion).
 
 Samples are organised by normal in an equal-area binning of the sphere and by photo, and
-stratified to `Conf.sample_budget` while streaming photo by photo (`SampleReservoir`), so
+stratified to `Conf.budget` while streaming photo by photo (`SampleReservoir`), so
 memory is bounded by one photo's maps plus the budget. Visibility (which of D Fibonacci
 directions each kept sample sees unoccluded by the context or the object itself) is cast
 last, for the kept samples only: it depends on the point, not on the photo.
@@ -84,6 +84,28 @@ from stages.linearize import read_linear
 STAGE = "gather"
 
 
+def check_conf(conf: "Conf") -> None:
+    """Refuse options that cannot work, naming the option."""
+    where = "gather options"
+    if conf.stride < 1:
+        raise CaptureError(f"{where}: stride must be >= 1, got {conf.stride}")
+    if not -1.0 <= conf.min_cos_view < 1.0:
+        raise CaptureError(f"{where}: min_cos_view must lie in [-1, 1), got {conf.min_cos_view}")
+    if conf.edge_depth_jump <= 0:
+        raise CaptureError(f"{where}: edge_depth_jump must be > 0, got {conf.edge_depth_jump}")
+    if conf.visibility_dirs < 1:
+        raise CaptureError(f"{where}: visibility_dirs must be >= 1, got {conf.visibility_dirs}")
+    if conf.shadow_offset <= 0:
+        raise CaptureError(f"{where}: shadow_offset must be > 0, got {conf.shadow_offset}")
+    if conf.normal_bands < 1:
+        raise CaptureError(f"{where}: normal_bands must be >= 1, got {conf.normal_bands}")
+    if conf.budget < 2 * conf.normal_bands ** 2:
+        raise CaptureError(f"{where}: budget {conf.budget} is below the number of normal bins "
+                           f"{2 * conf.normal_bands ** 2}; raise it or lower normal_bands")
+    if conf.ray_chunk < 1:
+        raise CaptureError(f"{where}: ray_chunk must be >= 1, got {conf.ray_chunk}")
+
+
 @dataclass(frozen=True)
 class Conf:
     """Options of the gather stage."""
@@ -101,41 +123,22 @@ class Conf:
     """Shadow rays start this far along the normal, as a fraction of the object's bounding-box diagonal."""
     normal_bands: int = 16
     """n_z of the equal-area normal binning: nbins = 2 n_z^2 (16 -> 512 bins of 0.0245 sr)."""
-    sample_budget: int = 200_000
+    budget: int = 200_000
     """Most samples kept, stratified by normal bin then photo; at least nbins."""
     seed: int = 0
     """Seed of the stratified subsample's random keys."""
     ray_chunk: int = 1 << 20
     """Rays cast per batch: bounds the temporary memory of a 24 MP photo."""
 
+    def __post_init__(self) -> None:
+        check_conf(self)
+
 
 PRESETS: dict[str, Conf] = {
     "default": Conf(),
-    "fast": Conf(stride=2, visibility_dirs=64, sample_budget=50_000, normal_bands=12),
-    "full": Conf(visibility_dirs=256, sample_budget=1_000_000, normal_bands=24),
+    "fast": Conf(stride=2, visibility_dirs=64, budget=50_000, normal_bands=12),
+    "full": Conf(visibility_dirs=256, budget=1_000_000, normal_bands=24),
 }
-
-
-def check_conf(conf: Conf) -> None:
-    """Refuse options that cannot work, naming the option."""
-    where = "gather options"
-    if conf.stride < 1:
-        raise CaptureError(f"{where}: stride must be >= 1, got {conf.stride}")
-    if not -1.0 <= conf.min_cos_view < 1.0:
-        raise CaptureError(f"{where}: min_cos_view must lie in [-1, 1), got {conf.min_cos_view}")
-    if conf.edge_depth_jump <= 0:
-        raise CaptureError(f"{where}: edge_depth_jump must be > 0, got {conf.edge_depth_jump}")
-    if conf.visibility_dirs < 1:
-        raise CaptureError(f"{where}: visibility_dirs must be >= 1, got {conf.visibility_dirs}")
-    if conf.shadow_offset <= 0:
-        raise CaptureError(f"{where}: shadow_offset must be > 0, got {conf.shadow_offset}")
-    if conf.normal_bands < 1:
-        raise CaptureError(f"{where}: normal_bands must be >= 1, got {conf.normal_bands}")
-    if conf.sample_budget < 2 * conf.normal_bands ** 2:
-        raise CaptureError(f"{where}: sample_budget {conf.sample_budget} is below the number of normal bins "
-                           f"{2 * conf.normal_bands ** 2}; raise it or lower normal_bands")
-    if conf.ray_chunk < 1:
-        raise CaptureError(f"{where}: ray_chunk must be >= 1, got {conf.ray_chunk}")
 
 
 # --- normal bins ---------------------------------------------------------------------------
@@ -411,7 +414,6 @@ def _view_masks(tr: dict[str, np.ndarray], lin: _Linear, min_cos_view: float) ->
 
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
     """Gather samples.npz, maps/<view>.npz and gather.json under out_dir/gather."""
-    check_conf(conf)
     out_dir = Path(out_dir)
     gather_dir = out_dir / "gather"
     cameras_path = out_dir / "cameras.json"
@@ -437,7 +439,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     warnings += scene.notes
     nbins = 2 * conf.normal_bands ** 2
     names = [name for name, _ in pairs]
-    reservoir = SampleReservoir(nbins, len(pairs), conf.sample_budget, conf.seed)
+    reservoir = SampleReservoir(nbins, len(pairs), conf.budget, conf.seed)
     totals = dict.fromkeys(("pixels", "object", "clipped", "grazing", "edge", "valid", "candidates",
                             "backfacing"), 0)
     per_view, outputs = [], {}
@@ -527,8 +529,31 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         warnings=warnings)
     if bins_kept < bins_gathered:
         raise StageError(f"gather: {bins_gathered - bins_kept} normal bins lost all their samples in the "
-                         f"subsample; raise sample_budget")
+                         f"subsample; raise budget")
     write_record(record, fp, result, conf=dataclasses.asdict(conf), views=per_view)
     log.info("gather: %d samples from %d photos (%d valid of %d object pixels)", n, len(pairs),
              totals["valid"], totals["object"])
     return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m stages.gather DATA OUT [--preset NAME] [--force]`: this stage alone."""
+    import argparse
+    import logging
+
+    from pipeline.capture import load_capture
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("data", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    parser.add_argument("--force", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = run(PRESETS[args.preset], load_capture(args.data), args.out, force=args.force)
+    print(result.counts, result.metrics)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

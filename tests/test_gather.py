@@ -20,8 +20,8 @@ from pipeline.capture import load_capture
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr
 from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, load_scene, visibility
-from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run, stratified_allocation,
-                           trace_view, water_fill)
+from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run,
+                           stratified_allocation, trace_view, water_fill)
 
 TOL = {
     # Interpolated vertex normals of a sphere mesh are exactly p/|p| at the flat-triangle hit;
@@ -451,7 +451,7 @@ SCHEMA = {  # key: (dtype kind/name, shape builder from N, D, P)
 def test_stage_samples_schema_radiance_and_masks(tmp_path):
     cams = four_cameras(width=320, height=240, focal=400.0)  # full sensor; linear is downscaled by 2
     capture, out, truth = write_capture(tmp_path, cams, downscale=2)
-    conf = Conf(visibility_dirs=60, sample_budget=10**6, normal_bands=8)
+    conf = Conf(visibility_dirs=60, budget=10**6, normal_bands=8)
     result = run(conf, capture, out)
     with np.load(out / "gather" / "samples.npz", allow_pickle=False) as z:
         s = {k: z[k] for k in z.files}
@@ -507,15 +507,20 @@ def test_stage_samples_schema_radiance_and_masks(tmp_path):
 
 def test_stage_stratifies_to_budget(tmp_path):
     capture, out, _ = write_capture(tmp_path, four_cameras(), clip_fraction=0.0)
-    full = run(Conf(visibility_dirs=8, sample_budget=10**6, normal_bands=6), capture, out)
+    full = run(Conf(visibility_dirs=8, budget=10**6, normal_bands=6), capture, out)
     budget = 2000
-    result = run(Conf(visibility_dirs=8, sample_budget=budget, normal_bands=6), capture, out)
+    result = run(Conf(visibility_dirs=8, budget=budget, normal_bands=6), capture, out)
     with np.load(out / "gather" / "samples.npz") as z:
         bins, photo, weight = z["bin"], z["photo"], z["weight"]
     assert full.counts["samples"] > 3 * budget
     assert len(bins) == budget == result.counts["samples"]
     assert result.counts["normal_bins_kept"] == result.counts["normal_bins_gathered"]
     assert np.isclose(weight.sum(), full.counts["samples"], rtol=1e-5)
+    strided = run(Conf(stride=2, visibility_dirs=8, budget=10**6, normal_bands=6), capture, out)
+    with np.load(out / "gather" / "samples.npz") as z:
+        assert (z["pixel"] % 2 == 0).all() and np.all(z["weight"] == 1)
+    assert strided.counts["valid"] == full.counts["valid"]
+    assert abs(strided.counts["samples"] / full.counts["samples"] - 0.25) < 0.02  # one pixel in four
 
 
 def test_stage_refuses_bad_inputs(tmp_path):
@@ -529,5 +534,5 @@ def test_stage_refuses_bad_inputs(tmp_path):
     save_cameras(out / "cameras.json", wrong)
     with pytest.raises(CaptureError, match=r"v0\.exr: image is 160x120 but cameras.json gives 100x100"):
         run(Conf(), capture, out)
-    with pytest.raises(CaptureError, match="sample_budget"):
-        run(Conf(sample_budget=10), capture, out)
+    with pytest.raises(CaptureError, match="budget 10 is below the number of normal bins 512"):
+        Conf(budget=10)
