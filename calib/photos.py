@@ -1,0 +1,62 @@
+"""The photos of a calibration folder (calib/charuco, calib/colorchecker, calib/probe,
+calib/flatfield of ../shared/CAPTURE.md), found and linearized the same way for every
+kind of calibration.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from pipeline.capture import PHOTO_SUFFIXES
+from pipeline.errors import CaptureError
+
+
+def find_photos(folder: Path, what: str) -> list[Path]:
+    """The RAW (or linear EXR/TIFF) files directly in `folder`, sorted.
+
+    `what` names the calibration in the error raised when there is none.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CaptureError(f"{folder}: not a directory; give the {what} folder")
+    files = sorted(
+        p for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in PHOTO_SUFFIXES
+    )
+    if not files:
+        raise CaptureError(
+            f"{folder}: no photos found for the {what}; put its RAW files "
+            f"({', '.join(PHOTO_SUFFIXES[:4])}, ...) directly in this folder"
+        )
+    return files
+
+
+def linearize(files: Sequence[Path], linearize_conf=None, colour_matrix=None, flatfield=None):
+    """One view (a photo, or a bracket merged to HDR) through stages.linearize, in
+    photo units: returns its LinearImage (rgb (H, W, 3), mask (H, W), variance, meta).
+
+    Calibrations measure in full-sensor pixels, so a downscale asked for in
+    `linearize_conf` (max_size, for the stages' speed) is overridden here.
+    """
+    import dataclasses
+
+    from stages import linearize as lin
+
+    conf = lin.Conf() if linearize_conf is None else dataclasses.replace(linearize_conf, max_size=0)
+    return lin.linearize_view(list(files), conf, colour_matrix=colour_matrix, flatfield=flatfield)
+
+
+def tone_map_bgr8(rgb: np.ndarray, mask: np.ndarray | None = None, percentile: float = 99.0) -> np.ndarray:
+    """A linear image (H, W, 3) -> 8-bit sRGB-encoded BGR (H, W, 3) for OpenCV's
+    detectors, which expect display-referred images: the `percentile` of the valid
+    pixels' maximum channel maps to 1, then the sRGB transfer function (IEC 61966-2-1)."""
+    rgb = np.nan_to_num(np.asarray(rgb, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    peak = rgb.max(axis=2)
+    valid = peak[mask] if mask is not None and mask.any() else peak.ravel()
+    scale = np.percentile(valid, percentile) if valid.size else 1.0
+    x = np.clip(rgb / (scale if scale > 0 else 1.0), 0.0, 1.0)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.ascontiguousarray((srgb[:, :, ::-1] * 255.0 + 0.5).astype(np.uint8))
