@@ -181,7 +181,9 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
 
     p = sub.add_parser("calib", formatter_class=_Formatter, help="camera calibrations: " + ", ".join(CALIB_KINDS),
                        description="Calibrations of CAPTURE.md; `make run` runs them into OUT/calib/ "
-                                   "when the capture carries calib/<folder>.")
+                                   "when the capture carries calib/<folder>.",
+                       epilog="examples:\n" + "\n".join(
+                           f"  python -m pipeline calib {k} DATA/{f} --out {o}" for k, (_, f, o) in CALIB_HELP.items()))
     csub = p.add_subparsers(dest="kind", metavar="KIND", required=True)
     for kind in CALIB_KINDS:
         text, folder, out = CALIB_HELP[kind]

@@ -679,6 +679,7 @@ def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mappi
     module = module or stage_module(name)
     conf, sources = resolve_conf(name, module, capture_options, options)
     runlog.stage_conf(name, conf, sources)
+    log.debug("%s options: %s (set by: %s)", name, conf, sources or "defaults only")
     log.info("%s: %s", name, "forced" if force else "starting")
     measure = Measure()
     try:

@@ -35,7 +35,7 @@ TOL = {
     # size above the starting RSS, less nothing, plus at most interpreter noise.
     "peak_alloc_mb": 256.0,
     "peak_noise_mb": 64.0,
-    # Polling interval and patience of the SIGKILL test (each fake stage sleeps 0.4 s).
+    # Polling interval and patience of the SIGKILL test (each fake stage sleeps 0.25 s).
     "poll_s": 0.01,
     "wait_s": 60.0,
 }
@@ -394,7 +394,7 @@ def test_sigkill_at_every_stage_then_resume(tmp_path):
     completes, recomputes only from the interrupted stage on, and its numbers are
     those of an uninterrupted run."""
     data = make_capture(tmp_path / "cap")
-    driver = _driver(tmp_path, delay=0.4)
+    driver = _driver(tmp_path, delay=0.25)
     for k, stage in enumerate(STAGES):
         out = tmp_path / f"out{k}"
         cmd = [sys.executable, str(driver), "run", str(data), "--out", str(out), "--no-report", "-q"]
