@@ -8,7 +8,7 @@ OUT     ?= runs/$(notdir $(patsubst %/,%,$(DATA)))
 LLVM19  := /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
 export DRJIT_LIBLLVM_PATH ?= $(LLVM19)
 
-.PHONY: setup setup-fixtures run test bench fixtures clean
+.PHONY: setup setup-fixtures setup-browser run test bench fixtures clean
 
 setup: $(STAMP)
 
@@ -37,10 +37,24 @@ $(VENV)/.fixtures: $(STAMP)
 
 setup-fixtures: $(VENV)/.fixtures
 
+# tests/test_report.py renders report.html in Debian's headless chromium; where it
+# cannot be installed, that one test skips (and this is retried on the next make test).
+$(VENV)/.browser: $(STAMP)
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  echo "installing chromium (the report's browser test)"; \
+	  SUDO=$$( [ "$$(id -u)" -eq 0 ] || echo sudo ); \
+	  $$SUDO apt-get install -y -q chromium >/dev/null 2>&1 || \
+	  { $$SUDO apt-get update -q >/dev/null 2>&1 && $$SUDO apt-get install -y -q chromium >/dev/null 2>&1; } || \
+	  echo "chromium could not be installed: the browser test of report.html will skip"; \
+	fi
+	@if command -v chromium >/dev/null 2>&1; then touch $@; fi
+
+setup-browser: $(VENV)/.browser
+
 run: $(STAMP)
 	$(BIN)/python -m pipeline run $(DATA) --out $(OUT)
 
-test: $(STAMP)
+test: $(STAMP) $(VENV)/.browser
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.fixtures
