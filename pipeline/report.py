@@ -222,6 +222,7 @@ def photos_section(out_dir: Path, conf: ReportConf) -> str:
         f"sRGB transfer. Residual = photo &minus; render, luminance, on the object only: red "
         f"positive, blue negative, full scale &plusmn;{esc(f'{limit:.4g}')} photo units (the "
         f"{esc(conf.residual_percentile)}th percentile of |residual| over all views); grey is off the object.</p>",
+        colourbar(limit),
     ]
     rows = []
     for n in names:
@@ -247,6 +248,15 @@ def photos_section(out_dir: Path, conf: ReportConf) -> str:
         parts.append("<h3>Residual per view (on the object)</h3>")
         parts.append(_table(("view", "pixels", "RMS (photo units)", "RMS / mean photo (%)", "mean (bias)"), rows))
     return "".join(parts)
+
+
+def colourbar(limit: float) -> str:
+    """The residual colormap as a strip labelled -limit, 0, +limit (photo units)."""
+    strip = signed_colormap(np.repeat(np.linspace(-limit, limit, 256)[None, :], 14, axis=0), limit,
+                            np.ones((14, 256), bool))
+    return (f'<div class="bar"><span>&minus;{esc(f"{limit:.3g}")}</span>'
+            f'<img src="{png_data_uri(strip)}" alt="residual colour scale"><span>0 in the middle</span>'
+            f'<span>+{esc(f"{limit:.3g}")}</span></div>')
 
 
 def lighting_section(out_dir: Path, conf: ReportConf) -> str:
@@ -427,7 +437,7 @@ table{border-collapse:collapse;margin:.6em 0;font-size:.9em}
 td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left;vertical-align:top}
 th{background:#f0f0f0}.row{display:flex;flex-wrap:wrap;gap:.8em}
 figure{margin:0}figcaption{font-size:.8em;color:#555}img{display:block;max-width:100%}
-.missing{color:#a33}
+.missing{color:#a33}.bar{display:flex;align-items:center;gap:.5em;font-size:.8em}
 img.px{width:360px;max-width:30vw;image-rendering:pixelated}img.map{width:512px;max-width:45vw}.view h3{margin:.8em 0 .3em}
 """
 

@@ -672,27 +672,22 @@ def run_calibrations(capture: Capture, out_dir: Path, force: bool = False,
 # Running stages
 
 
-def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mapping[str, Any],
-              options: Options, force: bool, runlog: RunLog,
-              module: types.ModuleType | None = None) -> StageResult:
-    """Resolve one stage's options, run it with measurement, and record it in run.json."""
-    module = module or stage_module(name)
-    conf, sources = resolve_conf(name, module, capture_options, options)
-    runlog.stage_conf(name, conf, sources)
-    log.debug("%s options: %s (set by: %s)", name, conf, sources or "defaults only")
-    log.info("%s: %s", name, "forced" if force else "starting")
+def _measured(name: str, runlog: RunLog, work: Callable[[], StageResult | None]) -> StageResult | None:
+    """Run `work` under Measure and record its result, or its failure, in run.json."""
     measure = Measure()
     try:
         with measure:
-            result = module.run(conf, capture, Path(out_dir), force=force)
+            result = work()
     except (CaptureError, StageError) as exc:
         runlog.stage_failed(name, exc, measure, internal=False)
         raise
     except Exception as exc:
         runlog.stage_failed(name, exc, measure, internal=True)
         raise
+    if result is None:
+        return None
     if not isinstance(result, StageResult):
-        exc = TypeError(f"stages/{name}.py run() returned {type(result).__name__}, not a StageResult")
+        exc = TypeError(f"{name}: run() returned {type(result).__name__}, not a StageResult")
         runlog.stage_failed(name, exc, measure, internal=True)
         raise exc
     runlog.stage_done(name, result, measure)
@@ -702,11 +697,38 @@ def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mappi
     return result
 
 
+def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mapping[str, Any],
+              options: Options, force: bool, runlog: RunLog,
+              module: types.ModuleType | None = None) -> StageResult:
+    """Resolve one stage's options, run it with measurement, and record it in run.json."""
+    module = module or stage_module(name)
+    conf, sources = resolve_conf(name, module, capture_options, options)
+    runlog.stage_conf(name, conf, sources)
+    log.debug("%s options: %s (set by: %s)", name, conf, sources or "defaults only")
+    log.info("%s: %s", name, "forced" if force else "starting")
+    return _measured(name, runlog, lambda: module.run(conf, capture, Path(out_dir), force=force))
+
+
+def _report(out: Path, runlog: RunLog) -> None:
+    from .report import write_report
+
+    measure = Measure()
+    with measure:
+        path = write_report(out)
+    runlog.data["report_s"] = round(measure.wall_s, 3)
+    runlog.write()
+    log.info("report: %s in %.1f s", path, measure.wall_s)
+
+
 def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = Options(),
                  force: bool = False, stages: Sequence[str] = STAGES, report: bool = True,
                  command: Sequence[str] = ()) -> dict[str, Any]:
     """Calibrate (when the capture carries calib/), run `stages` in order, write run.json
-    and report.html into `out_dir`. Returns run.json's content."""
+    and report.html into `out_dir`. Returns run.json's content.
+
+    A failed run still gets its report (it shows the error and what was done), then the
+    stage's exception propagates.
+    """
     capture, capture_options = load_capture_and_options(data_dir)
     out = Path(out_dir)
     _refuse_out_inside_data(capture, out)
@@ -719,26 +741,26 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
     runlog = RunLog(out, capture, command, keep=False)
     runlog.set_options(options)
     runlog.write()
+    failure: BaseException | None = None
     try:
-        measure = Measure()
-        with measure:
-            calib = run_calibrations(capture, out, force=force, linearize_conf=confs.get("linearize"))
-        if calib is not None:
-            runlog.stage_done("calib", calib, measure)
+        _measured("calib", runlog, lambda: run_calibrations(capture, out, force, confs.get("linearize")))
         for name, module in modules.items():
             run_stage(name, capture, out, capture_options, options, force, runlog, module)
-    except BaseException:
+    except BaseException as exc:
         runlog.finish("failed")
-        raise
-    runlog.finish("complete")
-    if report:
-        from .report import write_report
-
-        measure = Measure()
-        with measure:
-            write_report(out)
-        runlog.data["report_s"] = round(measure.wall_s, 3)
-        runlog.write()
+        failure = exc
+    else:
+        runlog.finish("complete")
+    if report and not isinstance(failure, KeyboardInterrupt):
+        try:
+            _report(out, runlog)
+        except Exception as exc:
+            if failure is None:
+                runlog.stage_failed("report", exc, Measure(), internal=not isinstance(exc, CaptureError))
+                raise
+            log.error("report.html of the failed run could not be written either: %s", exc)
+    if failure is not None:
+        raise failure
     return runlog.data
 
 
@@ -759,8 +781,8 @@ def run_single_stage(name: str, data_dir: str | Path, out_dir: str | Path, optio
     except BaseException:
         runlog.finish("failed")
         raise
-    done = all(runlog.data["stages"].get(s, {}).get("status") in ("ran", "skipped") for s in STAGES)
-    runlog.finish("complete" if done else "partial")
+    # The later stages have not seen this stage's new outputs: only `run` makes a run complete.
+    runlog.finish("partial")
     return runlog.data
 
 

@@ -146,8 +146,9 @@ def test_report_escapes_and_is_self_contained(tmp_path):
     assert HOSTILE in "".join(p.text)  # shown to the reader as text, verbatim
     # Self-contained: every src/href is an inline data URI (no file:, http:, relative paths).
     assert p.srcs and all(s.startswith("data:image/png;base64,") for s in p.srcs)
-    # Each photo, render and residual appears (2 views x 3), plus 2 lighting images and a lobe plot.
-    assert len(p.srcs) == 2 * 3 + 2 + 1
+    # Each photo, render and residual appears (2 views x 3), plus the residual colour bar,
+    # 2 lighting images and a lobe plot.
+    assert len(p.srcs) == 2 * 3 + 1 + 2 + 1
     for s in p.srcs:
         img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size > 0

@@ -278,7 +278,8 @@ def test_dependency_versions_transitive():
 def test_failed_stage_is_recorded(tmp_path, fake_stages):
     data, out = make_capture(tmp_path / "cap"), tmp_path / "out"
     with pytest.raises(StageError, match="residual 3.2 px"):
-        run_pipeline(data, out, Options(flags={"gather": {"mode": "stage_error"}}), report=False)
+        run_pipeline(data, out, Options(flags={"gather": {"mode": "stage_error"}}))
+    assert "gather: residual 3.2 px exceeds 1 px" in (out / "report.html").read_text(), "a failed run is reported"
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and run["stages"]["gather"]["status"] == "failed"
     assert run["errors"] == [{"stage": "gather", "type": "StageError", "message": "gather: residual 3.2 px exceeds 1 px",
@@ -300,7 +301,7 @@ def test_single_stage_uses_previous_outputs(tmp_path, fake_stages):
     assert run["stages"]["gather"]["status"] == "ran" and run["stages"]["pose"]["status"] == "ran"
     assert run["config"]["stages"]["gather"]["conf"]["gain"] == 2.0
     # estimate now lags behind its input: the single-stage run says so by status.
-    assert run["status"] == "complete"
+    assert run["status"] == "partial"
     run = run_single_stage("estimate", data, out)
     assert values(out)["estimate"] == expected_values(2, {"gather": (2.0, 1)})["estimate"]
 
