@@ -638,17 +638,24 @@ def merge_exposures(values: Sequence[np.ndarray], variances: Sequence[np.ndarray
         (merged (H, W, C), variance (H, W, C) = 1 / sum of weights, any_valid (H, W)).
         Where no exposure is valid the merge takes exposure `fallback`, with its variance.
     """
-    num = np.zeros_like(values[0], dtype=np.float64)
+    if len(values) == 1:
+        return values[0].astype(np.float32), variances[0].astype(np.float32), valid[0]
+    num = np.zeros(values[0].shape, np.float32)
     den = np.zeros_like(num)
+    tiny = np.finfo(np.float32).tiny
     for v, var, ok in zip(values, variances, valid):
-        w = np.where(ok[:, :, None], 1.0 / np.maximum(var, np.finfo(np.float32).tiny), 0.0)
+        w = 1.0 / np.maximum(var, tiny, dtype=np.float32)
+        w[~ok] = 0.0
         num += w * v
         den += w
-    any_valid = np.any(np.stack(valid), axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        merged = np.where(den > 0, num / den, values[fallback])
-        variance = np.where(den > 0, 1.0 / den, variances[fallback])
-    return merged.astype(np.float32), variance.astype(np.float32), any_valid
+    any_valid = np.logical_or.reduce(valid)
+    none = den <= 0
+    den[none] = 1.0
+    merged = num / den
+    variance = 1.0 / den
+    merged[none] = values[fallback][none]
+    variance[none] = variances[fallback][none]
+    return merged, variance, any_valid
 
 
 def downscale_area(rgb: np.ndarray, variance: np.ndarray, mask: np.ndarray, factor: int):
@@ -771,6 +778,8 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
             frame.valid &= np.all(ff > 0, axis=2)
         values.append(v)
         variances.append(var)
+        # Only the CFA colours and noise model are needed again (second pass); free the rest.
+        frame.camera = frame.variance = None
     valid = [f.valid for f in frames]
     shortest = int(np.argmin(exposures))
     merged, merged_var, any_valid = merge_exposures(values, variances, valid, shortest)
@@ -924,6 +933,40 @@ def _inspect_all(views, conf: Conf, skipped: list[dict]) -> list[tuple[str, list
     return [(name, files) for name, files in kept if files]
 
 
+BYTES_PER_PIXEL_SHOT = 96
+"""Peak working memory of linearize_view per pixel and exposure: tracemalloc measured 84
+bytes on a two-exposure bracket of 3 Mpixel DNGs; bounds the concurrent views."""
+
+
+def _bounded_workers(requested: int, views) -> int:
+    """At most `requested` views at once, fewer when their brackets would not fit in half
+    of the memory available now."""
+    import rawpy
+
+    largest = 0
+    for _, files in views:
+        px = 0
+        for f in files:
+            if f.suffix.lower() in LINEAR_SUFFIXES:
+                px += 3 * 4096 * 4096
+                continue
+            try:
+                with rawpy.imread(str(f)) as raw:
+                    px += raw.sizes.raw_width * raw.sizes.raw_height
+            except rawpy.LibRawError:
+                continue
+        largest = max(largest, px)
+    try:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return max(1, min(requested, len(views)))
+    fit = int(0.5 * available // max(1, largest * BYTES_PER_PIXEL_SHOT))
+    workers = max(1, min(requested, len(views), fit))
+    if workers < min(requested, len(views)):
+        log.info("linearize: %d view(s) at once (memory: %.1f GB free)", workers, available / 1e9)
+    return workers
+
+
 def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flatfield, staging: Path,
                    skipped: list[dict]) -> dict:
     """Linearize one view into staging/<name>.exr; its summary for linearize.json."""
@@ -1005,8 +1048,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=lin_dir))
     summaries: dict[str, dict] = {}
     start = time.perf_counter()
+    workers = _bounded_workers(conf.workers, views)
     try:
-        with concurrent.futures.ThreadPoolExecutor(max_workers=min(conf.workers, len(views))) as pool:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(_linearize_one, name, files, conf, colour_matrix, flatfield, staging, skipped):
                        name for name, files in views}
             for fut in progress(concurrent.futures.as_completed(futures), desc="linearize", total=len(futures),
