@@ -240,11 +240,12 @@ def visibility(scene: Scene, points: np.ndarray, normals: np.ndarray, directions
         p = points[s:s + per_chunk]
         nrm = normals[s:s + per_chunk]
         above = nrm @ directions.T > 0  # (n, D)
-        idx_point, idx_dir = np.nonzero(above)
-        origins = (p + offset * nrm).astype(np.float32)[idx_point]
-        rays = np.concatenate([origins, dirs32[idx_dir]], axis=-1)
-        occluded = scene.raycaster.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
+        idx_point, idx_dir = np.nonzero(above)  # row-major, the order of above's True entries
+        rays = np.empty((len(idx_point), 6), np.float32)
+        rays[:, :3] = (p + offset * nrm).astype(np.float32)[idx_point]
+        rays[:, 3:] = dirs32[idx_dir]
+        occluded = scene.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy()
         free = np.zeros_like(above)
-        free[idx_point, idx_dir] = ~occluded
+        free[above] = ~occluded.astype(bool)
         packed[s:s + per_chunk] = np.packbits(free, axis=1)
     return packed

@@ -54,11 +54,11 @@ directions; float32 unless said; rows sorted by bin, then photo, then pixel:
     nbins      () int            number of normal bins
 
 OUT/gather/maps/<view>.npz: per-pixel geometry of the view at linear resolution (H, W):
-position, normal, geometric (unit face normal), view (H, W, 3) float32, NaN off the
-object (view is defined everywhere); uv (H, W, 2) float32; face (H, W) int32, -1 off the
-object; depth (H, W) float32 ray length to the first hit, inf for none; bool masks hit
-(any mesh), object (the object is the first hit), edge, clipped, grazing, valid (a
-sample candidate: object and none of the three); downscale () float, linear's factor.
+position, normal (H, W, 3) float32, NaN off the object; view (H, W, 3) float32, unit,
+towards the camera, everywhere; uv (H, W, 2) float32, NaN off the object or without
+UVs; face (H, W) int32, -1 off the object; bool masks hit (any mesh), object (the
+object is the first hit), edge, clipped, grazing, valid (a sample candidate: object and
+none of the three); downscale () float64, linear's factor.
 
 OUT/gather/gather.json: the stage record with counts per mask, totals and per view.
 """
@@ -73,7 +73,7 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.camera import Camera, intrinsic_matrix, load_cameras
+from pipeline.camera import Camera, intrinsic_matrix, load_cameras, unproject
 from pipeline.capture import Capture
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import atomic_path
@@ -245,7 +245,8 @@ class SampleReservoir:
         new = dict(fetch(chosen), bin=bins[chosen], photo=photos[chosen], key=keys[chosen])
         if self.store:
             new = {k: np.concatenate([self.store[k], new[k]]) for k in new}
-            new = {k: v[self._bottom_k(new["bin"], new["photo"], new["key"], keep)] for k, v in new.items()}
+            survivors = self._bottom_k(new["bin"], new["photo"], new["key"], keep)
+            new = {k: v[survivors] for k, v in new.items()}
         self.store = new
 
     def _bottom_k(self, bins: np.ndarray, photos: np.ndarray, keys: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -269,11 +270,29 @@ class SampleReservoir:
 
 # --- tracing ---------------------------------------------------------------------------------
 
+def camera_ray_grid(camera: Camera, stride: int = 1) -> np.ndarray:
+    """Camera-frame unit ray directions (h, w, 3) float32 through the centres of every
+    stride-th pixel (rows and columns from 0), through the camera model's distortion.
+
+    Depends only on the intrinsics, so views sharing a camera share it: undistortion is
+    the costliest part of tracing a view.
+    """
+    rows = np.arange(0, camera.height, stride)
+    cols = np.arange(0, camera.width, stride)
+    out = np.empty((len(rows), len(cols), 3), np.float32)
+    rows_per_chunk = max(1, (1 << 20) // max(len(cols), 1))
+    for r0 in range(0, len(rows), rows_per_chunk):
+        u, v = np.meshgrid(cols + 0.5, rows[r0:r0 + rows_per_chunk] + 0.5)
+        out[r0:r0 + rows_per_chunk] = unproject(camera.model, camera.params, np.stack([u, v], -1))
+    return out
+
+
 def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: float = 8.0,
-               chunk_rays: int = 1 << 20) -> dict[str, np.ndarray]:
+               chunk_rays: int = 1 << 20, ray_grid: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-pixel geometry of one view: one ray per pixel centre (every stride-th pixel).
 
     camera: its width/height/params must be those of the image the pixels index.
+    ray_grid: `camera_ray_grid(camera, stride)`, when already computed for these intrinsics.
     Returns arrays over the (h, w) grid rows = arange(0, H, stride), cols likewise:
     position, normal (shading), geometric, view (h, w, 3) float32 (NaN off the object;
     view, towards the camera, everywhere), uv (h, w, 2) float32, face (h, w) int32 (-1),
@@ -296,11 +315,16 @@ def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: f
         "hit": np.zeros((h, w), bool),
         "object": np.zeros((h, w), bool),
     }
+    if ray_grid is None:
+        ray_grid = camera_ray_grid(camera, stride)
+    if ray_grid.shape != (h, w, 3):
+        raise ValueError(f"ray_grid has shape {ray_grid.shape}, expected {(h, w, 3)} for this camera and stride")
+    origin, rotation = camera.centre, camera.rotation.astype(np.float32)
     rows_per_chunk = max(1, chunk_rays // max(w, 1))
     for r0 in range(0, h, rows_per_chunk):
         rr = rows[r0:r0 + rows_per_chunk]
-        u, v = np.meshgrid(cols + 0.5, rr + 0.5)
-        origin, dirs = camera.pixel_rays(np.stack([u, v], axis=-1).reshape(-1, 2))
+        # x_world = R^T x_cam, i.e. row vectors times R; einsum, as (N,3)@(3,3) is slow in numpy.
+        dirs = np.einsum("ij,jk->ik", ray_grid[r0:r0 + len(rr)].reshape(-1, 3), rotation)
         hits = cast_rays(scene, origin, dirs)
         block = (slice(r0, r0 + len(rr)), slice(None))
         shape = (len(rr), w)
@@ -396,6 +420,8 @@ def match_views(capture: Capture, cameras: list[Camera]) -> tuple[list[tuple[str
 
 # --- the stage ---------------------------------------------------------------------------------
 
+MAP_KEYS = ("position", "normal", "view", "uv", "face", "hit", "object", "edge")
+"""What maps/<view>.npz keeps of trace_view's output (with clipped, grazing, valid, downscale)."""
 _SAMPLE_KEYS = ("position", "normal", "view", "radiance", "variance", "uv", "photo", "pixel", "face", "bin",
                 "weight")
 
@@ -444,6 +470,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                             "backfacing"), 0)
     per_view, outputs = [], {}
     trace_seconds = 0.0
+    ray_grids: dict[tuple, np.ndarray] = {}  # per distinct intrinsics: the views of one camera share it
     for p, ((name, cam), path) in enumerate(progress(list(zip(pairs, linear_paths)), "gather", unit="view")):
         lin = read_linear_view(path)
         view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
@@ -453,13 +480,15 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                 f"{cam.width}x{cam.height} for {cam.photo} (downscale {lin.downscale:g} -> "
                 f"{view_cam.width}x{view_cam.height}); re-run linearize or fix cameras.json")
         t0 = time.perf_counter()
-        tr = trace_view(view_cam, scene, 1, conf.edge_depth_jump, conf.ray_chunk)
+        intrinsics = (view_cam.model, tuple(view_cam.params), view_cam.width, view_cam.height)
+        if intrinsics not in ray_grids:
+            ray_grids = {intrinsics: camera_ray_grid(view_cam)}  # keep one: photos are usually sorted by camera
+        tr = trace_view(view_cam, scene, 1, conf.edge_depth_jump, conf.ray_chunk, ray_grids[intrinsics])
         trace_seconds += time.perf_counter() - t0
         masks = _view_masks(tr, lin, conf.min_cos_view)
         map_path = gather_dir / "maps" / f"{name}.npz"
         with atomic_path(map_path) as tmp:
-            np.savez_compressed(tmp, **{k: tr[k] for k in ("position", "normal", "geometric", "view", "uv", "face",
-                                                           "depth", "hit", "object", "edge")},
+            np.savez_compressed(tmp, **{k: tr[k] for k in MAP_KEYS},
                                 clipped=masks["clipped"], grazing=masks["grazing"], valid=masks["valid"],
                                 downscale=np.float64(lin.downscale))
         outputs[f"maps/{name}"] = str(map_path.relative_to(out_dir))
@@ -511,7 +540,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     outputs["samples"] = str(samples_path.relative_to(out_dir))
 
     free = np.unpackbits(vis, axis=1, count=conf.visibility_dirs).astype(bool)
-    above = samples["geometric"].astype(np.float64) @ dirs.T > 0
+    above = samples["geometric"].astype(np.float64) @ dirs.T > 0  # as in visibility()
     occluded = (above & ~free).any(axis=1)
     bins_gathered = int((reservoir.counts.sum(1) > 0).sum())
     bins_kept = int(np.unique(samples["bin"]).size)
