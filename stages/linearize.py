@@ -1,11 +1,25 @@
 """Stage linearize: RAW photos to linear HDR radiance in photo units (issue 4).
 
 Every step of the RAW development is explicit, none of rawpy's picture-making
-defaults are used: per-channel black level (LibRaw applies a DNG
-LinearizationTable while decoding), white level, white balance, a linear demosaic,
-the camera colour matrix to linear Rec.709, and the exposure normalization of
-../shared/CAPTURE.md, photo = ((raw - black) / (white - black)) / E with
-E = t (ISO / 100) / N^2.
+defaults are used:
+
+1. per-channel black level (LibRaw has already mapped a DNG LinearizationTable, or a
+   maker's compression curve, while decoding) and white level:
+   x = (raw - black_c) / (white - black_c) per CFA site;
+2. a linear demosaic of x (DEMOSAIC_METHODS: bilinear, Malvar-He-Cutler), so the
+   result is exactly linear in radiance;
+3. exposure normalization of ../shared/CAPTURE.md, divide by E = t (ISO / 100) / N^2
+   (E = 1 and a warning when the metadata is missing);
+4. white balance as shot (divide by AsShotNeutral, green = 1) and the colour matrix to
+   linear Rec.709 (from the DNG ColorMatrix, LibRaw's camera table, or a ColorChecker
+   calibration), mapping neutral to neutral with unit gain.
+
+Per pixel it also gives a validity mask (clipped or dead CFA sites dilated by the
+demosaic's footprint, the footprint-wide rim, black pixels) and a noise variance from
+the shot-plus-read model var(x) = S x + O of the DNG NoiseProfile (or a documented
+default), propagated exactly through the linear demosaic and, channel by channel
+(covariances dropped), through white balance and the colour matrix. Brackets merge by
+inverse variance without their clipped pixels.
 """
 
 from __future__ import annotations
@@ -164,7 +178,10 @@ def demosaic_malvar(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray |
     Same arguments and returns as `demosaic_bilinear`. Linear in the CFA (so exactly
     linear in radiance) but not positive: near edges it can over- and undershoot.
     Borders mirror the CFA (reflect-101 keeps the Bayer phase). Variance through the
-    squared kernels, as for any linear filter of independent sites.
+    squared kernels, as for any linear filter of independent sites. Unlike bilinear,
+    the three channels of a pixel share sites, so they are positively correlated and
+    the per-channel colour-matrix propagation over-estimates the Rec.709 variance
+    (measured: z-score std 0.75-0.9 instead of 1 with the default sensor).
     """
     import cv2
 

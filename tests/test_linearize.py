@@ -194,6 +194,21 @@ def test_clipped_pixels_are_masked(tmp_path):
         assert image.mask[far].mean() > 0.999
 
 
+def test_dead_sites_are_masked(tmp_path):
+    """CFA sites read as 0 (LibRaw's mark for bad pixels, far below black) spoil exactly
+    the pixels whose footprint holds them."""
+    h, w = 32, 40
+    photo = smooth_scene(h, w) * 0.4 / (smooth_scene(h, w).max() * Exposure().value)
+    cfa = photo_to_raw(photo, SENSOR, Exposure(), np.random.default_rng(12))
+    dead = np.zeros((h, w), bool)
+    dead[[5, 11, 20], [7, 30, 16]] = True
+    cfa[dead] = 0
+    image = lin.linearize_view([write_dng(tmp_path / "dead.dng", cfa, SENSOR, Exposure())], lin.Conf())
+    spoiled = cv2.dilate(dead.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert not image.mask[spoiled].any()
+    assert image.mask[1:-1, 1:-1][~spoiled[1:-1, 1:-1]].all()
+
+
 def test_bracket_recovers_highlights(tmp_path):
     """A highlight that clips in the long exposure is recovered from the short ones within
     2%, the background keeps the long exposure's low noise, and the merged dynamic range
