@@ -16,6 +16,7 @@ is flipped, each with a note for the stage's warnings.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Sequence
 
@@ -39,9 +40,9 @@ class TriMesh:
     corner_uvs: np.ndarray | None = None
     """(F, 3, 2) float64 texture coordinates per face corner (OBJ `vt`), or None."""
 
-    @property
+    @cached_property
     def face_normals(self) -> np.ndarray:
-        """(F, 3) unit geometric normals from the winding (right-hand rule)."""
+        """(F, 3) unit geometric normals from the winding (right-hand rule), computed once."""
         v = self.vertices[self.faces]
         n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         length = np.linalg.norm(n, axis=-1, keepdims=True)

@@ -294,8 +294,9 @@ def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: f
     camera: its width/height/params must be those of the image the pixels index.
     ray_grid: `camera_ray_grid(camera, stride)`, when already computed for these intrinsics.
     Returns arrays over the (h, w) grid rows = arange(0, H, stride), cols likewise:
-    position, normal (shading), geometric, view (h, w, 3) float32 (NaN off the object;
-    view, towards the camera, everywhere), uv (h, w, 2) float32, face (h, w) int32 (-1),
+    position, normal (shading), view (h, w, 3) float32 (NaN off the object; view, towards
+    the camera, everywhere), uv (h, w, 2) float32, face (h, w) int32 (-1), front (h, w)
+    bool (the hit triangle's geometric normal faces the camera),
     depth (h, w) float32 (inf: no hit), bool hit, object, edge (module docstring), and
     rows (h,), cols (w,) int64: the pixel indices of the grid.
     """
@@ -307,13 +308,13 @@ def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: f
     out = {
         "position": np.full((h, w, 3), np.nan, np.float32),
         "normal": np.full((h, w, 3), np.nan, np.float32),
-        "geometric": np.full((h, w, 3), np.nan, np.float32),
         "view": np.empty((h, w, 3), np.float32),
         "uv": np.full((h, w, 2), np.nan, np.float32),
         "face": np.full((h, w), -1, np.int32),
         "depth": np.full((h, w), np.inf, np.float32),
         "hit": np.zeros((h, w), bool),
         "object": np.zeros((h, w), bool),
+        "front": np.zeros((h, w), bool),
     }
     if ray_grid is None:
         ray_grid = camera_ray_grid(camera, stride)
@@ -338,8 +339,9 @@ def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: f
         attrs = surface_attributes(scene.mesh, hits["face"][on], hits["bary"][on])
         sub_r, sub_c = np.nonzero(on.reshape(shape))
         sub_r = sub_r + r0
-        for key in ("position", "normal", "geometric", "uv"):
+        for key in ("position", "normal", "uv"):
             out[key][sub_r, sub_c] = attrs[key]
+        out["front"][sub_r, sub_c] = np.einsum("ij,ij->i", attrs["geometric"], -dirs[on]) > 0
         out["face"][sub_r, sub_c] = hits["face"][on]
     focal = float(np.mean(np.diag(intrinsic_matrix(camera.model, camera.params))[:2]))
     out["edge"] = boundary_pixels(out["object"], out["depth"], edge_depth_jump * stride / focal)
@@ -432,10 +434,9 @@ def _view_masks(tr: dict[str, np.ndarray], lin: _Linear, min_cos_view: float) ->
     clipped = obj & ~(lin.mask & finite)
     with np.errstate(invalid="ignore"):
         cos_view = np.einsum("ijk,ijk->ij", tr["normal"], tr["view"])
-        cos_geo = np.einsum("ijk,ijk->ij", tr["geometric"], tr["view"])
-    grazing = obj & ~((cos_view >= min_cos_view) & (cos_geo > 0))
+    grazing = obj & ~((cos_view >= min_cos_view) & tr["front"])
     valid = obj & ~clipped & ~grazing & ~tr["edge"]
-    return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~(cos_geo > 0)}
+    return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~tr["front"]}
 
 
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
@@ -502,7 +503,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         def fetch(index: np.ndarray) -> dict[str, np.ndarray]:  # called right away, inside this iteration
             ri, ci = r[index], c[index]
             return {"position": tr["position"][ri, ci], "normal": tr["normal"][ri, ci],
-                    "geometric": tr["geometric"][ri, ci], "view": tr["view"][ri, ci],
+                    "view": tr["view"][ri, ci],
                     "radiance": lin.rgb[ri, ci].astype(np.float32),
                     "variance": lin.variance[ri, ci].astype(np.float32), "uv": tr["uv"][ri, ci],
                     "pixel": np.stack([ri, ci], -1).astype(np.int32), "face": tr["face"][ri, ci]}
@@ -526,7 +527,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     samples = {k: v[order] for k, v in samples.items()}
     dirs = fibonacci_sphere(conf.visibility_dirs)
     t0 = time.perf_counter()
-    vis = visibility(scene, samples["position"].astype(np.float64), samples["geometric"].astype(np.float64),
+    geometric = scene.mesh.face_normals[samples["face"]]
+    vis = visibility(scene, samples["position"].astype(np.float64), geometric,
                      dirs, conf.shadow_offset * scene.mesh.diagonal, conf.ray_chunk)
     vis_seconds = time.perf_counter() - t0
     n = len(samples["bin"])
@@ -540,7 +542,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     outputs["samples"] = str(samples_path.relative_to(out_dir))
 
     free = np.unpackbits(vis, axis=1, count=conf.visibility_dirs).astype(bool)
-    above = samples["geometric"].astype(np.float64) @ dirs.T > 0  # as in visibility()
+    above = geometric @ dirs.T > 0  # as in visibility()
     occluded = (above & ~free).any(axis=1)
     bins_gathered = int((reservoir.counts.sum(1) > 0).sum())
     bins_kept = int(np.unique(samples["bin"]).size)

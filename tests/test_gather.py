@@ -209,7 +209,7 @@ def test_vectorized_equals_slow_loop():
             assert np.abs(tr["position"][i, j] - (origin + t * d)).max() < TOL["loop_float32"] * 5
             assert np.abs(tr["normal"][i, j] - n / np.linalg.norm(n)).max() < TOL["loop_float32"]
             g = np.cross(v[corners[1]] - v[corners[0]], v[corners[2]] - v[corners[0]])
-            assert np.abs(tr["geometric"][i, j] - g / np.linalg.norm(g)).max() < TOL["loop_float32"]
+            assert tr["front"][i, j] == (g @ -d > 0)
             assert abs(tr["depth"][i, j] - t) < TOL["loop_float32"] * 5
             checked += 1
     assert checked > 20
@@ -227,7 +227,8 @@ def test_geometric_normal_when_mesh_has_none_and_outward_orientation():
         on = tr["object"]
         assert (np.sum(tr["normal"][on] * tr["position"][on], -1) > 0).all()
     tr = trace_view(cam, plain)
-    assert np.array_equal(tr["normal"][tr["object"]], tr["geometric"][tr["object"]])
+    on = tr["object"]
+    assert np.allclose(tr["normal"][on], plain.mesh.face_normals[tr["face"][on]], atol=1e-7)
 
 
 def test_silhouette_edge_pixels():
