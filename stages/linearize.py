@@ -32,7 +32,6 @@ import math
 import os
 import shutil
 import tempfile
-import warnings as pywarnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -41,7 +40,7 @@ import numpy as np
 
 from pipeline.capture import LINEAR_SUFFIXES, Capture
 from pipeline.errors import CaptureError
-from pipeline.files import read_exr, read_json, write_exr, write_json
+from pipeline.files import read_exr, read_json, write_exr
 from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
 log = logging.getLogger("pipeline.linearize")

@@ -364,6 +364,17 @@ def test_linear_tiff_input(tmp_path):
     assert any("exposure E = 1" in w for w in image.meta["pipeline:warnings"])
 
 
+def test_linear_exr_input_round_trip(tmp_path):
+    """linearize's own EXR, fed back as input, comes out unchanged (mask and variance kept)."""
+    photo = smooth_scene(32, 40) * 0.4 / (smooth_scene(32, 40).max() * Exposure().value)
+    first = lin.linearize_view([shoot(tmp_path, "r", photo)], lin.Conf())
+    path = lin.write_linear(tmp_path / "r.exr", first)
+    again = lin.linearize_view([path], lin.Conf())
+    np.testing.assert_array_equal(again.rgb, first.rgb)
+    np.testing.assert_array_equal(again.mask, first.mask)
+    np.testing.assert_array_equal(again.variance, first.variance)
+
+
 # ---------------------------------------------------------------------------
 # The stage, and bad input
 
