@@ -6,7 +6,9 @@ cameras with distortion; the error column is the largest angle between the gathe
 shading normals and the analytic sphere's normal at the closed-form ray-sphere hit,
 over pixels with n.v >= 0.2 (the default grazing threshold).
 
-`python -m bench.gather [--quick]` prints the table; `run(quick)` returns its rows.
+`python -m bench.gather [--quick | --size large]` prints the table; `run(quick)` returns
+its rows. peak_rss_mb is the process's peak resident memory so far (run `--size large`
+alone to read one 24 MP view's peak).
 """
 
 from __future__ import annotations
@@ -91,9 +93,16 @@ def _write_capture(root: Path, cameras: list[Camera], mesh) -> tuple[Path, Path]
     return data, out
 
 
-def run(quick: bool = False) -> list[dict]:
-    """Rows of the gather benchmark: one per (image size, mesh size)."""
-    configs = [(640, 480, 5, 3)] if quick else [(640, 480, 5, 3), (2000, 1500, 6, 4)]
+CONFIGS = {  # name: [(width, height, icosphere subdivisions, views)]
+    "quick": [(640, 480, 5, 3)],
+    "default": [(640, 480, 5, 3), (2000, 1500, 6, 4)],
+    "large": [(6000, 4000, 6, 1)],  # one 24 MP photo: peak memory of a full-size view
+}
+
+
+def run(quick: bool = False, size: str | None = None) -> list[dict]:
+    """Rows of the gather benchmark: one per (image size, mesh size); `size` picks CONFIGS."""
+    configs = CONFIGS[size or ("quick" if quick else "default")]
     rows = []
     for width, height, subdiv, views in configs:
         mesh = icosphere(1.0, subdiv)
@@ -128,8 +137,9 @@ def run(quick: bool = False) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="one small configuration")
+    parser.add_argument("--size", choices=sorted(CONFIGS), help="a configuration set (large: one 24 MP view)")
     args = parser.parse_args(argv)
-    for row in run(args.quick):
+    for row in run(args.quick, args.size):
         print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
     return 0
 

@@ -452,9 +452,13 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         raise StageError(f"{cameras_path}: no registered camera matches a view of {capture.root}; "
                          f"nothing to gather")
     linear_paths = [out_dir / "linear" / f"{name}.exr" for name, _ in pairs]
-    for path in linear_paths:
-        if not path.is_file():
-            raise CaptureError(f"{path}: missing; run the linearize stage first")
+    if not any(path.is_file() for path in linear_paths):
+        raise CaptureError(f"{out_dir / 'linear'}: no linear/<view>.exr for any registered view; "
+                           f"run the linearize stage first")
+    for (name, _), path in zip(pairs, linear_paths):
+        if not path.is_file():  # linearize skips photos it cannot trust, and says why in its record
+            warnings.append(f"{path}: missing (see linear/linearize.json); view {name} not gathered")
+    pairs, linear_paths = zip(*[(pair, path) for pair, path in zip(pairs, linear_paths) if path.is_file()])
     fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths])
     record = gather_dir / f"{STAGE}.json"
     if not force:
@@ -472,7 +476,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     per_view, outputs = [], {}
     trace_seconds = 0.0
     ray_grids: dict[tuple, np.ndarray] = {}  # per distinct intrinsics: the views of one camera share it
-    for p, ((name, cam), path) in enumerate(progress(list(zip(pairs, linear_paths)), "gather", unit="view")):
+    for p, ((name, cam), path) in enumerate(progress(zip(pairs, linear_paths), "gather", len(pairs), "view")):
         lin = read_linear_view(path)
         view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
         if (view_cam.height, view_cam.width) != lin.rgb.shape[:2]:

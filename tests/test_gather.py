@@ -527,8 +527,14 @@ def test_stage_stratifies_to_budget(tmp_path):
 def test_stage_refuses_bad_inputs(tmp_path):
     cams = four_cameras()
     capture, out, _ = write_capture(tmp_path, cams)
-    (out / "linear" / "v2.exr").unlink()
-    with pytest.raises(CaptureError, match=r"v2\.exr: missing; run the linearize stage"):
+    (out / "linear" / "v2.exr").unlink()  # a photo linearize skipped is left out, with a warning
+    result = run(Conf(visibility_dirs=8, normal_bands=4), capture, out)
+    assert result.counts["photos"] == 3 and any("v2.exr: missing" in w for w in result.warnings)
+    with np.load(out / "gather" / "samples.npz") as z:
+        assert list(z["photos"]) == ["v0", "v1", "v3"]
+    for name in ("v0", "v1", "v3"):
+        (out / "linear" / f"{name}.exr").unlink()
+    with pytest.raises(CaptureError, match=r"linear: no linear/<view>.exr for any registered view"):
         run(Conf(), capture, out)
     wrong = [Camera(c.photo, c.model, 100, 100, c.params, c.R, c.t) for c in cams]
     capture, out, _ = write_capture(tmp_path / "b", cams)
