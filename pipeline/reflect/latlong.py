@@ -137,7 +137,7 @@ def downsample_latlong(image: np.ndarray, height: int, width: int) -> np.ndarray
     # Rows overlap in the measure -cos(theta) (solid angle per unit azimuth), columns in phi.
     rows = _overlap_matrix(-np.cos(np.pi * np.arange(src_h + 1) / src_h), -np.cos(np.pi * np.arange(height + 1) / height))
     cols = _overlap_matrix(np.arange(src_w + 1) / src_w, np.arange(width + 1) / width)
-    out = np.einsum("ri,ijc,sj->rsc", rows, image, cols)
+    out = np.einsum("ri,ijc,sj->rsc", rows, image, cols, optimize=True)
     out /= rows.sum(axis=1)[:, None, None] * cols.sum(axis=1)[None, :, None]
     return out[..., 0] if flat else out
 

@@ -234,8 +234,8 @@ def sh_project_latlong(image: np.ndarray, order: int, rule: str = "area") -> np.
     else:
         raise ValueError(f"sh_project_latlong: rule {rule!r} is not one of 'area', 'fejer'")
     # Azimuthal sums first: (H, K, C) = sum_j Phi[j, k] image[i, j, c] / W.
-    azimuthal = np.einsum("jk,ijc->ikc", phi_part, image) / width
-    coeffs = np.einsum("i,ik,ikc->kc", row_weight, theta_part, azimuthal)
+    azimuthal = np.einsum("jk,ijc->ikc", phi_part, image, optimize=True) / width
+    coeffs = np.einsum("i,ik,ikc->kc", row_weight, theta_part, azimuthal, optimize=True)
     return coeffs[:, 0] if flat else coeffs
 
 
@@ -243,7 +243,7 @@ def sh_render_latlong(coeffs: np.ndarray, height: int, width: int) -> np.ndarray
     """The SH function sampled at lat-long pixel centres: (H, W, C) (or (H, W) for (K,))."""
     coeffs, order, flat = _check_coeffs(coeffs)
     theta_part, phi_part = _latlong_separable(int(height), int(width), order)
-    image = np.einsum("ik,jk,kc->ijc", theta_part, phi_part, coeffs)
+    image = np.einsum("ik,jk,kc->ijc", theta_part, phi_part, coeffs, optimize=True)
     return image[..., 0] if flat else image
 
 
