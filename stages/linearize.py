@@ -148,16 +148,37 @@ def demosaic_bilinear(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray
     import cv2
 
     planes = _bayer_planes(colours)
-    rgb = np.empty(cfa.shape + (3,), np.float32)
-    var = None if variance is None else np.empty_like(rgb)
-    cfa = cfa.astype(np.float32)
+    cfa = cfa.astype(np.float32, copy=False)
+    v32 = None if variance is None else variance.astype(np.float32, copy=False)
+    # Contiguous planes, interleaved once at the end: strided channel writes cost more
+    # than the filters.
+    rgb, var = [], []
     for c in range(3):
         k = _BILINEAR_G if c == 1 else _BILINEAR_RB
-        norm = _filter(planes[c], k, cv2.BORDER_CONSTANT)
-        rgb[:, :, c] = _filter(cfa * planes[c], k, cv2.BORDER_CONSTANT) / norm
-        if var is not None:
-            var[:, :, c] = _filter(variance.astype(np.float32) * planes[c], k * k, cv2.BORDER_CONSTANT) / norm ** 2
-    return rgb, var
+        norm = _bilinear_norm(planes[c], k)
+        out = _filter(cfa * planes[c], k, cv2.BORDER_CONSTANT)
+        out /= norm
+        rgb.append(out)
+        if v32 is not None:
+            out = _filter(v32 * planes[c], k * k, cv2.BORDER_CONSTANT)
+            out /= norm * norm
+            var.append(out)
+    return cv2.merge(rgb), (cv2.merge(var) if v32 is not None else None)
+
+
+def _bilinear_norm(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """The normalized convolution's weight sum: 1 wherever the 3x3 window lies inside a
+    Bayer image (each kernel's same-colour weights sum to 1), computed only on the rim."""
+    import cv2
+
+    norm = np.ones(plane.shape, np.float32)
+    if min(plane.shape) < 3:
+        return _filter(plane, kernel, cv2.BORDER_CONSTANT)
+    norm[0] = _filter(plane[:3], kernel, cv2.BORDER_CONSTANT)[0]
+    norm[-1] = _filter(plane[-3:], kernel, cv2.BORDER_CONSTANT)[-1]
+    norm[:, 0] = _filter(plane[:, :3], kernel, cv2.BORDER_CONSTANT)[:, 0]
+    norm[:, -1] = _filter(plane[:, -3:], kernel, cv2.BORDER_CONSTANT)[:, -1]
+    return norm
 
 
 # Malvar, He and Cutler, "High-quality linear interpolation for demosaicing of
@@ -185,11 +206,11 @@ def demosaic_malvar(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray |
     import cv2
 
     border = cv2.BORDER_REFLECT_101
-    cfa = cfa.astype(np.float32)
+    cfa = cfa.astype(np.float32, copy=False)
     h, w = cfa.shape
     rgb = np.empty((h, w, 3), np.float32)
     var = None if variance is None else np.empty_like(rgb)
-    v32 = None if variance is None else variance.astype(np.float32)
+    v32 = None if variance is None else variance.astype(np.float32, copy=False)
     # A G site "in an R row" has R sites left and right of it.
     left = np.roll(colours, 1, axis=1)
     left[:, 0] = colours[:, 1]
@@ -655,7 +676,7 @@ def merge_exposures(values: Sequence[np.ndarray], variances: Sequence[np.ndarray
         Where no exposure is valid the merge takes exposure `fallback`, with its variance.
     """
     if len(values) == 1:
-        return values[0].astype(np.float32), variances[0].astype(np.float32), valid[0]
+        return values[0].astype(np.float32, copy=False), variances[0].astype(np.float32, copy=False), valid[0]
     num = np.zeros(values[0].shape, np.float32)
     den = np.zeros_like(num)
     tiny = np.finfo(np.float32).tiny
@@ -810,11 +831,13 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
         merged, merged_var, any_valid = merge_exposures(values, variances, valid, shortest)
     neutral = frames[0].neutral
     m, colour_source = _colour_for(shots[0], frames[0], colour_matrix)
-    wb = merged / neutral.astype(np.float32)
-    rgb = wb @ m.T.astype(np.float32)
+    # White balance folded into the colour matrix: rgb = M diag(1 / neutral) camera.
+    m_wb = m / neutral[None, :]
+    rgb = merged @ m_wb.T.astype(np.float32)
     # The colour matrix mixes channels; per-pixel covariances are dropped (diagonal
-    # approximation): var_i = sum_j M_ij^2 var_j.
-    variance = (merged_var / (neutral ** 2).astype(np.float32)) @ (m ** 2).T.astype(np.float32)
+    # approximation, exact for bilinear whose channels share no sites):
+    # var_i = sum_j (M_ij / n_j)^2 var_j.
+    variance = merged_var @ (m_wb ** 2).T.astype(np.float32)
     sigma = np.sqrt(variance)
     black = ~np.any(rgb > conf.black_snr * sigma, axis=2)
     mask = any_valid & ~black & np.all(np.isfinite(rgb), axis=2)
@@ -850,7 +873,7 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
                               for s in shots],
         "pipeline:warnings": warnings,
     }
-    return LinearImage(rgb.astype(np.float32), mask, variance.astype(np.float32), meta)
+    return LinearImage(rgb.astype(np.float32, copy=False), mask, variance.astype(np.float32, copy=False), meta)
 
 
 LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
