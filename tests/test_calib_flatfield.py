@@ -1,86 +1,89 @@
-"""calib.flatfield: synthetic vignetting (off-centre cos^4 falloff with colour shading)
-on a uniform target, through fixtures.rawsim's noisy RAW, recovered as a gain.
+"""calib.flatfield: synthetic vignetting (off-centre cos^4 falloff, mechanical
+vignetting and colour shading) on a uniform target, through fixtures.rawsim's noisy RAW,
+recovered as a gain.
 
-Truth: the closed-form falloff used to render, normalized at the sensor centre. The
-Legendre basis is checked against numpy.polynomial.legendre.legval2d.
+Truth: the closed-form falloff used to render, normalized at the sensor centre.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from numpy.polynomial import legendre
 
-from calib.flatfield import calibrate, evaluate_gain, fit_gain, legendre_basis, load_gain, polynomial_terms
+from calib.flatfield import calibrate, fit_gain, load_gain, vignetting
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_exr
-from stages.linearize import linearize_view
+from stages.linearize import camera_to_rec709_matrix, linearize_view
 
 TOL = {
-    # Basis and exact polynomial fits: float64 round-off only.
-    "basis": 1e-12,
-    "exact_fit": 1e-9,
-    # Three noisy 14-bit photos at ~45 % of full scale, averaged over 16 x 16 tiles:
-    # the shot noise left in a degree-6 fit is ~0.05 %; cos^4 itself is fitted to
-    # < 0.05 %. 0.4 % bounds the worst pixel of the map.
-    "gain_max_rel": 0.004,
-    # A linearized flat photo divided by the gain, averaged over 16 x 16 tiles: its
-    # spread is noise (~0.1 %) plus the fit error; 0.5 % worst tile.
+    # Closed forms evaluated two ways: float64 round-off only.
+    "closed_form": 1e-12,
+    # A noiseless cos^4 image on 1-pixel tiles: the centre search stops at xtol.
+    "centre_px": 1e-4,
+    # Three noisy 14-bit photos at ~45 % of full scale, averaged over 5 x 5 tiles. Measured:
+    # RMS 0.03 %, 99th percentile 0.10 %, worst 0.57 % in the far corner (gain 0.2), which
+    # lies beyond the last tile centre and is extrapolated; bounds at about twice those.
+    "gain_rms_rel": 0.001,
+    "gain_p99_rel": 0.003,
+    "gain_max_rel": 0.01,
+    # The same photo linearized with the fitted gain and with the true one, 16 x 16 tile
+    # means: the noise is common to both, so the ratio is the gain error in Rec.709 (the
+    # colour matrix mixes the channels' errors with weights up to 2); 0.5 % worst tile.
     "flat_after_rel": 0.005,
 }
 
 WIDTH, HEIGHT = 480, 320
 EXPOSURE = Exposure(time_s=1 / 100, f_number=8.0, iso=100)
+AXIS = (17.0, -9.0)  # optical axis offset from the sensor centre, px
+FOCAL = 380.0
 
 
-def true_vignetting(height, width):
+def true_vignetting(height, width, mechanical=0.1):
     """(H, W, 3) cos^4 natural falloff of a lens of focal length 380 px whose axis is
-    offset (+17, -9) px from the sensor centre, with blue falling off 30 % faster in
-    angle (colour shading), normalized to 1 at the sensor centre."""
+    offset (+17, -9) px from the sensor centre, times a mechanical falloff
+    1 - mechanical (r / half-diagonal)^6, with blue falling off 30 % faster in angle
+    (colour shading); normalized to 1 at the sensor centre."""
     u = np.arange(width) + 0.5
     v = np.arange(height) + 0.5
-    uu, vv = np.meshgrid(u - width / 2 - 17, v - height / 2 + 9)
+    cu, cv = width / 2 + AXIS[0], height / 2 + AXIS[1]
+    uu, vv = np.meshgrid(u, v)
+    half_diag2 = (width ** 2 + height ** 2) / 4
     out = []
     for stretch in (1.0, 1.0, 1.3):
-        r2 = (uu ** 2 + vv ** 2) * stretch ** 2 / 380.0 ** 2
-        c = 1 / (1 + r2) ** 2  # cos^4 of the field angle
-        r2c = (17 ** 2 + 9 ** 2) * stretch ** 2 / 380.0 ** 2
-        out.append(c * (1 + r2c) ** 2)
+        def falloff(du, dv):
+            r2 = du ** 2 + dv ** 2
+            return (1 + r2 * stretch ** 2 / FOCAL ** 2) ** -2 * (1 - mechanical * (r2 / half_diag2) ** 3)
+        out.append(falloff(uu - cu, vv - cv) / falloff(width / 2 - cu, height / 2 - cv))
     return np.stack(out, axis=-1)
 
 
-def test_basis_matches_numpy_legendre():
-    rng = np.random.default_rng(0)
-    x, y = rng.uniform(-1, 1, (2, 50))
-    degree = 6
-    basis = legendre_basis(x, y, degree)
-    for k, (i, j) in enumerate(polynomial_terms(degree)):
-        c = np.zeros((i + 1, j + 1))
-        c[i, j] = 1.0
-        np.testing.assert_allclose(basis[:, k], legendre.legval2d(x, y, c), atol=TOL["basis"])
+def test_cos4_is_exact_in_the_radial_model():
+    """1 / cos^4 = (1 + r^2 / f^2)^2 = 1 + 2 a s + a^2 s^2 with s = r^2 / half-diagonal^2
+    and a = half-diagonal^2 / f^2: the model's closed form for natural falloff."""
+    a = (WIDTH ** 2 + HEIGHT ** 2) / 4 / FOCAL ** 2
+    centre = [(WIDTH / 2 + AXIS[0]) / WIDTH, (HEIGHT / 2 + AXIS[1]) / HEIGHT]
+    gain = vignetting(np.array(centre + [1.0, 2 * a, a * a]), HEIGHT, WIDTH)
+    np.testing.assert_allclose(gain, true_vignetting(HEIGHT, WIDTH, mechanical=0.0)[:, :, 0],
+                               rtol=TOL["closed_form"])
 
 
-def test_exact_polynomial_is_fitted_exactly():
-    rng = np.random.default_rng(1)
-    degree = 4
-    coeffs = rng.normal(0, 0.05, len(polynomial_terms(degree)))
-    coeffs[0] = 1.0
-    # Tile centres of 8-pixel tiles coincide with the evaluation below only through the
-    # polynomial itself, so a fit that reproduced the samples but not the surface fails.
-    surface = evaluate_gain(coeffs, degree, 96, 128)[:, :, 0]
-    fitted, resid = fit_gain(surface, np.ones(surface.shape, bool), degree, 8)
-    assert resid < 0.01
-    again = evaluate_gain(fitted, degree, 96, 128)[:, :, 0]
-    # Tile means of a polynomial differ from its centre values by O(block^2) terms; a
-    # degree-4 surface on 8-pixel tiles of a 128-pixel image stays far under 1e-3.
-    np.testing.assert_allclose(again, surface, rtol=1e-3)
+def test_noiseless_fit_finds_the_optical_centre():
+    v = true_vignetting(HEIGHT, WIDTH, mechanical=0.0)[:, :, 2]
+    params, resid = fit_gain(v, np.ones(v.shape, bool), terms=3, block=1)
+    centre = params[:2] * [WIDTH, HEIGHT]
+    np.testing.assert_allclose(centre, [WIDTH / 2 + AXIS[0], HEIGHT / 2 + AXIS[1]], atol=TOL["centre_px"])
+    np.testing.assert_allclose(vignetting(params, HEIGHT, WIDTH), v, rtol=1e-9)
 
 
 def _write_flats(folder, rng, levels=(0.45, 0.40, 0.5)):
     folder.mkdir(parents=True, exist_ok=True)
     sensor = Sensor()
-    v = true_vignetting(HEIGHT, WIDTH)
+    # Vignetting acts on the camera's own channels (optics before the CFA): a grey target
+    # gives white-balanced camera RGB level * v, which rawsim receives as Rec.709 through
+    # the camera's colour matrix.
+    m = camera_to_rec709_matrix(np.asarray(sensor.xyz_to_camera), sensor.neutral)
+    v = true_vignetting(HEIGHT, WIDTH) @ m.T
     files = []
     for k, level in enumerate(levels):
         photo = v * (level / EXPOSURE.value)
@@ -104,27 +107,38 @@ def test_recovers_vignetting(flat_dir, tmp_path):
     assert channels == ["R", "G", "B"] and gain.shape == (HEIGHT, WIDTH, 3)
     truth = true_vignetting(HEIGHT, WIDTH)
     rel = np.abs(gain / truth - 1)
+    assert np.sqrt(np.mean(rel ** 2)) < TOL["gain_rms_rel"]
+    assert np.percentile(rel, 99) < TOL["gain_p99_rel"]
     assert rel.max() < TOL["gain_max_rel"], rel.max()
     assert summary["gain_min"][2] < summary["gain_min"][0]  # blue falls off faster
     # load_gain at full size returns the map, at half size the polynomial re-evaluated.
     np.testing.assert_array_equal(load_gain(out, (HEIGHT, WIDTH)), gain)
     half = load_gain(out, (HEIGHT // 2, WIDTH // 2))
     truth_half = truth.reshape(HEIGHT // 2, 2, WIDTH // 2, 2, 3).mean(axis=(1, 3))
-    assert np.abs(half / truth_half - 1).max() < TOL["gain_max_rel"]
+    assert np.percentile(np.abs(half / truth_half - 1), 99) < TOL["gain_p99_rel"]
+
+
+def _tile_means(image, size=16):
+    """Means of the valid pixels of (H, W, 3) over size x size tiles."""
+    h, w = HEIGHT // size * size, WIDTH // size * size
+    m = image.mask[:h, :w, None].astype(np.float64)
+    rgb = np.where(m > 0, image.rgb[:h, :w], 0.0)
+    total = rgb.reshape(h // size, size, w // size, size, 3).sum(axis=(1, 3))
+    count = m.reshape(h // size, size, w // size, size, 1).sum(axis=(1, 3))
+    return total / count
 
 
 def test_linearize_with_gain_is_flat(flat_dir, tmp_path):
     out = tmp_path / "flatfield.exr"
     calibrate(flat_dir, out)
     photo = sorted(flat_dir.glob("*.dng"))[0]
-    image = linearize_view([photo], flatfield=out)
-    tiles = image.rgb[:HEIGHT // 16 * 16, :WIDTH // 16 * 16].reshape(HEIGHT // 16, 16, WIDTH // 16, 16, 3).mean(axis=(1, 3))
-    spread = np.abs(tiles / np.median(tiles, axis=(0, 1)) - 1)
-    assert spread.max() < TOL["flat_after_rel"], spread.max()
-    raw = linearize_view([photo])
-    raw_tiles = raw.rgb[:HEIGHT // 16 * 16, :WIDTH // 16 * 16].reshape(HEIGHT // 16, 16, WIDTH // 16, 16, 3).mean(axis=(1, 3))
+    reference = _tile_means(linearize_view([photo], flatfield=true_vignetting(HEIGHT, WIDTH)))
+    tiles = _tile_means(linearize_view([photo], flatfield=out))
+    error = np.abs(tiles / reference - 1)
+    assert error.max() < TOL["flat_after_rel"], error.max()
+    raw_tiles = _tile_means(linearize_view([photo]))
     # Without the gain the corners are tens of percent darker: the test can fail.
-    assert np.abs(raw_tiles / np.median(raw_tiles, axis=(0, 1)) - 1).max() > 10 * TOL["flat_after_rel"]
+    assert np.abs(raw_tiles / reference - 1).max() > 10 * TOL["flat_after_rel"]
 
 
 def test_non_uniform_target_is_refused(tmp_path):

@@ -1,0 +1,203 @@
+"""Flat field: the lens's vignetting (and colour shading) as a smooth per-pixel gain,
+from photos of a uniform target (calib/flatfield/*).
+
+Each photo is linearized to white-balanced camera RGB, normalized by its median, and the
+photos are averaged; each channel is then fitted by least squares with the radial model
+of DNG's FixVignetteRadial opcode (DNG 1.4 spec, opcode 3): a polynomial in r^2 about a
+fitted optical centre. (A 2-D Legendre polynomial of degree 6-8 was tried first: it
+missed cos^4 falloff by 2-14 % in the corners, which it must extrapolate.) The gain is
+that fit divided by its value at the image centre, so photo units are unchanged there.
+
+stages.linearize divides camera RGB by the gain before white balance, which is why the
+gain is measured in camera RGB (identity colour matrix): the colour matrix mixes channels.
+
+Output: an EXR at full sensor size, channels R, G, B (the gain per camera channel), with
+the model's parameters in its metadata so `load_gain` can evaluate it at any size.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import CaptureError, StageError
+from pipeline.files import read_exr, write_exr
+
+from .photos import find_photos, linearize
+
+log = logging.getLogger("pipeline.calib.flatfield")
+
+
+def radial_basis(r2: np.ndarray, terms: int) -> np.ndarray:
+    """(..., terms + 1) powers 1, r^2, r^4, ..., r^(2 terms) of squared radii r2 (...)."""
+    r2 = np.asarray(r2, dtype=np.float64)
+    return np.stack([r2 ** k for k in range(terms + 1)], axis=-1)
+
+
+def radius2(u: np.ndarray, v: np.ndarray, centre: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Squared distance of pixel positions (u, v) (COLMAP pixels of an H x W image) from
+    `centre` (2,), in units of the half-diagonal, as DNG's FixVignetteRadial normalizes r."""
+    half_diag2 = (width ** 2 + height ** 2) / 4.0
+    return ((u - centre[0]) ** 2 + (v - centre[1]) ** 2) / half_diag2
+
+
+def vignetting(params: np.ndarray, height: int, width: int) -> np.ndarray:
+    """The vignetting gain (H, W) of `params` = (cx/W, cy/H, k_0 .. k_n) at the pixel
+    centres of an H x W image of the full sensor: 1 / sum_k k_k r^(2k) with r from the
+    optical centre (cx, cy). The polynomial is the correction that DNG 1.4's
+    FixVignetteRadial (opcode 3) multiplies in; natural cos^4 falloff, 1 / (1 + a r^2)^2,
+    is exactly its first three terms. The gain is divided by its value at the sensor's
+    centre so that photo units are unchanged there."""
+    params = np.asarray(params, dtype=np.float64)
+    centre = np.array([params[0] * width, params[1] * height])
+    u = np.arange(width) + 0.5
+    v = np.arange(height) + 0.5
+    uu, vv = np.meshgrid(u, v)
+    k = params[2:]
+    correction = radial_basis(radius2(uu, vv, centre, height, width), len(k) - 1) @ k
+    mid = radial_basis(radius2(np.array(width / 2), np.array(height / 2), centre, height, width), len(k) - 1) @ k
+    return mid / correction
+
+
+def fit_gain(image: np.ndarray, mask: np.ndarray, terms: int, block: int) -> tuple[np.ndarray, float]:
+    """Least-squares fit of a radial vignetting gain to one channel of a flat-field image.
+
+    Args:
+        image: (H, W) values of a uniform target (any scale).
+        mask: (H, W) bool, pixels that may be used.
+        terms: powers of r^2 beyond the constant (DNG's FixVignetteRadial has 5).
+        block: pixels are averaged over block x block tiles first (noise, speed); tiles
+            with fewer than half their pixels valid are left out.
+
+    Returns:
+        params (2 + terms + 1,) for `vignetting`: the optical centre as fractions of the
+        width and height, then the correction polynomial's coefficients (any scale); and
+        the RMS relative residual over the tiles used.
+
+    Variable projection (Golub and Pereyra 1973): for a trial centre the coefficients are
+    a linear least-squares solution, so only the centre is searched (scipy least_squares).
+    """
+    from scipy.optimize import least_squares
+
+    h, w = image.shape
+    hb, wb = h // block, w // block
+    img = np.where(mask, image, 0.0)[:hb * block, :wb * block].reshape(hb, block, wb, block)
+    cnt = mask[:hb * block, :wb * block].reshape(hb, block, wb, block).sum(axis=(1, 3))
+    tile = img.sum(axis=(1, 3)) / np.maximum(cnt, 1)
+    use = cnt >= block * block / 2
+    if use.sum() < 4 * (terms + 3):
+        raise CaptureError(f"flat field: only {int(use.sum())} usable {block}-pixel tiles for a "
+                           f"{terms + 3}-parameter fit; the photos are mostly clipped or black, or too small")
+    rows, cols = np.nonzero(use)
+    u = cols * block + block / 2.0
+    v = rows * block + block / 2.0
+    values = tile[use]
+
+    def solve(centre_frac):
+        basis = radial_basis(radius2(u, v, centre_frac * np.array([w, h]), h, w), terms)
+        # correction(r) * value = const, as a relative residual (the constant is absorbed
+        # into k, fixed by the mean level): accuracy matters as a ratio, in the dark corners too.
+        a = basis * (values / values.mean())[:, None]
+        k, *_ = np.linalg.lstsq(a, np.ones(len(values)), rcond=None)
+        return k, a @ k - 1.0
+
+    fit = least_squares(lambda c: solve(c)[1], x0=np.array([0.5, 0.5]), bounds=([-0.5, -0.5], [1.5, 1.5]),
+                        x_scale=0.05, xtol=1e-12, ftol=1e-12)
+    k, resid = solve(fit.x)
+    return np.concatenate([fit.x, k]), float(np.sqrt(np.mean(resid ** 2)))
+
+
+@dataclass(frozen=True)
+class Conf:
+    """Options of the flat-field calibration."""
+
+    terms: int = 5
+    """Powers of r^2 in the radial gain (DNG FixVignetteRadial uses 5, up to r^10): enough
+    for cos^4 falloff and mechanical vignetting, blind to dust and target texture."""
+    tiles: int = 64
+    """The image is averaged in square tiles, this many across its shorter side, before
+    the fit (tiles small against the falloff keep the tile-mean bias negligible)."""
+    max_residual: float = 0.03
+    """An RMS relative residual above this means the target was not uniform (or the
+    light not even): refused."""
+    min_gain: float = 0.05
+    """A fitted gain below this anywhere (an extrapolated or black corner) is refused."""
+
+
+def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=None) -> dict:
+    """Fit the flat-field gain of the photos in `in_dir` and write it to `out_path` (EXR,
+    channels R, G, B, full sensor size). Returns a summary: residual, gain range, photos."""
+    in_dir = Path(in_dir)
+    files = find_photos(in_dir, "flat field")
+    total, weight = None, None
+    for f in files:
+        image = linearize([f], linearize_conf, colour_matrix=np.eye(3))
+        valid = image.mask & np.all(image.rgb > 0, axis=2)
+        if valid.mean() < 0.5:
+            raise CaptureError(f"{f}: only {100 * valid.mean():.0f} % of the pixels are valid (clipped or "
+                               f"black); expose the uniform target at mid-grey")
+        level = np.median(image.rgb[valid], axis=0)
+        norm = np.where(valid[:, :, None], image.rgb / level, 0.0)
+        if total is None:
+            total, weight = np.zeros_like(norm, dtype=np.float64), np.zeros(valid.shape)
+        elif norm.shape != total.shape:
+            raise CaptureError(f"{f}: {norm.shape[1]}x{norm.shape[0]} pixels, but {files[0].name} is "
+                               f"{total.shape[1]}x{total.shape[0]}; flat-field photos must share the sensor size")
+        total += norm
+        weight += valid
+    mask = weight > 0
+    mean = total / np.maximum(weight, 1)[:, :, None]
+    h, w = mask.shape
+    block = max(1, min(h, w) // conf.tiles)
+    coeffs, residuals = [], []
+    for c in range(3):
+        k, r = fit_gain(mean[:, :, c], mask, conf.terms, block)
+        coeffs.append(k)
+        residuals.append(r)
+    coeffs = np.array(coeffs)
+    gain = np.stack([vignetting(k, h, w) for k in coeffs], axis=-1)
+    worst = float(max(residuals))
+    if worst > conf.max_residual:
+        raise StageError(f"{in_dir}: the flat-field photos depart from a smooth gain by {100 * worst:.1f} % RMS "
+                         f"(> {100 * conf.max_residual:.0f} %); photograph a uniform, evenly lit target filling the frame")
+    if float(gain.min()) < conf.min_gain:
+        raise StageError(f"{in_dir}: fitted gain falls to {gain.min():.3f} (< {conf.min_gain}); the corners are "
+                         f"black or the fit extrapolates; lower terms or fill the frame with the target")
+    metadata = {
+        "pipeline:flatfield_model": "radial (cx/W, cy/H, k0..kn), r / half-diagonal",
+        "pipeline:flatfield_params": json.dumps(coeffs.tolist()),
+        "pipeline:flatfield_residual": worst,
+        "pipeline:source": json.dumps([f.name for f in files]),
+    }
+    write_exr(out_path, gain.astype(np.float32), channels=["R", "G", "B"], metadata=metadata)
+    summary = {
+        "flatfield": str(out_path), "width": w, "height": h,
+        "params": coeffs.tolist(),
+        "residual_rms": residuals, "gain_min": gain.min(axis=(0, 1)).tolist(),
+        "gain_max": gain.max(axis=(0, 1)).tolist(), "photos": [f.name for f in files], "warnings": [],
+    }
+    return summary
+
+
+def load_gain(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """The (H, W, 3) gain of a flatfield.exr for an image of `shape` (H, W) covering the
+    full sensor: the stored map when the sizes agree, else its polynomial evaluated at the
+    smaller image's pixel centres (a downscaled linear image). Divide camera RGB by it."""
+    image, channels, meta = read_exr(path)
+    h, w = int(shape[0]), int(shape[1])
+    if image.shape[:2] == (h, w) and all(c in channels for c in "RGB"):
+        return image[:, :, [channels.index(c) for c in "RGB"]]
+    try:
+        params = np.asarray(json.loads(meta["pipeline:flatfield_params"]), dtype=np.float64).reshape(3, -1)
+    except (KeyError, ValueError, TypeError):
+        raise CaptureError(f"{path}: {image.shape[1]}x{image.shape[0]}, not {w}x{h}, and without the fit's "
+                           f"coefficients; rerun `python -m pipeline calib flatfield`") from None
+    full_h, full_w = image.shape[:2]
+    if abs(full_w / full_h - w / h) > 0.02:
+        raise CaptureError(f"{path}: the flat field is {full_w}x{full_h} but the image is {w}x{h}, a different "
+                           f"aspect ratio; it belongs to another camera")
+    return np.stack([vignetting(p, h, w) for p in params], axis=-1).astype(np.float32)
