@@ -547,6 +547,7 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
             desc = raw.color_desc.decode(errors="replace")
             black_c = np.array(raw.black_level_per_channel, dtype=np.float32)
             white = float(raw.white_level)
+            white_c = raw.camera_white_level_per_channel
             wb = np.array(raw.camera_whitebalance[:4], dtype=np.float64)
             day = np.array(raw.daylight_whitebalance[:3], dtype=np.float64)
             rgb_cam = np.array(raw.color_matrix)[:, :3]
@@ -559,7 +560,14 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
     # LibRaw numbers the second green of RGBG as colour 3; both greens are G here.
     black = black_c[colours]
     channel = np.array([{"R": 0, "G": 1, "B": 2}.get(ch, 1) for ch in desc[:4]], dtype=np.int8)[colours]
-    scale = white - black
+    # Some formats give a saturation level per channel (LibRaw's linear_max); it wins.
+    if white_c is not None and len(white_c) >= 4 and all(v > 0 for v in white_c[:4]):
+        whites = np.array(white_c[:4], dtype=np.float32)
+        white_site = whites[colours]
+        white = float(whites.max())
+    else:
+        white_site = np.float32(white)
+    scale = white_site - black
     if np.any(scale <= 0):
         raise BadFile(path, f"{path}: white level {white} is not above the black levels {black_c.tolist()}; "
                            f"the file's levels are wrong")
