@@ -39,9 +39,9 @@ from . import basis
 class ForwardConf:
     """Resolution of the forward model (bench/estimate.py measures time against error)."""
 
-    lobe_radial: int = 8
+    lobe_radial: int = 6
     """Gauss-Laguerre nodes in tan^2(theta_h)/alpha^2 per lobe."""
-    lobe_azimuth: int = 12
+    lobe_azimuth: int = 8
     """Uniform azimuth nodes per radial node (lobe nodes = radial x azimuth)."""
     lights_height: int = 128
     """Rows of the map from which point lights are taken (pixel 180/rows degrees)."""
@@ -83,10 +83,7 @@ class Visibility:
 
     def nearest(self, dirs: np.ndarray) -> np.ndarray:
         """(...,) index of the visibility direction nearest each of `dirs` (..., 3) (table resolution)."""
-        h, w = self.table.shape
-        row, col = basis.direction_to_latlong(dirs, h, w)
-        r = np.clip(row.astype(np.int64), 0, h - 1)
-        c = np.mod(col.astype(np.int64), w)
+        r, c = basis.latlong_cell(dirs, *self.table.shape)
         return self.table[r, c]
 
     def visible(self, rows: np.ndarray, dir_index: np.ndarray) -> np.ndarray:
@@ -207,27 +204,94 @@ def lobe_nodes(conf: ForwardConf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return uu.ravel(), phi.ravel(), ww.ravel()
 
 
+@dataclass(frozen=True)
+class FresnelBasis:
+    """Low-rank separation F(c, mu) = F(1, mu) sum_q phi_q(c) psi_q(mu), so that S for
+    any ior is a fixed combination of R precomputed integrals (the ior search then
+    costs O(N R), not a new quadrature). The SVD of F/F0 on a 513 x 300 (c, log mu)
+    grid, mu in [1.02, 4]; rank 8 is exact to 5e-5 relative (tests/test_inverse_forward.py)."""
+
+    c_grid: np.ndarray
+    phi: np.ndarray
+    """(R, len(c_grid))."""
+    log_mu: np.ndarray
+    psi: np.ndarray
+    """(R, len(log_mu))."""
+
+    @classmethod
+    def build(cls, rank: int = 8) -> "FresnelBasis":
+        c = np.linspace(0.0, 1.0, 513)
+        mu = np.geomspace(1.02, 4.0, 300)
+        f = np.stack([basis.fresnel_dielectric(c, m) / basis.fresnel_dielectric(1.0, m) for m in mu], axis=1)
+        u, sv, vt = np.linalg.svd(f, full_matrices=False)
+        return cls(c, (u[:, :rank] * sv[:rank]).T.copy(), np.log(mu), vt[:rank].copy())
+
+    def phi_at(self, cos: np.ndarray) -> np.ndarray:
+        """(R, ...) phi_q at cosines `cos` in [0, 1] (linear interpolation on the uniform grid)."""
+        x = np.clip(cos, 0.0, 1.0) * (len(self.c_grid) - 1)
+        i0 = np.minimum(x.astype(np.int64), len(self.c_grid) - 2)
+        f = (x - i0)[None]
+        return self.phi[:, i0] * (1.0 - f) + self.phi[:, i0 + 1] * f
+
+    def psi_at(self, ior: float) -> np.ndarray:
+        """(R,) F(1, mu) psi_q(mu)."""
+        lm = math.log(ior)
+        if not self.log_mu[0] <= lm <= self.log_mu[-1]:
+            raise ValueError(f"ior {ior} outside the tabulated range [1.02, 4]")
+        f0 = float(basis.fresnel_dielectric(np.array(1.0), ior))
+        return f0 * np.array([np.interp(lm, self.log_mu, p) for p in self.psi])
+
+
+_FRESNEL: list[FresnelBasis] = []
+
+
+def fresnel_basis() -> FresnelBasis:
+    if not _FRESNEL:
+        _FRESNEL.append(FresnelBasis.build())
+    return _FRESNEL[0]
+
+
 @dataclass
 class SpecularTerms:
-    """Everything of S(n, wo; alpha, ior) that does not depend on ior, for a fixed alpha.
-
-    S_c = sum_k F(cos_k; ior) weight_k radiance_kc over lobe nodes and point lights.
-    """
+    """S(n, wo; alpha, ior) for a fixed alpha and any ior: S = sum_q psi_q(ior) parts[q]."""
 
     alpha: float
-    cos_dh: np.ndarray
-    """(N, K) wo.h of each node (the Fresnel angle)."""
-    weight: np.ndarray
-    """(N, K) quadrature weight x G x Jacobian (0 where occluded or below the horizon)."""
-    radiance: np.ndarray
-    """(N, K, 3) float32 incident radiance of each node (point lights: their power)."""
-    wi: np.ndarray | None = None
-    """(N, K, 3) node directions (kept only when a lighting basis needs them)."""
+    parts: np.ndarray
+    """(R, N, 3) integrals of phi_q(wo.h) against the lobe (see FresnelBasis)."""
 
     def evaluate(self, ior: float) -> np.ndarray:
         """S (N, 3) for the given relative index."""
-        f = basis.fresnel_dielectric(self.cos_dh, ior) * self.weight
-        return np.einsum("nk,nkc->nc", f.astype(np.float32), self.radiance, optimize=True).astype(np.float64)
+        return np.tensordot(fresnel_basis().psi_at(ior), self.parts, axes=1)
+
+    def derivative_ior(self, ior: float, step: float = 1e-4) -> np.ndarray:
+        """dS/d(ior) (N, 3) by central differences of the (smooth) Fresnel basis."""
+        return (self.evaluate(ior + step) - self.evaluate(ior - step)) / (2 * step)
+
+
+def _lookup(image: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Bilinear lat-long lookup, as pipeline.reflect.latlong.latlong_lookup, on flat
+    indices (one gather per corner), for the millions of lobe nodes."""
+    h, w = image.shape[:2]
+    flat = image.reshape(h * w, -1)
+    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    row = np.clip(np.arccos(np.clip(z, -1.0, 1.0)) * (h / math.pi) - 0.5, 0.0, h - 1.0)
+    col = np.arctan2(y, x) * (w / (2 * math.pi)) - 0.5
+    r0 = np.minimum(row.astype(np.int64), h - 1)
+    r1 = np.minimum(r0 + 1, h - 1)
+    fr = (row - r0)[..., None]
+    c0f = np.floor(col)
+    fc = (col - c0f)[..., None]
+    c0 = np.mod(c0f.astype(np.int64), w)
+    c1 = np.mod(c0 + 1, w)
+    top = flat[r0 * w + c0] * (1.0 - fc) + flat[r0 * w + c1] * fc
+    bottom = flat[r1 * w + c0] * (1.0 - fc) + flat[r1 * w + c1] * fc
+    return top * (1.0 - fr) + bottom * fr
+
+
+def _accumulate(cos_dh: np.ndarray, weight: np.ndarray, radiance: np.ndarray) -> np.ndarray:
+    """(R, N, 3): sum_k phi_q(cos_dh) weight radiance over the node axis."""
+    phi = fresnel_basis().phi_at(cos_dh) * weight[None]  # (R, N, K)
+    return np.matmul(phi.transpose(1, 0, 2), radiance).transpose(1, 0, 2)
 
 
 def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: ForwardConf
@@ -253,38 +317,42 @@ def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: For
     return wi, cos_dh, weight
 
 
-def specular_terms(env: Environment | None, normals: np.ndarray, wo: np.ndarray, alpha: float,
+def specular_terms(env: Environment, normals: np.ndarray, wo: np.ndarray, alpha: float,
                    conf: ForwardConf = ForwardConf(), vis: Visibility | None = None,
-                   rows: np.ndarray | None = None, keep_dirs: bool = False) -> SpecularTerms:
-    """SpecularTerms for samples (normals, wo: (N, 3)) under `env` (None: directions only, no radiance)."""
+                   rows: np.ndarray | None = None, chunk: int = 16384) -> SpecularTerms:
+    """SpecularTerms for samples (normals, wo: (N, 3)) under `env`, in chunks of `chunk` samples."""
     normals = np.asarray(normals, dtype=np.float64)
     wo = np.asarray(wo, dtype=np.float64)
-    rows = np.arange(len(normals)) if rows is None else rows
-    wi, cos_dh, weight = lobe_directions(normals, wo, alpha, conf)
-    if vis is not None:
-        weight = weight * vis.visible(rows[:, None], vis.nearest(wi))
-    if env is None:
-        return SpecularTerms(alpha, cos_dh, weight, np.zeros(weight.shape + (3,), np.float32), wi)
-    radiance = basis.latlong_lookup(env.remainder, wi).astype(np.float32)
-    if len(env.light_dirs):
-        lw = env.light_dirs
-        cos_i = normals @ lw.T  # (N, P)
-        h = lw[None, :, :] + wo[:, None, :]
-        h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
-        cos_h = np.einsum("npc,nc->np", h, normals)
-        cos_dhl = np.einsum("npc,pc->np", h, lw)
-        cos_o = np.sum(normals * wo, axis=-1)
-        # f_s cos_i without Fresnel: D G / (4 n.wo), times the light's power.
-        wl = (basis.beckmann_d(cos_h, alpha) * basis.smith_g1_beckmann(cos_i, alpha)
-              * basis.smith_g1_beckmann(cos_o, alpha)[:, None] / (4.0 * np.maximum(cos_o, 1e-6)[:, None]))
-        wl = np.where((cos_i > 0) & (cos_o[:, None] > 0), wl, 0.0)
+    n = len(normals)
+    rows = np.arange(n) if rows is None else rows
+    parts = np.empty((fresnel_basis().phi.shape[0], n, 3))
+    rem = env.remainder
+    for s in range(0, n, chunk):
+        sl = slice(s, min(n, s + chunk))
+        nn, vv, rr = normals[sl], wo[sl], rows[sl]
+        wi, cos_dh, weight = lobe_directions(nn, vv, alpha, conf)
         if vis is not None:
-            wl = wl * vis.visible(rows[:, None], vis.nearest(lw)[None, :])
-        cos_dh = np.concatenate([cos_dh, cos_dhl], axis=1)
-        weight = np.concatenate([weight, wl], axis=1)
-        radiance = np.concatenate([radiance, np.broadcast_to(env.light_power.astype(np.float32)[None],
-                                                            (len(normals),) + env.light_power.shape)], axis=1)
-    return SpecularTerms(alpha, cos_dh, weight, radiance, wi if keep_dirs else None)
+            weight = weight * vis.visible(rr[:, None], vis.nearest(wi))
+        radiance = _lookup(rem, wi)
+        acc = _accumulate(cos_dh, weight, radiance)
+        if len(env.light_dirs):
+            lw = env.light_dirs
+            cos_i = nn @ lw.T  # (n, P)
+            h = lw[None, :, :] + vv[:, None, :]
+            h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+            cos_h = np.einsum("npc,nc->np", h, nn)
+            cos_dhl = np.einsum("npc,pc->np", h, lw)
+            cos_o = np.sum(nn * vv, axis=-1)
+            # f_s cos_i without Fresnel: D G / (4 n.wo), times the light's power below.
+            wl = (basis.beckmann_d(cos_h, alpha) * basis.smith_g1_beckmann(cos_i, alpha)
+                  * basis.smith_g1_beckmann(cos_o, alpha)[:, None] / (4.0 * np.maximum(cos_o, 1e-6)[:, None]))
+            wl = np.where((cos_i > 0) & (cos_o[:, None] > 0), wl, 0.0)
+            if vis is not None:
+                wl = wl * vis.visible(rr[:, None], vis.nearest(lw)[None, :])
+            phi = fresnel_basis().phi_at(cos_dhl) * wl[None]
+            acc += phi @ env.light_power
+        parts[:, sl] = acc
+    return SpecularTerms(alpha, parts)
 
 
 def render(env: Environment, normals: np.ndarray, wo: np.ndarray, kd: np.ndarray, ks: np.ndarray,

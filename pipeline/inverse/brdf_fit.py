@@ -1,0 +1,220 @@
+"""Known lighting -> BRDF: kd (per texel), ks, roughness, ior from radiance samples.
+
+Variable projection (Golub & Pereyra 1973): for a given roughness alpha and ior mu the
+model B_c = kd_c(texel) E_c / pi + ks_c S_c(alpha, mu) is linear in kd and ks, solved
+per channel in closed form with non-negativity (texel albedos eliminated by their
+normal equations, then ks; a negative coefficient is clamped to 0 and the other
+re-solved). The weighted residual of that solution is minimized over mu (inner,
+bounded Brent, cheap: mu only changes the Fresnel factor of precomputed lobe nodes)
+and alpha (outer: a log-spaced grid, then bounded Brent on log alpha around the best
+grid point). Weights are 1/variance times the gathered sample weight, times robust
+Huber weights from an IRLS loop (Holland & Welsch 1977) so that clipped or
+misregistered samples do not pull the fit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from .forward import Environment, ForwardConf, specular_terms
+from .samples import SampleSet
+
+
+@dataclass(frozen=True)
+class BrdfFitConf:
+    """Options of the BRDF fit under known lighting."""
+
+    roughness_min: float = 0.02
+    """Smallest roughness (Beckmann RMS slope) searched."""
+    roughness_max: float = 1.0
+    """Largest roughness searched."""
+    ior_min: float = 1.05
+    """Smallest relative index of refraction searched."""
+    ior_max: float = 3.0
+    """Largest relative index searched."""
+    roughness_grid: int = 7
+    """Log-spaced roughness values tried before the Brent refinement."""
+    roughness_xtol: float = 0.003
+    """Refinement tolerance in log(roughness) (0.3 % relative)."""
+    huber_k: float = 2.0
+    """Huber threshold in robust standard deviations of the standardized residual."""
+    irls_iterations: int = 2
+    """Robust reweighting passes after the first fit (0: plain weighted least squares)."""
+
+
+@dataclass
+class BrdfFit:
+    """A fitted lambert(+beckmann) material and its residuals on the fit samples."""
+
+    model: str
+    kd: np.ndarray
+    """(T, 3) albedo per texel (T = 1 for a homogeneous object)."""
+    ks: np.ndarray
+    """(3,) specular coefficient (0 for lambert)."""
+    roughness: float
+    ior: float
+    rss: float
+    """Weighted residual sum of squares (robust weights included)."""
+    robust: np.ndarray
+    """(N,) final robust weights in [0, 1]."""
+    evaluations: int = 0
+    history: list = field(default_factory=list)
+    """(roughness, ior, rss) of every outer evaluation."""
+
+
+def solve_linear(e: np.ndarray, s: np.ndarray | None, b: np.ndarray, w: np.ndarray,
+                 texel: np.ndarray, n_texels: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Non-negative weighted LS for kd (T, 3) and ks (3,) in b = kd[texel] e / pi + ks s.
+
+    e, s, b, w: (N, 3) irradiance, specular integral (None: lambert), radiance, weights.
+    texel: (N,) int in [0, T). Returns kd, ks, weighted RSS.
+    """
+    ep = e / math.pi
+    kd = np.zeros((n_texels, 3))
+    ks = np.zeros(3)
+    for c in range(3):
+        wc = w[:, c]
+        a_t = np.bincount(texel, wc * ep[:, c] ** 2, n_texels)
+        bt = np.bincount(texel, wc * ep[:, c] * b[:, c], n_texels)
+        safe = np.where(a_t > 0, a_t, 1.0)
+        if s is not None:
+            c_t = np.bincount(texel, wc * ep[:, c] * s[:, c], n_texels)
+            d = np.sum(wc * s[:, c] ** 2)
+            e_ = np.sum(wc * s[:, c] * b[:, c])
+            den = d - np.sum(np.where(a_t > 0, c_t ** 2 / safe, 0.0))
+            k = (e_ - np.sum(np.where(a_t > 0, c_t * bt / safe, 0.0))) / den if den > 0 else 0.0
+            k = max(k, 0.0)
+            kdc = np.where(a_t > 0, (bt - k * c_t) / safe, 0.0)
+            if np.any(kdc < 0):
+                neg = kdc < 0
+                kdc[neg] = 0.0
+                # ks alone against the residual of the texels held at zero albedo and the others.
+                num = e_ - np.sum(kdc * c_t)
+                k = max(num / d, 0.0) if d > 0 else 0.0
+                kdc = np.where(a_t > 0, np.maximum((bt - k * c_t) / safe, 0.0), 0.0)
+            ks[c] = k
+        else:
+            kdc = np.where(a_t > 0, np.maximum(bt / safe, 0.0), 0.0)
+        kd[:, c] = kdc
+    pred = kd[texel] * ep + (ks * s if s is not None else 0.0)
+    return kd, ks, float(np.sum(w * (b - pred) ** 2))
+
+
+def robust_weights(residual: np.ndarray, w: np.ndarray, k: float) -> np.ndarray:
+    """Huber weights (N,) from residuals (N, 3) and LS weights (N, 3).
+
+    The per-sample standardized residual z = sqrt(mean_c w r^2) is scaled by its robust
+    spread 1.4826 MAD (so model error and noise both set the scale); weight min(1, k/|z|).
+    """
+    z = np.sqrt(np.mean(w * residual ** 2, axis=1))
+    scale = 1.4826 * np.median(z)
+    if not np.isfinite(scale) or scale <= 0:
+        return np.ones(len(z))
+    return np.minimum(1.0, k * scale / np.maximum(z, 1e-300))
+
+
+class BrdfProblem:
+    """The fit's precomputed state: irradiance per sample and lobe terms per roughness."""
+
+    def __init__(self, env: Environment, samples: SampleSet, texel: np.ndarray, n_texels: int,
+                 fconf: ForwardConf = ForwardConf()):
+        self.env, self.samples, self.texel, self.n_texels, self.fconf = env, samples, texel, n_texels, fconf
+        self.e = env.irradiance(samples.normal, samples.vis)
+        self.w0 = samples.fit_weights()
+        self._terms: dict[float, object] = {}
+
+    def terms(self, alpha: float):
+        key = round(float(alpha), 12)
+        if key not in self._terms:
+            if len(self._terms) > 6:
+                self._terms.pop(next(iter(self._terms)))
+            self._terms[key] = specular_terms(self.env, self.samples.normal, self.samples.view, alpha,
+                                              self.fconf, self.samples.vis)
+        return self._terms[key]
+
+    def specular(self, alpha: float, ior: float) -> np.ndarray:
+        return self.terms(alpha).evaluate(ior)
+
+    def solve(self, alpha: float | None, ior: float | None, robust: np.ndarray):
+        w = self.w0 * robust[:, None]
+        s = None if alpha is None else self.specular(alpha, ior)
+        kd, ks, rss = solve_linear(self.e, s, self.samples.radiance, w, self.texel, self.n_texels)
+        return kd, ks, rss, s
+
+    def predict(self, kd: np.ndarray, ks: np.ndarray, alpha: float | None, ior: float | None) -> np.ndarray:
+        b = kd[self.texel] * self.e / math.pi
+        if alpha is not None and np.any(ks > 0):
+            b = b + ks * self.specular(alpha, ior)
+        return b
+
+
+def _best_ior(problem: BrdfProblem, alpha: float, robust: np.ndarray, conf: BrdfFitConf) -> tuple[float, float]:
+    res = minimize_scalar(lambda mu: problem.solve(alpha, mu, robust)[2], bounds=(conf.ior_min, conf.ior_max),
+                          method="bounded", options={"xatol": 2e-3})
+    # The bounded search never evaluates the ends; an ior at the bound is common (F flat in mu).
+    best = (float(res.x), float(res.fun))
+    for mu in (conf.ior_min, conf.ior_max):
+        r = problem.solve(alpha, mu, robust)[2]
+        if r < best[1]:
+            best = (mu, r)
+    return best
+
+
+def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf(),
+             start: tuple[float, float] | None = None) -> BrdfFit:
+    """Fit `model` ("lambert" or "lambert+beckmann") by variable projection with IRLS.
+
+    `start` (roughness, ior) restricts the first search to around that point (used by
+    the factorization's later rounds).
+    """
+    n = len(problem.samples)
+    robust = np.ones(n)
+    history: list = []
+    if model == "lambert":
+        kd, ks, rss, _ = problem.solve(None, None, robust)
+        for _ in range(conf.irls_iterations):
+            resid = problem.samples.radiance - problem.predict(kd, ks, None, None)
+            robust = robust_weights(resid, problem.w0, conf.huber_k)
+            kd, ks, rss, _ = problem.solve(None, None, robust)
+        return BrdfFit("lambert", kd, np.zeros(3), float("nan"), float("nan"), rss, robust, 1, history)
+    if model != "lambert+beckmann":
+        raise ValueError(f"unknown BRDF model {model!r}; valid: lambert, lambert+beckmann")
+
+    lo, hi = math.log(conf.roughness_min), math.log(conf.roughness_max)
+
+    def outer(log_alpha: float) -> float:
+        alpha = math.exp(log_alpha)
+        mu, rss = _best_ior(problem, alpha, robust, conf)
+        history.append((alpha, mu, rss))
+        return rss
+
+    def search(a_lo: float, a_hi: float, grid: int) -> float:
+        xs = np.linspace(a_lo, a_hi, grid)
+        vals = [outer(x) for x in xs]
+        i = int(np.argmin(vals))
+        lo_i, hi_i = xs[max(i - 1, 0)], xs[min(i + 1, grid - 1)]
+        if hi_i - lo_i < 1e-9:
+            return float(xs[i])
+        res = minimize_scalar(outer, bounds=(lo_i, hi_i), method="bounded", options={"xatol": conf.roughness_xtol})
+        return float(res.x) if res.fun <= vals[i] else float(xs[i])
+
+    if start is None:
+        log_alpha = search(lo, hi, conf.roughness_grid)
+    else:
+        c = math.log(start[0])
+        log_alpha = search(max(lo, c - 0.4), min(hi, c + 0.4), 3)
+    for _ in range(conf.irls_iterations):
+        alpha = math.exp(log_alpha)
+        mu, _ = _best_ior(problem, alpha, robust, conf)
+        kd, ks, _, _ = problem.solve(alpha, mu, robust)
+        resid = problem.samples.radiance - problem.predict(kd, ks, alpha, mu)
+        robust = robust_weights(resid, problem.w0, conf.huber_k)
+        log_alpha = search(max(lo, log_alpha - 0.15), min(hi, log_alpha + 0.15), 3)
+    alpha = math.exp(log_alpha)
+    mu, _ = _best_ior(problem, alpha, robust, conf)
+    kd, ks, rss, _ = problem.solve(alpha, mu, robust)
+    return BrdfFit("lambert+beckmann", kd, ks, alpha, mu, rss, robust, len(history), history)

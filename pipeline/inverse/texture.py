@@ -1,0 +1,38 @@
+"""Textured objects: samples to texels, and the per-texel albedo as an image.
+
+UV follows OBJ: (0, 0) is the image's bottom-left corner, so texel row = (1 - v) H.
+Texels with too few samples take the object's mean albedo (and are counted), so the
+written texture never holds NaN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def texel_index(uv: np.ndarray, size: int) -> np.ndarray:
+    """(N,) int texel of each uv (N, 2) in a size x size texture (row-major); -1 where uv is NaN."""
+    ok = np.all(np.isfinite(uv), axis=1)
+    u = np.clip(np.where(ok, uv[:, 0], 0.0), 0.0, 1.0 - 1e-9)
+    v = np.clip(np.where(ok, uv[:, 1], 0.0), 0.0, 1.0 - 1e-9)
+    col = (u * size).astype(np.int64)
+    row = ((1.0 - v) * size).astype(np.int64).clip(0, size - 1)
+    return np.where(ok, row * size + col, -1)
+
+
+def texture_image(kd: np.ndarray, counts: np.ndarray, size: int, min_count: int) -> tuple[np.ndarray, int]:
+    """(size, size, 3) albedo image from per-texel kd (T, 3) and sample counts (T,);
+    texels with fewer than `min_count` samples get the count-weighted mean. Returns the
+    image and how many texels were filled that way."""
+    good = counts >= min_count
+    mean = (kd[good] * counts[good, None]).sum(0) / max(counts[good].sum(), 1) if good.any() else np.zeros(3)
+    out = np.where(good[:, None], kd, mean[None])
+    return out.reshape(size, size, 3), int((~good).sum())
+
+
+def sample_texture(image: np.ndarray, uv: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """(N, 3) albedo at uv (N, 2) by nearest texel; `fallback` (3,) where uv is NaN."""
+    size = image.shape[0]
+    idx = texel_index(uv, size)
+    flat = image.reshape(-1, 3)
+    return np.where((idx >= 0)[:, None], flat[np.maximum(idx, 0)], fallback[None])

@@ -1,0 +1,101 @@
+"""Standard errors and identifiability of a BRDF fit (Gauss-Newton covariance).
+
+Parameters: kd per texel and channel, and the shared ks (3), roughness, ior. The
+information matrix J^T W J (W = robust weight / noise variance, gathered sample weights
+left out: only the samples actually used carry information) has a diagonal kd block,
+so the shared block's covariance is the inverse of its Schur complement, and each
+texel albedo's variance is its own term plus the propagated shared covariance.
+Everything is scaled by the reduced chi^2 (residual chi^2 / degrees of freedom), so
+model error widens the error bars instead of hiding (Press et al., Numerical Recipes
+3rd ed., sec. 15.4-15.5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .brdf_fit import BrdfFit, BrdfProblem
+from .forward import specular_terms
+
+
+@dataclass
+class FitUncertainty:
+    kd_se: np.ndarray
+    """(T, 3) standard error of each texel albedo."""
+    shared_names: list
+    """Names of the shared parameters, in covariance order."""
+    shared_cov: np.ndarray
+    """(p, p) covariance of the shared parameters."""
+    condition: float
+    """Condition number of the correlation-normalized information matrix."""
+    reduced_chi2: float
+    dof: int
+
+
+def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3) -> FitUncertainty:
+    """Gauss-Newton covariance at `fit` on the problem's samples (relative step for d/d roughness)."""
+    s = problem.samples
+    w = s.fit_weights() / s.weight[:, None] * fit.robust[:, None]
+    ep = problem.e / math.pi
+    texel, t = problem.texel, problem.n_texels
+    pred = problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,
+                           None if fit.model == "lambert" else fit.ior)
+    resid = s.radiance - pred
+    chi2 = float(np.sum(w * resid ** 2))
+    if fit.model == "lambert":
+        cols = np.zeros((len(s), 3, 0))
+        names: list = []
+    else:
+        a = fit.roughness
+        sp = specular_terms(problem.env, s.normal, s.view, a * (1 + step), problem.fconf, s.vis).evaluate(fit.ior)
+        sm = specular_terms(problem.env, s.normal, s.view, a * (1 - step), problem.fconf, s.vis).evaluate(fit.ior)
+        terms = problem.terms(a)
+        spec = terms.evaluate(fit.ior)
+        cols = np.zeros((len(s), 3, 5))
+        for c in range(3):
+            cols[:, c, c] = spec[:, c]
+        cols[:, :, 3] = fit.ks * (sp - sm) / (2 * a * step)
+        cols[:, :, 4] = fit.ks * terms.derivative_ior(fit.ior)
+        names = ["ks_r", "ks_g", "ks_b", "roughness", "ior"]
+    p = cols.shape[2]
+    kd_used = np.zeros((t, 3), bool)
+    m_kk = np.zeros((t, 3))
+    m_kt = np.zeros((t, 3, p))
+    m_tt = np.zeros((p, p))
+    for c in range(3):
+        m_kk[:, c] = np.bincount(texel, w[:, c] * ep[:, c] ** 2, t)
+        for j in range(p):
+            m_kt[:, c, j] = np.bincount(texel, w[:, c] * ep[:, c] * cols[:, c, j], t)
+        m_tt += (cols[:, c, :] * w[:, c:c + 1]).T @ cols[:, c, :]
+    kd_used = (m_kk > 0) & (fit.kd > 0)
+    n_par = int(kd_used.sum()) + p
+    dof = max(3 * len(s) - n_par, 1)
+    red = chi2 / dof
+    safe = np.where(kd_used, m_kk, 1.0)
+    schur = m_tt - np.einsum("tcj,tck->jk", m_kt * kd_used[..., None], m_kt / safe[..., None])
+    if p:
+        scale = np.sqrt(np.maximum(np.diag(schur), 1e-300))
+        corr = schur / np.outer(scale, scale)
+        ev = np.linalg.eigvalsh(corr)
+        cond = float(ev[-1] / max(ev[0], 1e-300 * ev[-1])) if ev[-1] > 0 else float("inf")
+        cov = red * np.linalg.pinv(corr, rcond=1e-14) / np.outer(scale, scale)
+    else:
+        cov = np.zeros((0, 0))
+        cond = 1.0
+    u = m_kt / safe[..., None]
+    kd_var = red / safe + np.einsum("tcj,jk,tck->tc", u, cov, u)
+    kd_se = np.where(kd_used, np.sqrt(np.maximum(kd_var, 0.0)), np.where(m_kk > 0, np.sqrt(red / safe), np.inf))
+    if t == 1 and p:
+        # Homogeneous: the full information matrix's condition number (kd included).
+        full = np.zeros((3 + p, 3 + p))
+        full[:3, :3] = np.diag(m_kk[0])
+        full[:3, 3:] = m_kt[0]
+        full[3:, :3] = m_kt[0].T
+        full[3:, 3:] = m_tt
+        sc = np.sqrt(np.maximum(np.diag(full), 1e-300))
+        ev = np.linalg.eigvalsh(full / np.outer(sc, sc))
+        cond = float(ev[-1] / max(ev[0], 1e-300 * ev[-1]))
+    return FitUncertainty(kd_se, names, cov, cond, red, dof)

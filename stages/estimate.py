@@ -1,0 +1,356 @@
+"""Stage estimate: material and lighting, with error bars, from OUT/gather/samples.npz.
+
+Which inverse problem is solved follows from the capture:
+- known lighting ([lighting] envmap, or probe -> OUT/calib/probe.exr): the BRDF by
+  variable projection (pipeline.inverse.brdf_fit), for each candidate model
+  (lambert, lambert+beckmann) and texture (homogeneous, per texel) that
+  capture.toml [material] allows, chosen by BIC (pipeline.inverse.select);
+- unknown lighting: the albedo and the lighting to SH order 2, up to one scale per
+  channel (pipeline.inverse.lighting_fit, Lambertian). A specular object under
+  unknown lighting is reported with that model's limits as warnings.
+
+Outputs: OUT/material.json, OUT/lighting.json, OUT/lighting.exr (CAPTURE.md),
+OUT/kd.exr for textured objects, OUT/estimate/estimate.json (record, selection
+evidence, covariance, condition numbers, residuals, timings) and
+OUT/estimate/render/<view>.exr, each view re-rendered from gather/maps/<view>.npz
+(occlusion is not in the maps, so the re-render is unoccluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.capture import Capture, load_capture
+from pipeline.errors import CaptureError
+from pipeline.files import write_exr, write_json
+from pipeline.inverse import forward, select, texture
+from pipeline.inverse.basis import clamped_cosine_coeffs, downsample_latlong, sh_eval, sh_orders
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf
+from pipeline.inverse.lighting_fit import GAUGE_L00, fit_diffuse_lighting
+from pipeline.inverse.samples import load_samples, stratified_subset
+from pipeline.inverse.uncertainty import brdf_uncertainty
+from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
+from pipeline.stage import StageResult, fingerprint, log, up_to_date, write_record
+
+
+@dataclass(frozen=True)
+class Conf:
+    """Options of the estimate stage."""
+
+    max_fit_samples: int = 8000
+    """Samples (stratified over photos) the nonlinear fit runs on; more only narrows error bars."""
+    map_height: int = 64
+    """Rows the known lighting map is downsampled to before the forward model (a power of 2 dividing H)."""
+    sh_order: int = 8
+    """Order of the SH coefficients written to lighting.json for known lighting."""
+    texture_size: int = 32
+    """Texels per side of kd.exr for textured objects."""
+    min_texel_samples: int = 3
+    """Texels with fewer samples take the mean albedo."""
+    max_rel_se: float = 0.1
+    """A parameter whose relative standard error exceeds this is reported as not identifiable."""
+    min_grazing_deg: float = 60.0
+    """ior is determined only if some view is at least this far from the normal."""
+    render: bool = True
+    """Re-render every view from gather/maps for the report."""
+    render_lobe: tuple[int, int] = (4, 6)
+    """Lobe nodes (radial, azimuth) for the re-renders (cheaper than the fit's)."""
+    forward: forward.ForwardConf = field(default_factory=forward.ForwardConf)
+    """Resolution of the forward model used by the fit."""
+    fit: BrdfFitConf = field(default_factory=BrdfFitConf)
+    """Search ranges and robust weighting of the BRDF fit."""
+    seed: int = 0
+    """Seed of the stratified fit subsample."""
+
+
+PRESETS: dict[str, Conf] = {
+    "default": Conf(),
+    "fast": Conf(max_fit_samples=3000, map_height=32, forward=forward.ForwardConf(lobe_radial=4, lobe_azimuth=6)),
+    "full": Conf(max_fit_samples=30000, forward=forward.ForwardConf(lobe_radial=10, lobe_azimuth=16)),
+}
+
+
+def _known_lighting(capture: Capture, out_dir: Path) -> tuple[np.ndarray | None, Path | None]:
+    lc = capture.conf.lighting
+    if capture.envmap is not None:
+        return load_envmap(capture.envmap, lc.scale, lc.rotation_deg), capture.envmap
+    if capture.probe is not None:
+        probe = out_dir / "calib" / "probe.exr"
+        if not probe.is_file():
+            raise CaptureError(f"{probe}: missing; capture.toml names a probe, run `python -m pipeline calib probe` "
+                               "(make run does) before estimate")
+        return load_envmap(probe, lc.scale, lc.rotation_deg), probe
+    return None, None
+
+
+def _fit_height(image: np.ndarray, height: int) -> np.ndarray:
+    h = image.shape[0]
+    while h > height and h % 2 == 0:
+        h //= 2
+    return downsample_latlong(image, h, 2 * h) if h < image.shape[0] else image
+
+
+def _grazing_deg(samples) -> float:
+    cos = np.sum(samples.normal * samples.view, axis=1)
+    return float(np.degrees(np.arccos(np.clip(np.percentile(cos, 1), -1, 1))))
+
+
+def _candidates(capture: Capture, samples) -> tuple[list[str], list[bool]]:
+    mc = capture.conf.material
+    models = ["lambert", "lambert+beckmann"] if mc.model == "auto" else [mc.model]
+    has_uv = float(np.mean(np.all(np.isfinite(samples.uv), axis=1))) > 0.9
+    if mc.textured == "true" and not has_uv:
+        raise CaptureError(f"{capture.root / 'capture.toml'} [material] textured = true, but the samples have no UVs; "
+                           "give the mesh texture coordinates (OBJ vt) or set textured = \"auto\"")
+    textured = [True] if mc.textured == "true" else [False] if mc.textured == "false" or not has_uv else [False, True]
+    return models, textured
+
+
+def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, samples, warnings: list[str]):
+    """Fit every candidate on the subsample, choose by BIC, and compute error bars."""
+    models, textured = _candidates(capture, samples)
+    fits = {}
+    for tex in textured:
+        if tex:
+            texel = texture.texel_index(samples.uv, conf.texture_size)
+            ok = texel >= 0
+            texel = np.where(ok, texel, 0)
+            n_texels = conf.texture_size ** 2
+        else:
+            texel, n_texels = np.zeros(len(samples), np.int64), 1
+        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward)
+        for model in models:
+            t0 = time.perf_counter()
+            fit = fit_brdf(problem, model, conf.fit)
+            fits[(model, tex)] = (problem, fit, time.perf_counter() - t0)
+    # Compare every candidate with the same robust weights (those of the richest fit).
+    richest = max(fits, key=lambda k: (k[0] == "lambert+beckmann", k[1]))
+    common = fits[richest][1].robust
+    cands = {}
+    for (model, tex), (problem, fit, _) in fits.items():
+        alpha = None if model == "lambert" else fit.roughness
+        ior = None if model == "lambert" else fit.ior
+        pred = problem.predict(fit.kd, fit.ks, alpha, ior)
+        rss = float(np.sum(problem.w0 * common[:, None] * (samples.radiance - pred) ** 2))
+        k = select.MODEL_PARAMETERS[model] + 3 * int(np.sum(np.bincount(problem.texel, minlength=problem.n_texels) > 0))
+        cands[f"{model}{' textured' if tex else ''}"] = (rss, k)
+    name, scores = select.choose(cands, 3 * len(samples))
+    key = next(k for k in fits if f"{k[0]}{' textured' if k[1] else ''}" == name)
+    problem, fit, seconds = fits[key]
+    unc = brdf_uncertainty(problem, fit)
+    evidence = {"criterion": "BIC (unknown noise scale), n = 3 x fit samples, common robust weights",
+                "chosen": name, "bic": scores, "rss": {k: v[0] for k, v in cands.items()},
+                "parameters": {k: v[1] for k, v in cands.items()},
+                "fit_seconds": {f"{m}{' textured' if t else ''}": s for (m, t), (_, _, s) in fits.items()}}
+    return key, problem, fit, unc, evidence
+
+
+def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool) -> dict:
+    model, tex = key
+    counts = np.bincount(problem.texel, minlength=problem.n_texels)
+    w = counts / max(counts.sum(), 1)
+    kd_mean = (fit.kd * w[:, None]).sum(0)
+    kd_se = np.sqrt(((unc.kd_se ** 2) * w[:, None] ** 2).sum(0)) if tex else unc.kd_se[0]
+    ident = {"kd": bool(np.all(kd_se <= conf.max_rel_se * np.maximum(kd_mean, 1e-12)))}
+    if not ident["kd"]:
+        warnings.append(f"kd is poorly determined (standard errors {np.round(kd_se, 4).tolist()} for "
+                        f"{np.round(kd_mean, 4).tolist()}): too few samples or too little light")
+    out = {"model": model, "kd": kd_mean.tolist()}
+    unc_out = {"kd": kd_se.tolist()}
+    if model == "lambert":
+        out.update(ks=[0.0, 0.0, 0.0], roughness=None, ior=None)
+        unc_out.update(ks=None, roughness=None, ior=None)
+        ident.update(ks=False, roughness=False, ior=False)
+        warnings.append("no specular reflection detected (lambert chosen): ks is 0 and roughness, ior are "
+                        "not determined")
+    else:
+        se = np.sqrt(np.maximum(np.diag(unc.shared_cov), 0.0))
+        ks_se, a_se, mu_se = se[:3], float(se[3]), float(se[4])
+        out.update(ks=fit.ks.tolist(), roughness=fit.roughness, ior=fit.ior)
+        grazing = _grazing_deg(samples)
+        ident["roughness"] = bool(a_se <= conf.max_rel_se * fit.roughness)
+        ident["ior"] = bool(mu_se <= conf.max_rel_se * fit.ior and grazing >= conf.min_grazing_deg)
+        ident["ks"] = bool(np.all(ks_se <= conf.max_rel_se * np.maximum(fit.ks, 1e-12))) and ident["ior"]
+        if not ident["roughness"]:
+            warnings.append(f"roughness is ill-conditioned (standard error {a_se:.3g} for {fit.roughness:.3g}): "
+                            "soft lighting or weak highlights do not constrain the lobe width")
+        if grazing < conf.min_grazing_deg:
+            warnings.append(f"ior is not determined: no grazing views (largest view angle from the normal "
+                            f"{grazing:.0f} deg < {conf.min_grazing_deg:.0f}); ks and ior trade off, only "
+                            "ks x F0(ior) is measured")
+        elif not ident["ior"]:
+            warnings.append(f"ior is ill-conditioned (standard error {mu_se:.3g} for {fit.ior:.3g}); ks and ior "
+                            "trade off, only ks x F0(ior) is well measured")
+        unc_out.update(ks=ks_se.tolist() if ident["ks"] else None,
+                       roughness=a_se if ident["roughness"] else None,
+                       ior=mu_se if ident["ior"] else None)
+    out["uncertainty"] = unc_out
+    out["identifiable"] = ident
+    out["scale_known"] = scale_known
+    if tex:
+        out["kd_texture"] = "kd.exr"
+    return out
+
+
+def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warnings: list[str]) -> dict[str, str]:
+    maps_dir = out_dir / "gather" / "maps"
+    outputs = {}
+    if not maps_dir.is_dir():
+        warnings.append(f"{maps_dir}: missing, no re-renders written (run gather)")
+        return outputs
+    rconf = dataclasses.replace(conf.forward, lobe_radial=conf.render_lobe[0], lobe_azimuth=conf.render_lobe[1])
+    kd = np.asarray(material["kd"])
+    ks = np.asarray(material["ks"])
+    for path in sorted(maps_dir.glob("*.npz")):
+        m = np.load(path)
+        normal = np.asarray(m["normal"], dtype=np.float64)
+        h, w = normal.shape[:2]
+        mask = np.asarray(m["object"] if "object" in m.files else m["hit"], bool) & np.all(np.isfinite(normal), -1)
+        idx = np.nonzero(mask.ravel())[0]
+        img = np.zeros((h * w, 3), np.float32)
+        if len(idx):
+            n = normal.reshape(-1, 3)[idx]
+            v = np.asarray(m["view"], dtype=np.float64).reshape(-1, 3)[idx]
+            good = np.sum(n * v, axis=1) > 0
+            kdp = kd
+            if kd_image is not None:
+                kdp = texture.sample_texture(kd_image, np.asarray(m["uv"], dtype=np.float64).reshape(-1, 2)[idx], kd)
+            if material["model"] == "lambert":
+                b = forward.render(env, n, v, kdp, np.zeros(3), 0.5, 1.5, rconf)
+            else:
+                b = forward.render(env, n, v, kdp, ks, material["roughness"], material["ior"], rconf)
+            img[idx] = np.where(good[:, None], b, 0.0)
+        out = out_dir / "estimate" / "render" / f"{path.stem}.exr"
+        write_exr(out, img.reshape(h, w, 3))
+        outputs[f"render/{path.stem}"] = str(out.relative_to(out_dir))
+    return outputs
+
+
+def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
+    """Estimate material and lighting from OUT/gather/samples.npz into OUT (see module docstring)."""
+    out_dir = Path(out_dir)
+    samples_path = out_dir / "gather" / "samples.npz"
+    image, light_path = _known_lighting(capture, out_dir)
+    inputs = [samples_path] + ([light_path] if light_path else []) + [out_dir / "gather" / "maps"]
+    extra = {"material": dataclasses.asdict(capture.conf.material), "lighting": dataclasses.asdict(capture.conf.lighting)}
+    fp = fingerprint(conf, inputs, extra)
+    record = out_dir / "estimate" / "estimate.json"
+    if not force:
+        done = up_to_date(record, fp, out_dir)
+        if done is not None:
+            return done
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    samples_all, photo_names = load_samples(samples_path)
+    sub = samples_all.subset(stratified_subset(samples_all, conf.max_fit_samples, conf.seed))
+    info: dict = {"samples": len(samples_all), "fit_samples": len(sub), "photos": photo_names}
+    outputs: dict[str, str] = {}
+    kd_image = None
+    if image is not None:
+        t0 = time.perf_counter()
+        env = forward.Environment.from_latlong(_fit_height(image, conf.map_height), conf.forward)
+        if sub.vis is not None:
+            env = env.with_visibility(sub.vis)
+        timings["prepare_lighting"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        key, problem, fit, unc, evidence = _known_lighting_fit(conf, capture, env, sub, warnings)
+        timings["fit"] = time.perf_counter() - t0
+        material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True)
+        if key[1]:
+            counts = np.bincount(problem.texel, minlength=problem.n_texels)
+            kd_image, filled = texture.texture_image(fit.kd, counts, conf.texture_size, conf.min_texel_samples)
+            if filled:
+                warnings.append(f"kd.exr: {filled} of {conf.texture_size ** 2} texels had fewer than "
+                                f"{conf.min_texel_samples} samples and hold the mean albedo")
+            write_exr(out_dir / "kd.exr", kd_image)
+            outputs["kd_texture"] = "kd.exr"
+        pred = problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,
+                               None if fit.model == "lambert" else fit.ior)
+        sh = sh_project_latlong(image, conf.sh_order)
+        lighting = {"sh_order": conf.sh_order, "sh": sh.tolist(), "identifiable_order": conf.sh_order,
+                    "envmap": "lighting.exr", "estimated": False, "warnings": []}
+        write_exr(out_dir / "lighting.exr", image)
+        info.update(selection=evidence, condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
+                    covariance={"parameters": unc.shared_names, "matrix": unc.shared_cov.tolist()},
+                    evaluations=fit.evaluations)
+    else:
+        t0 = time.perf_counter()
+        dl = fit_diffuse_lighting(sub)
+        timings["fit"] = time.perf_counter() - t0
+        pred = None
+        rel_se = dl.sh_se[1:] / GAUGE_L00
+        lighting_warn = ["lighting estimated from a diffuse model: orders above 2 cannot be determined "
+                         "(the clamped cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)",
+                         "unknown lighting: the per-channel scale is not determined (gauge: mean lighting "
+                         "radiance 1 in every channel; kd carries the light's colour and level)"]
+        if capture.conf.material.model == "lambert+beckmann":
+            lighting_warn.append("a specular model under unknown lighting is not implemented in this version: "
+                                 "fitted as lambert; ks, roughness and ior are not reported")
+        ident_order = 2 if np.all(rel_se < conf.max_rel_se) else 1 if np.all(rel_se[:3] < conf.max_rel_se) else 0
+        kd_ok = bool(np.all(dl.kd_se <= conf.max_rel_se * np.maximum(dl.kd, 1e-12)))
+        material = {"model": "lambert", "kd": dl.kd.tolist(), "ks": [0.0, 0.0, 0.0], "roughness": None, "ior": None,
+                    "uncertainty": {"kd": dl.kd_se.tolist(), "ks": None, "roughness": None, "ior": None},
+                    "identifiable": {"kd": kd_ok, "ks": False, "roughness": False, "ior": False},
+                    "scale_known": False}
+        warnings.extend(lighting_warn)
+        lighting = {"sh_order": 2, "sh": dl.sh.tolist(), "sh_se": dl.sh_se.tolist(),
+                    "identifiable_order": ident_order, "envmap": "lighting.exr", "estimated": True,
+                    "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))",
+                    "warnings": list(lighting_warn)}
+        image = np.maximum(sh_render_latlong(dl.sh, 64, 128), 0.0)
+        write_exr(out_dir / "lighting.exr", image)
+        env = forward.Environment.from_latlong(image, conf.forward)
+        info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2,
+                    selection={"chosen": "lambert", "criterion": "unknown lighting: diffuse model only"})
+        a = clamped_cosine_coeffs(2)[sh_orders(2)] / math.pi
+        pred = (sh_eval(sub.normal, 2) * a) @ (dl.sh * dl.kd)
+    if pred is not None:
+        rel = np.abs(sub.radiance - pred) / np.maximum(np.abs(sub.radiance), 1e-12)
+        info["residual"] = {"rms_relative": float(np.sqrt(np.mean(np.sum((sub.radiance - pred) ** 2, 1))
+                                                          / np.mean(np.sum(sub.radiance ** 2, 1)))),
+                            "median_relative": float(np.median(rel)),
+                            "rms_noise_relative": float(np.sqrt(np.mean(np.sum(sub.variance, 1))
+                                                               / np.mean(np.sum(sub.radiance ** 2, 1))))}
+    material["warnings"] = warnings
+    write_json(out_dir / "material.json", material)
+    write_json(out_dir / "lighting.json", lighting)
+    outputs.update({"material": "material.json", "lighting": "lighting.json", "lighting_exr": "lighting.exr"})
+    if conf.render:
+        t0 = time.perf_counter()
+        outputs.update(_render_views(conf, out_dir, env, material, kd_image, warnings))
+        timings["render"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    info["timings"] = timings
+    result = StageResult(stage="estimate", outputs=outputs,
+                         counts={"samples": len(samples_all), "fit_samples": len(sub)},
+                         metrics={"residual": info.get("residual"), "condition_number": info.get("condition_number"),
+                                  "model": info["selection"]["chosen"], "seconds": timings["total"]},
+                         warnings=warnings)
+    write_record(record, fp, result, **info)
+    log.info("estimate: %s in %.1f s", info["selection"]["chosen"], timings["total"])
+    return result
+
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("data", type=Path, help="capture directory (CAPTURE.md)")
+    parser.add_argument("--out", type=Path, required=True, help="run directory holding gather/samples.npz")
+    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    parser.add_argument("--force", action="store_true")
+    args = parser.parse_args(argv)
+    result = run(PRESETS[args.preset], load_capture(args.data), args.out, args.force)
+    print(result.to_json())
+
+
+if __name__ == "__main__":
+    main()
