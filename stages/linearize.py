@@ -1015,8 +1015,9 @@ def _bounded_workers(requested: int, views) -> int:
 
 
 def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flatfield, staging: Path,
-                   skipped: list[dict]) -> dict:
-    """Linearize one view into staging/<name>.exr; its summary for linearize.json."""
+                   skipped: list[dict]) -> dict | None:
+    """Linearize one view into staging/<name>.exr; its summary for linearize.json, or None
+    when skip_bad dropped all its files."""
     import time
 
     files = list(files)
@@ -1026,10 +1027,12 @@ def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flat
             image = linearize_view(files, conf, colour_matrix=colour_matrix, flatfield=flatfield)
             break
         except BadFile as exc:
-            if not conf.skip_bad or exc.path not in files or len(files) == 1:
+            if not conf.skip_bad or exc.path not in files:
                 raise
             skipped.append({"file": str(exc.path), "reason": str(exc)})
             files.remove(exc.path)
+            if not files:
+                return None
     write_linear(staging / f"{name}.exr", image)
     seconds = time.perf_counter() - start
     meta = image.meta
@@ -1089,8 +1092,6 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     skipped: list[dict] = []
     names = [name for name, _ in views]
     views = _inspect_all(views, conf, skipped)
-    dropped = sorted(set(names) - {name for name, _ in views})
-    result.warnings.extend(f"view {name} dropped: none of its photos is usable" for name in dropped)
     lin_dir.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=lin_dir))
     summaries: dict[str, dict] = {}
@@ -1102,12 +1103,19 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                        name for name, files in views}
             for fut in progress(concurrent.futures.as_completed(futures), desc="linearize", total=len(futures),
                                 unit="view"):
-                summaries[futures[fut]] = fut.result()
+                summary = fut.result()
+                if summary is not None:
+                    summaries[futures[fut]] = summary
+        if not summaries:
+            raise CaptureError(f"no usable photos: every file was skipped; the first: {skipped[0]['reason']}")
+        views = [(name, files) for name, files in views if name in summaries]
         for name, _ in views:
             os.replace(staging / f"{name}.exr", lin_dir / f"{name}.exr")
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     wall = time.perf_counter() - start
+    dropped = sorted(set(names) - set(summaries))
+    result.warnings.extend(f"view {name} dropped: none of its photos is usable" for name in dropped)
     for name, _ in views:
         result.outputs[name] = f"linear/{name}.exr"
         result.warnings.extend(f"{name}: {w}" for w in summaries[name]["warnings"])

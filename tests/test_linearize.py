@@ -26,6 +26,9 @@ TOL = {
     # The predicted variance is exact for bilinear: z-scores' std within 5% of 1 (the
     # std of a std over 8000 samples is ~1%).
     "zscore_std": 0.05,
+    # Merged z-scores over ~4000 background pixels: weights evaluated at the merged
+    # estimate slightly over-state the variance (measured std 0.96-0.99).
+    "merged_zscore_std": 0.1,
     # Issue 4: a bracket recovers highlights that clip in the long exposure to 2%.
     "bracket_rel": 0.02,
     # 12 stops: each patch mean within 5 standard errors of truth, a conservative SE
@@ -157,11 +160,13 @@ def test_noiseless_accuracy(tmp_path):
     assert image.meta["pipeline:exposure"] == pytest.approx(exposure.value)
 
 
-def test_noisy_bias_and_variance_model(tmp_path):
+@pytest.mark.parametrize("iso", [100, 800])
+def test_noisy_bias_and_variance_model(tmp_path, iso):
     """Relative bias < 0.2% well above the noise floor; the variance channels predict the
-    actual error: z = (rgb - truth) / sigma has unit standard deviation."""
+    actual error: z = (rgb - truth) / sigma has unit standard deviation, at base ISO and
+    at ISO 800 (8x fewer electrons per DN, read from the file's NoiseProfile)."""
     photo = smooth_scene()
-    exposure, scale = exposure_for(0.7, photo.max())
+    exposure, scale = exposure_for(0.7, photo.max(), (1 / 100, 8.0, iso))
     truth = photo * scale
     image = lin.linearize_view([shoot(tmp_path, "a", truth, exposure, seed=7)], lin.Conf())
     inner = (slice(2, -2), slice(2, -2))
@@ -234,6 +239,11 @@ def test_bracket_recovers_highlights(tmp_path):
     assert abs(((merged.rgb - truth) / truth)[inner_spot].mean()) < TOL["bracket_rel"] / 4
     background = cv2.dilate(spot.astype(np.uint8), np.ones((9, 9), np.uint8)) == 0
     assert np.median(merged.variance[background]) < 0.2 * np.median(short_only.variance[background])
+    # The merged variance predicts the merged error (inverse-variance weights at the
+    # merged estimate).
+    background[:2] = background[-2:] = background[:, :2] = background[:, -2:] = False
+    z = (merged.rgb - truth) / np.sqrt(merged.variance)
+    assert np.all(np.abs(z[background].std(axis=0) - 1) < TOL["merged_zscore_std"])
     stops = merged.meta["pipeline:dynamic_range_stops"]
     assert stops > long_only.meta["pipeline:dynamic_range_stops"] + 2
     assert stops > short_only.meta["pipeline:dynamic_range_stops"]
@@ -462,6 +472,45 @@ def test_bad_input_names_the_file(tmp_path, case):
         result = lin.run(lin.Conf(skip_bad=True), load_capture(root), out)
         assert result.counts["skipped_files"] == 1 and list(result.outputs) == ["a"]
         assert any(name in w for w in result.warnings)
+
+
+def test_failure_while_decoding_leaves_no_output(tmp_path, monkeypatch):
+    """A view that fails after every file was opened (here: its pixels cannot be decoded)
+    leaves no linear/*.exr and no record, even though other views succeeded."""
+    good = (scene(), Exposure(), SENSOR)
+    root = make_capture(tmp_path / "cap", {"photos/a.dng": good, "photos/b.dng": good, "photos/c.dng": good})
+    real = lin.decode_raw
+
+    def failing(shot, conf):
+        if shot.path.name == "c.dng":
+            raise lin.BadFile(shot.path, f"{shot.path}: LibRaw cannot decode the pixels")
+        return real(shot, conf)
+
+    monkeypatch.setattr(lin, "decode_raw", failing)
+    out = tmp_path / "out"
+    with pytest.raises(CaptureError, match="c.dng"):
+        lin.run(lin.Conf(workers=1), load_capture(root), out)
+    assert list((out / "linear").iterdir()) == []
+    result = lin.run(lin.Conf(skip_bad=True), load_capture(root), out)
+    assert sorted(result.outputs) == ["a", "b"] and result.counts["dropped_views"] == 1
+
+
+def test_dng_colour_matrix_prefers_d65():
+    """With two calibrations, the one for D65 (illuminant 21) is used, in either slot."""
+
+    class Tag:
+        def __init__(self, values):
+            self.values = values
+
+    a = [1, 0, 0, 0, 1, 0, 0, 0, 1]
+    d65 = [2, 0, 0, 0, 2, 0, 0, 0, 2]
+    tags = {"Image Tag 0xC621": Tag(a), "Image Tag 0xC65A": Tag([17]),
+            "Image Tag 0xC622": Tag(d65), "Image Tag 0xC65B": Tag([21])}
+    np.testing.assert_array_equal(lin._dng_colour_matrix(tags), np.diag([2.0, 2, 2]))
+    tags = {"Image Tag 0xC621": Tag(d65), "Image Tag 0xC65A": Tag([21]),
+            "Image Tag 0xC622": Tag(a), "Image Tag 0xC65B": Tag([17])}
+    np.testing.assert_array_equal(lin._dng_colour_matrix(tags), np.diag([2.0, 2, 2]))
+    assert lin._dng_colour_matrix({}) is None
 
 
 def test_bad_conf():
