@@ -5,7 +5,9 @@ The photo is linearized with an identity colour matrix, so its pixels are white-
 camera RGB. OpenCV's mcc module finds the chart (or its four corners are given in
 `colorchecker.toml`); each patch's mean camera RGB is then fitted, by linear least squares,
 to the chart's published reference colours in linear Rec.709 with a 3x3 matrix that maps
-the chart's neutral to neutral with unit gain, so photo units are unchanged. The fit is
+neutral, (1, 1, 1), to neutral with unit gain, so photo units are unchanged (when the
+chart shows that the file's white balance was off, the camera's true neutral instead, with
+a warning). The fit is
 reported as the CIEDE2000 colour difference of every patch.
 
 Reference values: X-Rite, "ColorChecker Classic, new formulation (after November 2014)",
@@ -221,6 +223,22 @@ def fit_colour_matrix(camera: np.ndarray, reference: np.ndarray, neutral: np.nda
     return x[:9].reshape(3, 3), float(x[9])
 
 
+def camera_neutral_estimate(camera: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(3,) the camera RGB of a true neutral, mean 1, from the patches: n = A^-1 (1, 1, 1)
+    for the unconstrained least-squares matrix A (camera -> reference, relative weights).
+
+    The chart's own greys are not exactly neutral (X-Rite's white 9.5 has b* = +2.9 under
+    D65), so taking their camera colour as the neutral would bias the fit; all 24 patches
+    determine A, and with it the camera's response to a neutral.
+    """
+    c = np.asarray(camera, dtype=np.float64)
+    r = np.asarray(reference, dtype=np.float64)
+    w = 1.0 / np.maximum(np.linalg.norm(r, axis=1), 1e-6)
+    a_t, *_ = np.linalg.lstsq(c * w[:, None], r * w[:, None], rcond=None)
+    n = np.linalg.solve(a_t.T, np.ones(3))
+    return n / n.mean()
+
+
 # ----------------------------------------------------------------------------- chart
 
 
@@ -297,9 +315,11 @@ class Conf:
 
     min_valid_fraction: float = 0.5
     """A patch with fewer valid (unclipped) pixels than this fraction of its area is an error."""
-    max_neutral_cast: float = 0.03
-    """Warn when the chart's greys, white-balanced by the file, depart from neutral by
-    more than this fraction in any channel (the photo's white balance was off)."""
+    max_neutral_cast: float = 0.01
+    """The file's white balance is trusted, and the matrix maps (1, 1, 1) exactly to
+    neutral, unless the chart shows a neutral departing from (1, 1, 1) by more than this
+    fraction in a channel; then the matrix maps the chart's neutral to neutral instead
+    (correcting the white balance), with a warning."""
     max_delta_e: float = 10.0
     """A fit whose worst patch differs by more than this CIEDE2000 is refused (wrong
     chart, wrong patch order, or a non-uniformly lit chart)."""
@@ -359,21 +379,23 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
             f"the photo; valid fractions {np.round(fractions, 2).tolist()}); reshoot with less "
             f"exposure or the whole chart in view"
         )
-    greys = camera[list(NEUTRAL_PATCHES[1:5])]  # white may clip first, black is noisy
-    neutral = greys.sum(axis=0) / greys.sum(axis=0).mean()
+    reference = reference_rec709()
+    neutral = camera_neutral_estimate(camera, reference)
     cast = float(np.max(np.abs(neutral - 1.0)))
     if cast > conf.max_neutral_cast:
         warnings.append(
-            f"the chart's greys are not neutral in the file's white balance (camera RGB "
-            f"{np.round(neutral, 4).tolist()}); the matrix maps them to neutral, so it also "
+            f"the chart's neutral is not neutral in the file's white balance (camera RGB "
+            f"{np.round(neutral, 4).tolist()}); the matrix maps it to neutral, so it also "
             f"corrects the white balance"
         )
-    reference = reference_rec709()
+    else:
+        neutral = np.ones(3)
     matrix, scale = fit_colour_matrix(camera, reference, neutral)
     if not scale > 0:
         raise StageError(f"{in_dir}: the colour fit gave a non-positive scale {scale:.4g}; is it a ColorChecker 24?")
     corrected = camera @ matrix.T / scale
-    delta_e = ciede2000(rec709_to_lab(reference), rec709_to_lab(np.maximum(corrected, 0.0)))
+    # No clipping: cyan lies outside Rec.709 (R < 0) and its Lab is still defined via XYZ.
+    delta_e = ciede2000(rec709_to_lab(reference), rec709_to_lab(corrected))
     if float(delta_e.max()) > conf.max_delta_e:
         raise StageError(
             f"{in_dir}: the colour fit is poor: worst CIEDE2000 {delta_e.max():.2f} "
