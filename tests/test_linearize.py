@@ -145,14 +145,20 @@ def test_demosaic_exact_on_grey_ramp_and_linear(method):
 # Accuracy, noise, clipping
 
 
-def test_noiseless_accuracy(tmp_path):
-    """Every unclipped pixel above 1% of full scale within 1% of the truth radiance."""
+@pytest.mark.parametrize("cfa,method", [("RGGB", "bilinear"), ("RGGB", "malvar"), ("GRBG", "bilinear"),
+                                        ("BGGR", "malvar")])
+def test_noiseless_accuracy(tmp_path, cfa, method):
+    """Every unclipped pixel above 1% of full scale within 1% of the truth radiance, for
+    each demosaic and Bayer phase (the pattern is read from the file)."""
     photo = smooth_scene()
     exposure, scale = exposure_for(0.8, photo.max())
     truth = photo * scale
-    image = lin.linearize_view([shoot(tmp_path, "a", truth, exposure, noise=False)], lin.Conf())
-    # The demosaic's 1-pixel rim is masked by design; the rest is valid.
-    assert image.rgb.shape == truth.shape and image.mask[1:-1, 1:-1].all()
+    sensor = Sensor(cfa=cfa)
+    image = lin.linearize_view([shoot(tmp_path, "a", truth, exposure, sensor=sensor, noise=False)],
+                               lin.Conf(demosaic=method))
+    # The demosaic's rim is masked by design; the rest is valid.
+    r = lin.DEMOSAIC_FOOTPRINT[method]
+    assert image.rgb.shape == truth.shape and image.mask[r:-r, r:-r].all()
     assert not image.mask[0].any() and not image.mask[:, -1].any()
     bright = (truth.min(axis=2) * exposure.value > 0.01) & image.mask
     rel = np.abs(image.rgb - truth) / truth
