@@ -42,7 +42,7 @@ log = logging.getLogger("pipeline.register")
 class Conf:
     """Options of the register stage."""
 
-    scale_factors: tuple[float, ...] = (0.5, 0.71, 1.0, 1.41, 2.0)
+    scale_factors: tuple[float, ...] = (0.5, 1.0, 2.0)
     """Multiples of the robust radius ratio tried as initial scales: the sparse points
     cover only the textured, visible parts of the surfaces, so their radius is a biased
     guess of the mesh's."""
@@ -52,6 +52,15 @@ class Conf:
     """FPFH voxel size, as a fraction of the scene's (object and context) bounding-box diagonal."""
     ransac_iterations: int = 200000
     """RANSAC trials per scale hypothesis (open3d stops earlier at 0.999 confidence)."""
+    grid_rotations: int = 2000
+    """Rotations tried per scale factor by the exhaustive global search (random, about
+    19 degrees apart for 2000)."""
+    grid_points: int = 150
+    """Sparse points (a fixed random subset) scored per rotation in the exhaustive search."""
+    grid_keep: int = 8
+    """Best distinct hypotheses of the exhaustive search refined by ICP."""
+    fpfh: bool = True
+    """Also try FPFH + RANSAC hypotheses (better on dense clouds, weak on sparse ones)."""
     icp_iterations: int = 60
     """Gauss-Newton iterations of the scaled ICP per hypothesis."""
     inlier_fraction_of_size: float = 0.01
@@ -66,11 +75,23 @@ class Conf:
     """Refuse when fewer of the points in the object's region (not on the context) lie on the object."""
     object_margin_fraction: float = 0.1
     """The object's region: its bounding box grown by this fraction of the object size."""
+    on_ambiguity: str = "warn"
+    """What to do when symmetric registrations fit equally and no known lighting tells
+    them apart: "warn" (keep one, say so in the warnings and register.json) or "error"."""
+    min_photometric_margin: float = 0.01
+    """The known lighting must explain this much more of the object's shading (R^2) for
+    the chosen symmetric alternative than for the next one."""
+    ambiguity_margin: float = 0.1
+    """A symmetric alternative within this relative margin of the best inlier fraction
+    makes the registration ambiguous (StageError), as the geometry cannot tell them apart."""
     refine_poses: bool = True
     """Step 3: bundle-adjust the camera poses with the surface-snapped points held fixed."""
     seed: int = 0
     """Seed of the surface sampling and of RANSAC (deterministic runs)."""
 
+
+ON_AMBIGUITY = ("warn", "error")
+"""Choices of Conf.on_ambiguity."""
 
 PRESETS: dict[str, Conf] = {
     "default": Conf(),
@@ -208,15 +229,20 @@ class Similarity:
 
 
 def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, iterations: int,
-                   inlier_distance: float, max_distance: float) -> tuple[Similarity, dict]:
+                   inlier_distance: float, max_distance: float,
+                   max_scale_change: float = 1.5) -> tuple[Similarity, dict]:
     """Scaled point-to-plane ICP of SfM points (N, 3) onto the surfaces, from `init`.
 
     Each Gauss-Newton step minimises sum_i w_i (n_i . (x_i - q_i) / s)^2, with x_i the
-    transformed point, q_i its closest surface point and n_i the face normal there
-    (point-to-plane: Chen and Medioni 1992; the scale as a seventh parameter with the
+    transformed point, q_i its closest surface point and n_i the unit direction from q_i
+    to x_i (the face normal where q_i is inside a face: point-to-plane, Chen and Medioni
+    1992; towards the edge where it is not), the scale as a seventh parameter with the
     residual in SfM units, so shrinking the cloud does not shrink the cost). Points
-    farther than the gate tau are left out; tau falls from `max_distance` to three
-    robust standard deviations of the distances, but not below `inlier_distance`.
+    farther than the gate tau are left out; tau is at most `max_distance`, at least three
+    robust standard deviations of the distances (recomputed every step, so points
+    left out early come back), but not below `inlier_distance`. A
+    scale leaving [1/max_scale_change, max_scale_change] times the initial one stops the
+    iteration (info["diverged"]): the scale hypotheses cover that range already.
     The linearised residual of the update x' = c + e^sigma Rot(omega)(x - c) + dt about
     the target centroid c is [n.(x - q) + sigma n.(q - c) + omega.((x - c) x n) + n.dt] / s.
     """
@@ -230,8 +256,13 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         x = s * points @ R.T + t
         q, n, _ = surfaces.closest(x)
         dist = np.linalg.norm(x - q, axis=-1)
+        # Off a face's boundary the closest point is on an edge and the face normal misses
+        # the lateral offset (points slide off a flat card for free): use the direction to
+        # the closest point, which equals +-n wherever the closest point is inside a face.
+        off_face = dist > 1e-9 * max(surfaces.object_size, 1e-30)
+        n = np.where(off_face[:, None], (x - q) / np.maximum(dist, 1e-300)[:, None], n)
         med = np.median(dist)
-        tau = float(np.clip(3.0 * 1.4826 * med, inlier_distance, tau))
+        tau = float(np.clip(3.0 * 1.4826 * med, inlier_distance, max_distance))
         keep = dist < tau
         if keep.sum() < 7:
             break
@@ -250,8 +281,11 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         R = rot @ R
         s = s * np.exp(sigma)
         info["iterations"] = it + 1
+        if not 1 / max_scale_change < s / init.scale < max_scale_change:
+            info["diverged"] = True
+            break
         step = abs(sigma) + np.linalg.norm(omega) + np.linalg.norm(dt) / max(surfaces.object_size, 1e-30)
-        if step < 1e-9:
+        if step < 1e-7:
             info["converged"] = True
             break
     info["final_gate"] = tau
@@ -357,6 +391,102 @@ def _ransac_hypotheses(points, surfaces, conf, voxel, features) -> list[Similari
     return hypotheses
 
 
+class DistanceGrid:
+    """Nearest-surface lookups on a voxel grid: the surface samples are rasterised into
+    cells, and the Euclidean distance transform (scipy.ndimage, exact on the grid) gives
+    every cell its distance to, and offset towards, the nearest occupied cell. Coarse
+    (about a cell, 1% of the scene), but 10^7 lookups per second, which is what an
+    exhaustive rotation search needs."""
+
+    def __init__(self, samples: np.ndarray, cells: int = 96, pad: float = 0.25):
+        from scipy.ndimage import distance_transform_edt
+
+        lo, hi = samples.min(0), samples.max(0)
+        extent = float(np.max(hi - lo))
+        self.lo = lo - pad * extent
+        self.cell = (1 + 2 * pad) * extent / cells
+        self.cells = cells
+        occupied = np.ones((cells,) * 3, dtype=bool)
+        i = np.clip(np.floor((samples - self.lo) / self.cell).astype(np.int64), 0, cells - 1)
+        occupied[i[:, 0], i[:, 1], i[:, 2]] = False
+        d, nearest = distance_transform_edt(occupied, return_indices=True)
+        self.dist = (d * self.cell).astype(np.float32)
+        here = np.indices((cells,) * 3)
+        self.offset = (np.moveaxis(nearest - here, 0, -1) * self.cell).astype(np.float32)
+
+    def lookup(self, x: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
+        """Points (..., 3) -> distance to the nearest surface sample (...), capped at
+        `cap` (and `cap` outside the grid), and the offset towards it (..., 3), zero outside."""
+        f = (x - self.lo) / self.cell
+        i = np.floor(f).astype(np.int64)
+        inside = np.all((i >= 0) & (i < self.cells), axis=-1)
+        i = np.clip(i, 0, self.cells - 1)
+        d = np.where(inside, self.dist[i[..., 0], i[..., 1], i[..., 2]], cap)
+        centre = self.lo + self.cell * (i + 0.5)
+        off = self.offset[i[..., 0], i[..., 1], i[..., 2]] + (centre - x)
+        return np.minimum(d, cap), np.where(inside[..., None], off, 0.0)
+
+
+def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> list[Similarity]:
+    """Initial similarities from an exhaustive search: uniformly random rotations (a fixed
+    seed; `grid_rotations` of them) at each scale factor,
+    translations from the robust centres, then four least-squares steps of scale and
+    shift per rotation towards the nearest surface, scored by the truncated mean squared distance in SfM units (so that
+    shrinking the cloud is not rewarded), looked up on a `DistanceGrid`. The `grid_keep`
+    best, at least 20 degrees apart at a given scale, are returned for ICP. Unlike FPFH
+    it needs no local geometry around each point, so it works on the sparse, noisy
+    clouds of small photos."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(conf.seed)
+    sub = points[rng.choice(len(points), size=min(len(points), conf.grid_points), replace=False)]
+    grid = DistanceGrid(surfaces.samples)
+    scene_size = float(np.linalg.norm(surfaces.samples.max(0) - surfaces.samples.min(0)))
+    rots = Rotation.random(conf.grid_rotations, random_state=conf.seed).as_matrix()
+    src_centre, src_radius = robust_radius(points)
+    tgt_centre, tgt_radius = robust_radius(surfaces.samples)
+    base = tgt_radius / max(src_radius, 1e-30)
+    cap_src = 0.05 * scene_size / base       # the truncation, in SfM units
+    unit = sub - src_centre
+    scored = []
+    for factor in conf.scale_factors:
+        s0 = base * factor
+        cap = cap_src * s0
+        x = s0 * np.einsum("rij,mj->rmi", rots, unit) + tgt_centre      # (K, M, 3)
+        gain = np.ones(len(rots))
+        for _ in range(4):
+            # One weighted least-squares step of scale and shift per rotation, towards the
+            # nearest surface: y ~ a (x - x_mean) + y_mean (Umeyama 1991 with R fixed).
+            d, off = grid.lookup(x, 4 * cap)
+            w = (d < 4 * cap)[..., None].astype(np.float64)
+            wsum = np.maximum(w.sum(axis=1, keepdims=True), 1)
+            xm = np.sum(w * x, axis=1, keepdims=True) / wsum
+            y = x + off
+            ym = np.sum(w * y, axis=1, keepdims=True) / wsum
+            num = np.sum(w * (y - ym) * (x - xm), axis=(1, 2))
+            den = np.maximum(np.sum(w * (x - xm) ** 2, axis=(1, 2)), 1e-30)
+            a = np.clip(num / den, 0.8, 1.25)
+            gain *= a
+            x = ym + a[:, None, None] * (x - xm)
+        scale = s0 * gain
+        d, _ = grid.lookup(x, cap)
+        cost = np.mean((np.minimum(d, cap) / scale[:, None]) ** 2, axis=1)
+        # x = scale R unit + t
+        t = x.mean(axis=1) - scale[:, None] * np.einsum("rij,j->ri", rots, unit.mean(axis=0))
+        for k in np.argsort(cost)[: 4 * conf.grid_keep]:
+            scored.append((cost[k], scale[k], rots[k], t[k]))
+    scored.sort(key=lambda c: c[0])
+    chosen: list[tuple] = []
+    for cost, s0, R, t in scored:
+        if any(abs(np.log(s0 / c[1])) < 0.1 and rotation_angle_deg(R, c[2]) < 20 for c in chosen):
+            continue
+        chosen.append((cost, s0, R, t))
+        if len(chosen) == conf.grid_keep:
+            break
+    # x_mesh = s R (x - c_src) + t
+    return [Similarity(s0, R, t - s0 * R @ src_centre) for _, s0, R, t in chosen]
+
+
 def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> tuple[Similarity, dict]:
     """Steps 1 and 2: the best similarity taking SfM points (N, 3) onto the surfaces, and
     its residual report (see `fit_residuals`) with every hypothesis tried."""
@@ -367,7 +497,10 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> tuple
     # Gross outliers (points triangulated on the distant background) would distort the radius.
     points_core = points[np.linalg.norm(points - centre, axis=-1) < 6 * radius]
     best, best_fit, tried = None, None, []
-    for hyp in global_hypotheses(points_core, surfaces, conf):
+    hypotheses = grid_hypotheses(points_core, surfaces, conf)
+    if conf.fpfh:
+        hypotheses += global_hypotheses(points_core, surfaces, conf)
+    for hyp in hypotheses:
         sim, info = similarity_icp(points_core, surfaces, hyp, conf.icp_iterations, tau, max_distance=0.1 * size)
         fit = fit_residuals(points, surfaces, sim, tau, margin)
         tried.append({"initial_scale": hyp.scale, "scale": sim.scale, "inlier_fraction": fit["inlier_fraction"],
@@ -378,7 +511,52 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> tuple
     if best is None:
         raise StageError(f"registration: no hypothesis from {len(points)} sparse points; too few points to align")
     best_fit["hypotheses"] = tried
+    best_fit["alternatives"] = symmetric_alternatives(points_core, surfaces, best, best_fit, conf)
     return best, best_fit
+
+
+SYMMETRY_ORDERS = (2, 3, 4, 5, 6, 8)
+"""Rotational symmetries tried about each principal axis of the surfaces (C_n, n in these)."""
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle of the rotation taking Rb to Ra, degrees."""
+    c = (np.trace(Ra @ Rb.T) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similarity, best_fit: dict,
+                           conf: Conf) -> list[dict]:
+    """Other registrations that fit about as well as `best`: the best one turned by
+    2 pi k / n (n in SYMMETRY_ORDERS) about each principal axis of the surface samples
+    through their centroid (a symmetric layout's axes are principal axes through the
+    centroid), each refined by ICP. Returns those with at least (1 - ambiguity_margin)
+    of the best inlier fraction and a rotation more than 1 degree away: when the list is
+    not empty the geometry cannot tell these poses apart."""
+    from scipy.spatial.transform import Rotation
+
+    size = surfaces.object_size
+    tau = conf.inlier_fraction_of_size * size
+    margin = conf.object_margin_fraction * size
+    centre = surfaces.samples.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((surfaces.samples - centre).T))
+    angles = sorted({round(360.0 * k / n, 6) for n in SYMMETRY_ORDERS for k in range(1, n)})
+    need = (1 - conf.ambiguity_margin) * best_fit["inlier_fraction"]
+    found = []
+    for axis in axes.T:
+        for angle in angles:
+            G = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix()
+            turned = Similarity(best.scale, G @ best.R, G @ (best.t - centre) + centre)
+            if fit_residuals(points, surfaces, turned, tau, margin)["inlier_fraction"] < 0.5 * need:
+                continue
+            sim, _ = similarity_icp(points, surfaces, turned, conf.icp_iterations, tau, max_distance=0.1 * size)
+            fit = fit_residuals(points, surfaces, sim, tau, margin)
+            away = rotation_angle_deg(sim.R, best.R)
+            if fit["inlier_fraction"] >= need and away > 1.0 and \
+                    all(rotation_angle_deg(sim.R, f["similarity"].R) > 1.0 for f in found):
+                found.append({"axis": axis.tolist(), "turn_deg": angle, "rotation_from_best_deg": away,
+                              "inlier_fraction": fit["inlier_fraction"], "rms": fit["rms"], "similarity": sim})
+    return found
 
 
 # ---------------------------------------------------------------------------------------
@@ -422,6 +600,86 @@ def refine_with_surface(reconstruction, surfaces: Surfaces, inlier_distance: flo
 
 
 # ---------------------------------------------------------------------------------------
+# Symmetric layouts: the known lighting tells the alternatives apart
+# ---------------------------------------------------------------------------------------
+
+
+def shading_fit(observed: np.ndarray, predicted: np.ndarray) -> float:
+    """R^2 of the least-squares fit observed ~ a predicted + b, a >= 0 (1-D arrays of
+    equal length): how much of the observed luminance's variation the predicted shading
+    explains. An albedo (a) and a view-independent offset (b, a mean specular share) are
+    free, so only the pattern of light across the normals is compared."""
+    x = predicted - predicted.mean()
+    y = observed - observed.mean()
+    sxx, syy = float(x @ x), float(y @ y)
+    if sxx <= 0 or syy <= 0:
+        return 0.0
+    sxy = float(x @ y)
+    return 0.0 if sxy <= 0 else sxy * sxy / (sxx * syy)
+
+
+def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit face normals (N, 3) of the object, in the reconstruction's (mesh) frame, at
+    every `stride`-th pixel of the registered views where the first hit is the object,
+    and the linear luminance (N,) observed there. `images` maps COLMAP image names to
+    linear/<view>.exr paths; invalid (masked) pixels are left out."""
+    import open3d as o3d
+
+    from stages.pose import read_linear_view
+
+    normals, lums = [], []
+    for img in recon.images.values():
+        if not img.has_pose or img.name not in images:
+            continue
+        cam = recon.cameras[img.camera_id]
+        pose = img.cam_from_world()
+        camera = Camera("", cam.model.name, cam.width, cam.height, list(cam.params),
+                        pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
+        lum, mask, _ = read_linear_view(images[img.name])
+        if lum.shape != (cam.height, cam.width):
+            raise CaptureError(f"{images[img.name]}: {lum.shape[1]}x{lum.shape[0]} but COLMAP's camera is "
+                               f"{cam.width}x{cam.height}; re-run pose after linearize")
+        rows, cols = np.mgrid[0:cam.height:stride, 0:cam.width:stride]
+        origin, dirs = camera.pixel_rays(np.stack([cols + 0.5, rows + 0.5], axis=-1).reshape(-1, 2))
+        rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1).astype(np.float32)
+        hit = surfaces.scene.cast_rays(o3d.core.Tensor(rays))
+        on_object = np.isin(hit["geometry_ids"].numpy(), surfaces.object_ids) & np.isfinite(hit["t_hit"].numpy())
+        n = hit["primitive_normals"].numpy().astype(np.float64)
+        r, c = rows.ravel(), cols.ravel()
+        keep = on_object & mask[r, c]
+        # Faces seen from behind (inward normals in the scan) would flip the shading.
+        n = n * np.sign(-np.einsum("ij,ij->i", n, dirs))[:, None]
+        normals.append(n[keep])
+        lums.append(lum[r, c][keep])
+    return np.concatenate(normals), np.concatenate(lums)
+
+
+def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, images: dict[str, Path],
+                       envmap: np.ndarray, order: int = 4, stride: int = 2) -> list[float]:
+    """The R^2 (`shading_fit`) of the observed object luminance against the irradiance
+    of the known lighting at the object's normals, for each candidate registration.
+
+    `recon` is in the frame of candidates[0]; candidate k turns the world by
+    G_k = R_k R_0^T, so its world normals are G_k n. The irradiance is the SH series of
+    the map to `order` (E_lm = A_l L_lm, Ramamoorthi and Hanrahan 2001), in Rec.709
+    luminance. Symmetric geometry gives every candidate the same pixels; only the light
+    falls differently."""
+    from pipeline.reflect.irradiance import irradiance
+    from pipeline.reflect.sh import sh_project_latlong
+    from stages.pose import LUMA_709
+
+    normals, lum = object_pixels(recon, surfaces, images, stride)
+    if len(lum) < 100:
+        return [0.0] * len(candidates)
+    coeffs = sh_project_latlong(envmap.astype(np.float64), order) @ LUMA_709
+    scores = []
+    for cand in candidates:
+        G = cand.R @ candidates[0].R.T
+        scores.append(shading_fit(lum, irradiance(coeffs[:, None], normals @ G.T)[:, 0]))
+    return scores
+
+
+# ---------------------------------------------------------------------------------------
 # The stage
 # ---------------------------------------------------------------------------------------
 
@@ -446,12 +704,83 @@ def given_poses(capture: Capture, out_dir: Path) -> StageResult:
                        metrics={"given_poses": str(capture.poses)})
 
 
+def known_envmap(capture: Capture, out_dir: Path) -> np.ndarray | None:
+    """The capture's known lighting in the world frame and photo units (capture.toml
+    [lighting] envmap, or the calib probe's map when it has been made), else None."""
+    from pipeline.reflect.latlong import load_envmap
+
+    light = capture.conf.lighting
+    if capture.envmap is not None:
+        return load_envmap(capture.envmap, light.scale, light.rotation_deg)
+    probe = Path(out_dir) / "calib" / "probe.exr"
+    if capture.probe is not None and probe.is_file():
+        return load_envmap(probe, light.scale, light.rotation_deg)
+    return None
+
+
+def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose: dict, capture: Capture,
+                     out_dir: Path, conf: Conf, points: np.ndarray) -> tuple[Similarity, dict, dict, list[str]]:
+    """When symmetric alternatives fit the geometry as well as `sim`, pick one by the known
+    lighting (`photometric_choice`); without known lighting (or linear photos) keep `sim`
+    and warn that the turn about the symmetry axis is not determined. Returns the chosen
+    similarity, its fit, the ambiguity record and warnings; StageError when the lighting
+    cannot separate the candidates either (or conf.on_ambiguity is "error")."""
+    import pycolmap
+
+    alts = fit["alternatives"]
+    candidates = [sim] + [a["similarity"] for a in alts]
+    record = {"candidates": len(candidates),
+              "turns_deg": [0.0] + [a["rotation_from_best_deg"] for a in alts],
+              "axes": [None] + [a["axis"] for a in alts],
+              "inlier_fractions": [fit["inlier_fraction"]] + [a["inlier_fraction"] for a in alts]}
+    what = (f"{len(candidates)} registrations related by turns of "
+            f"{sorted({round(a['rotation_from_best_deg'], 1) for a in alts})} deg fit the meshes equally well "
+            f"(inlier fractions {np.round(record['inlier_fractions'], 3).tolist()}): the object and context are "
+            f"symmetric")
+    envmap = known_envmap(capture, out_dir)
+    images = {v["image"]: Path(out_dir) / "linear" / f"{v['view']}.exr" for v in pose["views"]}
+    have_linear = all(p.is_file() for p in images.values())
+    if envmap is None or not have_linear:
+        why = "no known lighting" if envmap is None else "no linear photos"
+        if conf.on_ambiguity == "error":
+            raise StageError(f"registration is ambiguous: {what}, and {why} to tell them apart. Add context geometry "
+                             f"that breaks the symmetry, or give the poses in capture.toml [poses]")
+        record.update(resolved=False, chosen=0)
+        return sim, fit, record, [
+            f"registration: {what}; with {why} the turn about the symmetry axis is not determined by the "
+            f"photos (a gauge freedom: estimated lighting is reported in this frame, turned by an unknown "
+            f"multiple of the symmetry angle). One was picked; add asymmetric markers to fix it"]
+    view = recon.__class__(recon)
+    view.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
+    scores = photometric_choice(candidates, view, surfaces, images, envmap)
+    order = np.argsort(scores)[::-1]
+    margin = scores[order[0]] - scores[order[1]]
+    record.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
+    if margin < conf.min_photometric_margin:
+        record.update(resolved=False, chosen=0)
+        raise StageError(
+            f"registration is ambiguous: {what}, and the known lighting does not separate them either (shading "
+            f"R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f} < {conf.min_photometric_margin}). Add "
+            f"context geometry that breaks the symmetry, or give the poses in capture.toml [poses]")
+    chosen = candidates[int(order[0])]
+    record.update(resolved=True, chosen=int(order[0]))
+    size = surfaces.object_size
+    new_fit = fit_residuals(points, surfaces, chosen, conf.inlier_fraction_of_size * size,
+                            conf.object_margin_fraction * size)
+    new_fit["hypotheses"], new_fit["alternatives"] = fit["hypotheses"], alts
+    log.info("registration: %s; the known lighting picks the turn of %.1f deg (shading R^2 %.4f, next %.4f)",
+             what, record["turns_deg"][int(order[0])], scores[order[0]], scores[order[1]])
+    return chosen, new_fit, record, []
+
+
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
     """Register the pose stage's COLMAP model to the meshes; write OUT/cameras.json and
     OUT/register/register.json."""
     import pycolmap
 
     out_dir = Path(out_dir)
+    if conf.on_ambiguity not in ON_AMBIGUITY:
+        raise CaptureError(f"register option on_ambiguity: {conf.on_ambiguity!r} is not one of {', '.join(ON_AMBIGUITY)}")
     if capture.poses is not None:
         return given_poses(capture, out_dir)
     pose_json = out_dir / "pose" / "pose.json"
@@ -460,7 +789,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         raise CaptureError(f"{pose_json}: missing; run the pose stage first (python -m pipeline pose)")
     record = out_dir / "register" / "register.json"
     inputs = [pose_json, sparse, capture.mesh, *capture.context]
-    fp = fingerprint(conf, inputs)
+    if capture.envmap is not None:
+        inputs.append(capture.envmap)
+    fp = fingerprint(conf, inputs, extra=dataclasses.asdict(capture.conf.lighting))
     if not force and (done := up_to_date(record, fp, out_dir)):
         return done
     t0 = time.perf_counter()
@@ -475,6 +806,32 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     tau = conf.inlier_fraction_of_size * size
     sim, fit = register_points(points, surfaces, conf)
     t_global = time.perf_counter() - t0
+
+    def numbers() -> str:
+        return (f"RMS point-to-surface {fit['rms']:.4g} mesh units ({100 * fit['rms'] / size:.3f}% of the object "
+                f"size {size:.4g}), inlier fraction {fit['inlier_fraction']:.3f} within {tau:.4g}, object-region "
+                f"inliers {fit['object_inlier_fraction']:.3f} of {fit['object_region_points']} points")
+
+    if fit["inlier_fraction"] < conf.min_inlier_fraction or fit["rms"] / size > conf.max_rms_fraction:
+        raise StageError(
+            f"registration of {sparse} to {capture.mesh.name} does not fit: {numbers()} (need inlier fraction >= "
+            f"{conf.min_inlier_fraction} and RMS <= {100 * conf.max_rms_fraction:.2f}% of the size). Check that "
+            f"the meshes are the ones photographed and that pose registered enough photos")
+    if fit["object_region_points"] >= conf.min_object_points and \
+            fit["object_inlier_fraction"] < conf.min_object_inlier_fraction:
+        raise StageError(
+            f"registration: the sparse points around the object do not lie on {capture.mesh}: {numbers()} "
+            f"(need object-region inliers >= {conf.min_object_inlier_fraction}). Is it the mesh of the "
+            f"object photographed?")
+    warnings = []
+    if fit["object_region_points"] < conf.min_object_points:
+        warnings.append(f"only {fit['object_region_points']} sparse points near the object: its shape was not "
+                        f"checked against the photos, only the context")
+    ambiguity = None
+    if fit["alternatives"]:
+        sim, fit, ambiguity, more = resolve_symmetry(sim, fit, recon, surfaces, pose, capture, out_dir, conf, points)
+        warnings += more
+    t_symmetry = time.perf_counter() - t0 - t_global
     metrics = {
         "scale": sim.scale,
         "rms": fit["rms"], "rms_fraction_of_size": fit["rms"] / size,
@@ -483,30 +840,11 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         "object_size": size,
         "object_region_points": fit["object_region_points"],
         "object_inlier_fraction": fit["object_inlier_fraction"],
+        "symmetric_alternatives": len(fit["alternatives"]),
     }
-    numbers = (f"RMS point-to-surface {fit['rms']:.4g} mesh units ({100 * fit['rms'] / size:.3f}% of the object "
-               f"size {size:.4g}), inlier fraction {fit['inlier_fraction']:.3f} within {tau:.4g}, "
-               f"object-region inliers {fit['object_inlier_fraction']:.3f} of {fit['object_region_points']} points")
-    if fit["inlier_fraction"] < conf.min_inlier_fraction or fit["rms"] / size > conf.max_rms_fraction:
-        raise StageError(
-            f"registration of {sparse} to {capture.mesh.name} does not fit: {numbers} (need inlier fraction >= "
-            f"{conf.min_inlier_fraction} and RMS <= {100 * conf.max_rms_fraction:.2f}% of the size). Check that "
-            f"the meshes are the ones photographed and that pose registered enough photos")
-    warnings = []
-    if fit["object_region_points"] >= conf.min_object_points:
-        if fit["object_inlier_fraction"] < conf.min_object_inlier_fraction:
-            raise StageError(
-                f"registration: the sparse points around the object do not lie on {capture.mesh}: {numbers} "
-                f"(need object-region inliers >= {conf.min_object_inlier_fraction}). Is it the mesh of the "
-                f"object photographed?")
-    else:
-        warnings.append(f"only {fit['object_region_points']} sparse points near the object: its shape was not "
-                        f"checked against the photos, only the context")
     recon.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-    refine = {}
     if conf.refine_poses:
-        refine = refine_with_surface(recon, surfaces, tau, bool(pose.get("camera", {}).get("refine", False)))
-        metrics.update(refine)
+        metrics.update(refine_with_surface(recon, surfaces, tau, bool(pose.get("camera", {}).get("refine", False))))
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)
     registered = sum(c.registered for c in cameras)
@@ -514,11 +852,14 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         "register", outputs={"cameras": "cameras.json", "record": "register/register.json"},
         counts={"photos": len(cameras), "registered": registered, "points": len(points),
                 "hypotheses": len(fit["hypotheses"])},
-        metrics={**metrics, "seconds": time.perf_counter() - t0, "seconds_global_and_icp": t_global},
+        metrics={**metrics, "seconds": time.perf_counter() - t0, "seconds_global_and_icp": t_global,
+                 "seconds_symmetry": t_symmetry},
         warnings=warnings,
     )
-    log.info("registered to %s: %s", capture.mesh.name, numbers)
-    write_record(record, fp, result, similarity=sim.to_json(), hypotheses=fit["hypotheses"], conf=dataclasses.asdict(conf))
+    log.info("registered to %s: %s", capture.mesh.name, numbers())
+    alternatives = [{k: v for k, v in a.items() if k != "similarity"} for a in fit["alternatives"]]
+    write_record(record, fp, result, similarity=sim.to_json(), hypotheses=fit["hypotheses"],
+                 alternatives=alternatives, ambiguity=ambiguity, conf=dataclasses.asdict(conf))
     return result
 
 

@@ -1,0 +1,376 @@
+"""Stage pose: camera poses of every photo from COLMAP (through pycolmap), in COLMAP's
+arbitrary frame; stage register then takes them into the mesh's frame.
+
+The linear photos (OUT/linear/<view>.exr) are tone-mapped to 8-bit grey PNGs with one
+global map for every view (log luminance between two percentiles of all views
+together), so that a surface has the same grey level in every photo and SIFT's
+matches do not depend on exposure. Then: SIFT extraction, matching (exhaustive up to
+`exhaustive_max` photos, sequential beyond), incremental mapping. The camera is one
+shared camera: from OUT/calib/intrinsics.json, else capture.toml [camera], held fixed
+unless [camera] refine = true; otherwise self-calibrated by COLMAP.
+
+Outputs: OUT/pose/images/<view>.png, OUT/pose/database.db, OUT/pose/sparse/ (COLMAP
+binary model of the largest reconstruction) and OUT/pose/pose.json (record, views
+with registered true/false, the intrinsics used at the linear images' size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Camera, check_model
+from pipeline.capture import Capture, View, load_capture
+from pipeline.errors import CaptureError, StageError
+from pipeline.files import read_exr, read_json
+from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
+
+log = logging.getLogger("pipeline.pose")
+
+MATCHERS = ("auto", "exhaustive", "sequential")
+"""Feature matching choices: auto is exhaustive up to Conf.exhaustive_max photos, then sequential."""
+
+# Rec.709 luminance weights (ITU-R BT.709-6, item 3.2).
+LUMA_709 = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass(frozen=True)
+class Conf:
+    """Options of the pose stage."""
+
+    matcher: str = "auto"
+    """auto | exhaustive | sequential (see MATCHERS)."""
+    exhaustive_max: int = 100
+    """With matcher auto, the largest photo count matched exhaustively (all pairs)."""
+    sequential_overlap: int = 10
+    """With sequential matching, each photo is matched to this many following ones (in name order)."""
+    max_features: int = 8192
+    """SIFT features per photo at most."""
+    self_calibration_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model self-calibrated when neither calib/ nor capture.toml gives intrinsics."""
+    tone_low_percentile: float = 1.0
+    """Log luminance at this percentile of all views maps to grey 0."""
+    tone_high_percentile: float = 99.5
+    """Log luminance at this percentile of all views maps to grey 255."""
+    init_min_inliers: int = 30
+    """Inlier matches the mapper's initial pair needs (COLMAP's 100 suits 24 MP photos,
+    not the few hundred features of a 320x240 one)."""
+    abs_pose_min_inliers: int = 15
+    """2D-3D inliers a photo needs to be registered (COLMAP default 30)."""
+    min_registered: int = 3
+    """Fewer registered photos than this is a StageError (no trustworthy model)."""
+    seed: int = 0
+    """Random seed of COLMAP's RANSAC and mapper (deterministic runs)."""
+    threads: int = -1
+    """Threads COLMAP may use (-1: all cores)."""
+
+
+PRESETS: dict[str, Conf] = {
+    "default": Conf(),
+    "exhaustive": Conf(matcher="exhaustive"),
+    "sequential": Conf(matcher="sequential"),
+    "fast": Conf(max_features=2048),
+}
+
+
+# ---------------------------------------------------------------------------------------
+# Images for COLMAP
+# ---------------------------------------------------------------------------------------
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Linear Rec.709 RGB (..., 3) -> relative luminance Y (...), same units."""
+    return np.asarray(rgb, dtype=np.float64) @ LUMA_709
+
+
+def tone_map_range(lums: list[np.ndarray], masks: list[np.ndarray], low: float, high: float) -> tuple[float, float, float]:
+    """The global tone map of a set of views: (floor, lo, hi) such that
+    grey = 255 * clip((log(Y + floor) - lo) / (hi - lo), 0, 1).
+
+    `floor` is the `low` percentile of the positive luminances (so noise near black does
+    not fill the grey range), lo and hi are the `low` and `high` percentiles of
+    log(Y + floor) over the valid pixels of every view together.
+    """
+    vals = np.concatenate([y[m].ravel() for y, m in zip(lums, masks)])
+    vals = vals[np.isfinite(vals)]
+    pos = vals[vals > 0]
+    if pos.size == 0:
+        raise StageError("pose: every photo is black; nothing for SIFT to match (check exposure and linearize)")
+    floor = float(np.percentile(pos, low))
+    logs = np.log(np.maximum(vals, 0) + floor)
+    lo, hi = np.percentile(logs, [low, high])
+    if not hi > lo:
+        raise StageError("pose: the photos have no contrast after tone mapping; nothing for SIFT to match")
+    return floor, float(lo), float(hi)
+
+
+def tone_map(lum: np.ndarray, floor: float, lo: float, hi: float) -> np.ndarray:
+    """Luminance (H, W) -> 8-bit grey (H, W) uint8 by the global map of `tone_map_range`."""
+    with np.errstate(invalid="ignore"):
+        g = (np.log(np.maximum(np.nan_to_num(lum, nan=0.0), 0) + floor) - lo) / (hi - lo)
+    return np.round(255 * np.clip(g, 0, 1)).astype(np.uint8)
+
+
+def read_linear_view(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """A linear/<view>.exr (DESIGN.md channels R,G,B,mask,...) -> luminance (H, W),
+    valid mask (H, W) and its downscale factor (metadata "pipeline:downscale")."""
+    image, channels, meta = read_exr(path)
+    try:
+        rgb = image[..., [channels.index(c) for c in ("R", "G", "B")]]
+    except ValueError:
+        raise CaptureError(f"{path}: no R, G, B channels (has {', '.join(channels)}); re-run linearize") from None
+    mask = image[..., channels.index("mask")] > 0.5 if "mask" in channels else np.ones(rgb.shape[:2], bool)
+    downscale = float(meta.get("pipeline:downscale", 1.0))
+    return luminance(rgb), mask & np.all(np.isfinite(rgb), axis=-1), downscale
+
+
+def read_raw_view(view: View) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fallback when linearize has not run: the middle exposure of a view's RAW files,
+    demosaiced by LibRaw with a linear curve and no auto-brightness, as luminance
+    (H, W) of the full sensor, in arbitrary units (SIFT only needs consistent contrast)."""
+    import rawpy
+
+    path = view.files[len(view.files) // 2]
+    try:
+        with rawpy.imread(str(path)) as raw:
+            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
+                                  output_color=rawpy.ColorSpace.sRGB)
+    except (rawpy.LibRawError, OSError) as exc:
+        raise CaptureError(f"{path}: cannot be decoded as RAW ({exc}); replace or remove the file") from None
+    lum = luminance(rgb.astype(np.float64) / 65535.0)
+    return lum, lum < 0.999, 1.0
+
+
+# ---------------------------------------------------------------------------------------
+# Camera
+# ---------------------------------------------------------------------------------------
+
+
+def camera_source(capture: Capture, out_dir: Path) -> tuple[str, str | None, list[float] | None, bool, tuple[int, int] | None]:
+    """Where the intrinsics come from: (source, model, full-sensor params, refine, full size or None).
+
+    calib (OUT/calib/intrinsics.json) wins over capture.toml [camera]; with neither, the
+    camera is self-calibrated (model None)."""
+    refine = bool(capture.conf.camera.refine)
+    calib = out_dir / "calib" / "intrinsics.json"
+    if calib.is_file():
+        data = read_json(calib)
+        for key in ("model", "params", "width", "height"):
+            if key not in data:
+                raise CaptureError(f"{calib}: missing key {key!r}; re-run calib intrinsics")
+        params = check_model(data["model"], data["params"], str(calib)).tolist()
+        return "calib", data["model"], params, refine, (int(data["width"]), int(data["height"]))
+    if capture.conf.camera.model is not None:
+        where = f"{capture.root / 'capture.toml'} [camera]"
+        params = check_model(capture.conf.camera.model, capture.conf.camera.params, where).tolist()
+        return "capture.toml", capture.conf.camera.model, params, refine, None
+    return "self-calibrated", None, None, True, None
+
+
+# ---------------------------------------------------------------------------------------
+# The stage
+# ---------------------------------------------------------------------------------------
+
+
+def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
+    """COLMAP on the capture's photos; see the module docstring for the outputs."""
+    import pycolmap
+
+    if conf.matcher not in MATCHERS:
+        raise CaptureError(f"pose option matcher: {conf.matcher!r} is not one of {', '.join(MATCHERS)}")
+    out_dir = Path(out_dir)
+    if capture.poses is not None:
+        log.info("poses given in %s: pose skipped", capture.poses)
+        return StageResult("pose", counts={"photos": len(capture.views)}, metrics={"given_poses": str(capture.poses)},
+                           skipped=True)
+    pose_dir = out_dir / "pose"
+    linear = {v.name: out_dir / "linear" / f"{v.name}.exr" for v in capture.views}
+    have_linear = all(p.is_file() for p in linear.values())
+    source, model, params, refine, calib_size = camera_source(capture, out_dir)
+    inputs = list(linear.values()) if have_linear else [f for v in capture.views for f in v.files]
+    if source == "calib":
+        inputs.append(out_dir / "calib" / "intrinsics.json")
+    fp = fingerprint(conf, inputs, extra={"camera": [source, model, params, refine],
+                                          "views": [v.name for v in capture.views]})
+    record = pose_dir / "pose.json"
+    if not force and (done := up_to_date(record, fp, out_dir)):
+        return done
+
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    if not have_linear:
+        warnings.append("linear photos missing (linearize not run): features from LibRaw's linear decode of the RAW files")
+    lums, masks, scales = [], [], []
+    for view in progress(capture.views, "pose: reading", unit="photo"):
+        lum, mask, ds = read_linear_view(linear[view.name]) if have_linear else read_raw_view(view)
+        lums.append(lum), masks.append(mask), scales.append(ds)
+    sizes = {l.shape for l in lums}
+    if len(sizes) != 1 or len(set(scales)) != 1:
+        raise CaptureError(f"{out_dir / 'linear'}: the photos differ in size or downscale ({sorted(sizes)}); "
+                           f"one shared camera needs photos of one size")
+    height, width = lums[0].shape
+    downscale = scales[0]
+    full_size = (int(round(width * downscale)), int(round(height * downscale)))
+    if calib_size is not None and calib_size != full_size:
+        raise CaptureError(f"{out_dir / 'calib' / 'intrinsics.json'}: calibrated for {calib_size[0]}x{calib_size[1]} "
+                           f"but the photos are {full_size[0]}x{full_size[1]}; calibrate with this camera setting")
+    floor, lo, hi = tone_map_range(lums, masks, conf.tone_low_percentile, conf.tone_high_percentile)
+    t_read = time.perf_counter() - t0
+
+    import cv2
+
+    pose_dir.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=".pose.", dir=pose_dir))
+    try:
+        images = work / "images"
+        images.mkdir()
+        names = []
+        for view, lum in zip(capture.views, lums):
+            name = f"{view.name}.png"
+            if not cv2.imwrite(str(images / name), tone_map(lum, floor, lo, hi)):
+                raise OSError(f"{images / name}: cannot write PNG")
+            names.append(name)
+        result = _colmap(conf, work, names, model, params, refine, downscale, (width, height), warnings)
+        rec, timings = result
+        # Publish: images, database, sparse, then the record last.
+        for sub in ("images", "sparse"):
+            if (pose_dir / sub).exists():
+                shutil.rmtree(pose_dir / sub)
+            os.replace(work / sub, pose_dir / sub)
+        os.replace(work / "database.db", pose_dir / "database.db")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    reg_names = {img.name for img in rec.images.values() if img.has_pose}
+    views = [{"view": v.name, "photo": v.photo, "image": n, "registered": n in reg_names}
+             for v, n in zip(capture.views, names)]
+    n_reg, n_all = len(reg_names), len(views)
+    log.info("registered %d of %d photos", n_reg, n_all)
+    unregistered = [v["photo"] for v in views if not v["registered"]]
+    if unregistered:
+        warnings.append(f"COLMAP did not register {len(unregistered)} of {n_all} photos: {', '.join(unregistered)} "
+                        f"(cameras.json lists them with registered: false)")
+    cam = next(iter(rec.cameras.values()))
+    camera = {"model": cam.model.name, "params": list(map(float, cam.params)), "width": width, "height": height,
+              "downscale": downscale, "full_width": full_size[0], "full_height": full_size[1],
+              "source": source, "refine": refine}
+    timings["read_and_tone_map"] = t_read
+    total = time.perf_counter() - t0
+    stage = StageResult(
+        "pose",
+        outputs={"database": "pose/database.db", "sparse": "pose/sparse", "images": "pose/images",
+                 "record": "pose/pose.json"},
+        counts={"photos": n_all, "registered": n_reg, "points": rec.num_points3D(),
+                "observations": rec.compute_num_observations()},
+        metrics={"reprojection_px": float(rec.compute_mean_reprojection_error()),
+                 "mean_track_length": float(rec.compute_mean_track_length()),
+                 "seconds": total, "seconds_per_photo": total / n_all, **{f"seconds_{k}": v for k, v in timings.items()}},
+        warnings=warnings,
+    )
+    write_record(record, fp, stage, views=views, camera=camera, tone_map={"floor": floor, "lo": lo, "hi": hi},
+                 matcher=_matcher(conf, n_all))
+    return stage
+
+
+def _matcher(conf: Conf, n: int) -> str:
+    if conf.matcher == "auto":
+        return "exhaustive" if n <= conf.exhaustive_max else "sequential"
+    return conf.matcher
+
+
+def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params: list[float] | None,
+            refine: bool, downscale: float, size: tuple[int, int], warnings: list[str]):
+    """Extraction, matching and mapping in `work`; returns the largest reconstruction
+    (written to work/sparse) and the time of each step."""
+    import pycolmap
+
+    db = work / "database.db"
+    timings = {}
+    reader = pycolmap.ImageReaderOptions()
+    if model is not None:
+        lin = Camera("", model, *size, params).scaled(downscale) if downscale != 1.0 else Camera("", model, *size, params)
+        reader.camera_model = model
+        reader.camera_params = ",".join(repr(float(p)) for p in lin.params)
+    else:
+        reader.camera_model = conf.self_calibration_model
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = conf.max_features
+    extraction.num_threads = conf.threads
+    t = time.perf_counter()
+    pycolmap.extract_features(db, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    timings["extract"] = time.perf_counter() - t
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = conf.threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = conf.seed
+    t = time.perf_counter()
+    if _matcher(conf, len(names)) == "exhaustive":
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = conf.sequential_overlap
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
+    timings["match"] = time.perf_counter() - t
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = conf.seed
+    options.num_threads = conf.threads
+    options.min_model_size = min(options.min_model_size, conf.min_registered)
+    options.mapper.init_min_num_inliers = conf.init_min_inliers
+    options.mapper.abs_pose_min_num_inliers = conf.abs_pose_min_inliers
+    fixed = model is not None and not refine
+    options.ba_refine_focal_length = not fixed
+    options.ba_refine_extra_params = not fixed
+    options.ba_refine_principal_point = False
+    options.mapper.abs_pose_refine_focal_length = not fixed
+    options.mapper.abs_pose_refine_extra_params = not fixed
+    t = time.perf_counter()
+    models_dir = work / "models"
+    models_dir.mkdir()
+    recs = pycolmap.incremental_mapping(db, work / "images", models_dir, options)
+    timings["map"] = time.perf_counter() - t
+    if not recs:
+        raise StageError(
+            f"pose: COLMAP registered none of {len(names)} photos (no initial pair with enough matches). "
+            f"The photos need overlapping texture: add views, or textured markers in the scene")
+    sizes = sorted(((r.num_reg_images(), k) for k, r in recs.items()), reverse=True)
+    rec = recs[sizes[0][1]]
+    if len(recs) > 1:
+        warnings.append(f"COLMAP split the photos into {len(recs)} models of {[s for s, _ in sizes]} photos; "
+                        f"the largest is kept")
+    if rec.num_reg_images() < conf.min_registered:
+        raise StageError(f"pose: COLMAP registered only {rec.num_reg_images()} of {len(names)} photos "
+                         f"(need {conf.min_registered}); add overlapping views")
+    (work / "sparse").mkdir()
+    rec.write(work / "sparse")
+    return rec, timings
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="COLMAP poses of a capture's photos. "
+                                     "Example: python -m stages.pose fixtures/captures/default --out runs/default")
+    parser.add_argument("data", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    parser.add_argument("--force", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = run(PRESETS[args.preset], load_capture(args.data), args.out, force=args.force)
+    print(result.counts, result.metrics)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
