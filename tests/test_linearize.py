@@ -346,6 +346,37 @@ def test_downscale_area_against_loop():
     assert lin.downscale_factor(3000, 4000, 1024) == 4 and lin.downscale_factor(100, 100, 0) == 1
 
 
+@pytest.mark.parametrize("method", list(lin.DEMOSAIC_METHODS))
+def test_downscaled_variance_predicts_block_noise(tmp_path, method):
+    """After downscaling, the variance channels still predict the error: demosaiced
+    pixels share sites, and without block_variance_factor the R variance of a 4x4 block
+    mean would be ~4.7x too small (bilinear)."""
+    h, w = 128, 160
+    photo = np.ones((h, w, 3)) * 0.3 / Exposure().value
+    image = lin.linearize_view([shoot(tmp_path, "n", photo, seed=60)], lin.Conf(demosaic=method, max_size=40))
+    assert image.meta["pipeline:downscale"] == 4
+    inner = (slice(1, -1), slice(1, -1))
+    z = (image.rgb[inner] - photo[0, 0]) / np.sqrt(image.variance[inner])
+    # 38 x 30 blocks: the std of a std over ~1100 samples is ~2%; the channels mix
+    # correlated Malvar planes (its diagonal approximation over-states the variance).
+    low = 0.65 if method == "malvar" else 0.85
+    assert np.all((z.std(axis=(0, 1)) > low) & (z.std(axis=(0, 1)) < 1.15))
+    assert lin.block_variance_factor("bilinear", 4)[0] == pytest.approx(4.69, abs=0.01)
+
+
+def test_block_variance_factor_against_monte_carlo():
+    """kappa from impulses vs white noise through the demosaic and block means (seeded)."""
+    rng = np.random.default_rng(13)
+    f, n = 4, 256
+    colours = bayer(n, n)
+    cfa = rng.normal(size=(n, n)).astype(np.float32)
+    rgb, var = lin.demosaic_bilinear(cfa, colours, np.ones((n, n), np.float32))
+    blocks = rgb[4:-4, 4:-4].reshape(62, f, 62, f, 3).mean(axis=(1, 3))
+    predicted = np.array(lin.block_variance_factor("bilinear", f)) * var[4:-4, 4:-4].mean(axis=(0, 1)) / f ** 2
+    # 3844 blocks: the sample variance has a relative standard error of ~2.3%.
+    np.testing.assert_allclose(blocks.var(axis=(0, 1)), predicted, rtol=0.08)
+
+
 def test_write_read_linear_and_max_size(tmp_path):
     photo = smooth_scene(48, 64) * 20
     image = lin.linearize_view([shoot(tmp_path, "d", photo)], lin.Conf(max_size=32))
