@@ -271,14 +271,14 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             if filled:
                 warnings.append(f"kd.exr: {filled} of {conf.texture_size ** 2} texels had fewer than "
                                 f"{conf.min_texel_samples} samples and hold the mean albedo")
-            write_exr(out_dir / "kd.exr", kd_image)
+            write_exr(out_dir / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))
             outputs["kd_texture"] = "kd.exr"
         pred = problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,
                                None if fit.model == "lambert" else fit.ior)
         sh = sh_project_latlong(image, conf.sh_order)
         lighting = {"sh_order": conf.sh_order, "sh": sh.tolist(), "identifiable_order": conf.sh_order,
                     "envmap": "lighting.exr", "estimated": False, "warnings": []}
-        write_exr(out_dir / "lighting.exr", image)
+        write_exr(out_dir / "lighting.exr", np.ascontiguousarray(image, dtype=np.float32))
         info.update(selection=evidence, condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
                     covariance={"parameters": unc.shared_names, "matrix": unc.shared_cov.tolist()},
                     evaluations=fit.evaluations)
@@ -307,7 +307,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                     "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))",
                     "warnings": list(lighting_warn)}
         image = np.maximum(sh_render_latlong(dl.sh, 64, 128), 0.0)
-        write_exr(out_dir / "lighting.exr", image)
+        write_exr(out_dir / "lighting.exr", np.ascontiguousarray(image, dtype=np.float32))
         env = forward.Environment.from_latlong(image, conf.forward)
         info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2,
                     selection={"chosen": "lambert", "criterion": "unknown lighting: diffuse model only"})

@@ -1,0 +1,111 @@
+"""Stage estimate end to end on a synthetic capture: samples from the brute-force
+integrator (pipeline.reflect.brute) under a real map, known and unknown lighting."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.capture import load_capture
+from pipeline.errors import CaptureError
+from pipeline.files import read_exr, write_exr
+from pipeline.inverse.basis import downsample_latlong, latlong_directions
+from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
+from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.microfacet import Material
+from stages import estimate
+
+TOL = {
+    # Known lighting, 1 % noise, 2400 samples, truth summed over a 16x32 map, fit on its 16-row map:
+    "kd_rel": 0.01,          # target of issue 7
+    "ks_rel": 0.05,          # target of issue 7
+    "roughness_rel": 0.03,   # target of issue 7
+    "ior_rel": 0.05,         # target of issue 7
+    # Unknown lighting, lambert, after the best per-channel scale:
+    "kd_unknown_rel": 0.02,  # target of issue 7
+    "sh2_rel": 0.05,         # order <= 2 lighting, relative to the coefficient vector's norm
+    "render_rel": 0.02,      # re-render vs noiseless truth, RMS relative
+}
+LIGHT = "/work/shared/lighting/sunset.exr"
+MAP_H = 32
+
+
+def make_run(tmp_path, material, toml, scene):
+    data = tmp_path / "cap"
+    (data / "photos").mkdir(parents=True)
+    (data / "object.ply").write_text("ply\n")
+    (data / "photos" / "a.dng").write_bytes(b"raw")
+    env = downsample_latlong(load_envmap(LIGHT), MAP_H, 2 * MAP_H)
+    write_exr(data / "env.exr", np.ascontiguousarray(env, dtype=np.float32))
+    (data / "capture.toml").write_text(toml)
+    samples, truth = synthetic_samples(env, material, scene)
+    out = tmp_path / "out"
+    (out / "gather" / "maps").mkdir(parents=True)
+    np.savez(out / "gather" / "samples.npz", normal=samples.normal, view=samples.view, radiance=samples.radiance,
+             variance=samples.variance, photo=samples.photo.astype(np.int32), weight=samples.weight,
+             uv=np.full_like(samples.uv, np.nan), photos=np.array(["a"]), vis_dirs=np.zeros((0, 3)),
+             visibility=np.zeros((len(samples), 0), np.uint8), nbins=np.int64(1))
+    # A 24x48 "view" whose pixels are the directions of a sphere seen from +X.
+    d = latlong_directions(24, 48)
+    normal = np.where(d[..., :1] > 0.1, d, np.nan).astype(np.float32)
+    view = np.broadcast_to(np.array([1.0, 0.0, 0.0], np.float32), d.shape).copy()
+    np.savez(out / "gather" / "maps" / "a.npz", normal=normal, view=view, uv=np.full(d.shape[:2] + (2,), np.nan),
+             object=np.isfinite(normal[..., 0]))
+    return data, out, env, truth, samples
+
+
+SCENE = SyntheticScene(n_samples=2400, n_photos=6, elevation_deg=20, map_height=MAP_H, noise=0.01, seed=3)
+
+
+def test_known_lighting_recovers_material(tmp_path):
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
+    data, out, env, truth, _ = make_run(tmp_path, mat, '[lighting]\nenvmap = "env.exr"\n', SCENE)
+    result = estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    assert m["model"] == "lambert+beckmann"
+    np.testing.assert_allclose(m["kd"], mat.kd, rtol=TOL["kd_rel"])
+    np.testing.assert_allclose(m["ks"], mat.ks, rtol=TOL["ks_rel"])
+    assert abs(m["roughness"] / mat.roughness - 1) < TOL["roughness_rel"]
+    assert abs(m["ior"] / mat.ior - 1) < TOL["ior_rel"] or not m["identifiable"]["ior"]
+    assert m["scale_known"] is True and m["identifiable"]["kd"] and m["identifiable"]["roughness"]
+    lj = json.loads((out / "lighting.json").read_text())
+    assert lj["estimated"] is False and len(lj["sh"]) == (lj["sh_order"] + 1) ** 2
+    rec = json.loads((out / "estimate" / "estimate.json").read_text())
+    assert rec["residual"]["rms_relative"] < TOL["render_rel"]
+    assert "bic" in rec["selection"]
+    img, _, _ = read_exr(out / "estimate" / "render" / "a.exr")
+    assert img.shape == (24, 48, 3) and np.all(np.isfinite(img)) and img.max() > 0
+    again = estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    assert again.skipped and not result.skipped
+
+
+def test_unknown_lighting_lambert(tmp_path):
+    mat = Material(kd=(0.7, 0.5, 0.35), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
+    data, out, env, truth, samples = make_run(tmp_path, mat, "", SCENE)
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    lj = json.loads((out / "lighting.json").read_text())
+    assert m["scale_known"] is False and lj["estimated"] is True and lj["identifiable_order"] <= 2
+    assert any("scale" in w for w in m["warnings"])
+    from pipeline.reflect.sh import sh_project_latlong
+    true_sh = sh_project_latlong(env, 2)
+    est_sh = np.asarray(lj["sh"])
+    kd = np.asarray(m["kd"])
+    # Best per-channel scale s_c: kd_true = s_c kd_est, L_true = L_est / s_c.
+    s = np.asarray(mat.kd) / kd
+    rel = np.linalg.norm(est_sh / s - true_sh, axis=0) / np.linalg.norm(true_sh, axis=0)
+    assert np.all(rel < TOL["sh2_rel"]), rel
+    # The scale that matches the lighting's DC must also match kd.
+    s_light = true_sh[0] / est_sh[0]
+    np.testing.assert_allclose(kd / s_light, mat.kd, rtol=TOL["kd_unknown_rel"])
+
+
+def test_missing_samples_is_a_capture_error(tmp_path):
+    data = tmp_path / "cap"
+    (data / "photos").mkdir(parents=True)
+    (data / "object.ply").write_text("ply\n")
+    (data / "photos" / "a.dng").write_bytes(b"raw")
+    (data / "capture.toml").write_text("")
+    with pytest.raises(CaptureError, match="samples.npz"):
+        estimate.run(estimate.PRESETS["default"], load_capture(data), tmp_path / "out")
