@@ -904,10 +904,19 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
         merged, merged_var, mask = downscale_area(merged, merged_var, mask, factor, kappa)
         rgb = merged @ m_wb.T.astype(np.float32)
         variance = merged_var @ (m_wb ** 2).T.astype(np.float32)
+    # Neighbouring output pixels stay correlated: a mean over many of them has this
+    # much more variance (per camera channel) than the independent-pixel formula.
+    if shots[0].kind == "linear":
+        correlation = [1.0, 1.0, 1.0]
+    else:
+        large = np.array(block_variance_factor(conf.demosaic, 24))
+        correlation = (large / np.array(block_variance_factor(conf.demosaic, factor)) if factor > 1 else large)
+        correlation = [round(float(c), 4) for c in correlation]
     warnings = []
     for s in shots:
         warnings.extend(s.warnings)
     meta = {
+        "pipeline:noise_correlation": correlation,
         "pipeline:exposure": float(exposures[longest]),
         "pipeline:exposures": [float(e) for e in exposures],
         "pipeline:downscale": int(factor),
@@ -935,7 +944,13 @@ LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
 
 def write_linear(path: str | os.PathLike, image: LinearImage) -> Path:
     """linear/<view>.exr: float32 channels R, G, B, mask, var.R, var.G, var.B, and the
-    metadata (lists and dicts as JSON strings), atomically."""
+    metadata (lists and dicts as JSON strings), atomically.
+
+    The var channels are per-pixel variances. Pixels share CFA sites through the
+    demosaic, so a mean over n pixels has about "pipeline:noise_correlation" (per camera
+    channel, ~7/3/7 for bilinear at full size, ~1.4 after a 4x downscale) times the
+    variance sum / n^2.
+    """
     data = np.concatenate([image.rgb, image.mask[:, :, None].astype(np.float32), image.variance], axis=2)
     return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta)
 

@@ -362,6 +362,9 @@ def test_downscaled_variance_predicts_block_noise(tmp_path, method):
     low = 0.65 if method == "malvar" else 0.85
     assert np.all((z.std(axis=(0, 1)) > low) & (z.std(axis=(0, 1)) < 1.15))
     assert lin.block_variance_factor("bilinear", 4)[0] == pytest.approx(4.69, abs=0.01)
+    # Means over many downscaled pixels: the residual correlation kappa(24) / kappa(4).
+    k24, k4 = np.array(lin.block_variance_factor(method, 24)), np.array(lin.block_variance_factor(method, 4))
+    np.testing.assert_allclose(image.meta["pipeline:noise_correlation"], k24 / k4, atol=1e-4)
 
 
 def test_block_variance_factor_against_monte_carlo():
