@@ -71,7 +71,9 @@ def radiance_brute(
     wo: np.ndarray,
     visibility: Visibility | None = None,
 ) -> np.ndarray:
-    """Outgoing radiance (..., C) at shading points under an (H, W, C) lat-long map.
+    """Outgoing radiance (..., 3) RGB at shading points under an (H, W, C) lat-long map.
+
+    C is 3 (RGB) or 1 (a grey map lighting the RGB material).
 
     normals, wo: (..., 3) unit vectors (wo towards the viewer), broadcast together.
     visibility (1 = light arrives, fractions allowed), one of:
@@ -107,21 +109,29 @@ def radiance_brute(
     kd = np.asarray(material.kd)[None, :] / np.pi
     ks = np.asarray(material.ks)[None, :]
     specular = material.model != "lambert" and np.any(ks != 0)
-    out = np.empty((count, power.shape[1]))
-    step = _chunk_rows(pixels, 24 if specular else 3)
+    if power.shape[1] not in (1, 3):
+        raise ValueError(f"radiance_brute: envmap must have 1 (grey) or 3 (RGB) channels, got {power.shape[1]}")
+    # Black pixels add exactly nothing; dropping them makes small lights cheap.
+    lit = np.flatnonzero(np.any(power != 0, axis=1))
+    lit_dirs, lit_power = dirs[lit], power[lit]
+    out = np.empty((count, 3))
+    step = _chunk_rows(max(lit.size, 1), 24 if specular else 3)
     for start in range(0, count, step):
         index = np.arange(start, min(start + step, count))
-        cos = n_flat[index] @ dirs.T
+        cos = n_flat[index] @ lit_dirs.T
         np.maximum(cos, 0.0, out=cos)
-        # The diffuse BRDF needs the viewer above the surface too.
+        # The BRDF is zero unless the viewer is above the surface too.
         cos *= (np.sum(n_flat[index] * v_flat[index], axis=-1) > 0)[:, None]
         if vis_fn is not None:
-            cos = cos * vis_fn(index, dirs)
-        result = kd * (cos @ power)
+            cos = cos * np.broadcast_to(vis_fn(index, dirs), (index.size, pixels))[:, lit]
+        result = kd * (cos @ lit_power)
         if specular:
-            lobe = specular_lobe(
-                n_flat[index, None, :], dirs[None, :, :], v_flat[index, None, :], material.roughness, material.ior
+            # The lobe only where light arrives (cos > 0): about half the pairs.
+            rows, cols = np.nonzero(cos)
+            lobe = np.zeros_like(cos)
+            lobe[rows, cols] = specular_lobe(
+                n_flat[index[rows]], lit_dirs[cols], v_flat[index[rows]], material.roughness, material.ior
             )
-            result = result + ks * ((lobe * cos) @ power)
+            result = result + ks * ((lobe * cos) @ lit_power)
         out[index] = result
-    return out.reshape(lead + (power.shape[1],))
+    return out.reshape(lead + (3,))
