@@ -27,6 +27,7 @@ cell (power-weighted cell centroid, clamped cosine).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -109,10 +110,12 @@ class Environment:
     """(h, 2h, 3) radiance of the map without the point lights."""
     irradiance_table: np.ndarray
     """(g, 2g, 3) irradiance E(n) of the whole lighting on a lat-long grid of normals."""
-    cell_power: np.ndarray | None = None
-    """(D, 3) remainder power in each visibility cell (set by `with_visibility`)."""
-    cell_dirs: np.ndarray | None = None
-    """(D, 3) power-weighted centroid direction of each visibility cell."""
+    occ_dirs: np.ndarray | None = None
+    """(M, 3) remainder pixel directions for occlusion (set by `with_visibility`)."""
+    occ_power: np.ndarray | None = None
+    """(M, 3) their power L Omega."""
+    occ_cell: np.ndarray | None = None
+    """(M,) the visibility direction each belongs to."""
 
     @classmethod
     def from_latlong(cls, image: np.ndarray, conf: ForwardConf = ForwardConf()) -> "Environment":
@@ -148,24 +151,18 @@ class Environment:
                    remainder=remainder.astype(np.float32),
                    irradiance_table=table.reshape(gh, 2 * gh, 3).astype(np.float32))
 
-    def with_visibility(self, vis: Visibility) -> "Environment":
-        """Assign the remainder's power to visibility cells (for the occluded irradiance)."""
-        h = min(32, self.remainder.shape[0])
-        rem = basis.downsample_latlong(self.remainder, h, 2 * h) if self.remainder.shape[0] > h else self.remainder
+    def with_visibility(self, vis: Visibility, height: int = 32) -> "Environment":
+        """Assign each pixel of the remainder (at `height` rows) to its nearest visibility direction.
+
+        An occluded sample then loses sum_j L_j Omega_j max(0, n.w_j) over the pixels j of its
+        occluded cells: exact for the pixelized remainder, per sample O(pixels).
+        """
+        rem = downsample_if_larger(self.remainder, height)
         dirs = basis.latlong_directions(rem.shape[0], rem.shape[1]).reshape(-1, 3)
         power = (rem * basis.latlong_solid_angles(rem.shape[0], rem.shape[1])[..., None]).reshape(-1, 3)
-        cell = vis.nearest(dirs)
-        d = len(vis.dirs)
-        cell_power = np.zeros((d, 3))
-        np.add.at(cell_power, cell, power)
-        lum = power.mean(axis=1)
-        centroid = np.zeros((d, 3))
-        np.add.at(centroid, cell, dirs * lum[:, None])
-        empty = np.linalg.norm(centroid, axis=1) < 1e-30
-        centroid[empty] = vis.dirs[empty]
-        centroid /= np.linalg.norm(centroid, axis=1, keepdims=True)
-        return Environment(self.light_dirs, self.light_power, self.remainder, self.irradiance_table,
-                           cell_power, centroid)
+        keep = power.max(axis=1) > 0
+        return dataclasses.replace(self, occ_dirs=dirs[keep], occ_power=power[keep],
+                                   occ_cell=vis.nearest(dirs[keep]))
 
     def irradiance(self, normals: np.ndarray, vis: Visibility | None = None,
                    rows: np.ndarray | None = None) -> np.ndarray:
@@ -174,20 +171,27 @@ class Environment:
         e = basis.latlong_lookup(self.irradiance_table, normals).astype(np.float64)
         if vis is None:
             return e
-        if self.cell_power is None:
+        if self.occ_dirs is None:
             raise ValueError("Environment.with_visibility(vis) must be called before an occluded irradiance")
         rows = np.arange(len(normals)) if rows is None else rows
         occ = vis.occluded_matrix(rows)
         any_occ = occ.any(axis=1)
         if any_occ.any():
             idx = np.nonzero(any_occ)[0]
-            cosd = np.maximum(normals[idx] @ self.cell_dirs.T, 0.0) * occ[idx]
-            e[idx] -= cosd @ self.cell_power
+            for s in range(0, len(idx), 2048):
+                sub = idx[s:s + 2048]
+                cos = np.maximum(normals[sub] @ self.occ_dirs.T, 0.0) * occ[sub][:, self.occ_cell]
+                e[sub] -= cos @ self.occ_power
             if len(self.light_dirs):
                 li = vis.nearest(self.light_dirs)
                 occ_l = 1 - vis.visible(rows[idx][:, None], li[None, :])
                 e[idx] -= (np.maximum(normals[idx] @ self.light_dirs.T, 0.0) * occ_l) @ self.light_power
         return np.maximum(e, 0.0)
+
+
+def downsample_if_larger(image: np.ndarray, height: int) -> np.ndarray:
+    """The lat-long map at `height` rows if it has more (integer factor), else unchanged."""
+    return basis.downsample_latlong(image, height, 2 * height) if image.shape[0] > height else image
 
 
 def lobe_nodes(conf: ForwardConf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,108 @@
+"""The forward model on samples (pipeline.inverse.forward) against the brute-force
+integrator pipeline.reflect.brute (a sum over every pixel of the lighting map)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.inverse import basis, forward
+from pipeline.reflect.brute import irradiance_brute, radiance_brute
+from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.microfacet import Material
+
+TOL = {
+    # Conditions: real maps downsampled to 32x64 (the brute sum uses the same map),
+    # roughness 0.1-0.4, views with n.wo >= 0.3, kd 0.5, ks 0.1, default ForwardConf.
+    "radiance_rms": 0.005,     # issue 7: forward model within 0.5 % of brute force (measured 0.04-0.25 %)
+    "irradiance_rms": 0.001,   # tabulated direct sum, bilinear on a 128-row normal grid (measured < 0.03 %)
+    "occluded_rms": 0.005,     # with visibility (64 directions, nearest-direction rule as in the reference; measured 0.24 %)
+    "furnace": 2e-3,           # uniform map, alpha 0.1: the lobe quadrature alone (measured 7e-4 max)
+    "fresnel": 1e-4,           # rank-8 Fresnel basis vs the exact formula (SVD truncation 5e-5)
+    "lobe_weights": 1e-12,     # Gauss-Laguerre weights sum to 1 (floating point)
+}
+MAPS = ["sunset", "forest", "studio"]
+
+
+def random_geometry(n, seed, min_cos=0.3):
+    rng = np.random.default_rng(seed)
+    normal = rng.normal(size=(n, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    view = rng.normal(size=(n, 3))
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    view = np.where(np.sum(view * normal, 1, keepdims=True) < 0, -view, view)
+    keep = np.sum(view * normal, 1) >= min_cos
+    return normal[keep], view[keep]
+
+
+@pytest.fixture(scope="module")
+def maps32():
+    return {m: basis.downsample_latlong(load_envmap(f"/work/shared/lighting/{m}.exr"), 32, 64) for m in MAPS}
+
+
+@pytest.mark.parametrize("name", MAPS)
+@pytest.mark.parametrize("alpha", [0.1, 0.4])
+def test_radiance_matches_brute_force(maps32, name, alpha):
+    env_map = maps32[name]
+    normal, view = random_geometry(300, 1)
+    mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.1, 0.1, 0.1), roughness=alpha, ior=1.5)
+    ref = radiance_brute(env_map, mat, normal, view)
+    env = forward.Environment.from_latlong(env_map)
+    got = forward.render(env, normal, view, mat.kd, mat.ks, alpha, 1.5)
+    rel = np.abs(got - ref) / ref
+    assert np.sqrt(np.mean(rel ** 2)) < TOL["radiance_rms"]
+    e_ref = irradiance_brute(env_map, normal)
+    e = env.irradiance(normal)
+    assert np.sqrt(np.mean(((e - e_ref) / e_ref) ** 2)) < TOL["irradiance_rms"]
+
+
+def test_occluded_radiance_matches_brute_force(maps32):
+    env_map = maps32["sunset"]
+    normal, view = random_geometry(200, 2)
+    rng = np.random.default_rng(5)
+    from pipeline.reflect.sh import fibonacci_sphere
+    dirs = fibonacci_sphere(64)
+    # Occluders: a random half-space cap per sample plus the surface's own horizon.
+    cap = rng.normal(size=(len(normal), 3))
+    cap /= np.linalg.norm(cap, axis=1, keepdims=True)
+    open_ = (dirs @ cap.T).T < 0.3
+    open_ &= (normal @ dirs.T) > 0
+    bits = np.packbits(open_.astype(np.uint8), axis=1)
+    vis = forward.Visibility.build(dirs, bits)
+    pix = basis.latlong_directions(32, 64).reshape(-1, 3)
+    nearest = vis.nearest(pix)
+    pix_vis = open_[:, nearest].reshape(len(normal), 32, 64).astype(float)
+    mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.1, 0.1, 0.1), roughness=0.2, ior=1.5)
+    ref = radiance_brute(env_map, mat, normal, view, visibility=pix_vis)
+    env = forward.Environment.from_latlong(env_map).with_visibility(vis)
+    got = forward.render(env, normal, view, mat.kd, mat.ks, 0.2, 1.5, vis=vis)
+    lit = ref.mean(1) > 0.05 * ref.mean()
+    rel = np.abs(got - ref)[lit] / ref[lit]
+    assert np.sqrt(np.mean(rel ** 2)) < TOL["occluded_rms"]
+
+
+def test_white_furnace_lobe_quadrature():
+    """Uniform unit lighting: S is the directional albedo of the lobe, brute force on 256 rows."""
+    normal, view = random_geometry(100, 3)
+    h = 256
+    dirs = basis.latlong_directions(h, 2 * h).reshape(-1, 3)
+    om = basis.latlong_solid_angles(h, 2 * h).ravel()
+    ref = np.array([(basis.specular_lobe(n[None], dirs, v[None], 0.1, 1.5) * np.maximum(dirs @ n, 0)) @ om
+                    for n, v in zip(normal, view)])
+    conf = forward.ForwardConf(max_lights=0)
+    env = forward.Environment.from_latlong(np.ones((16, 32, 3)), conf)
+    got = forward.specular_terms(env, normal, view, 0.1, conf).evaluate(1.5)[:, 0]
+    assert np.max(np.abs(got - ref) / ref) < TOL["furnace"]
+
+
+def test_fresnel_basis_and_lobe_weights():
+    fb = forward.fresnel_basis()
+    c = np.linspace(0.0, 1.0, 1001)
+    for mu in (1.05, 1.33, 1.5, 2.2, 3.0):
+        approx = fb.psi_at(mu) @ fb.phi_at(c)
+        exact = basis.fresnel_dielectric(c, mu)
+        assert np.max(np.abs(approx - exact) / exact) < TOL["fresnel"]
+    _, _, w = forward.lobe_nodes(forward.ForwardConf())
+    assert abs(w.sum() - 1.0) < TOL["lobe_weights"]
+    with pytest.raises(ValueError, match="ior"):
+        fb.psi_at(10.0)
