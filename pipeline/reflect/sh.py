@@ -94,14 +94,15 @@ def _legendre_sinfree(z: np.ndarray, order: int) -> np.ndarray:
         N_lm     = a_lm (z N_(l-1)m - b_lm N_(l-2)m),
         a_lm = sqrt((4l^2 - 1) / (l^2 - m^2)), b_lm = sqrt(((l-1)^2 - m^2) / (4(l-1)^2 - 1)).
     """
-    out = np.empty(z.shape + ((order + 1) ** 2,), dtype=np.float64)
+    # Built with k leading, so each write is contiguous; returned as a (..., K) view.
+    out = np.empty(((order + 1) ** 2,) + z.shape, dtype=np.float64)
     diag = np.full(z.shape, 1.0 / math.sqrt(4.0 * math.pi))
     for m in range(order + 1):
         if m > 0:
             diag = diag * math.sqrt((2 * m + 1) / (2 * m))
         prev2, prev = None, diag
-        out[..., m * m + 2 * m] = prev
-        out[..., m * m] = prev
+        out[m * m + 2 * m] = prev
+        out[m * m] = prev
         for l in range(m + 1, order + 1):
             if l == m + 1:
                 cur = math.sqrt(2 * m + 3) * z * prev
@@ -109,10 +110,10 @@ def _legendre_sinfree(z: np.ndarray, order: int) -> np.ndarray:
                 a = math.sqrt((4 * l * l - 1) / (l * l - m * m))
                 b = math.sqrt(((l - 1) ** 2 - m * m) / (4 * (l - 1) ** 2 - 1))
                 cur = a * (z * prev - b * prev2)
-            out[..., l * l + l + m] = cur
-            out[..., l * l + l - m] = cur
+            out[l * l + l + m] = cur
+            out[l * l + l - m] = cur
             prev2, prev = prev, cur
-    return out
+    return np.moveaxis(out, 0, -1)
 
 
 def _azimuth_factors(x: np.ndarray, y: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
@@ -120,13 +121,13 @@ def _azimuth_factors(x: np.ndarray, y: np.ndarray, order: int) -> tuple[np.ndarr
 
     For a unit vector these are sin^m(theta) cos(m phi) and sin^m(theta) sin(m phi).
     """
-    c = np.empty(x.shape + (order + 1,))
-    s = np.empty(x.shape + (order + 1,))
-    c[..., 0], s[..., 0] = 1.0, 0.0
+    c = np.empty((order + 1,) + x.shape)
+    s = np.empty((order + 1,) + x.shape)
+    c[0], s[0] = 1.0, 0.0
     for m in range(1, order + 1):
-        c[..., m] = x * c[..., m - 1] - y * s[..., m - 1]
-        s[..., m] = x * s[..., m - 1] + y * c[..., m - 1]
-    return c, s
+        c[m] = x * c[m - 1] - y * s[m - 1]
+        s[m] = x * s[m - 1] + y * c[m - 1]
+    return np.moveaxis(c, 0, -1), np.moveaxis(s, 0, -1)
 
 
 def sh_eval(dirs: np.ndarray, order: int) -> np.ndarray:
@@ -140,15 +141,16 @@ def sh_eval(dirs: np.ndarray, order: int) -> np.ndarray:
     dirs = _check_dirs(dirs)
     order = _check_order(order)
     x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
-    out = _legendre_sinfree(z, order)
-    c, s = _azimuth_factors(x, y, order)
+    out = np.moveaxis(_legendre_sinfree(z, order), -1, 0)  # (K, ...) contiguous
+    c, s = (np.moveaxis(a, -1, 0) for a in _azimuth_factors(x, y, order))
     root2 = math.sqrt(2.0)
+    c[1:] *= root2
+    s[1:] *= root2
     for l in range(1, order + 1):
         base = l * l + l
-        for m in range(1, l + 1):
-            out[..., base + m] *= root2 * c[..., m]
-            out[..., base - m] *= root2 * s[..., m]
-    return out
+        out[base + 1:base + l + 1] *= c[1:l + 1]
+        out[base - l:base] *= s[l:0:-1]
+    return np.moveaxis(out, 0, -1)
 
 
 def _check_coeffs(coeffs: np.ndarray) -> tuple[np.ndarray, int, bool]:
