@@ -9,6 +9,7 @@ water-filling levels; Monte Carlo over uniform directions for the equal-area bin
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,8 +19,8 @@ import pytest
 from pipeline.camera import Camera, save_cameras
 from pipeline.capture import load_capture
 from pipeline.errors import CaptureError
-from pipeline.files import write_exr
-from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, load_scene, visibility
+from pipeline.files import read_exr, write_exr
+from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, load_mesh, load_scene, visibility
 from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run,
                            stratified_allocation, trace_view, water_fill)
 
@@ -43,6 +44,13 @@ TOL = {
     "fib_cap_fraction": 0.015,
     # n.v of the mesh vs the analytic sphere: the 0.057 deg normal error moves n.v by < 0.001.
     "cos_margin": 0.002,
+    # Interpolated radial vertex normals vs the radial direction of the interpolated
+    # position: identical in exact arithmetic; float32 storage (1e-7) is 1e-5 deg.
+    "radial_deg": 1e-4,
+    # Faceting bound sagitta * tan(theta) is first order in the sagitta: 10 % for its second
+    # order and float32 rays, plus 0.002 deg for float32 positions near normal incidence.
+    "facet_bound": 1.1,
+    "facet_floor_deg": 0.002,
     # Water-filling level by bisection to 1e-10 of the largest count.
     "level": 1e-6,
 }
@@ -135,8 +143,22 @@ def four_cameras(width=160, height=120, focal=200.0):
     return [make_camera(e, width, height, focal, name=f"v{i}") for i, e in enumerate(eyes)]
 
 
+def boundary_neighbourhood(mask):
+    """Pixels within one pixel (8-neighbourhood) of a change in `mask` (h, w) bool."""
+    pad = np.pad(mask, 1, mode="edge")
+    h, w = mask.shape
+    change = np.zeros_like(mask)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            change |= pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w] != mask
+    return change
+
+
 def angle_deg(a, b):
-    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))
+    """Angle between direction arrays (..., 3), in float64 by atan2(|a x b|, a.b): arccos of
+    a float32 dot product cannot resolve angles below 0.02 deg."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, -1)))
 
 
 # --- geometry --------------------------------------------------------------------------------
@@ -543,3 +565,61 @@ def test_stage_refuses_bad_inputs(tmp_path):
         run(Conf(), capture, out)
     with pytest.raises(CaptureError, match="budget 10 is below the number of normal bins 512"):
         Conf(budget=10)
+
+
+# --- the committed fixture ----------------------------------------------------------------------
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+
+
+def test_fixture_default_normals_radiance_and_object_mask(tmp_path):
+    """fixtures/captures/default (unit icosphere, subdivision 4, PINHOLE 320x240) with its
+    true cameras and noise-free truth radiance as the linear photos: normals against the
+    analytic sphere, radiance against the truth EXR, object mask against the generator's
+    own ray-cast mask (truth channel "object")."""
+    truth_path = FIXTURES / "truth" / "default.json"
+    if not truth_path.is_file():
+        pytest.skip("fixtures/truth/default.json not generated (make fixtures)")
+    truth = json.loads(truth_path.read_text())
+    capture = load_capture(FIXTURES / "captures" / "default")
+    out = tmp_path / "out"
+    names = sorted(truth["radiance"])
+    cams = [c for c in (Camera(**{k: c[k] for k in ("photo", "model", "width", "height", "params", "R", "t")})
+                        for c in truth["cameras"]) if Path(c.photo).stem in names]
+    save_cameras(out / "cameras.json", cams)
+    images = {}
+    for name in names:
+        image, channels, _ = read_exr(FIXTURES / truth["radiance"][name])
+        rgb = np.ascontiguousarray(image[..., [channels.index(c) for c in "RGB"]])
+        images[name] = (rgb, image[..., channels.index("object")] > 0.5)
+        write_exr(out / "linear" / f"{name}.exr",
+                  np.ascontiguousarray(np.concatenate([rgb, np.ones_like(rgb[..., :1]), 1e-4 * rgb], -1)),
+                  ["R", "G", "B", "mask", "var.R", "var.G", "var.B"], {"pipeline:downscale": 1})
+    result = run(Conf(visibility_dirs=64, budget=10**6, normal_bands=8), capture, out)
+    with np.load(out / "gather" / "samples.npz") as z:
+        s = {k: z[k] for k in z.files}
+    mesh = load_mesh(capture.mesh)
+    sagitta = 1 - np.abs(np.sum(mesh.face_normals * mesh.vertices[mesh.faces[:, 0]], -1)).min()
+    assert result.counts["photos"] == len(names) and len(s["bin"]) == result.counts["valid"]
+    for i, (name, cam) in enumerate(zip(s["photos"], cams)):
+        rgb, truth_object = images[name]
+        m = dict(np.load(out / "gather" / "maps" / f"{name}.npz"))
+        # The generator's mask is open3d's too but cast by its own code: they may differ
+        # only on pixels whose ray grazes the silhouette (our edge pixels).
+        differ = m["object"] != truth_object
+        assert not (differ & ~boundary_neighbourhood(m["object"] | truth_object)).any()
+        sel = s["photo"] == i
+        r, c = s["pixel"][sel].T
+        assert np.array_equal(s["radiance"][sel], rgb[r, c])
+        # Normals: the sphere's analytic normal at the hit point is radial; the vertex
+        # normals are radial, so interpolation must reproduce it.
+        n = s["normal"][sel].astype(float)
+        radial = s["position"][sel] / np.linalg.norm(s["position"][sel], axis=1, keepdims=True)
+        assert angle_deg(n, radial).max() < TOL["radial_deg"]
+        # Against the analytic sphere hit along the same ray, faceting moves the hit by
+        # at most sagitta * tan(view angle) radians (sagitta = 1 - nearest face plane).
+        origin, dirs = cam.pixel_rays(np.stack([c + 0.5, r + 0.5], -1).astype(float))
+        p_true = origin + sphere_hit(origin, dirs)[:, None] * dirs
+        cos_v = np.clip(np.sum(p_true * -dirs, -1), 1e-6, 1)
+        bound = np.degrees(sagitta * np.sqrt(1 - cos_v ** 2) / cos_v) * TOL["facet_bound"] + TOL["facet_floor_deg"]
+        assert (angle_deg(n, p_true) <= bound).all()
