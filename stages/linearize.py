@@ -655,11 +655,9 @@ def _read_linear_file(shot: Shot, conf: Conf) -> CameraFrame:
 
 
 def _remosaic_variance(frame: CameraFrame, expected: np.ndarray, conf: Conf) -> np.ndarray:
-    """Variance of `frame` if its camera values were `expected` (H, W, 3): the noise
+    """Variance of RAW `frame` if its camera values were `expected` (H, W, 3): the noise
     model at each CFA site's expected value, through the demosaic's squared weights."""
     s_noise, o_noise = frame.noise
-    if frame.colours is None:
-        return (s_noise * np.maximum(expected, 0) + o_noise).astype(np.float32)
     x = np.take_along_axis(expected, frame.colours[:, :, None].astype(np.intp), axis=2)[:, :, 0]
     site_var = s_noise * np.maximum(x, 0) + o_noise
     _, var = DEMOSAIC_METHODS[conf.demosaic](np.zeros_like(x), frame.colours, site_var)
@@ -871,12 +869,16 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
     if len(frames) > 1:
         # Weights from each exposure's own noisy value favour its low outliers; weigh
         # again with every exposure's noise evaluated at the merged estimate.
-        variances = []
-        for frame, e in zip(frames, exposures):
+        # (A linear input's variance is not a function of its value: it is kept.)
+        second = []
+        for frame, e, first in zip(frames, exposures, variances):
+            if frame.colours is None:
+                second.append(first)
+                continue
             expected = merged * e if ff is None else merged * ff * e
             var = _remosaic_variance(frame, expected, conf) / e ** 2
-            variances.append(var if ff is None else var / ff ** 2)
-        merged, merged_var, any_valid = merge_exposures(values, variances, valid, shortest)
+            second.append(var if ff is None else var / ff ** 2)
+        merged, merged_var, any_valid = merge_exposures(values, second, valid, shortest)
     neutral = frames[0].neutral
     m, colour_source = _colour_for(shots[0], frames[0], colour_matrix)
     # White balance folded into the colour matrix: rgb = M diag(1 / neutral) camera.

@@ -256,6 +256,27 @@ def test_bracket_recovers_highlights(tmp_path):
     assert merged.meta["pipeline:exposures"] == pytest.approx([Exposure(t, 8.0, 100).value for t in times])
 
 
+def test_merge_exposures_closed_form():
+    """Inverse-variance mean sum(v / s2) / sum(1 / s2) over the valid exposures, variance
+    1 / sum(1 / s2); where none is valid, the fallback exposure."""
+    rng = np.random.default_rng(14)
+    values = [rng.uniform(0, 1, (5, 6, 3)).astype(np.float32) for _ in range(3)]
+    variances = [rng.uniform(0.1, 1, (5, 6, 3)).astype(np.float32) for _ in range(3)]
+    valid = [rng.uniform(0, 1, (5, 6)) > 0.4 for _ in range(3)]
+    merged, var, any_valid = lin.merge_exposures(values, variances, valid, fallback=2)
+    for i in range(5):
+        for j in range(6):
+            ks = [k for k in range(3) if valid[k][i, j]]
+            assert any_valid[i, j] == bool(ks)
+            if not ks:
+                np.testing.assert_array_equal(merged[i, j], values[2][i, j])
+                continue
+            w = np.array([1 / variances[k][i, j] for k in ks], dtype=np.float64)
+            v = np.array([values[k][i, j] for k in ks], dtype=np.float64)
+            np.testing.assert_allclose(merged[i, j], (w * v).sum(0) / w.sum(0), rtol=1e-5)
+            np.testing.assert_allclose(var[i, j], 1 / w.sum(0), rtol=1e-5)
+
+
 def test_linear_over_12_stops(tmp_path):
     """13 grey patches from 90% of full scale down 12 stops in one photo: each patch's
     mean matches the truth within its standard error (a 1 DN black-level error would be
