@@ -1014,7 +1014,7 @@ def _view_files(capture: Capture, result: StageResult) -> list[tuple[str, list[P
     return views
 
 
-def _inspect_all(views, conf: Conf, skipped: list[dict]) -> list[tuple[str, list[Path]]]:
+def _inspect_all(views, conf: Conf, skipped: list[dict]) -> tuple[list[tuple[str, list[Path]]], dict[Path, Shot]]:
     """Open every file once before any pixel is decoded, so that a bad file stops the
     stage before anything is written; with skip_bad, drop it (and photos from another
     camera or of another size than the majority)."""
@@ -1040,7 +1040,7 @@ def _inspect_all(views, conf: Conf, skipped: list[dict]) -> list[tuple[str, list
     else:
         _check_consistent(ordered, "all photos of a capture")
     kept = [(name, [f for f in files if f in shots]) for name, files in views]
-    return [(name, files) for name, files in kept if files]
+    return [(name, files) for name, files in kept if files], shots
 
 
 BYTES_PER_PIXEL_SHOT = 96
@@ -1048,24 +1048,10 @@ BYTES_PER_PIXEL_SHOT = 96
 bytes on a two-exposure bracket of 3 Mpixel DNGs; bounds the concurrent views."""
 
 
-def _bounded_workers(requested: int, views) -> int:
+def _bounded_workers(requested: int, views, shots: dict[Path, Shot]) -> int:
     """At most `requested` views at once, fewer when their brackets would not fit in half
     of the memory available now."""
-    import rawpy
-
-    largest = 0
-    for _, files in views:
-        px = 0
-        for f in files:
-            if f.suffix.lower() in LINEAR_SUFFIXES:
-                px += 3 * 4096 * 4096
-                continue
-            try:
-                with rawpy.imread(str(f)) as raw:
-                    px += raw.sizes.raw_width * raw.sizes.raw_height
-            except rawpy.LibRawError:
-                continue
-        largest = max(largest, px)
+    largest = max(sum(shots[f].width * shots[f].height for f in files) for _, files in views)
     try:
         available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError):
@@ -1154,12 +1140,12 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         return done
     skipped: list[dict] = []
     names = [name for name, _ in views]
-    views = _inspect_all(views, conf, skipped)
+    views, shots = _inspect_all(views, conf, skipped)
     lin_dir.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=lin_dir))
     summaries: dict[str, dict] = {}
     start = time.perf_counter()
-    workers = _bounded_workers(conf.workers, views)
+    workers = _bounded_workers(conf.workers, views, shots)
     try:
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             futures = {pool.submit(_linearize_one, name, files, conf, colour_matrix, flatfield, staging, skipped):
