@@ -502,20 +502,26 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             grid = np.zeros_like(candidates)
             grid[::conf.stride, ::conf.stride] = True
             candidates &= grid
-        r, c = np.nonzero(candidates)
+        flat = np.flatnonzero(candidates)
+        width = candidates.shape[1]
 
         def fetch(index: np.ndarray) -> dict[str, np.ndarray]:  # called right away, inside this iteration
-            ri, ci = r[index], c[index]
-            return {"position": tr["position"][ri, ci], "normal": tr["normal"][ri, ci],
-                    "view": tr["view"][ri, ci],
-                    "radiance": lin.rgb[ri, ci].astype(np.float32),
-                    "variance": lin.variance[ri, ci].astype(np.float32), "uv": tr["uv"][ri, ci],
-                    "pixel": np.stack([ri, ci], -1).astype(np.int32), "face": tr["face"][ri, ci]}
+            fi = flat[index]
+            picked = {key: src.reshape(-1, src.shape[-1])[fi] for key, src in (
+                ("position", tr["position"]), ("normal", tr["normal"]), ("view", tr["view"]),
+                ("radiance", lin.rgb), ("variance", lin.variance), ("uv", tr["uv"]))}
+            picked["face"] = tr["face"].ravel()[fi]
+            picked["pixel"] = np.stack([fi // width, fi % width], -1).astype(np.int32)
+            return picked
 
-        reservoir.add(p, normal_bin(tr["normal"][r, c].astype(np.float64), nbins), fetch)
+        normals = tr["normal"].reshape(-1, 3)
+        step = conf.ray_chunk  # bins in chunks: float64 temporaries of 16 M candidates would take GBs
+        bins = np.concatenate([normal_bin(normals[flat[i:i + step]].astype(np.float64), nbins)
+                               for i in range(0, len(flat), step)] or [np.zeros(0, np.int32)])
+        reservoir.add(p, bins, fetch)
         counts = {"pixels": int(tr["object"].size), "object": int(tr["object"].sum()),
                   "clipped": int(masks["clipped"].sum()), "grazing": int(masks["grazing"].sum()),
-                  "edge": int(tr["edge"].sum()), "valid": int(masks["valid"].sum()), "candidates": int(len(r)),
+                  "edge": int(tr["edge"].sum()), "valid": int(masks["valid"].sum()), "candidates": int(len(flat)),
                   "backfacing": int(masks["backfacing"].sum())}
         for k in totals:
             totals[k] += counts[k]
