@@ -40,8 +40,8 @@ class BrdfFitConf:
     """Log-spaced roughness values tried before the Brent refinement."""
     roughness_xtol: float = 0.003
     """Refinement tolerance in log(roughness) (0.3 % relative)."""
-    huber_k: float = 2.0
-    """Huber threshold in robust standard deviations of the standardized residual."""
+    robust_k: float = 2.385
+    """Cauchy scale in robust standard deviations of the standardized residual."""
     irls_iterations: int = 2
     """Robust reweighting passes after the first fit (0: plain weighted least squares)."""
 
@@ -105,16 +105,18 @@ def solve_linear(e: np.ndarray, s: np.ndarray | None, b: np.ndarray, w: np.ndarr
 
 
 def robust_weights(residual: np.ndarray, w: np.ndarray, k: float) -> np.ndarray:
-    """Huber weights (N,) from residuals (N, 3) and LS weights (N, 3).
+    """Cauchy weights (N,) from residuals (N, 3) and LS weights (N, 3).
 
     The per-sample standardized residual z = sqrt(mean_c w r^2) is scaled by its robust
-    spread 1.4826 MAD (so model error and noise both set the scale); weight min(1, k/|z|).
+    spread 1.4826 MAD (so model error and noise both set the scale); weight
+    1 / (1 + (z / (k scale))^2). Redescending, so gross outliers (clipped or misregistered
+    samples) lose nearly all weight (Holland & Welsch 1977; k = 2.385 is 95 % efficient).
     """
     z = np.sqrt(np.mean(w * residual ** 2, axis=1))
     scale = 1.4826 * np.median(z)
     if not np.isfinite(scale) or scale <= 0:
         return np.ones(len(z))
-    return np.minimum(1.0, k * scale / np.maximum(z, 1e-300))
+    return 1.0 / (1.0 + (z / (k * scale)) ** 2)
 
 
 class BrdfProblem:
@@ -178,7 +180,7 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
         kd, ks, rss, _ = problem.solve(None, None, robust)
         for _ in range(conf.irls_iterations):
             resid = problem.samples.radiance - problem.predict(kd, ks, None, None)
-            robust = robust_weights(resid, problem.w0, conf.huber_k)
+            robust = robust_weights(resid, problem.w0, conf.robust_k)
             kd, ks, rss, _ = problem.solve(None, None, robust)
         return BrdfFit("lambert", kd, np.zeros(3), float("nan"), float("nan"), rss, robust, 1, history)
     if model != "lambert+beckmann":
@@ -212,7 +214,7 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
         mu, _ = _best_ior(problem, alpha, robust, conf)
         kd, ks, _, _ = problem.solve(alpha, mu, robust)
         resid = problem.samples.radiance - problem.predict(kd, ks, alpha, mu)
-        robust = robust_weights(resid, problem.w0, conf.huber_k)
+        robust = robust_weights(resid, problem.w0, conf.robust_k)
         log_alpha = search(max(lo, log_alpha - 0.15), min(hi, log_alpha + 0.15), 3)
     alpha = math.exp(log_alpha)
     mu, _ = _best_ior(problem, alpha, robust, conf)

@@ -39,7 +39,7 @@ class DiffuseLightingFit:
     reduced_chi2: float
 
 
-def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, huber_k: float = 2.0) -> DiffuseLightingFit:
+def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385) -> DiffuseLightingFit:
     """Fit kd x lighting (order 2) to the samples; see the module docstring."""
     y = sh_eval(samples.normal, 2)
     a = clamped_cosine_coeffs(2)[sh_orders(2)] / math.pi
@@ -54,7 +54,7 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, huber_k: 
             beta[:, c] = np.linalg.lstsq(x * sw[:, None], samples.radiance[:, c] * sw, rcond=None)[0]
         resid = samples.radiance - x @ beta
         if it < irls_iterations:
-            robust = robust_weights(resid, w_fit, huber_k)
+            robust = robust_weights(resid, w_fit, robust_k)
     rss = float(np.sum(w_fit * robust[:, None] * resid ** 2))
     chi2 = float(np.sum(w_info * robust[:, None] * resid ** 2))
     dof = max(3 * len(samples) - 27, 1)

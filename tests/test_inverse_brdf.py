@@ -1,0 +1,134 @@
+"""BRDF fit under known lighting (pipeline.inverse.brdf_fit, .uncertainty): the linear
+solve against scipy's NNLS, recovery from brute-force samples, robustness to outliers,
+textures, and standard errors against the spread over fresh-noise repeats."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import nnls
+
+from pipeline.inverse import forward, texture
+from pipeline.inverse.basis import downsample_latlong
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf, solve_linear
+from pipeline.inverse.samples import SampleSet
+from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
+from pipeline.inverse.uncertainty import brdf_uncertainty
+from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.microfacet import Material
+
+TOL = {
+    "nnls": 1e-8,            # closed-form 2-unknown NNLS vs scipy.optimize.nnls (round-off)
+    "kd_rel": 0.01,          # issue 7 target, known lighting
+    "ks_rel": 0.05,
+    "roughness_rel": 0.03,
+    "outlier_kd_rel": 0.01,  # 5 % of samples x3 (misregistered / clipped), Cauchy IRLS
+    "texel_kd_rel": 0.03,    # per texel, ~40 samples per texel at 1 % noise
+    # SE vs spread over 6 repeats: the sample std of 6 draws is within a factor ~1.7 of the
+    # true sigma with ~95 % probability (chi^2 with 5 dof); allow 2.
+    "se_ratio": 2.0,
+}
+MAT = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
+MAP_H = 32
+
+
+@pytest.fixture(scope="module")
+def sunset():
+    return downsample_latlong(load_envmap("/work/shared/lighting/sunset.exr"), MAP_H, 2 * MAP_H)
+
+
+@pytest.fixture(scope="module")
+def truth_samples(sunset):
+    return synthetic_samples(sunset, MAT, SyntheticScene(n_samples=1800, map_height=MAP_H, noise=0.01, seed=11))
+
+
+def noisy(samples: SampleSet, truth, seed, noise=0.01):
+    rng = np.random.default_rng(seed)
+    var = (noise * truth) ** 2 + 1e-8
+    return SampleSet(samples.normal, samples.view, truth + rng.normal(size=truth.shape) * np.sqrt(var), var,
+                     samples.weight, samples.photo, samples.uv, None)
+
+
+def test_linear_solve_matches_scipy_nnls():
+    rng = np.random.default_rng(0)
+    n, t = 400, 5
+    e = rng.uniform(0.5, 2.0, (n, 3))
+    s = rng.uniform(0.0, 1.0, (n, 3))
+    texel = rng.integers(0, t, n)
+    kd_true = rng.uniform(0.1, 0.8, (t, 3))
+    kd_true[2, 1] = 0.0
+    b = kd_true[texel] * e / math.pi + np.array([0.05, -0.02, 0.1]) * s + rng.normal(0, 0.01, (n, 3))
+    w = rng.uniform(0.5, 2.0, (n, 3))
+    kd, ks, rss = solve_linear(e, s, b, w, texel, t)
+    ref_rss = 0.0
+    for c in range(3):
+        a = np.zeros((n, t + 1))
+        a[np.arange(n), texel] = e[:, c] / math.pi
+        a[:, t] = s[:, c]
+        sw = np.sqrt(w[:, c])
+        x, r = nnls(a * sw[:, None], b[:, c] * sw)
+        ref_rss += r ** 2
+        if ks[c] > 0 and np.all(kd[:, c] > 0):
+            np.testing.assert_allclose(np.append(kd[:, c], ks[c]), x, atol=TOL["nnls"])
+    # Where the active set differs (a clamped coefficient) the closed form may only match the optimum.
+    assert rss <= ref_rss * (1 + 1e-6) + 1e-12 or np.isclose(rss, ref_rss, rtol=1e-3)
+
+
+def test_known_lighting_recovery_and_outliers(sunset, truth_samples):
+    samples, truth = truth_samples
+    env = forward.Environment.from_latlong(sunset)
+    s = noisy(samples, truth, 1)
+    fit = fit_brdf(BrdfProblem(env, s, np.zeros(len(s), int), 1), "lambert+beckmann")
+    np.testing.assert_allclose(fit.kd[0], MAT.kd, rtol=TOL["kd_rel"])
+    np.testing.assert_allclose(fit.ks, MAT.ks, rtol=TOL["ks_rel"])
+    assert abs(fit.roughness / MAT.roughness - 1) < TOL["roughness_rel"]
+    # 5 % of the samples three times too bright.
+    rng = np.random.default_rng(2)
+    bad = rng.choice(len(s), len(s) // 20, replace=False)
+    rad = s.radiance.copy()
+    rad[bad] *= 3.0
+    s_bad = SampleSet(s.normal, s.view, rad, s.variance, s.weight, s.photo, s.uv, None)
+    fit_bad = fit_brdf(BrdfProblem(env, s_bad, np.zeros(len(s), int), 1), "lambert+beckmann")
+    np.testing.assert_allclose(fit_bad.kd[0], MAT.kd, rtol=TOL["outlier_kd_rel"])
+    assert np.median(fit_bad.robust[bad]) < 0.2 < np.median(np.delete(fit_bad.robust, bad))
+
+
+def test_standard_errors_match_repeat_spread(sunset, truth_samples):
+    samples, truth = truth_samples
+    env = forward.Environment.from_latlong(sunset)
+    est, ses = [], []
+    conf = BrdfFitConf(irls_iterations=0)
+    for seed in range(6):
+        s = noisy(samples, truth, 100 + seed)
+        problem = BrdfProblem(env, s, np.zeros(len(s), int), 1)
+        fit = fit_brdf(problem, "lambert+beckmann", conf, start=(MAT.roughness, MAT.ior))
+        unc = brdf_uncertainty(problem, fit)
+        se = np.sqrt(np.diag(unc.shared_cov))
+        est.append([fit.kd[0, 1], fit.ks[1], fit.roughness])
+        ses.append([unc.kd_se[0, 1], se[1], se[3]])
+    spread = np.std(est, axis=0, ddof=1)
+    mean_se = np.mean(ses, axis=0)
+    ratio = spread / mean_se
+    assert np.all(ratio < TOL["se_ratio"]) and np.all(ratio > 1 / TOL["se_ratio"]), ratio
+
+
+def test_textured_albedo(sunset):
+    def checker(uv):
+        on = ((np.floor(uv[:, 0] * 4) + np.floor(uv[:, 1] * 4)) % 2)[:, None]
+        return np.where(on > 0, np.array([0.7, 0.5, 0.3]), np.array([0.2, 0.3, 0.4]))
+
+    mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.06, 0.06, 0.06), roughness=0.2, ior=1.5)
+    s, truth = synthetic_samples(sunset, mat, SyntheticScene(n_samples=1800, map_height=MAP_H, noise=0.01, seed=4),
+                                 texture=checker)
+    size = 4
+    texel = texture.texel_index(s.uv, size)
+    env = forward.Environment.from_latlong(sunset)
+    fit = fit_brdf(BrdfProblem(env, s, texel, size * size), "lambert+beckmann")
+    counts = np.bincount(texel, minlength=size * size)
+    centres = np.stack(np.meshgrid((np.arange(size) + 0.5) / size, 1 - (np.arange(size) + 0.5) / size), -1)
+    want = checker(centres.reshape(-1, 2)[:, ::1])
+    seen = counts >= 20
+    assert seen.sum() >= 8
+    np.testing.assert_allclose(fit.kd[seen], want[seen], rtol=TOL["texel_kd_rel"])
+    image, filled = texture.texture_image(fit.kd, counts, size, 20)
+    assert image.shape == (size, size, 3) and np.all(np.isfinite(image)) and filled == int((~seen).sum())
