@@ -270,13 +270,8 @@ class Conf:
     workers: int = 2
     """Views linearized concurrently (threads; each holds one view's bracket in memory)."""
 
-
-PRESETS: dict[str, Conf] = {
-    "default": Conf(),
-    "fast": Conf(max_size=1024),
-    "sharp": Conf(demosaic="malvar"),
-}
-"""Named option sets: "fast" writes linear/<view>.exr downscaled to <= 1024 px, "sharp" uses Malvar."""
+    def __post_init__(self):
+        _check_conf(self)
 
 
 def _check_conf(conf: Conf) -> None:
@@ -288,6 +283,14 @@ def _check_conf(conf: Conf) -> None:
         raise CaptureError("linearize: max_size must be >= 0 and workers >= 1")
     if conf.default_gain_e_per_dn <= 0 or conf.default_read_noise_dn < 0:
         raise CaptureError("linearize: default_gain_e_per_dn must be > 0 and default_read_noise_dn >= 0")
+
+
+PRESETS: dict[str, Conf] = {
+    "default": Conf(),
+    "fast": Conf(max_size=1024),
+    "sharp": Conf(demosaic="malvar"),
+}
+"""Named option sets: "fast" writes linear/<view>.exr downscaled to <= 1024 px, "sharp" uses Malvar."""
 
 
 # ---------------------------------------------------------------------------

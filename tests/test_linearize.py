@@ -574,6 +574,14 @@ def test_dng_colour_matrix_prefers_d65():
     assert lin._dng_colour_matrix({}) is None
 
 
-def test_bad_conf():
-    with pytest.raises(CaptureError, match="not one of bilinear, malvar"):
-        lin.linearize_view([], lin.Conf(demosaic="vng"))
+@pytest.mark.parametrize("kwargs,match", [
+    ({"demosaic": "vng"}, "not one of bilinear, malvar"),
+    ({"clip_fraction": 1.5}, "clip_fraction"),
+    ({"max_size": -1}, "max_size"),
+    ({"default_gain_e_per_dn": 0.0}, "default_gain_e_per_dn"),
+])
+def test_bad_conf(kwargs, match):
+    with pytest.raises(CaptureError, match=match):
+        lin.Conf(**kwargs)
+    with pytest.raises(CaptureError, match="no files"):
+        lin.linearize_view([], lin.Conf())
