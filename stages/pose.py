@@ -2,9 +2,9 @@
 arbitrary frame; stage register then takes them into the mesh's frame.
 
 The linear photos (OUT/linear/<view>.exr) are tone-mapped to 8-bit grey PNGs with one
-global map for every view (log luminance between two percentiles of all views
-together), so that a surface has the same grey level in every photo and SIFT's
-matches do not depend on exposure. Then: SIFT extraction, matching (exhaustive up to
+global map for every view (a display gamma, or log, of the luminance between
+percentiles of all views together), so that a surface has the same grey level in
+every photo and SIFT's matches do not depend on exposure. Then: SIFT extraction, matching (exhaustive up to
 `exhaustive_max` photos, sequential beyond), incremental mapping. The camera is one
 shared camera: from OUT/calib/intrinsics.json, else capture.toml [camera], held fixed
 unless [camera] refine = true; otherwise self-calibrated by COLMAP.
@@ -35,6 +35,9 @@ from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write
 
 log = logging.getLogger("pipeline.pose")
 
+TONE_CURVES = ("gamma", "log")
+"""Curves of the global tone map for COLMAP's 8-bit images."""
+
 MATCHERS = ("auto", "exhaustive", "sequential")
 """Feature matching choices: auto is exhaustive up to Conf.exhaustive_max photos, then sequential."""
 
@@ -56,10 +59,17 @@ class Conf:
     """SIFT features per photo at most."""
     self_calibration_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model self-calibrated when neither calib/ nor capture.toml gives intrinsics."""
+    tone_curve: str = "gamma"
+    """gamma | log (see TONE_CURVES): the curve of the global tone map."""
     tone_low_percentile: float = 1.0
-    """Log luminance at this percentile of all views maps to grey 0."""
-    tone_high_percentile: float = 99.5
-    """Log luminance at this percentile of all views maps to grey 255."""
+    """With the log curve, this percentile of all views' luminance maps to grey 0 (gamma: 0 does)."""
+    tone_high_percentile: float = 99.0
+    """This percentile of all views' luminance maps to grey 255."""
+    sift_peak_threshold: float = 0.001
+    """SIFT's difference-of-Gaussians threshold (COLMAP's 0.0067 finds too few features in small photos)."""
+    affine_shape: bool = True
+    """Estimate affine feature shapes and match guided by the two-view geometry: four times
+    the inlier matches between views 30 degrees apart (bench/pose.py)."""
     init_min_inliers: int = 30
     """Inlier matches the mapper's initial pair needs (COLMAP's 100 suits 24 MP photos,
     not the few hundred features of a 320x240 one)."""
@@ -91,32 +101,35 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float64) @ LUMA_709
 
 
-def tone_map_range(lums: list[np.ndarray], masks: list[np.ndarray], low: float, high: float) -> tuple[float, float, float]:
-    """The global tone map of a set of views: (floor, lo, hi) such that
-    grey = 255 * clip((log(Y + floor) - lo) / (hi - lo), 0, 1).
-
-    `floor` is the `low` percentile of the positive luminances (so noise near black does
-    not fill the grey range), lo and hi are the `low` and `high` percentiles of
-    log(Y + floor) over the valid pixels of every view together.
-    """
+def tone_map_range(lums: list[np.ndarray], masks: list[np.ndarray], curve: str, low: float,
+                   high: float) -> tuple[float, float]:
+    """The global tone map of a set of views, (lo, hi) in the curve's domain, from the
+    `low` and `high` percentiles over the valid pixels of every view together, so one
+    surface gets one grey level in every photo. See `tone_map`."""
+    if curve not in TONE_CURVES:
+        raise CaptureError(f"pose option tone_curve: {curve!r} is not one of {', '.join(TONE_CURVES)}")
     vals = np.concatenate([y[m].ravel() for y, m in zip(lums, masks)])
     vals = vals[np.isfinite(vals)]
     pos = vals[vals > 0]
     if pos.size == 0:
         raise StageError("pose: every photo is black; nothing for SIFT to match (check exposure and linearize)")
-    floor = float(np.percentile(pos, low))
-    logs = np.log(np.maximum(vals, 0) + floor)
-    lo, hi = np.percentile(logs, [low, high])
+    if curve == "log":
+        lo, hi = np.percentile(np.log(pos), [low, high])
+    else:
+        lo, hi = 0.0, float(np.percentile(pos, high)) ** (1 / 2.2)
     if not hi > lo:
         raise StageError("pose: the photos have no contrast after tone mapping; nothing for SIFT to match")
-    return floor, float(lo), float(hi)
+    return float(lo), float(hi)
 
 
-def tone_map(lum: np.ndarray, floor: float, lo: float, hi: float) -> np.ndarray:
-    """Luminance (H, W) -> 8-bit grey (H, W) uint8 by the global map of `tone_map_range`."""
-    with np.errstate(invalid="ignore"):
-        g = (np.log(np.maximum(np.nan_to_num(lum, nan=0.0), 0) + floor) - lo) / (hi - lo)
-    return np.round(255 * np.clip(g, 0, 1)).astype(np.uint8)
+def tone_map(lum: np.ndarray, curve: str, lo: float, hi: float) -> np.ndarray:
+    """Luminance (H, W) -> 8-bit grey (H, W) uint8: 255 clip((c(Y) - lo) / (hi - lo), 0, 1)
+    with c(Y) = Y^(1/2.2) ("gamma", the display curve SIFT's thresholds are tuned on) or
+    log Y ("log", for scenes of very high dynamic range)."""
+    y = np.maximum(np.nan_to_num(np.asarray(lum, dtype=np.float64), nan=0.0), 0)
+    with np.errstate(divide="ignore"):
+        c = np.log(y) if curve == "log" else y ** (1 / 2.2)
+    return np.round(255 * np.clip((c - lo) / (hi - lo), 0, 1)).astype(np.uint8)
 
 
 def read_linear_view(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -222,7 +235,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     if calib_size is not None and calib_size != full_size:
         raise CaptureError(f"{out_dir / 'calib' / 'intrinsics.json'}: calibrated for {calib_size[0]}x{calib_size[1]} "
                            f"but the photos are {full_size[0]}x{full_size[1]}; calibrate with this camera setting")
-    floor, lo, hi = tone_map_range(lums, masks, conf.tone_low_percentile, conf.tone_high_percentile)
+    lo, hi = tone_map_range(lums, masks, conf.tone_curve, conf.tone_low_percentile, conf.tone_high_percentile)
     t_read = time.perf_counter() - t0
 
     import cv2
@@ -235,7 +248,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         names = []
         for view, lum in zip(capture.views, lums):
             name = f"{view.name}.png"
-            if not cv2.imwrite(str(images / name), tone_map(lum, floor, lo, hi)):
+            if not cv2.imwrite(str(images / name), tone_map(lum, conf.tone_curve, lo, hi)):
                 raise OSError(f"{images / name}: cannot write PNG")
             names.append(name)
         result = _colmap(conf, work, names, model, params, refine, downscale, (width, height), warnings)
@@ -275,7 +288,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                  "seconds": total, "seconds_per_photo": total / n_all, **{f"seconds_{k}": v for k, v in timings.items()}},
         warnings=warnings,
     )
-    write_record(record, fp, stage, views=views, camera=camera, tone_map={"floor": floor, "lo": lo, "hi": hi},
+    write_record(record, fp, stage, views=views, camera=camera, tone_map={"curve": conf.tone_curve, "lo": lo, "hi": hi},
                  matcher=_matcher(conf, n_all))
     return stage
 
@@ -303,6 +316,8 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
         reader.camera_model = conf.self_calibration_model
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.sift.max_num_features = conf.max_features
+    extraction.sift.peak_threshold = conf.sift_peak_threshold
+    extraction.sift.estimate_affine_shape = conf.affine_shape
     extraction.num_threads = conf.threads
     t = time.perf_counter()
     pycolmap.extract_features(db, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -311,6 +326,7 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = conf.threads
+    matching.guided_matching = conf.affine_shape
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf.seed
     t = time.perf_counter()

@@ -42,6 +42,10 @@ log = logging.getLogger("pipeline.register")
 class Conf:
     """Options of the register stage."""
 
+    min_track_length: int = 3
+    """Register only sparse points seen in at least this many photos."""
+    max_point_error_px: float = 1.5
+    """Register only sparse points whose mean reprojection error is at most this (pixels)."""
     scale_factors: tuple[float, ...] = (0.5, 1.0, 2.0)
     """Multiples of the robust radius ratio tried as initial scales: the sparse points
     cover only the textured, visible parts of the surfaces, so their radius is a biased
@@ -173,6 +177,24 @@ def sample_surface(vertices: np.ndarray, triangles: np.ndarray, count: int,
     return points, normals
 
 
+def reliable_points(recon, min_track: int, max_error_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The sparse points (N, 3) seen in at least `min_track` photos with a mean
+    reprojection error of at most `max_error_px` (on repetitive texture, bricks or
+    tiles, wrong matches make short tracks with large errors, far from any surface),
+    and the mean unit direction (N, 3) from each point towards the cameras that see it:
+    a surface is seen from the side its outward normal points to."""
+    centres = {im.image_id: np.asarray(im.projection_center()) for im in recon.images.values() if im.has_pose}
+    pts, views = [], []
+    for p in recon.points3D.values():
+        if p.track.length() < min_track or p.error > max_error_px:
+            continue
+        rays = np.array([centres[e.image_id] for e in p.track.elements if e.image_id in centres]) - p.xyz
+        v = (rays / np.linalg.norm(rays, axis=-1, keepdims=True)).sum(axis=0)
+        pts.append(p.xyz)
+        views.append(v / max(np.linalg.norm(v), 1e-30))
+    return np.array(pts, dtype=np.float64).reshape(-1, 3), np.array(views, dtype=np.float64).reshape(-1, 3)
+
+
 def load_surfaces(object_mesh: Path, context: tuple[Path, ...] = (), samples: int = 20000,
                   seed: int = 0) -> Surfaces:
     """Build the ray-casting scene of the object and context meshes, and their samples."""
@@ -229,8 +251,8 @@ class Similarity:
 
 
 def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, iterations: int,
-                   inlier_distance: float, max_distance: float,
-                   max_scale_change: float = 1.5) -> tuple[Similarity, dict]:
+                   inlier_distance: float, max_distance: float, max_scale_change: float = 1.5,
+                   views: np.ndarray | None = None) -> tuple[Similarity, dict]:
     """Scaled point-to-plane ICP of SfM points (N, 3) onto the surfaces, from `init`.
 
     Each Gauss-Newton step minimises sum_i w_i (n_i . (x_i - q_i) / s)^2, with x_i the
@@ -242,7 +264,9 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
     robust standard deviations of the distances (recomputed every step, so points
     left out early come back), but not below `inlier_distance`. A
     scale leaving [1/max_scale_change, max_scale_change] times the initial one stops the
-    iteration (info["diverged"]): the scale hypotheses cover that range already.
+    iteration (info["diverged"]): the scale hypotheses cover that range already. With
+    `views` (N, 3), the directions from each point towards its cameras, a point whose
+    closest face turns its back to them is left out: it cannot lie on that face.
     The linearised residual of the update x' = c + e^sigma Rot(omega)(x - c) + dt about
     the target centroid c is [n.(x - q) + sigma n.(q - c) + omega.((x - c) x n) + n.dt] / s.
     """
@@ -256,6 +280,7 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         x = s * points @ R.T + t
         q, n, _ = surfaces.closest(x)
         dist = np.linalg.norm(x - q, axis=-1)
+        front = np.einsum("ij,ij->i", n, views @ R.T) > 0 if views is not None else np.ones(len(x), bool)
         # Off a face's boundary the closest point is on an edge and the face normal misses
         # the lateral offset (points slide off a flat card for free): use the direction to
         # the closest point, which equals +-n wherever the closest point is inside a face.
@@ -263,7 +288,7 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         n = np.where(off_face[:, None], (x - q) / np.maximum(dist, 1e-300)[:, None], n)
         med = np.median(dist)
         tau = float(np.clip(3.0 * 1.4826 * med, inlier_distance, max_distance))
-        keep = dist < tau
+        keep = (dist < tau) & front
         if keep.sum() < 7:
             break
         xc, qc, nk = x[keep] - c, q[keep] - c, n[keep]
@@ -293,21 +318,30 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
 
 
 def fit_residuals(points: np.ndarray, surfaces: Surfaces, sim: Similarity, inlier_distance: float,
-                  margin: float) -> dict:
+                  margin: float, views: np.ndarray | None = None) -> dict:
     """Residuals of aligned points against the surfaces, in mesh units.
 
     Returns distances (N,), the inlier mask, the overall inlier fraction, the inliers'
-    RMS distance, and the object check: among points inside the object's bounding box
-    grown by `margin` and not lying on the context, the fraction lying on the object.
+    RMS distance, and the object check: among the points inside the object's bounding
+    box grown by `margin` whose closest surface is the object's (not the context's) and
+    that are not inside it, the fraction on the object's surface. Points inside the object (behind its outward normals) are
+    left out of that check and counted: on a glossy object they are the virtual images
+    of reflections, which SfM triangulates behind the mirror. With `views` (N, 3, SfM
+    frame, towards the cameras), a point on a face that turns its back to its cameras
+    is no inlier: a flat card fits its points upside down too, with the cameras below it.
     """
     x = sim.apply(points)
-    q, _, geom = surfaces.closest(x)
+    q, n, geom = surfaces.closest(x)
     dist = np.linalg.norm(x - q, axis=-1)
-    inlier = dist < inlier_distance
-    on_object = inlier & np.isin(geom, surfaces.object_ids)
-    on_context = inlier & ~np.isin(geom, surfaces.object_ids)
+    front = np.einsum("ij,ij->i", n, views @ sim.R.T) > 0 if views is not None else np.ones(len(x), bool)
+    inlier = (dist < inlier_distance) & front
+    is_object = np.isin(geom, surfaces.object_ids)
+    on_object = inlier & is_object
+    on_context = inlier & ~is_object
+    inside = is_object & ~inlier & (np.einsum("ij,ij->i", n, x - q) < 0)
     lo, hi = surfaces.object_bounds[0] - margin, surfaces.object_bounds[1] + margin
-    region = np.all((x >= lo) & (x <= hi), axis=-1) & ~on_context
+    near = np.all((x >= lo) & (x <= hi), axis=-1)
+    region = near & is_object & ~inside
     n_region = int(region.sum())
     return {
         "distances": dist,
@@ -318,7 +352,9 @@ def fit_residuals(points: np.ndarray, surfaces: Surfaces, sim: Similarity, inlie
         "object_region_points": n_region,
         "object_inlier_fraction": float(on_object[region].mean()) if n_region else float("nan"),
         "object_points": int(on_object.sum()),
+        "inside_object_points": int((inside & near).sum()),
         "context_points": int(on_context.sum()),
+        "back_facing_points": int(((dist < inlier_distance) & ~front).sum()),
     }
 
 
@@ -398,7 +434,7 @@ class DistanceGrid:
     (about a cell, 1% of the scene), but 10^7 lookups per second, which is what an
     exhaustive rotation search needs."""
 
-    def __init__(self, samples: np.ndarray, cells: int = 96, pad: float = 0.25):
+    def __init__(self, samples: np.ndarray, normals: np.ndarray | None = None, cells: int = 96, pad: float = 0.25):
         from scipy.ndimage import distance_transform_edt
 
         lo, hi = samples.min(0), samples.max(0)
@@ -409,14 +445,19 @@ class DistanceGrid:
         occupied = np.ones((cells,) * 3, dtype=bool)
         i = np.clip(np.floor((samples - self.lo) / self.cell).astype(np.int64), 0, cells - 1)
         occupied[i[:, 0], i[:, 1], i[:, 2]] = False
+        cell_normal = np.zeros((cells,) * 3 + (3,), dtype=np.float32)
+        if normals is not None:
+            cell_normal[i[:, 0], i[:, 1], i[:, 2]] = normals
         d, nearest = distance_transform_edt(occupied, return_indices=True)
         self.dist = (d * self.cell).astype(np.float32)
         here = np.indices((cells,) * 3)
         self.offset = (np.moveaxis(nearest - here, 0, -1) * self.cell).astype(np.float32)
+        self.normal = cell_normal[nearest[0], nearest[1], nearest[2]]
 
-    def lookup(self, x: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
+    def lookup(self, x: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points (..., 3) -> distance to the nearest surface sample (...), capped at
-        `cap` (and `cap` outside the grid), and the offset towards it (..., 3), zero outside."""
+        `cap` (and `cap` outside the grid), the offset towards it (..., 3) and a face
+        normal there (..., 3) (zero outside, or without normals)."""
         f = (x - self.lo) / self.cell
         i = np.floor(f).astype(np.int64)
         inside = np.all((i >= 0) & (i < self.cells), axis=-1)
@@ -424,10 +465,12 @@ class DistanceGrid:
         d = np.where(inside, self.dist[i[..., 0], i[..., 1], i[..., 2]], cap)
         centre = self.lo + self.cell * (i + 0.5)
         off = self.offset[i[..., 0], i[..., 1], i[..., 2]] + (centre - x)
-        return np.minimum(d, cap), np.where(inside[..., None], off, 0.0)
+        normal = self.normal[i[..., 0], i[..., 1], i[..., 2]]
+        return np.minimum(d, cap), np.where(inside[..., None], off, 0.0), np.where(inside[..., None], normal, 0.0)
 
 
-def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> list[Similarity]:
+def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf,
+                    views: np.ndarray | None = None) -> list[Similarity]:
     """Initial similarities from an exhaustive search: uniformly random rotations (a fixed
     seed; `grid_rotations` of them) at each scale factor,
     translations from the robust centres, then four least-squares steps of scale and
@@ -435,12 +478,14 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> list[
     shrinking the cloud is not rewarded), looked up on a `DistanceGrid`. The `grid_keep`
     best, at least 20 degrees apart at a given scale, are returned for ICP. Unlike FPFH
     it needs no local geometry around each point, so it works on the sparse, noisy
-    clouds of small photos."""
+    clouds of small photos. With `views` (see `fit_residuals`) a point whose nearest
+    surface turns its back to the point's cameras costs as much as a far one."""
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(conf.seed)
-    sub = points[rng.choice(len(points), size=min(len(points), conf.grid_points), replace=False)]
-    grid = DistanceGrid(surfaces.samples)
+    pick = rng.choice(len(points), size=min(len(points), conf.grid_points), replace=False)
+    sub = points[pick]
+    grid = DistanceGrid(surfaces.samples, surfaces.sample_normals)
     scene_size = float(np.linalg.norm(surfaces.samples.max(0) - surfaces.samples.min(0)))
     rots = Rotation.random(conf.grid_rotations, random_state=conf.seed).as_matrix()
     src_centre, src_radius = robust_radius(points)
@@ -457,7 +502,7 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> list[
         for _ in range(4):
             # One weighted least-squares step of scale and shift per rotation, towards the
             # nearest surface: y ~ a (x - x_mean) + y_mean (Umeyama 1991 with R fixed).
-            d, off = grid.lookup(x, 4 * cap)
+            d, off, _ = grid.lookup(x, 4 * cap)
             w = (d < 4 * cap)[..., None].astype(np.float64)
             wsum = np.maximum(w.sum(axis=1, keepdims=True), 1)
             xm = np.sum(w * x, axis=1, keepdims=True) / wsum
@@ -469,7 +514,10 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> list[
             gain *= a
             x = ym + a[:, None, None] * (x - xm)
         scale = s0 * gain
-        d, _ = grid.lookup(x, cap)
+        d, _, normal = grid.lookup(x, cap)
+        if views is not None:
+            towards = np.einsum("rij,mj->rmi", rots, views[pick])
+            d = np.where(np.einsum("rmi,rmi->rm", normal, towards) < 0, cap, d)
         cost = np.mean((np.minimum(d, cap) / scale[:, None]) ** 2, axis=1)
         # x = scale R unit + t
         t = x.mean(axis=1) - scale[:, None] * np.einsum("rij,j->ri", rots, unit.mean(axis=0))
@@ -487,22 +535,26 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> list[
     return [Similarity(s0, R, t - s0 * R @ src_centre) for _, s0, R, t in chosen]
 
 
-def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> tuple[Similarity, dict]:
+def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
+                    views: np.ndarray | None = None) -> tuple[Similarity, dict]:
     """Steps 1 and 2: the best similarity taking SfM points (N, 3) onto the surfaces, and
-    its residual report (see `fit_residuals`) with every hypothesis tried."""
+    its residual report (see `fit_residuals`) with every hypothesis tried and the
+    symmetric alternatives that fit as well. `views` (N, 3): the unit directions from
+    each point towards its cameras (`reliable_points`), or None."""
     size = surfaces.object_size
     tau = conf.inlier_fraction_of_size * size
     margin = conf.object_margin_fraction * size
     centre, radius = robust_radius(points)
     # Gross outliers (points triangulated on the distant background) would distort the radius.
-    points_core = points[np.linalg.norm(points - centre, axis=-1) < 6 * radius]
+    core = np.linalg.norm(points - centre, axis=-1) < 6 * radius
+    pts, vws = points[core], (views[core] if views is not None else None)
     best, best_fit, tried = None, None, []
-    hypotheses = grid_hypotheses(points_core, surfaces, conf)
+    hypotheses = grid_hypotheses(pts, surfaces, conf, vws)
     if conf.fpfh:
-        hypotheses += global_hypotheses(points_core, surfaces, conf)
+        hypotheses += global_hypotheses(pts, surfaces, conf)
     for hyp in hypotheses:
-        sim, info = similarity_icp(points_core, surfaces, hyp, conf.icp_iterations, tau, max_distance=0.1 * size)
-        fit = fit_residuals(points, surfaces, sim, tau, margin)
+        sim, info = similarity_icp(pts, surfaces, hyp, conf.icp_iterations, tau, 0.1 * size, views=vws)
+        fit = fit_residuals(points, surfaces, sim, tau, margin, views)
         tried.append({"initial_scale": hyp.scale, "scale": sim.scale, "inlier_fraction": fit["inlier_fraction"],
                       "rms": fit["rms"], "icp_iterations": info["iterations"]})
         key = (round(fit["inlier_fraction"], 3), -fit["rms"])
@@ -511,7 +563,7 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf) -> tuple
     if best is None:
         raise StageError(f"registration: no hypothesis from {len(points)} sparse points; too few points to align")
     best_fit["hypotheses"] = tried
-    best_fit["alternatives"] = symmetric_alternatives(points_core, surfaces, best, best_fit, conf)
+    best_fit["alternatives"] = symmetric_alternatives(pts, surfaces, best, best_fit, conf, vws)
     return best, best_fit
 
 
@@ -526,7 +578,7 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 
 def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similarity, best_fit: dict,
-                           conf: Conf) -> list[dict]:
+                           conf: Conf, views: np.ndarray | None = None) -> list[dict]:
     """Other registrations that fit about as well as `best`: the best one turned by
     2 pi k / n (n in SYMMETRY_ORDERS) about each principal axis of the surface samples
     through their centroid (a symmetric layout's axes are principal axes through the
@@ -547,10 +599,10 @@ def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similar
         for angle in angles:
             G = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix()
             turned = Similarity(best.scale, G @ best.R, G @ (best.t - centre) + centre)
-            if fit_residuals(points, surfaces, turned, tau, margin)["inlier_fraction"] < 0.5 * need:
+            if fit_residuals(points, surfaces, turned, tau, margin, views)["inlier_fraction"] < 0.5 * need:
                 continue
-            sim, _ = similarity_icp(points, surfaces, turned, conf.icp_iterations, tau, max_distance=0.1 * size)
-            fit = fit_residuals(points, surfaces, sim, tau, margin)
+            sim, _ = similarity_icp(points, surfaces, turned, conf.icp_iterations, tau, 0.1 * size, views=views)
+            fit = fit_residuals(points, surfaces, sim, tau, margin, views)
             away = rotation_angle_deg(sim.R, best.R)
             if fit["inlier_fraction"] >= need and away > 1.0 and \
                     all(rotation_angle_deg(sim.R, f["similarity"].R) > 1.0 for f in found):
@@ -604,30 +656,35 @@ def refine_with_surface(reconstruction, surfaces: Surfaces, inlier_distance: flo
 # ---------------------------------------------------------------------------------------
 
 
-def shading_fit(observed: np.ndarray, predicted: np.ndarray) -> float:
-    """R^2 of the least-squares fit observed ~ a predicted + b, a >= 0 (1-D arrays of
-    equal length): how much of the observed luminance's variation the predicted shading
-    explains. An albedo (a) and a view-independent offset (b, a mean specular share) are
-    free, so only the pattern of light across the normals is compared."""
-    x = predicted - predicted.mean()
+def shading_fit(observed: np.ndarray, predictors: np.ndarray) -> float:
+    """R^2 of the non-negative least-squares fit observed ~ predictors @ w + c, w >= 0:
+    how much of the observed luminance's variation (N,) the predicted shading terms
+    (N, P) explain. Their weights (an albedo, a specular share) and an offset c are
+    free, so only the pattern of light across the pixels is compared (scipy nnls)."""
+    from scipy.optimize import nnls
+
     y = observed - observed.mean()
-    sxx, syy = float(x @ x), float(y @ y)
-    if sxx <= 0 or syy <= 0:
+    syy = float(y @ y)
+    if syy <= 0:
         return 0.0
-    sxy = float(x @ y)
-    return 0.0 if sxy <= 0 else sxy * sxy / (sxx * syy)
+    X = predictors - predictors.mean(axis=0)
+    scale = np.maximum(np.linalg.norm(X, axis=0), 1e-300)
+    w, residual = nnls(X / scale, y)
+    return float(1.0 - residual ** 2 / syy)
 
 
-def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: int) -> tuple[np.ndarray, np.ndarray]:
+def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path],
+                  stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit face normals (N, 3) of the object, in the reconstruction's (mesh) frame, at
     every `stride`-th pixel of the registered views where the first hit is the object,
-    and the linear luminance (N,) observed there. `images` maps COLMAP image names to
+    the unit ray directions from the camera (N, 3) and the linear luminance (N,)
+    observed there. `images` maps COLMAP image names to
     linear/<view>.exr paths; invalid (masked) pixels are left out."""
     import open3d as o3d
 
     from stages.pose import read_linear_view
 
-    normals, lums = [], []
+    normals, views, lums = [], [], []
     for img in recon.images.values():
         if not img.has_pose or img.name not in images:
             continue
@@ -650,32 +707,41 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: in
         # Faces seen from behind (inward normals in the scan) would flip the shading.
         n = n * np.sign(-np.einsum("ij,ij->i", n, dirs))[:, None]
         normals.append(n[keep])
+        views.append(dirs[keep])
         lums.append(lum[r, c][keep])
-    return np.concatenate(normals), np.concatenate(lums)
+    return np.concatenate(normals), np.concatenate(views), np.concatenate(lums)
 
 
 def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, images: dict[str, Path],
-                       envmap: np.ndarray, order: int = 4, stride: int = 2) -> list[float]:
-    """The R^2 (`shading_fit`) of the observed object luminance against the irradiance
-    of the known lighting at the object's normals, for each candidate registration.
+                       envmap: np.ndarray, diffuse_order: int = 4, specular_order: int = 6,
+                       stride: int = 2) -> list[float]:
+    """How well the known lighting explains the object's observed luminance, for each
+    candidate registration: the R^2 of `shading_fit` with two shading terms, the
+    irradiance E(n) (E_lm = A_l L_lm to `diffuse_order`, Ramamoorthi and Hanrahan 2001)
+    and the radiance seen in the mirror direction through an SH low-pass of the map to
+    `specular_order` (a glossy lobe about 180/6 = 30 degrees wide), both in Rec.709
+    luminance. A glossy object can show mostly the bright ground it mirrors, which E
+    alone would get backwards.
 
     `recon` is in the frame of candidates[0]; candidate k turns the world by
-    G_k = R_k R_0^T, so its world normals are G_k n. The irradiance is the SH series of
-    the map to `order` (E_lm = A_l L_lm, Ramamoorthi and Hanrahan 2001), in Rec.709
-    luminance. Symmetric geometry gives every candidate the same pixels; only the light
-    falls differently."""
+    G_k = R_k R_0^T, so its normals and mirror directions are G_k n and G_k r. Symmetric
+    geometry gives every candidate the same pixels; only the light falls differently."""
     from pipeline.reflect.irradiance import irradiance
-    from pipeline.reflect.sh import sh_project_latlong
+    from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
     from stages.pose import LUMA_709
 
-    normals, lum = object_pixels(recon, surfaces, images, stride)
+    normals, dirs, lum = object_pixels(recon, surfaces, images, stride)
     if len(lum) < 100:
         return [0.0] * len(candidates)
-    coeffs = sh_project_latlong(envmap.astype(np.float64), order) @ LUMA_709
+    order = max(diffuse_order, specular_order)
+    coeffs = (sh_project_latlong(envmap.astype(np.float64), order) @ LUMA_709)[:, None]
+    mirror = dirs - 2 * np.einsum("ij,ij->i", dirs, normals)[:, None] * normals
     scores = []
     for cand in candidates:
         G = cand.R @ candidates[0].R.T
-        scores.append(shading_fit(lum, irradiance(coeffs[:, None], normals @ G.T)[:, 0]))
+        diffuse = irradiance(coeffs[: (diffuse_order + 1) ** 2], normals @ G.T)[:, 0]
+        specular = sh_evaluate(coeffs[: (specular_order + 1) ** 2], mirror @ G.T)[:, 0]
+        scores.append(shading_fit(lum, np.stack([diffuse, specular], axis=-1)))
     return scores
 
 
@@ -704,6 +770,39 @@ def given_poses(capture: Capture, out_dir: Path) -> StageResult:
                        metrics={"given_poses": str(capture.poses)})
 
 
+def fit_numbers(fit: dict, size: float, tau: float) -> str:
+    """The residuals of a fit, in words, for logs and errors."""
+    return (f"RMS point-to-surface {fit['rms']:.4g} mesh units ({100 * fit['rms'] / size:.3f}% of the object "
+            f"size {size:.4g}), inlier fraction {fit['inlier_fraction']:.3f} within {tau:.4g}, object-region "
+            f"inliers {fit['object_inlier_fraction']:.3f} of {fit['object_region_points']} points")
+
+
+def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:
+    """Refuse a registration that does not fit (StageError with the numbers): too few
+    inliers, too large an RMS, or an object region whose points do not lie on the object
+    mesh (a wrong mesh). Returns warnings for what could not be checked."""
+    numbers = fit_numbers(fit, size, conf.inlier_fraction_of_size * size)
+    if fit["inlier_fraction"] < conf.min_inlier_fraction or fit["rms"] / size > conf.max_rms_fraction:
+        raise StageError(
+            f"{where} does not fit: {numbers} (need inlier fraction >= {conf.min_inlier_fraction} and RMS <= "
+            f"{100 * conf.max_rms_fraction:.2f}% of the size). Check that the meshes are the ones photographed "
+            f"and that pose registered enough photos")
+    if fit["object_region_points"] >= conf.min_object_points and \
+            fit["object_inlier_fraction"] < conf.min_object_inlier_fraction:
+        raise StageError(
+            f"{where}: the sparse points around the object do not lie on the object mesh: {numbers} (need "
+            f"object-region inliers >= {conf.min_object_inlier_fraction}). Is it the mesh of the object photographed?")
+    warnings = []
+    if fit["object_region_points"] < conf.min_object_points:
+        warnings.append(f"only {fit['object_region_points']} sparse points on or outside the object: its shape was "
+                        f"not checked against the photos, only the context")
+    if fit["inside_object_points"] > fit["object_points"]:
+        warnings.append(f"{fit['inside_object_points']} sparse points lie inside the object mesh (and "
+                        f"{fit['object_points']} on it): reflections on a glossy surface, or a mesh larger than the "
+                        f"object; they were left out of the shape check")
+    return warnings
+
+
 def known_envmap(capture: Capture, out_dir: Path) -> np.ndarray | None:
     """The capture's known lighting in the world frame and photo units (capture.toml
     [lighting] envmap, or the calib probe's map when it has been made), else None."""
@@ -719,7 +818,8 @@ def known_envmap(capture: Capture, out_dir: Path) -> np.ndarray | None:
 
 
 def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose: dict, capture: Capture,
-                     out_dir: Path, conf: Conf, points: np.ndarray) -> tuple[Similarity, dict, dict, list[str]]:
+                     out_dir: Path, conf: Conf, points: np.ndarray,
+                     views: np.ndarray) -> tuple[Similarity, dict, dict, list[str]]:
     """When symmetric alternatives fit the geometry as well as `sim`, pick one by the known
     lighting (`photometric_choice`); without known lighting (or linear photos) keep `sim`
     and warn that the turn about the symmetry axis is not determined. Returns the chosen
@@ -766,7 +866,7 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     record.update(resolved=True, chosen=int(order[0]))
     size = surfaces.object_size
     new_fit = fit_residuals(points, surfaces, chosen, conf.inlier_fraction_of_size * size,
-                            conf.object_margin_fraction * size)
+                            conf.object_margin_fraction * size, views)
     new_fit["hypotheses"], new_fit["alternatives"] = fit["hypotheses"], alts
     log.info("registration: %s; the known lighting picks the turn of %.1f deg (shading R^2 %.4f, next %.4f)",
              what, record["turns_deg"][int(order[0])], scores[order[0]], scores[order[1]])
@@ -797,39 +897,20 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     t0 = time.perf_counter()
     pose = read_json(pose_json)
     recon = pycolmap.Reconstruction(str(sparse))
-    ids = list(recon.point3D_ids())
-    points = np.array([recon.point3D(i).xyz for i in ids], dtype=np.float64).reshape(-1, 3)
+    points, views = reliable_points(recon, conf.min_track_length, conf.max_point_error_px)
     if len(points) < 10:
         raise StageError(f"{sparse}: only {len(points)} sparse points; too few to register to the mesh")
     surfaces = load_surfaces(capture.mesh, capture.context, conf.target_samples, conf.seed)
     size = surfaces.object_size
     tau = conf.inlier_fraction_of_size * size
-    sim, fit = register_points(points, surfaces, conf)
+    sim, fit = register_points(points, surfaces, conf, views)
     t_global = time.perf_counter() - t0
 
-    def numbers() -> str:
-        return (f"RMS point-to-surface {fit['rms']:.4g} mesh units ({100 * fit['rms'] / size:.3f}% of the object "
-                f"size {size:.4g}), inlier fraction {fit['inlier_fraction']:.3f} within {tau:.4g}, object-region "
-                f"inliers {fit['object_inlier_fraction']:.3f} of {fit['object_region_points']} points")
-
-    if fit["inlier_fraction"] < conf.min_inlier_fraction or fit["rms"] / size > conf.max_rms_fraction:
-        raise StageError(
-            f"registration of {sparse} to {capture.mesh.name} does not fit: {numbers()} (need inlier fraction >= "
-            f"{conf.min_inlier_fraction} and RMS <= {100 * conf.max_rms_fraction:.2f}% of the size). Check that "
-            f"the meshes are the ones photographed and that pose registered enough photos")
-    if fit["object_region_points"] >= conf.min_object_points and \
-            fit["object_inlier_fraction"] < conf.min_object_inlier_fraction:
-        raise StageError(
-            f"registration: the sparse points around the object do not lie on {capture.mesh}: {numbers()} "
-            f"(need object-region inliers >= {conf.min_object_inlier_fraction}). Is it the mesh of the "
-            f"object photographed?")
-    warnings = []
-    if fit["object_region_points"] < conf.min_object_points:
-        warnings.append(f"only {fit['object_region_points']} sparse points near the object: its shape was not "
-                        f"checked against the photos, only the context")
+    warnings = verify_fit(fit, size, conf, f"registration of {sparse} to {capture.mesh.name}")
     ambiguity = None
     if fit["alternatives"]:
-        sim, fit, ambiguity, more = resolve_symmetry(sim, fit, recon, surfaces, pose, capture, out_dir, conf, points)
+        sim, fit, ambiguity, more = resolve_symmetry(sim, fit, recon, surfaces, pose, capture, out_dir, conf,
+                                                     points, views)
         warnings += more
     t_symmetry = time.perf_counter() - t0 - t_global
     metrics = {
@@ -840,6 +921,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         "object_size": size,
         "object_region_points": fit["object_region_points"],
         "object_inlier_fraction": fit["object_inlier_fraction"],
+        "inside_object_points": fit["inside_object_points"],
         "symmetric_alternatives": len(fit["alternatives"]),
     }
     recon.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
@@ -856,7 +938,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                  "seconds_symmetry": t_symmetry},
         warnings=warnings,
     )
-    log.info("registered to %s: %s", capture.mesh.name, numbers())
+    log.info("registered to %s: %s", capture.mesh.name, fit_numbers(fit, size, tau))
     alternatives = [{k: v for k, v in a.items() if k != "similarity"} for a in fit["alternatives"]]
     write_record(record, fp, result, similarity=sim.to_json(), hypotheses=fit["hypotheses"],
                  alternatives=alternatives, ambiguity=ambiguity, conf=dataclasses.asdict(conf))
