@@ -7,14 +7,18 @@ shading normals and the analytic sphere's normal at the closed-form ray-sphere h
 over pixels with n.v >= 0.2 (the default grazing threshold).
 
 `python -m bench.gather [--quick | --size large]` prints the table; `run(quick)` returns
-its rows. peak_rss_mb is the process's peak resident memory so far (run `--size large`
-alone to read one 24 MP view's peak).
+its rows. trace_rays_per_s is per view with the camera's ray grid already built (the
+stage builds it once per distinct intrinsics; ray_grid_seconds is that cost). The stage
+runs in a child process: stage_peak_rss_mb is the largest child's peak resident memory
+(`--size large`: one 24 MP view).
 """
 
 from __future__ import annotations
 
 import argparse
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,9 +28,10 @@ import numpy as np
 from fixtures.meshes import icosphere, write_ply
 from fixtures.mitsuba_scene import look_at
 from pipeline.camera import Camera, save_cameras
-from pipeline.capture import load_capture
+from pipeline.files import read_json
 from pipeline.raycast import TriMesh, build_scene
-from stages.gather import Conf, run as run_gather, trace_view
+from pipeline.stage import StageResult
+from stages.gather import camera_ray_grid, trace_view
 from stages.linearize import LinearImage, write_linear
 
 PLANE = np.array([[-4, -4, -1.2], [4, -4, -1.2], [4, 4, -1.2], [-4, 4, -1.2]], float)
@@ -110,26 +115,32 @@ def run(quick: bool = False, size: str | None = None) -> list[dict]:
         cameras = _cameras(width, height, views)
         o3d_rate = _open3d_rate(scene, cameras[0])
         t0 = time.perf_counter()
-        tr = trace_view(cameras[0], scene)
+        grid = camera_ray_grid(cameras[0])
+        grid_seconds = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tr = trace_view(cameras[0], scene, ray_grid=grid)  # the stage's regime: one grid per camera
         trace_rate = width * height / (time.perf_counter() - t0)
         error = _normal_error_deg(cameras[0], tr)
+        del tr, grid
         with tempfile.TemporaryDirectory() as tmp:
             data, out = _write_capture(Path(tmp), cameras, mesh)
-            capture = load_capture(data)
+            # The stage runs in a child process, so that its peak memory is its own.
             t0 = time.perf_counter()
-            result = run_gather(Conf(), capture, out, force=True)
+            subprocess.run([sys.executable, "-m", "stages.gather", str(data), str(out), "--force"], check=True,
+                           stdout=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[1])
             stage_seconds = time.perf_counter() - t0
+            result = StageResult.from_json(read_json(out / "gather" / "gather.json")["result"])
         gathered = result.counts["candidates"]
         rows.append({
             "bench": "gather", "image": f"{width}x{height}", "faces": len(mesh.faces), "views": views,
             "open3d_rays_per_s": o3d_rate, "trace_rays_per_s": trace_rate, "trace_ratio": trace_rate / o3d_rate,
-            "stage_seconds": stage_seconds, "samples_gathered": gathered, "samples_kept": result.counts["samples"],
+            "ray_grid_seconds": grid_seconds, "stage_seconds": stage_seconds, "samples_gathered": gathered, "samples_kept": result.counts["samples"],
             "samples_per_s": gathered / stage_seconds,
             "stage_rays_per_s": views * width * height / stage_seconds,
             "stage_ratio": views * width * height / stage_seconds / o3d_rate,
             "shadow_rays_per_s": result.metrics["shadow_rays_per_second"],
             "max_normal_error_deg": error,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "stage_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
         })
     return rows
 
