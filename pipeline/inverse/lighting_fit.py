@@ -86,3 +86,158 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
     sh[0] = GAUGE_L00
     sh_se[0] = 0.0
     return DiffuseLightingFit(kd, kd_se, sh, sh_se, rss, robust, float(max(conds)), red)
+
+
+# ------------------------------------------------------------------ known BRDF -> lighting
+
+
+@dataclass(frozen=True)
+class LightingFitConf:
+    """Options of the lighting fit in the angular basis."""
+
+    height: int = 16
+    """Rows of the lat-long basis (pixels of 180/height degrees, constant radiance each)."""
+    sh_order: int = 8
+    """Order of the SH coefficients reported (and tested for identifiability)."""
+    lambdas: int = 25
+    """Regularization values tried by GCV (log-spaced over the Gram matrix's spectrum)."""
+    max_rel_se: float = 0.1
+    """An SH order is identifiable when its coefficients' RMS standard error is below this fraction of L00."""
+
+
+@dataclass
+class AngularLightingFit:
+    radiance: np.ndarray
+    """(h, 2h, 3) non-negative radiance of each basis pixel."""
+    sh: np.ndarray
+    """(K, 3) SH coefficients of the piecewise-constant map."""
+    sh_se: np.ndarray
+    """(K, 3) their standard errors (unregularized Gauss-Newton, scaled by reduced chi^2)."""
+    identifiable_order: int
+    lam: np.ndarray
+    """(3,) GCV-chosen regularization per channel."""
+    gcv: list
+    rss: float
+
+
+def _diffuse_design(normals: np.ndarray, pdirs: np.ndarray, pom: np.ndarray, vis, rows) -> np.ndarray:
+    """(N, M) Omega_j max(0, n.w_j) [visible], the irradiance from each basis pixel at unit radiance."""
+    d = np.maximum(normals @ pdirs.T, 0.0) * pom[None]
+    if vis is not None:
+        near = vis.nearest(pdirs)
+        d *= vis.visible(rows[:, None], near[None, :])
+    return d
+
+
+def _specular_design(samples, alpha: float, ior: float, fconf, height: int):
+    """Sparse (N, M) weights of each basis pixel in S (Fresnel included; ks excluded)."""
+    from scipy.sparse import csr_matrix
+
+    from .basis import fresnel_dielectric, latlong_cell
+    from .forward import lobe_directions
+
+    wi, cos_dh, weight = lobe_directions(samples.normal, samples.view, alpha, fconf)
+    if samples.vis is not None:
+        weight = weight * samples.vis.visible(np.arange(len(samples))[:, None], samples.vis.nearest(wi))
+    val = fresnel_dielectric(cos_dh, ior) * weight
+    r, c = latlong_cell(wi, height, 2 * height)
+    cols = (r * 2 * height + c).ravel()
+    rows = np.repeat(np.arange(len(samples)), wi.shape[1])
+    return csr_matrix((val.ravel(), (rows, cols)), shape=(len(samples), 2 * height * height))
+
+
+def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
+                 robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None) -> AngularLightingFit:
+    """Known BRDF -> lighting: per channel, Tikhonov-regularized non-negative least squares
+    in the angular basis, the regularization chosen by generalized cross-validation
+    (Golub, Heath & Wahba 1979), the penalty sum_j Omega_j L_j^2 (the L2 norm on the sphere).
+
+    kd: (N, 3) albedo per sample; ks (3,); roughness None for lambert.
+    The diffuse rows are the exact clamped cosine of each pixel centre (frequency content
+    to all orders the pixels carry), the specular rows the lobe quadrature of forward.py
+    with each node falling into its pixel.
+    """
+    from scipy.optimize import nnls
+
+    from .basis import latlong_directions, latlong_solid_angles
+    from .forward import ForwardConf
+
+    fconf = fconf or ForwardConf()
+    h = conf.height
+    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
+    pom = latlong_solid_angles(h, 2 * h).ravel()
+    rows = np.arange(len(samples))
+    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, rows) / math.pi
+    spec = None
+    if roughness is not None and np.any(ks > 0):
+        spec = _specular_design(samples, roughness, ior, fconf, h)
+    w_fit = samples.fit_weights() * robust[:, None]
+    w_info = w_fit / samples.weight[:, None]
+    m = len(pdirs)
+    scale = np.sqrt(pom)  # c' = sqrt(Omega) c turns the penalty into a plain ridge
+    out = np.zeros((m, 3))
+    lam_out = np.zeros(3)
+    gcv_curves = []
+    grams = []
+    rss_total = 0.0
+    for c in range(3):
+        a = dd * kd[:, c:c + 1]
+        if spec is not None:
+            a = a + (spec * ks[c]).toarray()
+        aw = a * w_fit[:, c:c + 1]
+        g = a.T @ aw
+        r = aw.T @ samples.radiance[:, c]
+        grams.append((a.T @ (a * w_info[:, c:c + 1]), a))
+        gs = g / np.outer(scale, scale)
+        rs = r / scale
+        ev, vec = np.linalg.eigh(gs)
+        ev = np.maximum(ev, 0.0)
+        z = vec.T @ rs
+        btb = float(np.sum(w_fit[:, c] * samples.radiance[:, c] ** 2))
+        n_eff = len(samples)
+        top = max(ev[-1], 1e-300)
+        lams = top * np.logspace(-9, 0, conf.lambdas)
+        scores = []
+        for lam in lams:
+            f = ev / (ev + lam)
+            rss = btb - 2 * np.sum(z * z / (ev + lam)) + np.sum(ev * z * z / (ev + lam) ** 2)
+            scores.append(max(rss, 0.0) / (n_eff - np.sum(f)) ** 2)
+        best = int(np.argmin(scores))
+        lam = float(lams[best])
+        gcv_curves.append({"lambda": lams.tolist(), "gcv": scores})
+        chol = np.linalg.cholesky(gs + lam * np.eye(m))
+        rhs = np.linalg.solve(chol, rs)
+        xs, _ = nnls(chol.T, rhs, maxiter=50 * m)
+        out[:, c] = xs / scale
+        lam_out[c] = lam
+        rss_total += float(np.sum(w_fit[:, c] * (samples.radiance[:, c] - a @ out[:, c]) ** 2))
+    # SH of the map and their unregularized standard errors.
+    from .basis import sh_eval
+
+    ypix = sh_eval(pdirs, conf.sh_order)  # (M, K)
+    sh = (ypix * pom[:, None]).T @ out
+    sh_se = np.zeros_like(sh)
+    dof = max(3 * len(samples) - 3 * m, 1)
+    chi2 = 0.0
+    for c in range(3):
+        _, a = grams[c]
+        chi2 += float(np.sum(w_info[:, c] * (samples.radiance[:, c] - a @ out[:, c]) ** 2))
+    red = chi2 / dof
+    for c in range(3):
+        g_info, _ = grams[c]
+        g_sh = ypix.T @ g_info @ ypix
+        cov = red * np.linalg.pinv(g_sh, rcond=1e-12, hermitian=True)
+        sh_se[:, c] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        # Directions the data do not see at all have zero information: pinv gives them
+        # zero variance, so mark them explicitly as unbounded.
+        sh_se[np.diag(g_sh) <= 1e-12 * max(np.diag(g_sh).max(), 1e-300), c] = np.inf
+    ident = -1
+    l00 = np.abs(sh[0])
+    for l in range(conf.sh_order + 1):
+        block = sh_se[l * l:(l + 1) ** 2]
+        rel = np.sqrt(np.mean(block ** 2, axis=0)) / np.maximum(l00, 1e-300)
+        if np.all(rel < conf.max_rel_se):
+            ident = l
+        else:
+            break
+    return AngularLightingFit(out.reshape(h, 2 * h, 3), sh, sh_se, max(ident, 0), lam_out, gcv_curves, rss_total)
