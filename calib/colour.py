@@ -354,7 +354,7 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     skips detection.
     """
     in_dir = Path(in_dir)
-    files = find_photos(in_dir, "ColorChecker calibration")
+    files = find_photos(in_dir, "ColorChecker calibration", exclude=out_path)
     image = linearize(files, linearize_conf, colour_matrix=np.eye(3))
     warnings: list[str] = []
     corners = _given_corners(in_dir)

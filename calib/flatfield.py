@@ -132,7 +132,7 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     """Fit the flat-field gain of the photos in `in_dir` and write it to `out_path` (EXR,
     channels R, G, B, full sensor size). Returns a summary: residual, gain range, photos."""
     in_dir = Path(in_dir)
-    files = find_photos(in_dir, "flat field")
+    files = find_photos(in_dir, "flat field", exclude=out_path)
     total, weight = None, None
     for f in files:
         image = linearize([f], linearize_conf, colour_matrix=np.eye(3))

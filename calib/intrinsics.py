@@ -182,7 +182,7 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     in_dir = Path(in_dir)
     board_spec = load_board(in_dir / "board.toml")
     board = board_spec.opencv()
-    files = find_photos(in_dir, "ChArUco calibration")
+    files = find_photos(in_dir, "ChArUco calibration", exclude=out_path)
     size = None
     used, detections, counts, skipped = [], [], {}, []
     for f in files:

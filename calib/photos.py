@@ -14,17 +14,20 @@ from pipeline.capture import PHOTO_SUFFIXES
 from pipeline.errors import CaptureError
 
 
-def find_photos(folder: Path, what: str) -> list[Path]:
-    """The RAW (or linear EXR/TIFF) files directly in `folder`, sorted.
+def find_photos(folder: Path, what: str, exclude: Path | None = None) -> list[Path]:
+    """The RAW (or linear EXR/TIFF) files directly in `folder`, sorted, except `exclude`
+    (the calibration's own output, when it is written into the same folder).
 
     `what` names the calibration in the error raised when there is none.
     """
     folder = Path(folder)
+    skip = Path(exclude).resolve() if exclude is not None else None
     if not folder.is_dir():
         raise CaptureError(f"{folder}: not a directory; give the {what} folder")
     files = sorted(
         p for p in folder.iterdir()
         if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in PHOTO_SUFFIXES
+        and p.resolve() != skip
     )
     if not files:
         raise CaptureError(
