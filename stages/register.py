@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import Camera, check_model, load_cameras, save_cameras
+from pipeline.camera import Camera, check_model, intrinsic_matrix, load_cameras, project, save_cameras
 from pipeline.capture import Capture, load_capture
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_json, write_json
@@ -88,11 +88,22 @@ class Conf:
     ambiguity_margin: float = 0.1
     """A symmetric alternative within this relative margin of the best inlier fraction
     makes the registration ambiguous (StageError), as the geometry cannot tell them apart."""
-    refine_poses: bool = True
-    """Step 3: bundle-adjust the camera poses with the surface-snapped points held fixed."""
+    pose_refinement: str = "edges"
+    """Step 3 (see POSE_REFINEMENTS): "edges" fits each camera to the mesh edges in its
+    photo, "surface" bundle-adjusts the poses with the surface-snapped points held
+    fixed, "none" keeps COLMAP's poses under the similarity."""
+    edge_iterations: int = 10
+    """Gauss-Newton iterations of the edge refinement per camera."""
+    edge_radius_px: float = 6.0
+    """Initial search radius of the edge refinement, pixels of the linear photos."""
+    max_edge_rms_px: float = 1.0
+    """An edge refinement whose final RMS offset exceeds this is not used for that camera (warning)."""
     seed: int = 0
     """Seed of the surface sampling and of RANSAC (deterministic runs)."""
 
+
+POSE_REFINEMENTS = ("edges", "surface", "none")
+"""Choices of Conf.pose_refinement."""
 
 ON_AMBIGUITY = ("warn", "error")
 """Choices of Conf.on_ambiguity."""
@@ -100,7 +111,8 @@ ON_AMBIGUITY = ("warn", "error")
 PRESETS: dict[str, Conf] = {
     "default": Conf(),
     "fast": Conf(scale_factors=(0.71, 1.0, 1.41), target_samples=10000, ransac_iterations=50000),
-    "no_refine": Conf(refine_poses=False),
+    "no_refine": Conf(pose_refinement="none"),
+    "surface_ba": Conf(pose_refinement="surface"),
 }
 
 
@@ -652,6 +664,222 @@ def refine_with_surface(reconstruction, surfaces: Surfaces, inlier_distance: flo
 
 
 # ---------------------------------------------------------------------------------------
+# Step 3 (default): each camera refined against the meshes' edges in its photo
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class MeshEdges:
+    """The edges of the object and context meshes that can show in a photo as an
+    intensity edge: every boundary edge (one adjacent face: a card's outline) and, per
+    camera, the object's occluding contour (a front-facing face beside a back-facing one)."""
+
+    a: np.ndarray
+    """(E, 3) first end of each candidate edge, mesh units."""
+    b: np.ndarray
+    """(E, 3) second end."""
+    n1: np.ndarray
+    """(E, 3) normal of the first adjacent face."""
+    n2: np.ndarray
+    """(E, 3) normal of the second adjacent face; NaN for a boundary edge."""
+
+
+def mesh_edges(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshEdges:
+    """Boundary and interior edges of triangle meshes (vertices (V, 3), faces (F, 3)),
+    with their adjacent face normals; an edge shared by more than two faces keeps two."""
+    out_a, out_b, out_n1, out_n2 = [], [], [], []
+    for v, f in meshes:
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        face = np.tile(np.arange(len(f)), 3)
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=-1, keepdims=True), 1e-300)
+        key = np.sort(e, axis=1)
+        order = np.lexsort((key[:, 1], key[:, 0]))
+        key, face = key[order], face[order]
+        start = np.r_[True, np.any(key[1:] != key[:-1], axis=1)]
+        first = np.flatnonzero(start)
+        count = np.diff(np.r_[first, len(key)])
+        second = np.where(count > 1, first + 1, -1)
+        out_a.append(v[key[first, 0]])
+        out_b.append(v[key[first, 1]])
+        out_n1.append(fn[face[first]])
+        out_n2.append(np.where((second >= 0)[:, None], fn[face[np.maximum(second, 0)]], np.nan))
+    return MeshEdges(np.concatenate(out_a), np.concatenate(out_b), np.concatenate(out_n1), np.concatenate(out_n2))
+
+
+def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_px: float,
+                 margin_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """3-D points (M, 3) along the edges that show in `camera`'s photo, at about
+    `spacing_px` apart in the image, visible (the first hit of the ray to the point is
+    the point) and at least `margin_px` inside the frame, with the unit direction (M, 3)
+    of their edge in the world."""
+    import open3d as o3d
+
+    c = camera.centre
+    mid = 0.5 * (edges.a + edges.b)
+    to_cam = c - mid
+    f1 = np.einsum("ij,ij->i", edges.n1, to_cam) > 0
+    boundary = np.isnan(edges.n2[:, 0])
+    f2 = np.einsum("ij,ij->i", np.nan_to_num(edges.n2), to_cam) > 0
+    keep = boundary | (f1 != f2)
+    a, b = edges.a[keep], edges.b[keep]
+    fx = float(intrinsic_matrix(camera.model, camera.params)[0, 0])
+    depth = np.maximum(np.linalg.norm(0.5 * (a + b) - c, axis=-1), 1e-9)
+    n_steps = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=-1) * fx / depth / spacing_px)).astype(int)
+    seg = np.repeat(np.arange(len(a)), n_steps)
+    frac = (np.arange(n_steps.sum()) - np.repeat(np.cumsum(n_steps) - n_steps, n_steps) + 0.5) / np.repeat(n_steps, n_steps)
+    pts = a[seg] + frac[:, None] * (b - a)[seg]
+    direction = (b - a)[seg] / np.linalg.norm((b - a)[seg], axis=-1, keepdims=True)
+    uv, z = camera.world_to_pixel(pts)
+    inside = (z > 0) & np.all(uv >= margin_px, axis=-1) & (uv[:, 0] <= camera.width - margin_px) & \
+        (uv[:, 1] <= camera.height - margin_px)
+    pts, direction = pts[inside], direction[inside]
+    ray = pts - c
+    dist = np.linalg.norm(ray, axis=-1)
+    rays = np.concatenate([np.broadcast_to(c, ray.shape), ray / dist[:, None]], axis=-1).astype(np.float32)
+    t_hit = surfaces.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    # A contour point grazes its own faces: accept hits within half a percent of its depth.
+    visible = t_hit >= dist * (1 - 5e-3)
+    return pts[visible], direction[visible]
+
+
+def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_px: float,
+                 step_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """For each image point uv (M, 2) and unit image normal (M, 2): the signed offset (M,)
+    along the normal, within +-radius_px, of the strongest intensity step of `image`
+    (H, W, float, pixel centres at +0.5, bilinear), refined to sub-sample precision by a
+    parabola through the peak (the moving-edges search of Bouthemy 1989, as in model-
+    based trackers such as ViSP), and the step's strength (M,)."""
+    import cv2
+
+    k = np.arange(-radius_px, radius_px + 1e-9, step_px)
+    pos = uv[:, None, :] + k[None, :, None] * normal[:, None, :] - 0.5
+    vals = cv2.remap(image.astype(np.float32), pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    grad = np.abs(vals[:, 2:] - vals[:, :-2])
+    j = np.argmax(grad, axis=1)
+    jc = np.clip(j, 1, grad.shape[1] - 2)
+    rows = np.arange(len(uv))
+    g0, g1, g2 = grad[rows, jc - 1], grad[rows, jc], grad[rows, jc + 1]
+    denom = g0 - 2 * g1 + g2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sub = np.where(np.abs(denom) > 1e-12, 0.5 * (g0 - g2) / denom, 0.0)
+    sub = np.where(j == jc, np.clip(sub, -1, 1), 0.0)
+    offset = k[1:-1][j] + sub * step_px
+    return offset, grad[rows, j]
+
+
+def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Surfaces,
+                           iterations: int = 10, radius_px: float = 6.0,
+                           fine_px: float = 1.0) -> tuple[Camera, dict]:
+    """One camera's pose refined so that the projected mesh edges (card outlines, the
+    object's contour) fall on the strongest intensity steps of its photo: Gauss-Newton on
+    the six pose parameters, x_cam' = Rot(omega) (R x + t) + dt, with the point-to-edge
+    offsets along the image normal re-searched each iteration and Tukey weights (coarse
+    to fine, see the loop). Intrinsics stay fixed. Returns the new
+    camera and the RMS offset (px) and sample counts before and after."""
+    from scipy.spatial.transform import Rotation
+
+    R, t = camera.rotation.copy(), camera.translation.copy()
+    info = {}
+    for it in range(iterations):
+        cam = Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist())
+        pts, direction = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=radius_px + 2)
+        if len(pts) < 30:
+            info["failed"] = f"only {len(pts)} visible edge samples"
+            break
+        uv, _ = cam.world_to_pixel(pts)
+        uv2, _ = cam.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - cam.centre, axis=-1, keepdims=True) * direction)
+        tangent = uv2 - uv
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=-1, keepdims=True), 1e-12)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+        # Coarse to fine: the first half pulls in from radius_px, the second half searches
+        # +-2 px and trusts only offsets within fine_px, so that texture edges next to an
+        # outline (a marker card's blobs) stop pulling once the outline is found.
+        coarse = it < iterations // 2
+        radius = radius_px * (1 - it / max(iterations, 1)) if coarse else 2.0
+        c = radius if coarse else fine_px
+        offset, strength = edge_offsets(image, uv, normal, max(radius, 2.0))
+        strong = strength > 0.25 * np.median(strength)
+        r = np.where(strong, offset, 0.0)
+        w = np.where(strong & (np.abs(offset) < c), (1 - (offset / c) ** 2) ** 2, 0.0)
+        rms = float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-12)))
+        if it == 0:
+            info.update(rms_px_before=rms, samples_before=int(np.sum(w > 0)))
+        info.update(rms_px_after=rms, samples_after=int(np.sum(w > 0)), iterations=it + 1)
+        # Jacobian of the normal offset (projected point moving along the image normal) by
+        # central differences of the projection: six parameters, cheap and exact enough.
+        J = np.zeros((len(pts), 6))
+        h = 1e-6
+        x_cam = pts @ R.T + t
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = h
+            rot = Rotation.from_rotvec(d[:3]).as_matrix()
+            up = project(camera.model, camera.params, x_cam @ rot.T + d[3:])
+            rot = Rotation.from_rotvec(-d[:3]).as_matrix()
+            down = project(camera.model, camera.params, x_cam @ rot.T - d[3:])
+            J[:, k] = np.einsum("ij,ij->i", (up - down) / (2 * h), normal)
+        A = J.T @ (J * w[:, None])
+        A += 1e-9 * np.trace(A) / 6 * np.eye(6)
+        delta = np.linalg.solve(A, J.T @ (w * r))
+        rot = Rotation.from_rotvec(delta[:3]).as_matrix()
+        R, t = rot @ R, rot @ t + delta[3:]
+        if not coarse and np.linalg.norm(delta[:3]) < 1e-7 and np.linalg.norm(delta[3:]) < 1e-7 * np.linalg.norm(t):
+            break
+    out = Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist(),
+                 camera.registered)
+    return out, info
+
+
+def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[str, Path],
+                      conf: Conf) -> tuple[dict, list[str]]:
+    """`refine_camera_to_edges` for every registered image of a reconstruction already in
+    the mesh frame. `images` maps COLMAP image names to photos: linear/<view>.exr (linear
+    luminance, where a pixel-integrated step has its steepest point on the edge itself)
+    or pose's 8-bit PNGs when linearize has not run; blurred by sigma = 1 px so the step
+    search sees a smooth profile. A camera whose refinement fails or ends above
+    conf.max_edge_rms_px keeps its pose, with a warning. Modifies `recon` in place."""
+    import cv2
+    import pycolmap
+
+    from stages.pose import read_linear_view
+
+    edges = mesh_edges([read_mesh(capture.mesh)] + [read_mesh(p) for p in capture.context])
+    before, after, moved_deg, warnings = [], [], [], []
+    for img in recon.images.values():
+        if not img.has_pose:
+            continue
+        path = images[img.name]
+        if path.suffix == ".exr":
+            lum, mask, _ = read_linear_view(path)
+            # Clipped or invalid pixels keep their (capped) value: an edge is still an edge.
+            grey = np.nan_to_num(lum, nan=0.0)
+        else:
+            grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if grey is None:
+                raise CaptureError(f"{path}: missing; re-run the pose stage")
+        image = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), 1.0)
+        cam = recon.cameras[img.camera_id]
+        pose = img.cam_from_world()
+        camera = Camera(img.name, cam.model.name, cam.width, cam.height, list(cam.params),
+                        pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
+        new, info = refine_camera_to_edges(camera, image, edges, surfaces, conf.edge_iterations, conf.edge_radius_px)
+        if "failed" in info or info["rms_px_after"] > conf.max_edge_rms_px:
+            why = info.get("failed") or f"RMS offset {info['rms_px_after']:.2f} px > {conf.max_edge_rms_px} px"
+            warnings.append(f"edge refinement of {img.name} not used: {why}")
+            continue
+        before.append(info["rms_px_before"])
+        after.append(info["rms_px_after"])
+        moved_deg.append(rotation_angle_deg(new.rotation, camera.rotation))
+        img.frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(new.rotation), new.translation)
+    return ({"edge_refined": len(after),
+             "edge_rms_px_before": float(np.median(before)) if before else float("nan"),
+             "edge_rms_px_after": float(np.median(after)) if after else float("nan"),
+             "edge_rotation_change_deg_max": float(max(moved_deg)) if moved_deg else 0.0}, warnings)
+
+
+# ---------------------------------------------------------------------------------------
 # Symmetric layouts: the known lighting tells the alternatives apart
 # ---------------------------------------------------------------------------------------
 
@@ -879,6 +1107,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     import pycolmap
 
     out_dir = Path(out_dir)
+    if conf.pose_refinement not in POSE_REFINEMENTS:
+        raise CaptureError(f"register option pose_refinement: {conf.pose_refinement!r} is not one of "
+                           f"{', '.join(POSE_REFINEMENTS)}")
     if conf.on_ambiguity not in ON_AMBIGUITY:
         raise CaptureError(f"register option on_ambiguity: {conf.on_ambiguity!r} is not one of {', '.join(ON_AMBIGUITY)}")
     if capture.poses is not None:
@@ -925,8 +1156,15 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         "symmetric_alternatives": len(fit["alternatives"]),
     }
     recon.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-    if conf.refine_poses:
+    if conf.pose_refinement == "surface":
         metrics.update(refine_with_surface(recon, surfaces, tau, bool(pose.get("camera", {}).get("refine", False))))
+    elif conf.pose_refinement == "edges":
+        linear = {v["image"]: out_dir / "linear" / f"{v['view']}.exr" for v in pose["views"]}
+        if not all(p.is_file() for p in linear.values()):
+            linear = {v["image"]: out_dir / "pose" / "images" / v["image"] for v in pose["views"]}
+        edge_info, more = refine_with_edges(recon, surfaces, capture, linear, conf)
+        metrics.update(edge_info)
+        warnings += more
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)
     registered = sum(c.registered for c in cameras)
