@@ -257,3 +257,11 @@ def test_rotation_about_z_matches_rotate_latlong():
 def test_rotation_rejects_non_rotations():
     with pytest.raises(ValueError, match="proper rotation"):
         sh.sh_rotation(np.diag([1.0, 1.0, -1.0]), 2)
+
+
+def test_fit_with_fewer_samples_than_coefficients():
+    dirs = random_dirs(5, 18)
+    coeffs, info = sh.sh_fit(dirs, np.ones(5), 2)
+    assert info["rank"] == 5 and info["cond"] == float("inf") and info["determined_order"] == -1
+    # The minimum-norm solution still interpolates the samples.
+    assert np.max(np.abs(sh.sh_evaluate(coeffs, dirs) - 1)) < TOL["fit"]
