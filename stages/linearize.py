@@ -18,8 +18,9 @@ Per pixel it also gives a validity mask (clipped or dead CFA sites dilated by th
 demosaic's footprint, the footprint-wide rim, black pixels) and a noise variance from
 the shot-plus-read model var(x) = S x + O of the DNG NoiseProfile (or a documented
 default), propagated exactly through the linear demosaic and, channel by channel
-(covariances dropped), through white balance and the colour matrix. Brackets merge by
-inverse variance without their clipped pixels.
+(covariances dropped), through white balance and the colour matrix, plus an estimate
+of the demosaic's interpolation error at edges and texture (`interpolation_variance`).
+Brackets merge by inverse variance without their clipped pixels.
 """
 
 from __future__ import annotations
@@ -212,26 +213,87 @@ def demosaic_malvar(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray |
     rgb = np.empty((h, w, 3), np.float32)
     var = None if variance is None else np.empty_like(rgb)
     v32 = None if variance is None else variance.astype(np.float32, copy=False)
-    # A G site "in an R row" has R sites left and right of it.
-    left = np.roll(colours, 1, axis=1)
-    left[:, 0] = colours[:, 1]
     for c in range(3):
         own = colours == c
         rgb[:, :, c] = np.where(own, cfa, 0)
         if var is not None:
             var[:, :, c] = np.where(own, v32, 0)
-    cases = []
-    for c in (0, 2):
-        other = 2 - c
-        cases.append((c, (colours == 1) & (left == c), _MHC_AT_G_ROW))
-        cases.append((c, (colours == 1) & (left == other), _MHC_AT_G_COL))
-        cases.append((c, colours == other, _MHC_RB_AT_BR))
-    cases.append((1, colours != 1, _MHC_G_AT_RB))
-    for c, where, k in cases:
+    for c, where, case in _bayer_cases(colours):
+        k = _MHC_KERNELS[case]
         rgb[:, :, c] = np.where(where, _filter(cfa, k, border), rgb[:, :, c])
         if var is not None:
             var[:, :, c] = np.where(where, _filter(v32, k * k, border), var[:, :, c])
     return rgb, var
+
+
+_MHC_KERNELS = {"g_at_rb": _MHC_G_AT_RB, "at_g_row": _MHC_AT_G_ROW, "at_g_col": _MHC_AT_G_COL,
+                "rb_at_br": _MHC_RB_AT_BR}
+
+
+def _pad5(kernel) -> np.ndarray:
+    k = np.asarray(kernel, np.float32)
+    out = np.zeros((5, 5), np.float32)
+    out[1:4, 1:4] = k
+    return out
+
+
+# The bilinear demosaic away from the border, as 5x5 kernels of the same four cases.
+_BILINEAR_KERNELS = {
+    "g_at_rb": _pad5([[0, 1, 0], [1, 0, 1], [0, 1, 0]]) / 4,
+    "at_g_row": _pad5([[0, 0, 0], [1, 0, 1], [0, 0, 0]]) / 2,
+    "at_g_col": _pad5([[0, 1, 0], [0, 0, 0], [0, 1, 0]]) / 2,
+    "rb_at_br": _pad5([[1, 0, 1], [0, 0, 0], [1, 0, 1]]) / 4,
+}
+
+
+def _bayer_cases(colours: np.ndarray):
+    """(channel, where (H, W) bool, case) for every missing colour of a Bayer image:
+    G at R/B sites, R or B at G sites whose row (or column) holds them, B at R, R at B."""
+    # A G site "in an R row" has R sites left and right of it.
+    left = np.roll(colours, 1, axis=1)
+    left[:, 0] = colours[:, 1]
+    green = colours == 1
+    for c in (0, 2):
+        other = 2 - c
+        yield c, green & (left == c), "at_g_row"
+        yield c, green & (left == other), "at_g_col"
+        yield c, colours == other, "rb_at_br"
+    yield 1, ~green, "g_at_rb"
+
+
+def interpolation_variance(cfa: np.ndarray, colours: np.ndarray, site_variance: np.ndarray,
+                           threshold: float = 3.0) -> np.ndarray:
+    """An estimate of the demosaic's interpolation error, from two demosaics' disagreement.
+
+    Bilinear and Malvar-He-Cutler interpolate a missing colour differently wherever the
+    scene has detail at the CFA's scale (edges, texture); where it is smooth they agree
+    up to noise. With d = bilinear - Malvar (a zero-sum linear filter of the CFA) and
+    n = its noise variance (its squared kernel on the site variances), the estimate is
+    max(d^2 - threshold n, 0): the squared disagreement at edges, and little where the
+    scene is smooth and d is noise (threshold 3 counts only disagreement beyond 1.7
+    sigma). Measured with the default sensor at ISO 100 (camera RGB, bilinear): on a
+    textured scene the z-scores' std drops from 16-21 to 0.9-1.5 (0.7-1.9 after a 4x
+    downscale); on a smooth one it moves from 1.00 to 0.98 (0.92-0.98 downscaled).
+
+    Args:
+        cfa: (H, W) normalized CFA; colours: (H, W) 0 R, 1 G, 2 B; site_variance: (H, W).
+        threshold: multiple of d's noise variance subtracted before clamping at 0.
+
+    Returns:
+        (H, W, 3) float32 variance in the CFA's units, 0 at each site's own colour.
+    """
+    import cv2
+
+    border = cv2.BORDER_REFLECT_101
+    cfa = cfa.astype(np.float32, copy=False)
+    v32 = site_variance.astype(np.float32, copy=False)
+    out = np.zeros(cfa.shape + (3,), np.float32)
+    for c, where, case in _bayer_cases(colours):
+        k = _BILINEAR_KERNELS[case] - _MHC_KERNELS[case]
+        d = _filter(cfa, k, border)
+        excess = d * d - np.float32(threshold) * _filter(v32, k * k, border)
+        out[:, :, c] = np.where(where, np.maximum(excess, 0), out[:, :, c])
+    return out
 
 
 DEMOSAIC_METHODS = {"bilinear": demosaic_bilinear, "malvar": demosaic_malvar}
@@ -261,6 +323,10 @@ class Conf:
     """A pixel is masked as black when no channel exceeds black_snr times its noise sigma;
     0 masks only pixels that recorded no light at all. Higher values bias dark regions
     upward (the mask then selects on the noisy value itself)."""
+    interpolation_variance: float = 1.0
+    """Add this multiple of `interpolation_variance` (the bilinear / Malvar disagreement beyond
+    noise) to the variance, so that edges and texture, where any demosaic errs by far more
+    than the noise, are not over-trusted; 0 gives the shot-plus-read noise alone."""
     default_gain_e_per_dn: float = 1.0
     """Noise model when a file has no DNG NoiseProfile: electrons per DN at ISO 100 (scales as 100/ISO)."""
     default_read_noise_dn: float = 3.0
@@ -281,6 +347,8 @@ def _check_conf(conf: Conf) -> None:
         raise CaptureError(f"linearize clip_fraction: {conf.clip_fraction} must be in (0, 1]")
     if conf.max_size < 0 or conf.workers < 1:
         raise CaptureError("linearize: max_size must be >= 0 and workers >= 1")
+    if conf.interpolation_variance < 0:
+        raise CaptureError(f"linearize interpolation_variance: {conf.interpolation_variance} must be >= 0")
     if conf.default_gain_e_per_dn <= 0 or conf.default_read_noise_dn < 0:
         raise CaptureError("linearize: default_gain_e_per_dn must be > 0 and default_read_noise_dn >= 0")
 
@@ -516,6 +584,8 @@ class CameraFrame:
     """LibRaw's camera -> sRGB matrix, the fallback when the file has no ColorMatrix."""
     levels: dict
     """Black (per channel) and white levels, as read."""
+    interpolation: np.ndarray | None = None
+    """(H, W, 3) float32 demosaic interpolation variance (normalized units), RAW only."""
 
 
 def _default_noise(conf: Conf, iso: float | None, scale: float) -> tuple[float, float]:
@@ -591,6 +661,7 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
     demosaic = DEMOSAIC_METHODS[conf.demosaic]
     site_var = s_noise * np.maximum(cfa, 0) + o_noise
     camera, variance = demosaic(cfa, channel, site_var)
+    interp = interpolation_variance(cfa, channel, site_var) if conf.interpolation_variance > 0 else None
     radius = DEMOSAIC_FOOTPRINT[conf.demosaic]
     clipped = _dilate(clipped_sites, radius)
     valid = ~(clipped | _dilate(dead_sites, radius))
@@ -606,7 +677,8 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
         warnings.append(f"{path.name}: no as-shot white balance: daylight balance used")
     shot.warnings.extend(warnings)
     levels = {"black": black_c.tolist(), "white": white, "channels": desc[:4]}
-    return CameraFrame(camera, variance, valid, clipped, channel, (s_noise, o_noise), neutral, rgb_cam, levels)
+    return CameraFrame(camera, variance, valid, clipped, channel, (s_noise, o_noise), neutral, rgb_cam, levels,
+                       interp)
 
 
 def _read_linear_file(shot: Shot, conf: Conf) -> CameraFrame:
@@ -882,6 +954,18 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
             var = _remosaic_variance(frame, expected, conf) / e ** 2
             second.append(var if ff is None else var / ff ** 2)
         merged, merged_var, any_valid = merge_exposures(values, second, valid, shortest)
+        variances = second
+    noise_var = merged_var
+    if conf.interpolation_variance > 0 and any(f.interpolation is not None for f in frames):
+        # Interpolation error is the same scene detail in every exposure, not independent
+        # noise: the merge's weights average it, they do not reduce it.
+        interps = []
+        for frame, e in zip(frames, exposures):
+            iv = np.zeros_like(values[0]) if frame.interpolation is None else frame.interpolation / e ** 2
+            interps.append(iv if ff is None else iv / ff ** 2)
+            frame.interpolation = None
+        merged_interp, _, _ = merge_exposures(interps, variances, valid, shortest)
+        merged_var = merged_var + np.float32(conf.interpolation_variance) * merged_interp
     neutral = frames[0].neutral
     m, colour_source = _colour_for(shots[0], frames[0], colour_matrix)
     # White balance folded into the colour matrix: rgb = M diag(1 / neutral) camera.
@@ -891,7 +975,7 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
     # approximation, exact for bilinear whose channels share no sites):
     # var_i = sum_j (M_ij / n_j)^2 var_j.
     variance = merged_var @ (m_wb ** 2).T.astype(np.float32)
-    sigma = np.sqrt(variance)
+    sigma = np.sqrt(noise_var @ (m_wb ** 2).T.astype(np.float32))
     black = ~np.any(rgb > conf.black_snr * sigma, axis=2)
     mask = any_valid & ~black & np.all(np.isfinite(rgb), axis=2)
     clipped_all = np.all(np.stack([f.clipped for f in frames]), axis=0)
@@ -922,6 +1006,7 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
         warnings.extend(s.warnings)
     meta = {
         "pipeline:noise_correlation": correlation,
+        "pipeline:interpolation_variance": float(conf.interpolation_variance),
         "pipeline:exposure": float(exposures[longest]),
         "pipeline:exposures": [float(e) for e in exposures],
         "pipeline:downscale": int(factor),

@@ -29,6 +29,10 @@ TOL = {
     # Merged z-scores over ~4000 background pixels: weights evaluated at the merged
     # estimate slightly over-state the variance (measured std 0.96-0.99).
     "merged_zscore_std": 0.1,
+    # The interpolation-variance heuristic on texture: measured z std 0.9-1.5 per channel
+    # (it under-covers G, whose errors Malvar shares); the band says "near 1", against
+    # 16-21 without it.
+    "interp_zscore": (0.7, 1.8),
     # Issue 4: a bracket recovers highlights that clip in the long exposure to 2%.
     "bracket_rel": 0.02,
     # 12 stops: each patch mean within 5 standard errors of truth, a conservative SE
@@ -139,6 +143,58 @@ def test_demosaic_exact_on_grey_ramp_and_linear(method):
     for k in range(13):
         scaled, _ = lin.DEMOSAIC_METHODS[method](cfa * np.float32(2.0 ** -k), bayer(h, w))
         np.testing.assert_allclose(scaled * 2.0 ** k, base, rtol=TOL["float32_rel"], atol=1e-6)
+
+
+def test_interpolation_variance_against_slow_loop():
+    """max(d^2 - 3 n, 0) with d = bilinear - Malvar from the slow loops, and n its noise
+    variance sum_s (w_bilinear - w_malvar)^2 var_s from their impulse responses."""
+    rng = np.random.default_rng(15)
+    h, w = 12, 14
+    colours = bayer(h, w)
+    cfa = rng.uniform(0, 1, (h, w))
+    var = rng.uniform(0.001, 0.01, (h, w))
+    ones = np.ones((h, w))
+    d = slow_demosaic(cfa, colours, "bilinear", ones)[0] - slow_demosaic(cfa, colours, "malvar", ones)[0]
+    n = np.zeros((h, w, 3))
+    for i in range(h):
+        for j in range(w):
+            impulse = np.zeros((h, w))
+            impulse[i, j] = 1.0
+            wd = slow_demosaic(impulse, colours, "bilinear", ones)[0] - slow_demosaic(impulse, colours, "malvar", ones)[0]
+            n += wd ** 2 * var[i, j]
+    ref = np.maximum(d ** 2 - 3 * n, 0)
+    got = lin.interpolation_variance(cfa.astype(np.float32), colours, var.astype(np.float32))
+    inner = (slice(2, -2), slice(2, -2))
+    np.testing.assert_allclose(got[inner], ref[inner], rtol=1e-4, atol=1e-7)
+    # Both demosaics are exact on a plane: no interpolation variance there.
+    y, x = np.mgrid[0:h, 0:w]
+    plane = lin.interpolation_variance((0.2 + 0.01 * x + 0.02 * y).astype(np.float32), colours, np.zeros((h, w)))
+    assert np.abs(plane[inner]).max() < 1e-10
+
+
+def textured_scene(h, w, seed=0):
+    """Random colour texture at 1-8 px scales and a checkerboard of sharp edges."""
+    rng = np.random.default_rng(seed)
+    tex = sum(cv2.GaussianBlur(rng.uniform(0, 1, (h, w, 3)), (0, 0), s) * s for s in (1.0, 2.0, 4.0, 8.0))
+    tex = tex / tex.max()
+    yy, xx = np.mgrid[0:h, 0:w]
+    tex[(xx // 16 + yy // 16) % 2 == 0] *= 0.3
+    return 0.1 + tex
+
+
+def test_interpolation_variance_covers_demosaic_error(tmp_path):
+    """On texture the demosaic errs by far more than the noise: with the interpolation
+    term the z-scores' std is near 1, without it it is > 5."""
+    photo = textured_scene(96, 128) * 0.5 / Exposure().value
+    path = shoot(tmp_path, "tex", photo, seed=16)
+    noise_only = lin.linearize_view([path], lin.Conf(interpolation_variance=0.0))
+    with_interp = lin.linearize_view([path], lin.Conf())
+    ok = with_interp.mask
+    z0 = ((noise_only.rgb - photo) / np.sqrt(noise_only.variance))[ok].std(axis=0)
+    z1 = ((with_interp.rgb - photo) / np.sqrt(with_interp.variance))[ok].std(axis=0)
+    assert np.all(z0 > 5)
+    assert np.all((z1 > TOL["interp_zscore"][0]) & (z1 < TOL["interp_zscore"][1])), z1
+    np.testing.assert_array_equal(noise_only.rgb, with_interp.rgb)
 
 
 # ---------------------------------------------------------------------------
