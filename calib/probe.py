@@ -219,16 +219,17 @@ def cone_from_outline(model: str, params, outline_px: np.ndarray) -> tuple[np.nd
     return axis, alpha
 
 
-def mirror_points(dirs: np.ndarray, axis: np.ndarray, alpha: float, iterations: int = 60):
+def mirror_points(dirs: np.ndarray, axis: np.ndarray, alpha: float, table: int = 4096, iterations: int = 32):
     """Points on a mirror ball that reflect the camera's view into directions `dirs`.
 
     The ball is the unit sphere centred at C = axis / sin(alpha), the camera at the origin.
     The camera, C and a direction d span a plane that holds the whole reflection; in it the
     normal is n(phi) = -cos(phi) axis + sin(phi) e (e the unit part of d across the axis),
     and as phi runs from 0 (facing the camera) to the rim, pi/2 - alpha, the reflected
-    direction turns monotonically from -axis (back at the camera) to the grazing ray at
-    angle alpha from the axis. So phi is found by bisection (`iterations` halvings of the
-    interval: 2^-60 rad), for every direction at once.
+    direction's angle from the axis falls monotonically from pi (back at the camera) to
+    alpha (the grazing ray). That 1-D relation, the same for every azimuth about the axis,
+    is tabulated at `table` values of phi, inverted by table lookup, and refined by
+    `iterations` bisection steps inside the bracketing table interval (to ~1e-13 rad).
 
     Args:
         dirs: (..., 3) unit reflected directions, camera frame.
@@ -239,7 +240,7 @@ def mirror_points(dirs: np.ndarray, axis: np.ndarray, alpha: float, iterations: 
     """
     dirs = np.asarray(dirs, dtype=np.float64)
     axis = np.asarray(axis, dtype=np.float64)
-    c = axis / np.sin(alpha)
+    dist = 1.0 / np.sin(alpha)
     along = dirs @ axis
     across = dirs - along[..., None] * axis
     sin_d = np.linalg.norm(across, axis=-1)
@@ -249,26 +250,30 @@ def mirror_points(dirs: np.ndarray, axis: np.ndarray, alpha: float, iterations: 
     e = np.where((sin_d < 1e-12)[..., None], helper / np.linalg.norm(helper), e)
     target = np.arctan2(sin_d, along)  # angle of d from the axis, in [0, pi]
 
-    def reflected_angle(phi):
-        n = -np.cos(phi)[..., None] * axis + np.sin(phi)[..., None] * e
-        p = c + n
-        w = p / np.linalg.norm(p, axis=-1, keepdims=True)
-        r = w - 2 * np.sum(w * n, axis=-1, keepdims=True) * n
-        return np.arctan2(np.sum(r * e, axis=-1), r @ axis), p, w, n
+    def reflected(phi):
+        """In-plane coordinates (along axis, along e): reflected angle, point, cos_i."""
+        na, ne = -np.cos(phi), np.sin(phi)
+        pa, pe = dist + na, ne
+        norm = np.hypot(pa, pe)
+        wa, we = pa / norm, pe / norm
+        cos_i = -(wa * na + we * ne)
+        ra, re = wa + 2 * cos_i * na, we + 2 * cos_i * ne
+        return np.arctan2(re, ra), pa, pe, cos_i
 
-    lo = np.zeros(target.shape)
-    hi = np.full(target.shape, np.pi / 2 - alpha)
+    phis = np.linspace(0.0, np.pi / 2 - alpha, table)
+    psis = reflected(phis)[0]
+    # psis falls from pi to alpha: bracket each target between two table entries.
+    k = np.clip(np.searchsorted(-psis, -target), 1, table - 1)
+    lo, hi = phis[k - 1], phis[k]
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        ang, *_ = reflected_angle(mid)
-        # The reflected angle falls from pi at phi = 0 to alpha at the rim.
-        above = ang > target
+        above = reflected(mid)[0] > target
         lo = np.where(above, mid, lo)
         hi = np.where(above, hi, mid)
-    _, p, w, n = reflected_angle(0.5 * (lo + hi))
-    cos_i = -np.sum(w * n, axis=-1)
+    _, pa, pe, cos_i = reflected(0.5 * (lo + hi))
+    points = pa[..., None] * axis + pe[..., None] * e
     visible = target > alpha
-    return p, cos_i, visible
+    return points, cos_i, visible
 
 
 def subpixel_directions(height: int, width: int, supersample: int) -> tuple[np.ndarray, np.ndarray]:
