@@ -15,6 +15,7 @@ import ast
 import dataclasses
 import inspect
 import logging
+import os
 import sys
 import textwrap
 import traceback
@@ -63,6 +64,10 @@ def setup_logging(verbosity: int) -> None:
     for noisy in ("matplotlib", "PIL", "asyncio", "urllib3"):
         logging.getLogger(noisy).setLevel(max(level, logging.WARNING))
     logging.captureWarnings(True)
+    # COLMAP logs through glog, which reads its threshold from the environment when
+    # pycolmap is first imported (after this): its per-image INFO lines only at -v.
+    glog = "0" if verbosity > 0 else "1" if verbosity == 0 else "2"
+    os.environ.setdefault("GLOG_minloglevel", glog)
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -310,7 +310,7 @@ def material_section(out_dir: Path) -> str:
     for key in ("kd", "ks", "roughness", "ior"):
         if key in m:
             flag = ident.get(key)
-            rows.append((key, m[key], unc.get(key, "-"),
+            rows.append((key, m[key], "-" if unc.get(key) is None else unc[key],
                          "yes" if flag else "NO" if flag is False else "-"))
     parts = ["<h2>Material</h2>",
              f"<p>Model: <b>{esc(m.get('model', '?'))}</b>. "
@@ -353,9 +353,8 @@ def lobe_plot(material: Mapping[str, Any]) -> str:
         wi = np.broadcast_to(np.array([-np.sin(t), 0.0, np.cos(t)]), wo.shape)
         f = brdf_eval(mat, n, wi, wo) @ LUMA
         ax.plot(-theta_o, f * np.cos(theta_o), label=f"incidence {deg} deg")
-    ax.set_rlabel_position(-80)
-    ax.tick_params(axis="y", labelsize=7)
-    ax.set_title("f cos(theta_o), luminance (1/sr)")
+    ax.set_yticklabels([])  # radial labels collide with the legend; the scale is in the title
+    ax.set_title(f"f cos(theta_o), luminance, radius to {ax.get_ylim()[1]:.3g} /sr")
     ax.legend(loc="lower left", fontsize=7)
     ax2 = fig.add_subplot(1, 2, 2)
     t = np.radians(45)

@@ -838,7 +838,7 @@ def summary_table(run: Mapping[str, Any], out_dir: Path) -> str:
             for key in ("kd", "ks", "roughness", "ior"):
                 if key in m:
                     flag = "" if m.get("identifiable", {}).get(key, True) else " (not identifiable)"
-                    err = f" +- {_fmt_vec(unc[key])}" if key in unc else ""
+                    err = f" +- {_fmt_vec(unc[key])}" if unc.get(key) is not None else ""
                     parts.append(f"  {key} = {_fmt_vec(m[key])}{err}{flag}")
             if m.get("scale_known") is False:
                 parts.append("  (lighting estimated: one scale per channel is shared with the lighting)")
