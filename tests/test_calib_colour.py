@@ -31,6 +31,9 @@ TOL = {
     "exact": 1e-9,
     # The issue's acceptance bound: the recovered chart within Delta E 2000 < 1.
     "delta_e": 1.0,
+    # The same photo sampled by mcc's patch polygons or by the given corners' central
+    # halves: different pixels of noisy patches, so the matrices differ by noise.
+    "matrix_given_vs_detected": 0.02,
     # Grey patches keep their photo units: patch means of 14-bit noisy pixels (~0.1 %)
     # and the fit's neutral constraint; 1 % bounds it.
     "grey_units_rel": 0.01,
@@ -177,7 +180,7 @@ def test_recovers_chart_colours(wrong_matrix_chart, tmp_path):
     assert len(result["delta_e2000"]) == 24 and "X-Rite" in result["reference"]
     assert max(result["delta_e2000"]) < TOL["delta_e"], result["delta_e2000"]
     m = load_matrix(out)
-    np.testing.assert_allclose(m @ np.ones(3), np.ones(3), atol=1e-9)
+    np.testing.assert_allclose(m @ np.ones(3), np.ones(3), atol=TOL["exact"])
     # Independently of the fit's own report: linearize with the matrix, sample the known
     # patch positions, compare with the rendered truth.
     delta_e, means = _measured_delta_e(wrong_matrix_chart, m)
@@ -200,7 +203,7 @@ def test_given_corners_match_detection(wrong_matrix_chart, tmp_path):
     detected = calibrate(wrong_matrix_chart.parent, tmp_path / "detected.json")
     assert given["detection"] == "corners_px of colorchecker.toml"
     assert max(given["delta_e2000"]) < TOL["delta_e"]
-    np.testing.assert_allclose(given["matrix"], detected["matrix"], atol=0.02)
+    np.testing.assert_allclose(given["matrix"], detected["matrix"], atol=TOL["matrix_given_vs_detected"])
 
 
 def test_wrong_white_balance_is_corrected_and_warned(tmp_path):

@@ -19,8 +19,10 @@ from stages.linearize import camera_to_rec709_matrix, linearize_view
 TOL = {
     # Closed forms evaluated two ways: float64 round-off only.
     "closed_form": 1e-12,
-    # A noiseless cos^4 image on 1-pixel tiles: the centre search stops at xtol.
+    # A noiseless cos^4 image on 1-pixel tiles: the centre search stops at xtol, and the
+    # fitted gain then matches the closed form to round-off.
     "centre_px": 1e-4,
+    "noiseless_fit": 1e-9,
     # Three noisy 14-bit photos at ~45 % of full scale, averaged over 5 x 5 tiles. Measured:
     # RMS 0.03 %, 99th percentile 0.10 %, worst 0.57 % in the far corner (gain 0.2), which
     # lies beyond the last tile centre and is extrapolated; bounds at about twice those.
@@ -73,7 +75,7 @@ def test_noiseless_fit_finds_the_optical_centre():
     params, resid = fit_gain(v, np.ones(v.shape, bool), terms=3, block=1)
     centre = params[:2] * [WIDTH, HEIGHT]
     np.testing.assert_allclose(centre, [WIDTH / 2 + AXIS[0], HEIGHT / 2 + AXIS[1]], atol=TOL["centre_px"])
-    np.testing.assert_allclose(vignetting(params, HEIGHT, WIDTH), v, rtol=1e-9)
+    np.testing.assert_allclose(vignetting(params, HEIGHT, WIDTH), v, rtol=TOL["noiseless_fit"])
 
 
 def _write_flats(folder, rng, levels=(0.45, 0.40, 0.5)):
