@@ -28,6 +28,10 @@ TOL = {
     # Noisy 14-bit RAW, bilinear demosaic: corner noise well under 0.1 px gives an
     # overall RMS of this order; 0.25 px leaves room without hiding a wrong model.
     "rms_px": 0.25,
+    # calibrateCamera on exact corner positions (no image): its convergence, and the
+    # float32 image points it works in (~1e-5 px).
+    "exact_params": 1e-6,
+    "exact_rms_px": 1e-4,
     # Corner detection on a noiseless render: cornerSubPix brings OpenCV's ChArUco
     # corners to ~0.05 px RMS (measured 0.02-0.05 px); 0.1 px bounds it.
     "corner_rms_px": 0.1,
@@ -91,6 +95,24 @@ def test_recovers_known_camera(charuco_dir, tmp_path):
     for entry in result["photos"]:
         assert set(entry) == {"photo", "rms_px", "corners"}
         assert entry["corners"] >= 12 and entry["rms_px"] < TOL["rms_px"]
+
+
+def test_exact_corners_give_exact_camera():
+    """Corners projected by pipeline.camera.project (COLMAP convention) and shifted by
+    -0.5 to OpenCV's: the calibration must return the same COLMAP parameters, which
+    checks the half-pixel shift and the OPENCV model's parameter order exactly."""
+    from calib.intrinsics import calibrate_from_corners
+
+    board = BOARD.opencv()
+    obj = np.asarray(board.getChessboardCorners())
+    ids = np.arange(len(obj))
+    detections = []
+    for angles in POSES_DEG:
+        R, t = _pose(angles)
+        detections.append((project("OPENCV", TRUE_PARAMS, obj @ R.T + t) - 0.5, ids))
+    params, rms, per_photo = calibrate_from_corners(board, detections, (WIDTH, HEIGHT))
+    assert rms < TOL["exact_rms_px"] and per_photo.max() < TOL["exact_rms_px"]
+    np.testing.assert_allclose(params, TRUE_PARAMS, rtol=TOL["exact_params"], atol=TOL["exact_params"])
 
 
 def test_detected_corners_match_projection():
