@@ -96,6 +96,16 @@ class Conf:
     """Gauss-Newton iterations of the edge refinement per camera."""
     edge_radius_px: float = 6.0
     """Initial search radius of the edge refinement, pixels of the linear photos."""
+    joint_adjustment: bool = True
+    """After the per-camera edge fits, adjust all poses and sparse points together (edges
+    and COLMAP's feature tracks; see joint_edge_adjustment)."""
+    joint_rounds: int = 3
+    """Edge re-searches of the joint adjustment."""
+    joint_edge_sigma_px: float = 0.5
+    """Noise of an edge offset in the joint adjustment (pixels): with the feature sigma,
+    it sets how much the mesh's outlines count against COLMAP's tracks."""
+    joint_feature_sigma_px: float = 0.5
+    """Noise of a feature position in the joint adjustment (pixels)."""
     max_edge_rms_px: float = 1.0
     """An edge refinement whose final RMS offset exceeds this is not used for that camera (warning)."""
     seed: int = 0
@@ -113,6 +123,7 @@ PRESETS: dict[str, Conf] = {
     "fast": Conf(scale_factors=(0.71, 1.0, 1.41), target_samples=10000, ransac_iterations=50000),
     "no_refine": Conf(pose_refinement="none"),
     "surface_ba": Conf(pose_refinement="surface"),
+    "edges_only": Conf(joint_adjustment=False),
 }
 
 
@@ -708,11 +719,14 @@ def mesh_edges(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshEdges:
 
 
 def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_px: float,
-                 margin_px: float) -> tuple[np.ndarray, np.ndarray]:
+                 margin_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """3-D points (M, 3) along the edges that show in `camera`'s photo, at about
     `spacing_px` apart in the image, visible (the first hit of the ray to the point is
-    the point) and at least `margin_px` inside the frame, with the unit direction (M, 3)
-    of their edge in the world."""
+    the point) and at least `margin_px` inside the frame, the unit direction (M, 3) of
+    their edge in the world, and their group (M,): the index of their boundary edge (a
+    straight outline, one line in the image), or -1 on the object's contour, and on the
+    contour the sum of the two faces' normals (M, 3), pointing out of the silhouette
+    (zero on outlines)."""
     import open3d as o3d
 
     c = camera.centre
@@ -723,6 +737,8 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
     f2 = np.einsum("ij,ij->i", np.nan_to_num(edges.n2), to_cam) > 0
     keep = boundary | (f1 != f2)
     a, b = edges.a[keep], edges.b[keep]
+    group_of = np.where(boundary[keep], np.flatnonzero(keep), -1)
+    outward_of = np.where(boundary[keep][:, None], 0.0, edges.n1[keep] + np.nan_to_num(edges.n2[keep]))
     fx = float(intrinsic_matrix(camera.model, camera.params)[0, 0])
     depth = np.maximum(np.linalg.norm(0.5 * (a + b) - c, axis=-1), 1e-9)
     n_steps = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=-1) * fx / depth / spacing_px)).astype(int)
@@ -733,23 +749,76 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
     uv, z = camera.world_to_pixel(pts)
     inside = (z > 0) & np.all(uv >= margin_px, axis=-1) & (uv[:, 0] <= camera.width - margin_px) & \
         (uv[:, 1] <= camera.height - margin_px)
-    pts, direction = pts[inside], direction[inside]
+    pts, direction, group, outward = pts[inside], direction[inside], group_of[seg][inside], outward_of[seg][inside]
     ray = pts - c
     dist = np.linalg.norm(ray, axis=-1)
     rays = np.concatenate([np.broadcast_to(c, ray.shape), ray / dist[:, None]], axis=-1).astype(np.float32)
     t_hit = surfaces.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     # A contour point grazes its own faces: accept hits within half a percent of its depth.
     visible = t_hit >= dist * (1 - 5e-3)
-    return pts[visible], direction[visible]
+    return pts[visible], direction[visible], group[visible], outward[visible]
+
+
+def contour_sign(camera: Camera, pts: np.ndarray, outward: np.ndarray, uv: np.ndarray,
+                 normal: np.ndarray) -> np.ndarray:
+    """For contour samples (outward != 0): the cosine between the image normal of the
+    search and the silhouette's outward direction in the image (projection of the
+    surface normal), so that a uniform outward shift b of the contour moves each
+    offset by b times it; zero for outlines."""
+    length = np.linalg.norm(outward, axis=-1)
+    on = length > 0
+    out = np.zeros(len(pts))
+    if not on.any():
+        return out
+    step = 1e-3 * np.linalg.norm(pts[on] - camera.centre, axis=-1, keepdims=True)
+    uv_out, _ = camera.world_to_pixel(pts[on] + step * outward[on] / length[on, None])
+    d = uv_out - uv[on]
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    out[on] = np.einsum("ij,ij->i", d, normal[on])
+    return out
+
+
+def edge_weights(offset: np.ndarray, strength: np.ndarray, group: np.ndarray, position: np.ndarray,
+                 c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Targets and weights of edge samples. A straight outline (group >= 0) moves as one
+    line in the image, so its offsets are fitted by a line along the edge (`position`,
+    pixels; two Tukey-reweighted least-squares passes) and each sample's target becomes
+    the line's value; an outline whose samples scatter about their line (texture edges
+    beside a low-contrast outline) gets weight 1 / (1 + (scatter / 0.25 px)^2). Contour
+    samples (group -1) keep their own offsets. All: Tukey weights with constant c, and
+    steps weaker than a quarter of the median are left out. Returns (target offset,
+    weight), each (M,)."""
+    target = offset.copy()
+    w = np.where(strength > 0.25 * np.median(strength), 1.0, 0.0)
+    for g in np.unique(group[group >= 0]):
+        idx = np.flatnonzero(group == g)
+        if len(idx) < 6:
+            w[idx] = 0.0
+            continue
+        A = np.stack([np.ones(len(idx)), position[idx] - position[idx].mean()], axis=-1)
+        wi = w[idx].copy()
+        for _ in range(2):
+            coef = np.linalg.lstsq(A * wi[:, None], offset[idx] * wi, rcond=None)[0]
+            res = offset[idx] - A @ coef
+            wi = w[idx] * np.where(np.abs(res) < c, (1 - (res / c) ** 2) ** 2, 0.0)
+        scatter = 1.4826 * np.median(np.abs(res[wi > 0])) if np.any(wi > 0) else np.inf
+        target[idx] = A @ coef
+        w[idx] = wi / (1 + (scatter / 0.25) ** 2)
+    contour = group < 0
+    w[contour] *= np.where(np.abs(offset[contour]) < c, (1 - (offset[contour] / c) ** 2) ** 2, 0.0)
+    return target, w
 
 
 def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_px: float,
-                 step_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+                 step_px: float = 0.5, nearest: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """For each image point uv (M, 2) and unit image normal (M, 2): the signed offset (M,)
-    along the normal, within +-radius_px, of the strongest intensity step of `image`
-    (H, W, float, pixel centres at +0.5, bilinear), refined to sub-sample precision by a
-    parabola through the peak (the moving-edges search of Bouthemy 1989, as in model-
-    based trackers such as ViSP), and the step's strength (M,)."""
+    along the normal, within +-radius_px, of an intensity step of `image` (H, W, float,
+    pixel centres at +0.5, bilinear), refined to sub-sample precision by a parabola
+    through the peak of |dI/dn| (the moving-edges search of Bouthemy 1989, as in model-
+    based trackers such as ViSP), and the step's strength (M,). The step is the
+    strongest in the window, or with `nearest` the local maximum nearest to the
+    prediction among those at least half as strong as the strongest: once close, a
+    weaker outline is preferred to a stronger texture edge a pixel or two inside."""
     import cv2
 
     k = np.arange(-radius_px, radius_px + 1e-9, step_px)
@@ -757,7 +826,15 @@ def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_p
     vals = cv2.remap(image.astype(np.float32), pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32),
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     grad = np.abs(vals[:, 2:] - vals[:, :-2])
-    j = np.argmax(grad, axis=1)
+    if nearest:
+        peak = np.zeros_like(grad, dtype=bool)
+        peak[:, 1:-1] = (grad[:, 1:-1] >= grad[:, :-2]) & (grad[:, 1:-1] >= grad[:, 2:])
+        peak &= grad >= 0.5 * grad.max(axis=1, keepdims=True)
+        centre = (grad.shape[1] - 1) / 2
+        dist = np.where(peak, np.abs(np.arange(grad.shape[1]) - centre)[None, :], np.inf)
+        j = np.where(peak.any(axis=1), np.argmin(dist, axis=1), np.argmax(grad, axis=1))
+    else:
+        j = np.argmax(grad, axis=1)
     jc = np.clip(j, 1, grad.shape[1] - 2)
     rows = np.arange(len(uv))
     g0, g1, g2 = grad[rows, jc - 1], grad[rows, jc], grad[rows, jc + 1]
@@ -777,14 +854,19 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
     the six pose parameters, x_cam' = Rot(omega) (R x + t) + dt, with the point-to-edge
     offsets along the image normal re-searched each iteration and Tukey weights (coarse
     to fine, see the loop). Intrinsics stay fixed. Returns the new
-    camera and the RMS offset (px) and sample counts before and after."""
+    camera and the RMS offset (px) and sample counts before and after.
+
+    The object's contour gets one nuisance parameter per solve, a shift of the whole
+    silhouette along its outward normal (`contour_sign`): at grazing angles a glossy
+    rim mirrors its background, and the visible step sits a fraction of a pixel inside
+    the true contour, the same all round. Without it that bias tilts the pose."""
     from scipy.spatial.transform import Rotation
 
     R, t = camera.rotation.copy(), camera.translation.copy()
     info = {}
     for it in range(iterations):
         cam = Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist())
-        pts, direction = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=radius_px + 2)
+        pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=radius_px + 2)
         if len(pts) < 30:
             info["failed"] = f"only {len(pts)} visible edge samples"
             break
@@ -799,17 +881,17 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         coarse = it < iterations // 2
         radius = radius_px * (1 - it / max(iterations, 1)) if coarse else 2.0
         c = radius if coarse else fine_px
-        offset, strength = edge_offsets(image, uv, normal, max(radius, 2.0))
-        strong = strength > 0.25 * np.median(strength)
-        r = np.where(strong, offset, 0.0)
-        w = np.where(strong & (np.abs(offset) < c), (1 - (offset / c) ** 2) ** 2, 0.0)
+        offset, strength = edge_offsets(image, uv, normal, max(radius, 2.0), nearest=not coarse)
+        r, w = edge_weights(offset, strength, group, np.einsum("ij,ij->i", uv, tangent), c)
+        rim = contour_sign(cam, pts, outward, uv, normal)
         rms = float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-12)))
         if it == 0:
             info.update(rms_px_before=rms, samples_before=int(np.sum(w > 0)))
         info.update(rms_px_after=rms, samples_after=int(np.sum(w > 0)), iterations=it + 1)
         # Jacobian of the normal offset (projected point moving along the image normal) by
         # central differences of the projection: six parameters, cheap and exact enough.
-        J = np.zeros((len(pts), 6))
+        J = np.zeros((len(pts), 7))
+        J[:, 6] = rim
         h = 1e-6
         x_cam = pts @ R.T + t
         for k in range(6):
@@ -821,14 +903,111 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
             down = project(camera.model, camera.params, x_cam @ rot.T - d[3:])
             J[:, k] = np.einsum("ij,ij->i", (up - down) / (2 * h), normal)
         A = J.T @ (J * w[:, None])
-        A += 1e-9 * np.trace(A) / 6 * np.eye(6)
+        A += 1e-9 * np.trace(A) / 7 * np.eye(7)
         delta = np.linalg.solve(A, J.T @ (w * r))
+        info["rim_bias_px"] = float(delta[6])
+        delta = delta[:6]
         rot = Rotation.from_rotvec(delta[:3]).as_matrix()
         R, t = rot @ R, rot @ t + delta[3:]
         if not coarse and np.linalg.norm(delta[:3]) < 1e-7 and np.linalg.norm(delta[3:]) < 1e-7 * np.linalg.norm(t):
             break
     out = Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist(),
                  camera.registered)
+    return out, info
+
+
+def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges: MeshEdges,
+                          surfaces: Surfaces, tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                          rounds: int = 3, edge_sigma_px: float = 0.25, feature_sigma_px: float = 0.7,
+                          fine_px: float = 1.0) -> tuple[list[Camera], dict]:
+    """All camera poses (intrinsics fixed) and the sparse points adjusted together: the
+    edge offsets of `refine_camera_to_edges` (searched +-2 px, Tukey c = fine_px, then
+    held fixed for one solve) tie each camera to the mesh, and COLMAP's feature tracks
+    (reprojection residuals) tie the cameras to each other, so that no camera is left
+    with the rotation-translation trade-off of a single view. `tracks`: per sparse point
+    its initial position (3,), the indices (T,) of the observing cameras and the
+    observed pixels (T, 2). Solved with scipy least_squares (trf, Huber loss, sparse
+    finite-difference Jacobian), `rounds` times re-searching the edges."""
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
+
+    n_cam = len(cameras)
+    model, params = cameras[0].model, cameras[0].params
+    R0 = np.stack([c.rotation for c in cameras])
+    t0 = np.stack([c.translation for c in cameras])
+    X0 = np.array([t[0] for t in tracks]).reshape(-1, 3)
+    obs_cam = np.concatenate([t[1] for t in tracks]).astype(np.int64) if tracks else np.zeros(0, np.int64)
+    obs_pt = np.concatenate([np.full(len(t[1]), i) for i, t in enumerate(tracks)]) if tracks else np.zeros(0, np.int64)
+    obs_uv = np.concatenate([t[2] for t in tracks]).reshape(-1, 2) if tracks else np.zeros((0, 2))
+    # Parameters: 6 per camera, 3 per point, and per camera the contour's rim bias.
+    x = np.zeros(6 * n_cam + 3 * len(X0) + n_cam)
+    x[6 * n_cam: 6 * n_cam + 3 * len(X0)] = X0.ravel()
+    info = {"rounds": 0}
+
+    def poses(x):
+        rot = Rotation.from_rotvec(x[: 6 * n_cam].reshape(n_cam, 6)[:, :3]).as_matrix()
+        dt = x[: 6 * n_cam].reshape(n_cam, 6)[:, 3:]
+        return np.einsum("kij,kjl->kil", rot, R0), np.einsum("kij,kj->ki", rot, t0) + dt
+
+    for rnd in range(rounds):
+        R, t = poses(x)
+        e_cam, e_pts, e_normal, e_target, e_w, e_rim = [], [], [], [], [], []
+        for k in range(n_cam):
+            cam = Camera("", model, cameras[k].width, cameras[k].height, params, R[k].tolist(), t[k].tolist())
+            pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=4.0)
+            if len(pts) == 0:
+                continue
+            uv, _ = cam.world_to_pixel(pts)
+            uv2, _ = cam.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - cam.centre, axis=-1, keepdims=True) * direction)
+            tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
+            normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+            offset, strength = edge_offsets(images[k], uv, normal, 2.0, nearest=True)
+            offset, w = edge_weights(offset, strength, group, np.einsum("ij,ij->i", uv, tangent), fine_px)
+            rim = contour_sign(cam, pts, outward, uv, normal)
+            keep = w > 0
+            e_rim.append(rim[keep])
+            e_cam.append(np.full(keep.sum(), k))
+            e_pts.append(pts[keep])
+            e_normal.append(normal[keep])
+            e_target.append(uv[keep] + offset[keep, None] * normal[keep])
+            e_w.append(np.sqrt(w[keep]))
+        e_cam, e_pts = np.concatenate(e_cam), np.concatenate(e_pts)
+        e_normal, e_target, e_w = np.concatenate(e_normal), np.concatenate(e_target), np.concatenate(e_w)
+        e_rim = np.concatenate(e_rim)
+
+        def residuals(x):
+            R, t = poses(x)
+            X = x[6 * n_cam: 6 * n_cam + 3 * len(X0)].reshape(-1, 3)
+            ue = project(model, params, np.einsum("nij,nj->ni", R[e_cam], e_pts) + t[e_cam])
+            bias = x[6 * n_cam + 3 * len(X0):][e_cam] * e_rim
+            re = e_w * (np.einsum("ij,ij->i", ue - e_target, e_normal) + bias) / edge_sigma_px
+            uf = project(model, params, np.einsum("nij,nj->ni", R[obs_cam], X[obs_pt]) + t[obs_cam])
+            return np.concatenate([re, ((uf - obs_uv) / feature_sigma_px).ravel()])
+
+        n_e, n_o = len(e_cam), len(obs_cam)
+        sparsity = lil_matrix((n_e + 2 * n_o, len(x)), dtype=np.int8)
+        rows_f = n_e + 2 * np.arange(n_o)
+        for j in range(6):
+            sparsity[np.arange(n_e), 6 * e_cam + j] = 1
+            sparsity[rows_f, 6 * obs_cam + j] = 1
+            sparsity[rows_f + 1, 6 * obs_cam + j] = 1
+        sparsity[np.arange(n_e), 6 * n_cam + 3 * len(X0) + e_cam] = 1
+        for j in range(3):
+            sparsity[rows_f, 6 * n_cam + 3 * obs_pt + j] = 1
+            sparsity[rows_f + 1, 6 * n_cam + 3 * obs_pt + j] = 1
+        r_start = residuals(x)
+        sol = least_squares(residuals, x, jac_sparsity=sparsity, method="trf", loss="huber", f_scale=2.0,
+                            x_scale="jac", max_nfev=30)
+        x = sol.x
+        re = sol.fun[:n_e] * edge_sigma_px / np.maximum(e_w, 1e-12)
+        info.update(rounds=rnd + 1, edge_samples=int(n_e), feature_observations=int(n_o),
+                    edge_rms_px=float(np.sqrt(np.mean(re ** 2))) if n_e else float("nan"),
+                    feature_rms_px=float(np.sqrt(np.mean((sol.fun[n_e:] * feature_sigma_px) ** 2))) if n_o else float("nan"),
+                    cost_before=float(np.sum(r_start ** 2)), cost_after=float(np.sum(sol.fun ** 2)))
+    R, t = poses(x)
+    out = [Camera(c.photo, c.model, c.width, c.height, c.params, R[k].tolist(), t[k].tolist(), c.registered)
+           for k, c in enumerate(cameras)]
     return out, info
 
 
@@ -846,7 +1025,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     from stages.pose import read_linear_view
 
     edges = mesh_edges([read_mesh(capture.mesh)] + [read_mesh(p) for p in capture.context])
-    before, after, moved_deg, warnings = [], [], [], []
+    before, after, moved_deg, warnings, refined = [], [], [], [], []
     for img in recon.images.values():
         if not img.has_pose:
             continue
@@ -871,12 +1050,32 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             continue
         before.append(info["rms_px_before"])
         after.append(info["rms_px_after"])
+        refined.append((img, camera, new, image))
+    joint = {}
+    if conf.joint_adjustment and len(refined) >= 2:
+        index = {img.image_id: k for k, (img, _, _, _) in enumerate(refined)}
+        tracks = []
+        for p in recon.points3D.values():
+            els = [e for e in p.track.elements if e.image_id in index]
+            if len(els) < 2 or p.error > conf.max_point_error_px:
+                continue
+            cams = np.array([index[e.image_id] for e in els])
+            uv = np.array([recon.image(e.image_id).points2D[e.point2D_idx].xy for e in els])
+            tracks.append((np.asarray(p.xyz), cams, uv))
+        adjusted, joint = joint_edge_adjustment([r[2] for r in refined], [r[3] for r in refined], edges, surfaces,
+                                                tracks, rounds=conf.joint_rounds,
+                                                edge_sigma_px=conf.joint_edge_sigma_px,
+                                                feature_sigma_px=conf.joint_feature_sigma_px)
+        refined = [(img, camera, new, image) for (img, camera, _, image), new in zip(refined, adjusted)]
+    for img, camera, new, _ in refined:
         moved_deg.append(rotation_angle_deg(new.rotation, camera.rotation))
         img.frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(new.rotation), new.translation)
-    return ({"edge_refined": len(after),
-             "edge_rms_px_before": float(np.median(before)) if before else float("nan"),
-             "edge_rms_px_after": float(np.median(after)) if after else float("nan"),
-             "edge_rotation_change_deg_max": float(max(moved_deg)) if moved_deg else 0.0}, warnings)
+    metrics = {"edge_refined": len(refined),
+               "edge_rms_px_before": float(np.median(before)) if before else float("nan"),
+               "edge_rms_px_after": float(np.median(after)) if after else float("nan"),
+               "edge_rotation_change_deg_max": float(max(moved_deg)) if moved_deg else 0.0}
+    metrics.update({f"joint_{k}": v for k, v in joint.items()})
+    return metrics, warnings
 
 
 # ---------------------------------------------------------------------------------------
