@@ -63,15 +63,28 @@ def vignetting(params: np.ndarray, height: int, width: int) -> np.ndarray:
     return mid / correction
 
 
-def fit_gain(image: np.ndarray, mask: np.ndarray, terms: int, block: int) -> tuple[np.ndarray, float]:
-    """Least-squares fit of a radial vignetting gain to one channel of a flat-field image.
+def tile_sums(image: np.ndarray, mask: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sums of the valid values of (H, W[, C]) `image` over block x block tiles, (hb, wb[, C]),
+    and the valid pixel count of each tile (hb, wb); a partial last row/column is dropped."""
+    h, w = mask.shape
+    hb, wb = h // block, w // block
+    m = mask[:hb * block, :wb * block]
+    img = np.asarray(image, dtype=np.float64)[:hb * block, :wb * block]
+    img = np.where(m if img.ndim == 2 else m[..., None], img, 0.0)
+    shape = (hb, block, wb, block) + img.shape[2:]
+    return img.reshape(shape).sum(axis=(1, 3)), m.reshape(hb, block, wb, block).sum(axis=(1, 3))
+
+
+def fit_tiles(tile: np.ndarray, use: np.ndarray, height: int, width: int, block: int,
+              terms: int) -> tuple[np.ndarray, float]:
+    """Least-squares fit of a radial vignetting gain to tile means of one channel.
 
     Args:
-        image: (H, W) values of a uniform target (any scale).
-        mask: (H, W) bool, pixels that may be used.
+        tile: (hb, wb) mean of a uniform target's values over block x block tiles.
+        use: (hb, wb) bool, tiles to fit (enough valid pixels).
+        height, width: the full image's size in pixels.
+        block: the tile size in pixels.
         terms: powers of r^2 beyond the constant (DNG's FixVignetteRadial has 5).
-        block: pixels are averaged over block x block tiles first (noise, speed); tiles
-            with fewer than half their pixels valid are left out.
 
     Returns:
         params (2 + terms + 1,) for `vignetting`: the optical centre as fractions of the
@@ -83,12 +96,7 @@ def fit_gain(image: np.ndarray, mask: np.ndarray, terms: int, block: int) -> tup
     """
     from scipy.optimize import least_squares
 
-    h, w = image.shape
-    hb, wb = h // block, w // block
-    img = np.where(mask, image, 0.0)[:hb * block, :wb * block].reshape(hb, block, wb, block)
-    cnt = mask[:hb * block, :wb * block].reshape(hb, block, wb, block).sum(axis=(1, 3))
-    tile = img.sum(axis=(1, 3)) / np.maximum(cnt, 1)
-    use = cnt >= block * block / 2
+    h, w = height, width
     if use.sum() < 4 * (terms + 3):
         raise CaptureError(f"flat field: only {int(use.sum())} usable {block}-pixel tiles for a "
                            f"{terms + 3}-parameter fit; the photos are mostly clipped or black, or too small")
@@ -109,6 +117,14 @@ def fit_gain(image: np.ndarray, mask: np.ndarray, terms: int, block: int) -> tup
                         x_scale=0.05, xtol=1e-12, ftol=1e-12)
     k, resid = solve(fit.x)
     return np.concatenate([fit.x, k]), float(np.sqrt(np.mean(resid ** 2)))
+
+
+def fit_gain(image: np.ndarray, mask: np.ndarray, terms: int, block: int) -> tuple[np.ndarray, float]:
+    """fit_tiles on one (H, W) channel of a flat-field image with validity `mask` (H, W):
+    tiles with fewer than half their pixels valid are left out."""
+    sums, counts = tile_sums(image, mask, block)
+    use = counts >= block * block / 2
+    return fit_tiles(sums / np.maximum(counts, 1), use, mask.shape[0], mask.shape[1], block, terms)
 
 
 @dataclass(frozen=True)
@@ -133,29 +149,29 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     channels R, G, B, full sensor size). Returns a summary: residual, gain range, photos."""
     in_dir = Path(in_dir)
     files = find_photos(in_dir, "flat field", exclude=out_path)
-    total, weight = None, None
+    # Tile sums only: a full-resolution running mean of 24-Mpixel photos would need GBs.
+    sums, counts, size, block = None, None, None, 1
     for f in files:
         image = linearize([f], linearize_conf, colour_matrix=np.eye(3))
         valid = image.mask & np.all(image.rgb > 0, axis=2)
         if valid.mean() < 0.5:
             raise CaptureError(f"{f}: only {100 * valid.mean():.0f} % of the pixels are valid (clipped or "
                                f"black); expose the uniform target at mid-grey")
+        if size is None:
+            size = valid.shape
+            block = max(1, min(size) // conf.tiles)
+        elif valid.shape != size:
+            raise CaptureError(f"{f}: {valid.shape[1]}x{valid.shape[0]} pixels, but {files[0].name} is "
+                               f"{size[1]}x{size[0]}; flat-field photos must share the sensor size")
         level = np.median(image.rgb[valid], axis=0)
-        norm = np.where(valid[:, :, None], image.rgb / level, 0.0)
-        if total is None:
-            total, weight = np.zeros_like(norm, dtype=np.float64), np.zeros(valid.shape)
-        elif norm.shape != total.shape:
-            raise CaptureError(f"{f}: {norm.shape[1]}x{norm.shape[0]} pixels, but {files[0].name} is "
-                               f"{total.shape[1]}x{total.shape[0]}; flat-field photos must share the sensor size")
-        total += norm
-        weight += valid
-    mask = weight > 0
-    mean = total / np.maximum(weight, 1)[:, :, None]
-    h, w = mask.shape
-    block = max(1, min(h, w) // conf.tiles)
+        s_, c_ = tile_sums(image.rgb / level, valid, block)
+        sums, counts = (s_, c_) if sums is None else (sums + s_, counts + c_)
+    h, w = size
+    use = counts >= len(files) * block * block / 2
+    tile = sums / np.maximum(counts, 1)[..., None]
     coeffs, residuals = [], []
     for c in range(3):
-        k, r = fit_gain(mean[:, :, c], mask, conf.terms, block)
+        k, r = fit_tiles(tile[..., c], use, h, w, block, conf.terms)
         coeffs.append(k)
         residuals.append(r)
     coeffs = np.array(coeffs)
