@@ -54,11 +54,13 @@ def vignetting(params: np.ndarray, height: int, width: int) -> np.ndarray:
     centre so that photo units are unchanged there."""
     params = np.asarray(params, dtype=np.float64)
     centre = np.array([params[0] * width, params[1] * height])
-    u = np.arange(width) + 0.5
-    v = np.arange(height) + 0.5
-    uu, vv = np.meshgrid(u, v)
+    u = (np.arange(width) + 0.5)[None, :]
+    v = (np.arange(height) + 0.5)[:, None]
     k = params[2:]
-    correction = radial_basis(radius2(uu, vv, centre, height, width), len(k) - 1) @ k
+    r2 = radius2(u, v, centre, height, width)  # broadcasts to (H, W)
+    correction = np.full(r2.shape, k[-1])
+    for coeff in k[-2::-1]:  # Horner: no (H, W, terms) array on large sensors
+        correction = correction * r2 + coeff
     mid = radial_basis(radius2(np.array(width / 2), np.array(height / 2), centre, height, width), len(k) - 1) @ k
     return mid / correction
 
