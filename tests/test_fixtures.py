@@ -110,7 +110,7 @@ def test_dngs_match_truth_radiance_within_noise(name):
     truth = _truth(name)
     sensor = truth["noise"]["sensor"]
     for view, rel in truth["radiance"].items():
-        image, channels, _ = read_exr(TRUTH / rel)
+        image, channels, _ = read_exr(TRUTH.parent / rel)  # paths are relative to fixtures/
         assert channels == ["R", "G", "B", "object"]
         radiance, obj = image[:, :, :3].astype(np.float64), image[:, :, 3] > 0.5
         for shot_info in truth["noise"]["exposures"][view]:
@@ -169,7 +169,7 @@ def test_textured_truth_has_texture():
     if "textured" not in CASE_NAMES:
         pytest.skip("no textured capture committed")
     truth = _truth("textured")
-    tex, _, _ = read_exr(TRUTH / truth["material"]["kd_texture"])
+    tex, _, _ = read_exr(TRUTH.parent / truth["material"]["kd_texture"])
     assert tex.shape[2] == 3 and tex.min() > 0 and tex.max() <= max(truth["material"]["kd"]) + 1e-3
 
 
