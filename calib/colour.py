@@ -29,7 +29,7 @@ import numpy as np
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_json, write_json
 
-from .photos import find_photos, linearize, tone_map_bgr8
+from .photos import find_photos, linearize, shrink_for_detection, tone_map_bgr8
 
 log = logging.getLogger("pipeline.calib.colour")
 
@@ -320,6 +320,9 @@ class Conf:
     neutral, unless the chart shows a neutral departing from (1, 1, 1) by more than this
     fraction in a channel; then the matrix maps the chart's neutral to neutral instead
     (correcting the white balance), with a warning."""
+    detection_max_size: int = 2048
+    """The chart is detected on a copy area-averaged to at most this many pixels on its
+    longer side (mcc is slow on full sensors); patches are sampled at full size."""
     max_delta_e: float = 10.0
     """A fit whose worst patch differs by more than this CIEDE2000 is refused (wrong
     chart, wrong patch order, or a non-uniformly lit chart)."""
@@ -362,7 +365,10 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
         polygons = patches_from_corners(corners)
         method = "corners_px of colorchecker.toml"
     else:
-        polygons = detect_chart_mcc(tone_map_bgr8(image.rgb, image.mask))
+        small, factor = shrink_for_detection(tone_map_bgr8(image.rgb, image.mask), conf.detection_max_size)
+        polygons = detect_chart_mcc(small)
+        if polygons is not None:
+            polygons = (polygons + 0.5) * factor - 0.5
         method = "OpenCV mcc"
         if polygons is None:
             raise CaptureError(

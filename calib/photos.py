@@ -63,3 +63,17 @@ def tone_map_bgr8(rgb: np.ndarray, mask: np.ndarray | None = None, percentile: f
     x = np.clip(rgb / (scale if scale > 0 else 1.0), 0.0, 1.0)
     srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
     return np.ascontiguousarray((srgb[:, :, ::-1] * 255.0 + 0.5).astype(np.uint8))
+
+
+def shrink_for_detection(image: np.ndarray, max_size: int = 2048) -> tuple[np.ndarray, int]:
+    """An image (H, W[, C]) area-averaged by an integer factor until its longer side is at
+    most `max_size` (OpenCV's detectors are slow on full-size sensor images, and need no
+    more resolution to find a target), and the factor. An OpenCV pixel position x in the
+    small image is (x + 0.5) * factor - 0.5 in the full one."""
+    import cv2
+
+    h, w = image.shape[:2]
+    factor = max(1, -(-max(h, w) // max_size))
+    if factor == 1:
+        return image, 1
+    return cv2.resize(image, (w // factor, h // factor), interpolation=cv2.INTER_AREA), factor

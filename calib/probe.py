@@ -35,7 +35,7 @@ from pipeline.errors import CaptureError, StageError
 from pipeline.files import write_exr
 from pipeline.reflect.latlong import latlong_solid_angles
 
-from .photos import find_photos, linearize
+from .photos import find_photos, linearize, shrink_for_detection
 
 log = logging.getLogger("pipeline.calib.probe")
 
@@ -117,7 +117,7 @@ def load_probe_toml(path: Path) -> ProbeSpec:
 # ----------------------------------------------------------------------------- kernels
 
 
-def detect_ball(linear: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+def detect_ball(linear: np.ndarray, max_size: int = 2048) -> tuple[np.ndarray, float, np.ndarray]:
     """The mirror ball's outline in a linear grey image (H, W): centre (2,) in COLMAP
     pixels, radius in pixels, and the outline's edge points (M, 2) in COLMAP pixels.
 
@@ -125,7 +125,8 @@ def detect_ball(linear: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     it, so the outline is a step by the ball's reflectance, the same in log everywhere,
     whereas in linear or tone-mapped values a bright sky beside the ball swamps it.
     OpenCV's HOUGH_GRADIENT_ALT circle transform on the log image (8-bit, 1st-99.5th
-    percentile) finds the ball to a few pixels; the strongest radial log edge along 180
+    percentile, area-averaged to at most `max_size` pixels for speed) finds the ball to a
+    few pixels; the strongest radial log edge along 180
     rays then refines it to sub-pixel, first within 5 % of the radius, then within 4 px,
     with a circle fitted to the edge points (Kasa 1976).
 
@@ -134,19 +135,21 @@ def detect_ball(linear: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     import cv2
 
     linear = np.nan_to_num(np.asarray(linear, dtype=np.float32), nan=0.0)
-    h, w = linear.shape
     floor = max(float(np.percentile(linear, 1)), 1e-12)
     log_image = np.log(np.maximum(linear, floor))
     lo, hi = np.percentile(log_image, [1, 99.5])
     log8 = (np.clip((log_image - lo) / max(hi - lo, 1e-6), 0, 1) * 255 + 0.5).astype(np.uint8)
-    circles = cv2.HoughCircles(cv2.GaussianBlur(log8, (0, 0), 1.5), cv2.HOUGH_GRADIENT_ALT, dp=1.5,
-                               minDist=min(h, w), param1=100, param2=0.8, minRadius=max(8, min(h, w) // 25),
-                               maxRadius=min(h, w) // 2)
+    small, factor = shrink_for_detection(log8, max_size)
+    sh, sw = small.shape
+    circles = cv2.HoughCircles(cv2.GaussianBlur(small, (0, 0), 1.5), cv2.HOUGH_GRADIENT_ALT, dp=1.5,
+                               minDist=min(sh, sw), param1=100, param2=0.8, minRadius=max(8, min(sh, sw) // 25),
+                               maxRadius=min(sh, sw) // 2)
     if circles is None or len(circles) == 0:
         raise CaptureError("no mirror ball found by the Hough circle transform")
     x, y, r = (float(v) for v in np.asarray(circles).reshape(-1, 3)[0])
+    x, y, r = (x + 0.5) * factor - 0.5, (y + 0.5) * factor - 0.5, r * factor
     smooth = cv2.GaussianBlur(log_image, (0, 0), 0.5).astype(np.float64)
-    centre, radius, _ = refine_circle(smooth, np.array([x, y]), r, band_px=max(4.0, 0.05 * r))
+    centre, radius, _ = refine_circle(smooth, np.array([x, y]), r, band_px=max(4.0, 0.05 * r, 3.0 * factor))
     centre, radius, edges = refine_circle(smooth, centre, radius, band_px=4.0)
     return centre + 0.5, radius, edges + 0.5  # OpenCV pixel centres are integers; COLMAP's at +0.5
 
@@ -343,6 +346,8 @@ class Conf:
     30 deg half-angle behind the ball (the blind spot)."""
     rim_px: float = 2.0
     """Samples closer than this to the ball's outline are masked (anti-aliased rim)."""
+    detection_max_size: int = 2048
+    """The Hough transform runs on a copy at most this many pixels on its longer side."""
     supersample: int = 3
     """Each map pixel averages supersample^2 directions (its footprint on the ball)."""
     min_radius_px: float = 20.0
@@ -362,7 +367,7 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     if spec.center_px is None:
         try:
             # Unmasked: zeros at the masked sensor rim would make strong false edges.
-            centre, radius, edges = detect_ball(image.rgb[:, :, 1])
+            centre, radius, edges = detect_ball(image.rgb[:, :, 1], conf.detection_max_size)
         except CaptureError:
             raise CaptureError(
                 f"{in_dir}: no mirror ball found in {files[0].name}; give it in {in_dir / 'probe.toml'} as "

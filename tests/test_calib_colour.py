@@ -194,6 +194,14 @@ def test_recovers_chart_colours(wrong_matrix_chart, tmp_path):
     assert file_delta_e.max() > 3 * TOL["delta_e"]
 
 
+def test_detection_on_a_shrunk_copy(wrong_matrix_chart, tmp_path):
+    """mcc on a half-size copy (as on a large sensor): patches mapped back to full size."""
+    from calib.colour import Conf
+
+    result = calibrate(wrong_matrix_chart.parent, tmp_path / "colour.json", Conf(detection_max_size=WIDTH // 2))
+    assert max(result["delta_e2000"]) < TOL["delta_e"], result["delta_e2000"]
+
+
 def test_given_corners_match_detection(wrong_matrix_chart, tmp_path):
     folder = tmp_path / "colorchecker"
     folder.mkdir()

@@ -200,8 +200,9 @@ def test_noisy_bracket(bracket, tmp_path):
     assert rel[mask].mean() < TOL["map_mean_rel"], rel[mask].mean()
 
 
-def test_detects_the_ball(bracket, tmp_path):
-    conf = Conf(height=48, supersample=4)
+@pytest.mark.parametrize("detection_max_size", [2048, WIDTH // 2])
+def test_detects_the_ball(bracket, tmp_path, detection_max_size):
+    conf = Conf(height=48, supersample=4, detection_max_size=detection_max_size)
     folder = _probe_dir(bracket, tmp_path, _toml(ball=False))
     summary = calibrate(folder, tmp_path / "probe.exr", conf)
     centre, radius = true_outline()
