@@ -26,6 +26,8 @@ TOL = {
                               # median |error| is ~0.7% from noise alone)
     "lambert_bias": 0.004,    # signed median: the envmap's residual 1/1024-row blending
     "marker_px": 0.1,         # the issue's 0.1 px
+    "texture_median": 0.03,   # textured sphere at 512 spp (~2% render noise per pixel) and the
+                              # UV sphere's facets (48 x 96) against the analytic sphere
     "brdf_rel": 0.01,         # Mitsuba's Walter-rational Smith G1 is < 0.5% from exact per G1,
                               # so < 1% on the product G1 G1; diffuse part exact
 }
@@ -97,3 +99,40 @@ def test_blendbsdf_is_lambert_beckmann(kd, ks, roughness, ior):
                     np.array([0.0, 0.0, 1.0]), wi, wo)
     rel = np.abs(ours - ref) / ref
     assert np.percentile(rel, 99) < TOL["brdf_rel"], np.percentile(rel, 99)
+
+
+def test_textured_obj_follows_obj_uv_convention(tmp_path):
+    """A Lambertian UV sphere with the textured case's kd texture: each pixel is
+    kd(u, v) / pi * E(n), with (u, v) of the hit point from the sphere's parameterization
+    and the texture read with v = 0 at its bottom row (the truth's kd_texture convention)."""
+    from fixtures.cases import CASES
+    from fixtures.generate import kd_texture
+    from fixtures.meshes import uv_sphere, write_obj
+    from pipeline.reflect.brute import irradiance_brute
+    from pipeline.score import _texture_lookup
+
+    mi = ms.load_mitsuba("llvm_ad_rgb")
+    write_obj(tmp_path / "s.obj", uv_sphere(1.0, 48, 96))
+    tex = kd_texture(CASES["textured"])
+    env = conv.convention_map()
+    spec = conv.SPHERE_VIEW
+    cam = conv.camera(spec)
+    view = ms.PinholeView(spec["width"], spec["height"], spec["focal_px"], spec["cx"], spec["cy"],
+                          tuple(map(tuple, cam.R)), tuple(cam.t))
+    bsdf = ms.bsdf_dict(mi, tex.reshape(-1, 3).max(0), (0, 0, 0), 0.3, 1.5, kd_texture=tex)
+    shapes = {"o": {"type": "obj", "filename": str(tmp_path / "s.obj"), "bsdf": bsdf}}
+    rot = conv.MAP["rotation_deg"]
+    img = ms.render(mi, ms.scene_dict(ms.sensor_dict(mi, view, 512), ms.envmap_dict(mi, env, 1.0, rot), shapes))
+    _, n, _ = conv.sphere_hits(cam, 1)
+    n = n[:, :, 0]
+    mask = conv.sphere_hits(cam, 4)[2].all(axis=2)
+    theta = np.arccos(np.clip(n[..., 2], -1, 1))
+    phi = np.mod(np.arctan2(n[..., 1], n[..., 0]), 2 * np.pi)
+    uv = np.stack([phi / (2 * np.pi), 1 - theta / np.pi], -1)[mask]
+    irradiance = irradiance_brute(env, n[mask] @ ms.rotation_z(rot))
+    errors = {}
+    for name, uvs in (("obj", uv), ("flipped", np.stack([uv[:, 0], 1 - uv[:, 1]], -1))):
+        ref = _texture_lookup(tex.astype(np.float64), uvs) / np.pi * irradiance
+        errors[name] = np.median(np.abs(img[mask] - ref) / ref)
+    assert errors["obj"] < TOL["texture_median"], errors
+    assert errors["flipped"] > 10 * TOL["texture_median"], errors
