@@ -418,3 +418,91 @@ def test_sigkill_at_every_stage_then_resume(tmp_path):
         run = json.loads((out / "run.json").read_text())
         assert run["status"] == "complete"
         assert [run["stages"][s]["status"] for s in STAGES] == ["skipped"] * k + ["ran"] * (len(STAGES) - k)
+
+
+# ---------------------------------------------------------------------------
+# The real stages on the committed default fixture
+
+FIXTURE = TESTS.parent / "fixtures" / "captures" / "default"
+TRUTH = TESTS.parent / "fixtures" / "truth" / "default.json"
+E2E_VIEWS = ("v00", "v04", "v08")
+# Cheap settings (measured: the whole run takes ~15 s on one core here, estimate ~9 s of it).
+E2E_FLAGS = ["--preset", "fast", "--set", "gather.stride=3", "--set", "estimate.max_fit_samples=1000",
+             "--set", "estimate.map_height=32", "--set", "estimate.render_lobe=[2,4]",
+             "--set", "estimate.forward.max_lights=16"]
+E2E_TOL = {
+    # kd relative error against the generator's truth: measured 1.2-1.4% with these
+    # settings (3 views, every 3rd pixel, fast forward model); the margin covers
+    # stage tuning that moves the fit without being wrong.
+    "kd_rel": 0.04,
+    # roughness: measured 7% low with the cheap lobe quadrature.
+    "roughness_rel": 0.15,
+}
+
+
+def _subset_capture(root: Path) -> Path:
+    """Three views of the default fixture with their true poses ([poses] path), so that
+    the test exercises every stage's files without COLMAP's cost."""
+    import shutil
+
+    root.mkdir(parents=True)
+    for name in ("object.ply", "context", "lighting"):
+        src = FIXTURE / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, root / name)
+    (root / "photos").mkdir()
+    for v in E2E_VIEWS:
+        shutil.copy(FIXTURE / "photos" / f"{v}.dng", root / "photos" / f"{v}.dng")
+    truth = json.loads(TRUTH.read_text())
+    cams = [c for c in truth["cameras"] if Path(c["photo"]).stem in E2E_VIEWS]
+    (root / "cameras.json").write_text(json.dumps(cams))
+    (root / "capture.toml").write_text((FIXTURE / "capture.toml").read_text() + '\n[poses]\npath = "cameras.json"\n')
+    return root
+
+
+@pytest.mark.slow
+def test_real_stages_killed_during_estimate_then_resumed(tmp_path):
+    """`python -m pipeline run` on the default fixture (real stages), SIGKILLed while
+    estimate runs, then run again: it completes without redoing the finished stages,
+    nothing is written outside OUT, and kd matches the fixture's truth."""
+    data, out = _subset_capture(tmp_path / "cap"), tmp_path / "out"
+    before = _tree(tmp_path, out)
+    cmd = [sys.executable, "-m", "pipeline", "run", str(data), "--out", str(out), "-q", *E2E_FLAGS]
+    env = {**os.environ, "PYTHONPATH": str(TESTS.parent)}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path, env=env)
+    deadline = time.monotonic() + 10 * TOL["wait_s"]
+    while True:
+        assert proc.poll() is None, "the run ended before estimate: " + proc.stderr.read().decode()[-3000:]
+        assert time.monotonic() < deadline, "estimate never started"
+        try:
+            stages = json.loads((out / "run.json").read_text())["stages"]
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            stages = {}
+        if stages.get("gather", {}).get("status") == "ran":
+            break
+        time.sleep(0.05)
+    time.sleep(1.0)  # well inside estimate, which takes several seconds here
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+    assert not (out / "material.json").exists() and not (out / "estimate" / "estimate.json").exists()
+
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=10 * TOL["wait_s"])
+    assert done.returncode == 0, done.stderr[-3000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "complete"
+    status = {s: run["stages"][s]["status"] for s in STAGES}
+    # register copies given poses afresh on every run (milliseconds); gather, which reads
+    # that cameras.json, is still skipped: its fingerprint is of contents, not times.
+    assert status.pop("register") in ("ran", "skipped")
+    assert status == {"linearize": "skipped", "pose": "skipped", "gather": "skipped", "estimate": "ran"}
+    assert _tree(tmp_path, out) == before, "nothing written outside OUT"
+    assert not [p for p in out.rglob(".*") if p.is_file()], "no temporary file left behind"
+    for f in ("cameras.json", "material.json", "lighting.json", "lighting.exr", "report.html",
+              *(f"linear/{v}.exr" for v in E2E_VIEWS), *(f"estimate/render/{v}.exr" for v in E2E_VIEWS)):
+        assert (out / f).is_file(), f
+    truth = json.loads(TRUTH.read_text())["material"]
+    material = json.loads((out / "material.json").read_text())
+    kd_err = np.abs(np.array(material["kd"]) / np.array(truth["kd"]) - 1)
+    assert kd_err.max() < E2E_TOL["kd_rel"], kd_err
+    assert abs(material["roughness"] / truth["roughness"] - 1) < E2E_TOL["roughness_rel"]
+    assert "Traceback" not in done.stderr
