@@ -66,7 +66,8 @@ def _numbers(value, shape, where: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise CaptureError(f"{where}: expected numbers, got {value!r}") from None
     if arr.shape != shape or not np.all(np.isfinite(arr)):
-        raise CaptureError(f"{where}: expected {'x'.join(map(str, shape)) or 'a number'} finite numbers, got {value!r}")
+        what = f"{' x '.join(map(str, shape))} finite numbers" if shape else "a finite number"
+        raise CaptureError(f"{where}: expected {what}, got {value!r}")
     return arr
 
 
@@ -354,15 +355,29 @@ class Conf:
     """A ball smaller than this in the photo is refused: too few pixels to map the sphere."""
 
 
-def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=None) -> dict:
+def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=None,
+              colour_matrix: np.ndarray | None = None, flatfield: Path | None = None) -> dict:
     """Unwrap the mirror ball of the photo (or bracket) in `in_dir` (with probe.toml) into
-    a lat-long map; write `out_path` (EXR, channels R, G, B, mask) and return a summary."""
+    a lat-long map; write `out_path` (EXR, channels R, G, B, mask) and return a summary.
+
+    The photos are linearized like the capture's own (so lighting and photos share one
+    colour space and one set of photo units): with `colour_matrix` and `flatfield` when
+    given, else with the colour.json and flatfield.exr beside `out_path` when present
+    (OUT/calib/ of a run, where the colour and flat-field calibrations are written first).
+    """
     import cv2
 
     in_dir = Path(in_dir)
     spec = load_probe_toml(in_dir / "probe.toml")
     files = find_photos(in_dir, "light probe", exclude=out_path)
-    image = linearize(files, linearize_conf)
+    beside = Path(out_path).parent
+    if colour_matrix is None and (beside / "colour.json").is_file():
+        from .colour import load_matrix
+
+        colour_matrix = load_matrix(beside / "colour.json")
+    if flatfield is None and (beside / "flatfield.exr").is_file():
+        flatfield = beside / "flatfield.exr"
+    image = linearize(files, linearize_conf, colour_matrix=colour_matrix, flatfield=flatfield)
     warnings: list[str] = []
     if spec.center_px is None:
         try:
@@ -412,5 +427,7 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
         "envmap": str(out_path), "height": conf.height, "width": 2 * conf.height,
         "ball": {"center_px": [float(centre[0]), float(centre[1])], "radius_px": float(radius), "found_by": how},
         "ball_half_angle_deg": float(np.degrees(alpha)), "ball_axis_camera": axis.tolist(), "reflectance": reflectance,
-        "measured_fraction": float(np.sum(latlong_solid_angles(*mask.shape)[mask]) / (4 * np.pi)), "photos": [f.name for f in files], "warnings": warnings,
+        "measured_fraction": float(np.sum(latlong_solid_angles(*mask.shape)[mask]) / (4 * np.pi)),
+        "colour": image.meta.get("pipeline:colour_source"),
+        "flatfield": str(flatfield) if flatfield is not None else None, "photos": [f.name for f in files], "warnings": warnings,
     }

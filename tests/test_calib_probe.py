@@ -43,7 +43,9 @@ TOL = {
     # The cone through the detected edge points: their bias (above) tilts it by up to
     # ~1 px / 800 px; 2e-3 rad.
     "detected_cone_rad": 2e-3,
-    # Bisection to 2^-60 rad, checked against the reflection law in float64: round-off.
+    # Two maps of one photo through colour matrices differing by a factor: float32 EXR.
+    "same_photo": 1e-5,
+    # Bisection to ~1e-13 rad, checked against the reflection law in float64: round-off.
     "mirror": 1e-9,
     # At least this fraction of the sphere is measured with the default mask (the blind
     # cone of 30 deg is 6.7 %, the rim and the photo's edges take a little more).
@@ -249,6 +251,29 @@ def test_ball_cone_of_the_true_outline():
     # is right to ~1e-3 rad (0.8 px), which turns reflected directions by ~0.1 deg.
     assert np.arccos(min(1.0, axis @ true_axis)) < TOL["cone_rad"]
     assert abs(alpha - true_alpha) < TOL["cone_rad"]
+
+
+def test_uses_the_colour_calibration_beside_its_output(bracket, tmp_path):
+    """In OUT/calib/ the probe is linearized with the ColorChecker matrix written there:
+    a matrix that doubles red doubles the map's red."""
+    import json
+
+    conf = Conf(height=32)
+    folder = _probe_dir(bracket, tmp_path, _toml(ball=True))
+    plain = calibrate(folder, tmp_path / "plain" / "probe.exr", conf)
+    from stages.linearize import camera_to_rec709_matrix
+
+    sensor = Sensor()
+    m = camera_to_rec709_matrix(np.asarray(sensor.xyz_to_camera), sensor.neutral)
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "calib" / "colour.json").write_text(json.dumps({"matrix": (np.diag([2.0, 1, 1]) @ m).tolist()}))
+    summary = calibrate(folder, tmp_path / "calib" / "probe.exr", conf)
+    assert summary["colour"] == "calibrated (ColorChecker)" and plain["colour"] == "file ColorMatrix"
+    a, _, _ = read_exr(tmp_path / "plain" / "probe.exr")
+    b, _, _ = read_exr(tmp_path / "calib" / "probe.exr")
+    measured = (a[..., 3] > 0) & (b[..., 3] > 0)
+    np.testing.assert_allclose(b[..., 0][measured], 2 * a[..., 0][measured], rtol=TOL["same_photo"])
+    np.testing.assert_allclose(b[..., 1:3][measured], a[..., 1:3][measured], rtol=TOL["same_photo"])
 
 
 def test_missing_reflectance_warns(bracket, tmp_path):
