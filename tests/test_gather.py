@@ -161,6 +161,21 @@ def angle_deg(a, b):
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, -1)))
 
 
+def test_reference_helpers_detect_misses_and_small_angles():
+    """The references above must be able to fail: a miss is a miss, tiny angles resolve."""
+    tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    t, k, (b1, b2) = moller_trumbore(np.array([0.2, 0.3, 1.0]), np.array([0.0, 0, -1]), tri)
+    assert (k, round(t, 12), round(b1, 12), round(b2, 12)) == (0, 1.0, 0.2, 0.3)
+    assert moller_trumbore(np.array([0.8, 0.3, 1.0]), np.array([0.0, 0, -1]), tri)[1] == -1
+    assert moller_trumbore(np.array([0.2, 0.3, 1.0]), np.array([0.0, 0, 1]), tri)[1] == -1  # behind
+    t = sphere_hit(np.array([0.0, 0, 5]), np.array([[0.0, 0, -1], [0.0, 0.6, -0.8], [1.0, 0, 0]]))
+    assert t[0] == 4.0 and np.isnan(t[1:]).all()
+    assert np.isclose(angle_deg([1, 0, 0], [np.cos(1e-6), np.sin(1e-6), 0]), np.degrees(1e-6), rtol=1e-6)
+    mask = np.zeros((5, 5), bool)
+    mask[2, 2] = True
+    assert boundary_neighbourhood(mask).sum() == 9
+
+
 # --- geometry --------------------------------------------------------------------------------
 
 def test_sphere_normals_match_analytic():
