@@ -310,6 +310,12 @@ def failures(scores: Mapping, targets: Mapping[str, float]) -> list[str]:
     return out
 
 
+def targets_for(scores: Mapping) -> dict[str, float]:
+    """The ACCURACY_TARGETS that apply to a score: unknown-lighting targets when the
+    lighting was estimated (the per-channel scale applied), else known-lighting ones."""
+    return dict(ACCURACY_TARGETS["unknown_lighting" if scores.get("scale_applied") else "known_lighting"])
+
+
 def summary_lines(scores: Mapping) -> list[str]:
     """Human-readable lines of a score dict."""
     lines = [f"capture {scores.get('capture')}: run {scores['run']}"]
@@ -344,6 +350,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     scores = score(args.run, args.truth)
     print("\n".join(summary_lines(scores)))
+    missed = failures(scores, targets_for(scores))
+    print("accuracy targets: " + ("all met" if not missed else "missed: " + "; ".join(missed)))
     if args.json:
         from .files import write_json
 

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr
-from pipeline.score import ACCURACY_TARGETS, best_channel_scale, failures, main, score
+from pipeline.score import ACCURACY_TARGETS, best_channel_scale, failures, main, score, targets_for
 
 TOL = {
     "exact": 1e-9,       # exact answers: float64 rounding of the error formulas
@@ -110,6 +110,7 @@ def test_estimated_lighting_is_compared_after_per_channel_scale(tmp_path):
     assert s["material"]["kd_rel_pct"] < TOL["exact"]
     assert s["material"]["ks_rel_pct"] < TOL["exact"]
     assert failures(s, ACCURACY_TARGETS["unknown_lighting"]) == []
+    assert targets_for(s) == ACCURACY_TARGETS["unknown_lighting"]
 
 
 def test_best_channel_scale_is_least_squares():
