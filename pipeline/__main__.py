@@ -205,6 +205,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
                        epilog="example:\n  python -m pipeline score runs/default fixtures/truth/default.json")
     p.add_argument("run", metavar="RUN", help="run directory")
     p.add_argument("truth", metavar="TRUTH", help="truth JSON (fixtures/truth/<capture>.json)")
+    p.add_argument("--json", metavar="FILE", help="also write the scores to this JSON file")
     _common(p)
     p.set_defaults(func=cmd_score)
     return parser
@@ -275,7 +276,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         if exc.name == "pipeline.score":
             raise StageMissing("the scorer pipeline/score.py is not installed in this checkout") from None
         raise
-    return int(score.main([args.run, args.truth]) or 0)
+    return int(score.main([args.run, args.truth, *(["--json", args.json] if args.json else [])]) or 0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -506,3 +506,9 @@ def test_real_stages_killed_during_estimate_then_resumed(tmp_path):
     assert kd_err.max() < E2E_TOL["kd_rel"], kd_err
     assert abs(material["roughness"] / truth["roughness"] - 1) < E2E_TOL["roughness_rel"]
     assert "Traceback" not in done.stderr
+    # `python -m pipeline score` reaches pipeline.score and agrees with the errors above.
+    from pipeline.__main__ import main
+
+    assert main(["score", str(out), str(TRUTH), "--json", str(tmp_path / "score.json")]) == 0
+    scores = json.loads((tmp_path / "score.json").read_text())["material"]
+    assert np.allclose(scores["kd_rel_pct_per_channel"], 100 * kd_err, rtol=1e-9)
