@@ -20,7 +20,7 @@ import sys
 import textwrap
 import traceback
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 from .errors import CaptureError, StageError
 from .run import CALIB_KINDS, STAGES, StageMissing

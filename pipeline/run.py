@@ -28,7 +28,6 @@ import logging
 import platform
 import re
 import resource
-import sys
 import time
 import tomllib
 import traceback
@@ -51,8 +50,10 @@ log = logging.getLogger("pipeline.run")
 STAGES = ("linearize", "pose", "register", "gather", "estimate")
 """The stages of a run, in order; each is the module stages.<name>."""
 
-CALIB_KINDS = ("intrinsics", "colour", "probe", "flatfield")
-"""The calibrations, each the module calib.<kind> with `calibrate(...)`."""
+CALIB_KINDS = ("intrinsics", "colour", "flatfield", "probe")
+"""The calibrations, each the module calib.<kind> with `calibrate(...)`, in the order a run
+does them: the probe's photos are linearized with the colour.json and flatfield.exr that
+the earlier ones wrote beside its output."""
 
 PROJECT = "brdf-pipeline"
 
@@ -180,7 +181,7 @@ def check_options(cls: type, data: Mapping[str, Any], where: str) -> dict[str, A
     valid ones. pipeline.capture.dataclass_from_dict does the same for capture.toml,
     but stage options also need int, Literal and fixed-length tuples.
     """
-    if isinstance(data, dict) is False:
+    if not isinstance(data, dict):
         raise CaptureError(f"{where}: expected a table, got {data!r}")
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
@@ -657,7 +658,8 @@ def run_calibrations(capture: Capture, out_dir: Path, force: bool = False,
     if not force and (done := up_to_date(record, fp, out_dir)) is not None:
         return done
     result = StageResult(stage="calib")
-    for kind, folder in sorted(found.items()):
+    for kind in (k for k in CALIB_KINDS if k in found):
+        folder = found[kind]
         target = Path(out_dir) / "calib" / CALIB_OUTPUTS[kind]
         log.info("calib %s: %s -> %s", kind, folder, target)
         summary = calibrate_one(kind, folder, target, linearize_conf)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.__main__ import build_parser, field_docs, main
+from pipeline.__main__ import field_docs, main
 from pipeline.run import STAGES
 from test_run import calls, expected_values, install_fake_stages, make_capture, values
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import html.parser
-import json
 import os
 import shutil
 import subprocess

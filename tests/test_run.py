@@ -334,22 +334,30 @@ def test_measure_peak_memory():
 
 def test_calibrations_run_into_out_calib(tmp_path, fake_stages, monkeypatch):
     data = make_capture(tmp_path / "cap")
-    (data / "calib" / "charuco").mkdir(parents=True)
-    (data / "calib" / "charuco" / "board.toml").write_text("squares_x = 5\n")
+    for folder in ("charuco", "colorchecker", "flatfield", "probe"):
+        (data / "calib" / folder).mkdir(parents=True)
+        (data / "calib" / folder / "x.dng").write_bytes(b"raw")
     seen = []
 
     def calibrate(input_dir, out_path, linearize_conf=None):
-        seen.append((Path(input_dir), Path(out_path)))
-        Path(out_path).write_text('{"rms_px": 0.3}')
-        return {"rms_px": 0.3}
+        seen.append((Path(input_dir).name, Path(out_path).relative_to(out), linearize_conf.gain))
+        Path(out_path).write_text("{}")
+        return {"rms_px": 0.3} if Path(input_dir).name == "charuco" else {"delta_e2000": [1.0, 3.0]}
 
     monkeypatch.setattr(run_mod, "calib_module", lambda kind: types.SimpleNamespace(calibrate=calibrate))
     out = tmp_path / "out"
-    run = run_pipeline(data, out, report=False)
-    assert seen == [(data.resolve() / "calib" / "charuco", out / "calib" / "intrinsics.json")]
-    assert run["stages"]["calib"]["metrics"] == {"intrinsics.rms_px": 0.3}
-    run = run_pipeline(data, out, report=False)
-    assert len(seen) == 1 and run["stages"]["calib"]["status"] == "skipped"
+    run = run_pipeline(data, out, Options(flags={"linearize": {"gain": 2.0}}), report=False)
+    # colour and flat field come before the probe, whose photos are linearized with them.
+    assert seen == [("charuco", Path("calib/intrinsics.json"), 2.0), ("colorchecker", Path("calib/colour.json"), 2.0),
+                    ("flatfield", Path("calib/flatfield.exr"), 2.0), ("probe", Path("calib/probe.exr"), 2.0)]
+    metrics = run["stages"]["calib"]["metrics"]
+    assert metrics["intrinsics.rms_px"] == 0.3 and metrics["colour.delta_e2000_mean"] == 2.0
+    assert metrics["colour.delta_e2000_max"] == 3.0
+    run = run_pipeline(data, out, Options(flags={"linearize": {"gain": 2.0}}), report=False)
+    assert len(seen) == 4 and run["stages"]["calib"]["status"] == "skipped"
+    (data / "calib" / "probe" / "y.dng").write_bytes(b"raw 2")
+    run_pipeline(data, out, Options(flags={"linearize": {"gain": 2.0}}), report=False)
+    assert len(seen) == 8, "a changed calibration folder redoes the calibrations"
 
 
 def _tree(root: Path, skip: Path) -> dict[str, tuple[int, int]]:
