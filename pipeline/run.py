@@ -514,7 +514,18 @@ def run_json_path(out_dir: Path) -> Path:
 
 class RunLog:
     """run.json as it grows: rewritten atomically after every stage, so that it always
-    describes the stages that have finished (and the one that failed, if any)."""
+    describes the stages that have finished (and the one that failed, if any).
+
+    Keys: pipeline, version, capture, out, command, started, finished, status
+    (running | complete | failed | partial: one stage re-run alone, later ones may be
+    stale), total_wall_s, report_s; stages.<name> = {status (ran | skipped | failed),
+    wall_s, peak_rss_mb, start_rss_mb, peak_method, outputs, counts, metrics, warnings,
+    finished, computed (for a skipped stage: wall_s and peak of the run that computed
+    it)}; warnings ("<stage>: <text>", every stage's); errors [{stage, type, message,
+    internal, traceback (internal only)}]; config = {capture (capture.toml resolved),
+    preset, flags, stages.<name> = {conf (every option), sources (option -> layer)}};
+    versions (python and every installed dependency, importlib.metadata).
+    """
 
     def __init__(self, out_dir: Path, capture: Capture, command: Sequence[str], keep: bool):
         self.path = run_json_path(out_dir)
