@@ -28,7 +28,7 @@ Stratification. Cell (b, p) holds the n_bp valid samples of normal bin b in phot
 budget is shared out by water-filling: first between normal bins (a bin with fewer
 samples than the common level keeps them all), then within each bin between photos;
 integer counts by largest remainder. Each cell keeps a uniform random subset (the k
-smallest of i.i.d. uniform keys), and a kept sample's weight is n_bp / k_bp, so sums of
+smallest of i.i.d. uniform integer keys), and a kept sample's weight is n_bp / k_bp, so sums of
 weight over any union of cells equal the gathered counts. When everything fits the budget
 all samples are kept with weight 1.
 
@@ -216,6 +216,12 @@ def stratified_allocation(counts: np.ndarray, budget: int) -> np.ndarray:
     return _largest_remainder(np.minimum(counts, mu[:, None]), bin_alloc, counts)
 
 
+KEY_BITS = 40
+"""Random keys of the reservoirs are uniform integers below 2^40 (ties, broken by
+arrival order, are about n^2 / 2^41: ~100 among 16 M candidates of one bin); cells
+(bin * photos + photo) take the 23 bits above them."""
+
+
 class SampleReservoir:
     """Bottom-k random-key reservoirs per (normal bin, photo) cell, bounded by the budget.
 
@@ -239,7 +245,7 @@ class SampleReservoir:
         bins = np.asarray(bins, dtype=np.int32)
         self.counts[:, photo] += np.bincount(bins, minlength=self.nbins)
         keep = stratified_allocation(self.counts, self.budget)
-        keys = self.rng.random(len(bins))
+        keys = self.rng.integers(0, 1 << KEY_BITS, len(bins), dtype=np.int64)
         photos = np.full(len(bins), photo, dtype=np.int32)
         chosen = self._bottom_k(bins, photos, keys, keep)
         new = dict(fetch(chosen), bin=bins[chosen], photo=photos[chosen], key=keys[chosen])
@@ -252,10 +258,12 @@ class SampleReservoir:
     def _bottom_k(self, bins: np.ndarray, photos: np.ndarray, keys: np.ndarray, keep: np.ndarray) -> np.ndarray:
         """Indices of the keep[bin, photo] smallest keys of every cell."""
         cell = bins.astype(np.int64) * self.nphotos + photos
-        order = np.lexsort((keys, cell))
-        sorted_cell = cell[order]
-        rank = np.arange(len(order)) - np.searchsorted(sorted_cell, sorted_cell, side="left")
-        return np.sort(order[rank < keep.ravel()[sorted_cell]])
+        # One int64 sort on (cell, key) packed: lexsort's two passes cost GBs at 16 M candidates.
+        order = np.argsort((cell << KEY_BITS) | keys, kind="stable")
+        cell = cell[order]
+        first = np.searchsorted(cell, np.arange(self.nbins * self.nphotos))
+        rank = np.arange(len(order)) - first[cell]
+        return np.sort(order[rank < keep.ravel()[cell]])
 
     def result(self) -> dict[str, np.ndarray]:
         """The kept samples with `weight` = cell count / cell samples kept."""
@@ -439,6 +447,34 @@ def _view_masks(tr: dict[str, np.ndarray], lin: _Linear, min_cos_view: float) ->
     return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~tr["front"]}
 
 
+def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray], lin: _Linear,
+              valid: np.ndarray, stride: int, nbins: int, chunk: int) -> int:
+    """Offer one photo's valid pixels (every stride-th) to the reservoir; return how many."""
+    candidates = valid.copy()
+    if stride > 1:
+        grid = np.zeros_like(candidates)
+        grid[::stride, ::stride] = True
+        candidates &= grid
+    flat = np.flatnonzero(candidates)
+    width = candidates.shape[1]
+
+    def fetch(index: np.ndarray) -> dict[str, np.ndarray]:
+        fi = flat[index]
+        picked = {key: src.reshape(-1, src.shape[-1])[fi] for key, src in (
+            ("position", tr["position"]), ("normal", tr["normal"]), ("view", tr["view"]),
+            ("radiance", lin.rgb), ("variance", lin.variance), ("uv", tr["uv"]))}
+        picked["face"] = tr["face"].ravel()[fi]
+        picked["pixel"] = np.stack([fi // width, fi % width], -1).astype(np.int32)
+        return picked
+
+    normals = tr["normal"].reshape(-1, 3)
+    # Bins in chunks: float64 temporaries of 16 M candidates at once would take GBs.
+    bins = np.concatenate([normal_bin(normals[flat[i:i + chunk]].astype(np.float64), nbins)
+                           for i in range(0, len(flat), chunk)] or [np.zeros(0, np.int32)])
+    reservoir.add(photo, bins, fetch)
+    return int(len(flat))
+
+
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
     """Gather samples.npz, maps/<view>.npz and gather.json under out_dir/gather."""
     out_dir = Path(out_dir)
@@ -491,42 +527,23 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         tr = trace_view(view_cam, scene, 1, conf.edge_depth_jump, conf.ray_chunk, ray_grids[intrinsics])
         trace_seconds += time.perf_counter() - t0
         masks = _view_masks(tr, lin, conf.min_cos_view)
+        n_candidates = _add_view(reservoir, p, tr, lin, masks["valid"], conf.stride, nbins, conf.ray_chunk)
+        downscale = lin.downscale
+        del lin  # before the maps are compressed: the peak holds one photo, not two
         map_path = gather_dir / "maps" / f"{name}.npz"
         with atomic_path(map_path) as tmp:
             np.savez_compressed(tmp, **{k: tr[k] for k in MAP_KEYS},
                                 clipped=masks["clipped"], grazing=masks["grazing"], valid=masks["valid"],
-                                downscale=np.float64(lin.downscale))
+                                downscale=np.float64(downscale))
         outputs[f"maps/{name}"] = str(map_path.relative_to(out_dir))
-        candidates = masks["valid"].copy()
-        if conf.stride > 1:
-            grid = np.zeros_like(candidates)
-            grid[::conf.stride, ::conf.stride] = True
-            candidates &= grid
-        flat = np.flatnonzero(candidates)
-        width = candidates.shape[1]
-
-        def fetch(index: np.ndarray) -> dict[str, np.ndarray]:  # called right away, inside this iteration
-            fi = flat[index]
-            picked = {key: src.reshape(-1, src.shape[-1])[fi] for key, src in (
-                ("position", tr["position"]), ("normal", tr["normal"]), ("view", tr["view"]),
-                ("radiance", lin.rgb), ("variance", lin.variance), ("uv", tr["uv"]))}
-            picked["face"] = tr["face"].ravel()[fi]
-            picked["pixel"] = np.stack([fi // width, fi % width], -1).astype(np.int32)
-            return picked
-
-        normals = tr["normal"].reshape(-1, 3)
-        step = conf.ray_chunk  # bins in chunks: float64 temporaries of 16 M candidates would take GBs
-        bins = np.concatenate([normal_bin(normals[flat[i:i + step]].astype(np.float64), nbins)
-                               for i in range(0, len(flat), step)] or [np.zeros(0, np.int32)])
-        reservoir.add(p, bins, fetch)
         counts = {"pixels": int(tr["object"].size), "object": int(tr["object"].sum()),
                   "clipped": int(masks["clipped"].sum()), "grazing": int(masks["grazing"].sum()),
-                  "edge": int(tr["edge"].sum()), "valid": int(masks["valid"].sum()), "candidates": int(len(flat)),
+                  "edge": int(tr["edge"].sum()), "valid": int(masks["valid"].sum()), "candidates": n_candidates,
                   "backfacing": int(masks["backfacing"].sum())}
         for k in totals:
             totals[k] += counts[k]
-        per_view.append({"view": name, "photo": cam.photo, "downscale": lin.downscale, **counts})
-        del tr, masks, lin
+        per_view.append({"view": name, "photo": cam.photo, "downscale": downscale, **counts})
+        del tr, masks
 
     samples = reservoir.result()
     if not samples or len(samples["bin"]) == 0:

@@ -452,7 +452,7 @@ def test_reservoir_streams_exactly():
         res.add(p, bins, lambda index, ident=ident: {"id": ident[index]})
     out = res.result()
     keys_rng = np.random.default_rng(seed)
-    keys = np.concatenate([keys_rng.random(len(b)) for b in photos])
+    keys = np.concatenate([keys_rng.integers(0, 1 << 40, len(b), dtype=np.int64) for b in photos])
     all_bins, all_photos = np.concatenate(photos), np.concatenate([np.full(len(b), p) for p, b in enumerate(photos)])
     counts = np.zeros((nbins, nphotos), int)
     np.add.at(counts, (all_bins, all_photos), 1)
@@ -466,7 +466,7 @@ def test_reservoir_streams_exactly():
                 assert got.size == 0
                 continue
             assert final[b, p] - 1 <= got.size <= final[b, p] + 1
-            smallest = np.flatnonzero(cell)[np.argsort(keys[cell])][:got.size]
+            smallest = np.flatnonzero(cell)[np.argsort(keys[cell], kind="stable")][:got.size]
             assert np.array_equal(got, np.sort(smallest))
             w = out["weight"][(out["bin"] == b) & (out["photo"] == p)]
             assert np.isclose(w.sum(), counts[b, p], rtol=1e-6)
