@@ -25,6 +25,10 @@ RAW_SUFFIXES = (
 )
 LINEAR_SUFFIXES = (".exr", ".tif", ".tiff")
 PHOTO_SUFFIXES = RAW_SUFFIXES + LINEAR_SUFFIXES
+# Picked up by the photo glob so that linearize can refuse them with a clear message,
+# rather than silently ignoring a folder of JPEGs.
+REFUSED_PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".heic", ".heif", ".webp", ".bmp", ".gif")
+# Everything else (XMP sidecars, notes, thumbnails) is not a photo and is skipped.
 
 
 @dataclass(frozen=True)
@@ -230,6 +234,7 @@ def find_views(root: Path, pattern: str) -> tuple[View, ...]:
     files = sorted(
         p.resolve() for p in (Path(s) for s in globlib.glob(str(root / pattern), recursive=True))
         if p.is_file() and not p.name.startswith(".")
+        and p.suffix.lower() in PHOTO_SUFFIXES + REFUSED_PHOTO_SUFFIXES
     )
     groups: dict[str, tuple[Path, list[Path]]] = {}
     for p in files:

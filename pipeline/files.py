@@ -67,18 +67,27 @@ def read_json(path: str | os.PathLike) -> Any:
         raise CaptureError(f"{path}: not valid JSON ({exc}); fix or regenerate it") from None
 
 
+EXR_COMPRESSIONS = ("zip", "zips", "piz", "rle", "none")
+
+
 def write_exr(
     path: str | os.PathLike,
     image: np.ndarray,
     channels: Sequence[str] | None = None,
     metadata: Mapping[str, Any] | None = None,
     half: bool = False,
+    compression: str = "zip",
 ) -> Path:
     """Write an (H, W, C) float image as OpenEXR with OpenImageIO, atomically.
 
     `channels` names the C channels (default R, G, B[, A]); `metadata` values are
     stored as EXR attributes (str, int, float; other values as JSON strings).
+    `compression` is an OpenEXR method ("zip", "zips", "piz", "rle", "none"): zip is
+    small but is most of linearize's time on large photos; "rle"/"none" trade size for speed.
+    All of these are lossless.
     """
+    if compression not in EXR_COMPRESSIONS:
+        raise ValueError(f"EXR compression {compression!r} is not one of {', '.join(EXR_COMPRESSIONS)}")
     import OpenImageIO as oiio
 
     image = np.asarray(image, dtype=np.float32)
@@ -91,7 +100,7 @@ def write_exr(
         raise ValueError(f"{len(channels)} channel names for {c} channels")
     spec = oiio.ImageSpec(w, h, c, oiio.HALF if half else oiio.FLOAT)
     spec.channelnames = tuple(channels)
-    spec.attribute("compression", "zip")
+    spec.attribute("compression", compression)
     for key, value in (metadata or {}).items():
         if isinstance(value, (bool, np.bool_)):
             spec.attribute(key, int(value))

@@ -49,3 +49,13 @@ def test_missing_photos_and_mesh(tmp_path):
     (root / "object.ply").unlink()
     with pytest.raises(CaptureError, match="object mesh is missing"):
         load_capture(root)
+
+
+def test_sidecars_are_not_views_but_jpegs_are(tmp_path):
+    # An XMP sidecar beside its RAW is not a second view named "a"; a JPEG is kept so
+    # that linearize can refuse it by name instead of silently measuring nothing.
+    root = make_capture(tmp_path / "cap", photos=["photos/a.dng", "photos/a.xmp", "photos/notes.txt",
+                                                  "photos/b.jpg"])
+    cap = load_capture(root)
+    assert [v.name for v in cap.views] == ["a", "b"]
+    assert [f.name for f in cap.views[0].files] == ["a.dng"]
