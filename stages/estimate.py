@@ -33,7 +33,8 @@ from pipeline.files import write_exr, write_json
 from pipeline.inverse import forward, select, texture
 from pipeline.inverse.basis import clamped_cosine_coeffs, downsample_latlong, sh_eval, sh_orders
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf
-from pipeline.inverse.lighting_fit import GAUGE_L00, fit_diffuse_lighting
+from pipeline.inverse.factorize import FactorizeConf, profile_factorize
+from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
 from pipeline.inverse.samples import load_samples, stratified_subset
 from pipeline.inverse.uncertainty import brdf_uncertainty
 from pipeline.reflect.latlong import load_envmap
@@ -67,6 +68,8 @@ class Conf:
     """Resolution of the forward model used by the fit."""
     fit: BrdfFitConf = field(default_factory=BrdfFitConf)
     """Search ranges and robust weighting of the BRDF fit."""
+    lighting: LightingFitConf = field(default_factory=LightingFitConf)
+    """Angular basis and regularization of the lighting fit (unknown lighting)."""
     seed: int = 0
     """Seed of the stratified fit subsample."""
 
@@ -200,6 +203,78 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     return out
 
 
+def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
+    """Unknown lighting: the diffuse order-2 fit and, if the model allows, the factorization
+    with a specular lobe; chosen by BIC. Returns material, lighting (JSON), lighting map,
+    Environment for re-renders, predictions on `sub`, and record info."""
+    scale_warn = ("unknown lighting: the per-channel scale is not determined (gauge: mean lighting radiance 1 "
+                  "in every channel; kd and ks carry the light's colour and level)")
+    models, textured = _candidates(capture, sub)
+    if True in textured and False not in textured:
+        warnings.append("textured objects under unknown lighting are fitted with one albedo in this version")
+    dl = fit_diffuse_lighting(sub)
+    a = clamped_cosine_coeffs(2)[sh_orders(2)] / math.pi
+    pred_l = (sh_eval(sub.normal, 2) * a) @ (dl.sh * dl.kd)
+    cands = {}
+    w = sub.fit_weights()
+    if "lambert" in models:
+        cands["lambert"] = (float(np.sum(w * dl.robust[:, None] * (sub.radiance - pred_l) ** 2)), 27)
+    fac = None
+    if "lambert+beckmann" in models:
+        fac, profile = profile_factorize(sub, conf.forward, conf.fit, FactorizeConf(lighting=conf.lighting))
+        fit = fac.brdf
+        pred_s = fac.problem.predict(fit.kd, fit.ks, fit.roughness, fit.ior)
+        common = fit.robust if "lambert" not in cands else np.minimum(fit.robust, dl.robust)
+        cands["lambert+beckmann"] = (float(np.sum(w * common[:, None] * (sub.radiance - pred_s) ** 2)),
+                                     3 * (fac.lighting.identifiable_order + 1) ** 2 + 8)
+        if "lambert" in cands:
+            cands["lambert"] = (float(np.sum(w * common[:, None] * (sub.radiance - pred_l) ** 2)), 27)
+    name, scores = select.choose(cands, 3 * len(sub))
+    info = {"selection": {"chosen": name, "criterion": "BIC (unknown noise scale); lighting parameters counted "
+                          "as 3 (identifiable order + 1)^2", "bic": scores,
+                          "rss": {k: v[0] for k, v in cands.items()}, "parameters": {k: v[1] for k, v in cands.items()}}}
+    if name == "lambert":
+        rel_se = dl.sh_se[1:] / GAUGE_L00
+        ident_order = 2 if np.all(rel_se < conf.max_rel_se) else 1 if np.all(rel_se[:3] < conf.max_rel_se) else 0
+        kd_ok = bool(np.all(dl.kd_se <= conf.max_rel_se * np.maximum(dl.kd, 1e-12)))
+        lw = ["lighting estimated from a diffuse object: orders above 2 cannot be determined (the clamped "
+              "cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)", scale_warn]
+        warnings.extend(lw + ["no specular reflection detected (lambert chosen): ks is 0 and roughness, ior are "
+                              "not determined"])
+        material = {"model": "lambert", "kd": dl.kd.tolist(), "ks": [0.0, 0.0, 0.0], "roughness": None,
+                    "ior": None, "uncertainty": {"kd": dl.kd_se.tolist(), "ks": None, "roughness": None, "ior": None},
+                    "identifiable": {"kd": kd_ok, "ks": False, "roughness": False, "ior": False},
+                    "scale_known": False}
+        lighting = {"sh_order": 2, "sh": dl.sh.tolist(), "sh_se": dl.sh_se.tolist(),
+                    "identifiable_order": ident_order, "envmap": "lighting.exr", "estimated": True,
+                    "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))", "warnings": lw}
+        image = np.maximum(sh_render_latlong(dl.sh, 64, 128), 0.0)
+        info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2)
+        return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
+    fit, light = fac.brdf, fac.lighting
+    unc = brdf_uncertainty(fac.problem, fit)
+    cond_warn = ("standard errors of kd, ks, roughness and ior are conditional on the recovered lighting "
+                 "(the lighting's own uncertainty is in lighting.json sh_se)")
+    material = _material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
+                              scale_known=False)
+    lw = [scale_warn]
+    if light.identifiable_order < conf.lighting.sh_order:
+        lw.append(f"lighting above SH order {light.identifiable_order} is not determined by these data "
+                  "(the BRDF's filter or the sampled normals do not reach it)")
+    warnings.extend(lw + [cond_warn])
+    sh_se = np.where(np.isfinite(light.sh_se), light.sh_se, None).tolist()
+    lighting = {"sh_order": conf.lighting.sh_order, "sh": light.sh.tolist(), "sh_se": sh_se,
+                "identifiable_order": light.identifiable_order, "envmap": "lighting.exr", "estimated": True,
+                "gauge": "mean lighting radiance = 1 per channel", "warnings": lw}
+    h = light.radiance.shape[0]
+    f = max(1, 64 // h)
+    image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
+    info.update(condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
+                covariance={"parameters": unc.shared_names, "matrix": unc.shared_cov.tolist()},
+                roughness_profile=profile, regularization=light.lam.tolist())
+    return material, lighting, image, fac.env, pred_s, info
+
+
 def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warnings: list[str]) -> dict[str, str]:
     maps_dir = out_dir / "gather" / "maps"
     outputs = {}
@@ -284,35 +359,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                     evaluations=fit.evaluations)
     else:
         t0 = time.perf_counter()
-        dl = fit_diffuse_lighting(sub)
+        material, lighting, image, env, pred, sel_info = _unknown_lighting(conf, capture, sub, warnings)
         timings["fit"] = time.perf_counter() - t0
-        pred = None
-        rel_se = dl.sh_se[1:] / GAUGE_L00
-        lighting_warn = ["lighting estimated from a diffuse model: orders above 2 cannot be determined "
-                         "(the clamped cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)",
-                         "unknown lighting: the per-channel scale is not determined (gauge: mean lighting "
-                         "radiance 1 in every channel; kd carries the light's colour and level)"]
-        if capture.conf.material.model == "lambert+beckmann":
-            lighting_warn.append("a specular model under unknown lighting is not implemented in this version: "
-                                 "fitted as lambert; ks, roughness and ior are not reported")
-        ident_order = 2 if np.all(rel_se < conf.max_rel_se) else 1 if np.all(rel_se[:3] < conf.max_rel_se) else 0
-        kd_ok = bool(np.all(dl.kd_se <= conf.max_rel_se * np.maximum(dl.kd, 1e-12)))
-        material = {"model": "lambert", "kd": dl.kd.tolist(), "ks": [0.0, 0.0, 0.0], "roughness": None, "ior": None,
-                    "uncertainty": {"kd": dl.kd_se.tolist(), "ks": None, "roughness": None, "ior": None},
-                    "identifiable": {"kd": kd_ok, "ks": False, "roughness": False, "ior": False},
-                    "scale_known": False}
-        warnings.extend(lighting_warn)
-        lighting = {"sh_order": 2, "sh": dl.sh.tolist(), "sh_se": dl.sh_se.tolist(),
-                    "identifiable_order": ident_order, "envmap": "lighting.exr", "estimated": True,
-                    "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))",
-                    "warnings": list(lighting_warn)}
-        image = np.maximum(sh_render_latlong(dl.sh, 64, 128), 0.0)
         write_exr(out_dir / "lighting.exr", np.ascontiguousarray(image, dtype=np.float32))
-        env = forward.Environment.from_latlong(image, conf.forward)
-        info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2,
-                    selection={"chosen": "lambert", "criterion": "unknown lighting: diffuse model only"})
-        a = clamped_cosine_coeffs(2)[sh_orders(2)] / math.pi
-        pred = (sh_eval(sub.normal, 2) * a) @ (dl.sh * dl.kd)
+        info.update(sel_info)
     if pred is not None:
         rel = np.abs(sub.radiance - pred) / np.maximum(np.abs(sub.radiance), 1e-12)
         info["residual"] = {"rms_relative": float(np.sqrt(np.mean(np.sum((sub.radiance - pred) ** 2, 1))

@@ -111,3 +111,113 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
                 * latlong_solid_angles(h, 2 * h).reshape(-1, 1)).T @ radiance.reshape(-1, 3)
     light.sh_se = light.sh_se / np.maximum(mean, 1e-300)
     return Factorization(fit, light, env, problem, len(history), history, converged)
+
+
+@dataclass
+class ProfilePoint:
+    roughness: float
+    ratio: np.ndarray
+    """(3,) ks / kd per channel."""
+    gcv: float
+    lam: np.ndarray
+
+
+def _gcv_ridge(g: np.ndarray, r: np.ndarray, btb: float, n: int, lambdas: int) -> tuple[float, float]:
+    """min over lambda of the GCV score of ridge regression with Gram g, moment r, b^T W b; (score, lambda)."""
+    ev, vec = np.linalg.eigh(g)
+    ev = np.maximum(ev, 0.0)
+    z2 = (vec.T @ r) ** 2
+    lams = max(ev[-1], 1e-300) * np.logspace(-9, 0, lambdas)[:, None]
+    rss = btb - 2 * np.sum(z2 / (ev + lams), axis=1) + np.sum(ev * z2 / (ev + lams) ** 2, axis=1)
+    dof = np.sum(ev / (ev + lams), axis=1)
+    score = np.maximum(rss, 0.0) / (n - dof) ** 2
+    i = int(np.argmin(score))
+    return float(score[i]), float(lams[i, 0])
+
+
+def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bconf: BrdfFitConf = BrdfFitConf(),
+                      conf: FactorizeConf = FactorizeConf(), ior: float = 1.5) -> tuple[Factorization, list]:
+    """lambert+beckmann under unknown lighting by profiling the roughness.
+
+    For a given roughness alpha and ratio rho_c = ks_c / kd_c the radiance is linear in
+    u_c = kd_c L_c: B_c = (D / pi + rho_c S_alpha) u_c, D the clamped-cosine design and
+    S_alpha the lobe design of the angular basis (lighting_fit). Its ridge solution's GCV
+    score (Golub, Heath & Wahba 1979), minimized over the ridge and rho_c, is the profile
+    objective of alpha; the three Gram blocks D^T W D, D^T W S, S^T W S make every rho
+    cheap. The best alpha (log grid, then Brent) fixes the lighting shape; the
+    gauge (mean lighting radiance 1 per channel) gives kd, and a final known-lighting
+    BRDF fit under that map refines kd, ks, alpha and ior. Returns the factorization
+    and the profile (roughness, GCV) for the record.
+    """
+    from scipy.optimize import minimize_scalar
+
+    from .lighting_fit import _diffuse_design, _specular_design
+
+    h = conf.lighting.height
+    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
+    pom = latlong_solid_angles(h, 2 * h).ravel()
+    n = len(samples)
+    w = samples.fit_weights()
+    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(n)) / math.pi
+    scale = np.sqrt(pom)
+    dd_s = dd / scale
+    g_dd = [dd_s.T @ (dd_s * w[:, c:c + 1]) for c in range(3)]
+    r_d = [dd_s.T @ (w[:, c] * samples.radiance[:, c]) for c in range(3)]
+    btb = [float(np.sum(w[:, c] * samples.radiance[:, c] ** 2)) for c in range(3)]
+    profile: list[ProfilePoint] = []
+    # Start each channel's ridge at the diffuse-only GCV choice; every alpha then updates it.
+    lam_prev = [_gcv_ridge(g_dd[c], r_d[c], btb[c], n, conf.lighting.lambdas)[1] for c in range(3)]
+
+    def at_alpha(log_alpha: float) -> float:
+        alpha = math.exp(log_alpha)
+        ss = _specular_design(samples, alpha, ior, fconf, h).toarray() / scale
+        total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
+        for c in range(3):
+            sw = ss * w[:, c:c + 1]
+            g_ds = dd_s.T @ sw
+            g_ss = ss.T @ sw
+            r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
+
+            lam_c = lam_prev[c]
+
+            def penalized(log_rho: float) -> float:
+                # Tikhonov objective at the current ridge: b^T W b - r^T (G + lam I)^-1 r.
+                rho = math.exp(log_rho)
+                g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
+                r = r_d[c] + rho * r_s
+                chol = np.linalg.cholesky(g + lam_c * np.eye(len(g)))
+                y = np.linalg.solve(chol, r)
+                return btb[c] - float(y @ y)
+
+            res = minimize_scalar(penalized, bounds=(-6.0, 1.0), method="bounded", options={"xatol": 0.03})
+            rho = math.exp(res.x)
+            g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
+            gcv, lam = _gcv_ridge(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)
+            ratios[c], lams[c] = rho, lam
+            lam_prev[c] = lam
+            total += gcv * btb[c]  # GCV is per channel scale; weight channels by their energy
+        profile.append(ProfilePoint(alpha, ratios, total, lams))
+        return total
+
+    lo, hi = math.log(bconf.roughness_min), math.log(bconf.roughness_max)
+    grid = np.linspace(lo, hi, bconf.roughness_grid)
+    vals = [at_alpha(x) for x in grid]
+    i = int(np.argmin(vals))
+    res = minimize_scalar(at_alpha, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
+                          method="bounded", options={"xatol": 0.02})
+    best = min(profile, key=lambda p: p.gcv)
+    # The lighting shape at the best roughness, with non-negativity, in the lighting fit's terms.
+    kd_unit = np.ones((n, 3))
+    light = fit_lighting(samples, kd_unit, best.ratio, best.roughness, ior, np.ones(n), conf.lighting, fconf)
+    mean = mean_radiance(light.radiance)
+    radiance = light.radiance / np.maximum(mean, 1e-300)
+    env = Environment.from_latlong(_upsample(radiance, conf.env_height), fconf)
+    if samples.vis is not None:
+        env = env.with_visibility(samples.vis)
+    problem = BrdfProblem(env, samples, np.zeros(n, np.int64), 1, fconf)
+    fit = fit_brdf(problem, "lambert+beckmann", bconf, start=(best.roughness, ior))
+    light.radiance = radiance
+    light.sh = (sh_eval(pdirs, conf.lighting.sh_order) * pom[:, None]).T @ radiance.reshape(-1, 3)
+    light.sh_se = light.sh_se / np.maximum(mean, 1e-300)
+    history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist()} for p in profile]
+    return Factorization(fit, light, env, problem, len(profile), history, bool(res.success)), history
