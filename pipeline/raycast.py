@@ -183,6 +183,14 @@ def interpolate(corner_values: np.ndarray, face: np.ndarray, bary: np.ndarray) -
     return (1.0 - b1 - b2) * c[:, 0] + b1 * c[:, 1] + b2 * c[:, 2]
 
 
+def interpolate_vertices(values: np.ndarray, faces: np.ndarray, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-vertex values (V, C) on triangles faces (F, 3) at
+    faces (N,) and bary (N, 2) -> (N, C); gathers only the N hit triangles' corners."""
+    corners = faces[face]
+    b1, b2 = bary[:, 0:1], bary[:, 1:2]
+    return (1.0 - b1 - b2) * values[corners[:, 0]] + b1 * values[corners[:, 1]] + b2 * values[corners[:, 2]]
+
+
 def surface_attributes(mesh: TriMesh, face: np.ndarray, bary: np.ndarray) -> dict[str, np.ndarray]:
     """Position, shading normal, geometric normal and UV at hits on `mesh`.
 
@@ -190,10 +198,10 @@ def surface_attributes(mesh: TriMesh, face: np.ndarray, bary: np.ndarray) -> dic
     normal (N, 3) unit (interpolated vertex normals, geometric where the mesh has none),
     geometric (N, 3) unit, uv (N, 2) (NaN when the mesh has no UVs).
     """
-    position = interpolate(mesh.vertices[mesh.faces], face, bary)
+    position = interpolate_vertices(mesh.vertices, mesh.faces, face, bary)
     geometric = mesh.face_normals[face]
     if mesh.vertex_normals is not None:
-        normal = interpolate(mesh.vertex_normals[mesh.faces], face, bary)
+        normal = interpolate_vertices(mesh.vertex_normals, mesh.faces, face, bary)
         length = np.linalg.norm(normal, axis=-1, keepdims=True)
         # Opposite vertex normals across a crease can cancel; the face normal is then the only answer.
         normal = np.where(length > 1e-9, normal / np.maximum(length, 1e-300), geometric)
