@@ -367,6 +367,7 @@ def lobe_plot(material: Mapping[str, Any]) -> str:
     ax2.set_title("incidence 45 deg")
     ax2.legend(fontsize=7)
     ax2.grid(True, which="both", alpha=0.3)
+    fig.subplots_adjust(wspace=0.4)
     return figure_data_uri(fig)
 
 
