@@ -517,8 +517,8 @@ class RunLog:
     describes the stages that have finished (and the one that failed, if any).
 
     Keys: pipeline, version, capture, out, command, started, finished, status
-    (running | complete | failed | partial: one stage re-run alone, later ones may be
-    stale), total_wall_s, report_s; stages.<name> = {status (ran | skipped | failed),
+    (running | complete | failed | interrupted | partial: one stage re-run alone, later
+    ones may be stale), total_wall_s, report_s; stages.<name> = {status (ran | skipped | failed),
     wall_s, peak_rss_mb, start_rss_mb, peak_method, outputs, counts, metrics, warnings,
     finished, computed (for a skipped stage: wall_s and peak of the run that computed
     it)}; warnings ("<stage>: <text>", every stage's); errors [{stage, type, message,
@@ -760,7 +760,7 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
         for name, module in modules.items():
             run_stage(name, capture, out, capture_options, options, force, runlog, module)
     except BaseException as exc:
-        runlog.finish("failed")
+        runlog.finish("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         failure = exc
     else:
         runlog.finish("complete")

@@ -115,6 +115,15 @@ def test_internal_error_exit_1_with_traceback(tmp_path, fake_stages, capsys):
     assert "Traceback" in err and "RuntimeError: fake bug in pose" in err and "internal error" in err
 
 
+def test_interrupt_exit_130_and_recorded(tmp_path, fake_stages, capsys):
+    data, out = make_capture(tmp_path / "cap"), tmp_path / "out"
+    assert main(["run", str(data), "--out", str(out), "-q", "--set", "gather.mode=interrupt"]) == 130
+    assert "run the same command again to resume" in capsys.readouterr().err
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "interrupted" and run["stages"]["register"]["status"] == "ran"
+    assert not (out / "report.html").exists(), "an interrupt stops at once, without a report"
+
+
 def test_missing_stage_exit_1_with_message(tmp_path, fake_stages, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "stages.estimate", None)
     assert main(["run", str(make_capture(tmp_path / "cap")), "--out", str(tmp_path / "o"), "-q"]) == 1
@@ -172,6 +181,8 @@ def test_report_command(tmp_path, fake_stages, capsys):
     ("[object]\nmesh = '../outside.ply'\n", None, "points outside the capture directory"),
     ("[lighting]\nenvmap = '/etc/hostname'\n", None, "points outside the capture directory"),
     ("[object]\ncontext = ['context/../../x.ply']\n", None, "points outside the capture directory"),
+    ("[poses]\npath = '../cams.json'\n", None, "points outside the capture directory"),
+    ("[photos]\nglob = '../**/*.dng'\n", None, "points outside the capture directory"),
     ("", "symlink", "points outside the capture directory"),
 ])
 def test_paths_escaping_data_refused_end_to_end(tmp_path, toml, setup, match):

@@ -57,7 +57,7 @@ def make_stage(name: str, prev: str | None, delay: float = 0.0) -> types.ModuleT
         """Multiplies the previous stage's number."""
         passes: int = 1
         """Added after the gain."""
-        mode: Literal["ok", "warn", "user_error", "stage_error", "bug"] = "ok"
+        mode: Literal["ok", "warn", "user_error", "stage_error", "bug", "interrupt"] = "ok"
         """What the fake stage does besides its sum."""
         tags: tuple[str, ...] = ()
         """Free labels, to test list options."""
@@ -80,6 +80,8 @@ def make_stage(name: str, prev: str | None, delay: float = 0.0) -> types.ModuleT
             raise StageError(f"{name}: residual 3.2 px exceeds 1 px")
         if conf.mode == "bug":
             raise RuntimeError(f"fake bug in {name}")
+        if conf.mode == "interrupt":
+            raise KeyboardInterrupt
         x = float(inputs[0].read_text()) if prev else float(len(capture.views))
         value = x * conf.gain + conf.passes
         if delay:
