@@ -34,14 +34,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import resource
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from bench.stability import LLVM19, SCRATCH, synthetic_capture
+from bench.stability import LLVM19, SCRATCH, subset_capture, synthetic_capture
 from fixtures.cases import CASES
 from pipeline.camera import load_cameras
 from pipeline.capture import load_capture
@@ -91,18 +90,7 @@ def _prepare(root: Path, views: int | None) -> tuple[Path, Path]:
         if views is not None:
             case = dataclasses.replace(case, views=views)
         return synthetic_capture(case, root / "rendered")
-    truth = read_json(FIXTURE_TRUTH)
-    cap = root / "capture"
-    if cap.exists():
-        shutil.rmtree(cap)
-    shutil.copytree(FIXTURE, cap, ignore=shutil.ignore_patterns("photos"))
-    (cap / "photos").mkdir()
-    keep = photos[:views] if views else photos
-    for p in keep:
-        shutil.copy2(p, cap / "photos" / p.name)
-    names = {f"photos/{p.name}" for p in keep}
-    write_json(cap / "cameras.json", [c for c in truth["cameras"] if c["photo"] in names])
-    (cap / "capture.toml").write_text((cap / "capture.toml").read_text() + '\n[poses]\npath = "cameras.json"\n')
+    cap = subset_capture(FIXTURE, root / "capture", views, read_json(FIXTURE_TRUTH)["cameras"], given_poses=True)
     return cap, FIXTURE_TRUTH
 
 

@@ -24,6 +24,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,6 +92,25 @@ def synthetic_capture(case: Case, root: Path, size: tuple[int, int] | None = Non
         (cap / "capture.toml").write_text(toml + '\n[poses]\npath = "cameras.json"\n')
     write_json(stamp_path, stamp)
     return cap, truth_path
+
+
+def subset_capture(src: Path, dst: Path, count: int | None, cameras: list[dict], given_poses: bool) -> Path:
+    """Copy capture `src` (single-photo views photos/*.dng) to `dst` with its first `count`
+    photos (None: all); `cameras` (truth cameras.json entries) are written for those photos,
+    and named in capture.toml [poses] when given_poses."""
+    photos = sorted((Path(src) / "photos").glob("*.dng"))[:count]
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("photos", "cameras.json", "bench_stamp.json"))
+    (dst / "photos").mkdir()
+    for p in photos:
+        shutil.copy2(p, dst / "photos" / p.name)
+    names = {f"photos/{p.name}" for p in photos}
+    write_json(dst / "cameras.json", [c for c in cameras if c["photo"] in names])
+    toml = (dst / "capture.toml").read_text()
+    if given_poses and "[poses]" not in toml:
+        (dst / "capture.toml").write_text(toml + '\n[poses]\npath = "cameras.json"\n')
+    return dst
 
 
 @dataclass(frozen=True)
