@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from fixtures import conventions as conv
+from pipeline.camera import Camera
 from pipeline.capture import load_capture
 from pipeline.files import read_exr
 
@@ -224,3 +225,78 @@ def test_committed_markers_project_where_mitsuba_draws_them():
     found = conv.marker_centroids(image)
     assert found.shape == uv.shape
     assert np.abs(found - uv).max() < TOL["marker_px"]
+
+
+# --- the generator's own numerics (numpy only) -------------------------------------------
+
+def test_halve_latlong_matches_exact_overlap_downsampling():
+    from fixtures.generate import halve_latlong
+    from pipeline.reflect.latlong import downsample_latlong
+
+    image = np.random.default_rng(0).random((16, 32, 3))
+    assert np.abs(halve_latlong(image) - downsample_latlong(image, 8, 16)).max() < 1e-12
+
+
+def test_mitsuba_envmap_array_samples_pixel_footprints():
+    """Slow loop: Mitsuba row i' sits at theta = pi i' / (kH - 1) and column j' at
+    u = (j' + 0.5) / (kW), azimuth reversed; each must hold the CAPTURE.md pixel whose
+    footprint contains that direction."""
+    from fixtures.mitsuba_scene import mitsuba_envmap_array
+
+    h, w, k = 6, 12, 3
+    image = np.random.default_rng(1).random((h, w, 3)).astype(np.float32)
+    fine = mitsuba_envmap_array(image, upsample=k)
+    assert fine.shape == (k * h, k * w, 3)
+    for i in range(k * h):
+        theta = np.pi * i / (k * h - 1)
+        row = min(int(theta / (np.pi / h)), h - 1)
+        for j in range(k * w):
+            phi_mitsuba = 2 * np.pi * (j + 0.5) / (k * w)
+            phi = (2 * np.pi - phi_mitsuba) % (2 * np.pi)  # reversed azimuth
+            col = int(phi / (2 * np.pi / w))
+            assert np.array_equal(fine[i, j], image[row, col]), (i, j)
+
+
+def test_blend_weights_reproduce_kd_and_ks():
+    from fixtures.mitsuba_scene import blend_weights
+
+    for kd, ks in [((0.55, 0.38, 0.22), (0.22, 0.22, 0.24)), ((0.3, 0.4, 0.5), (0.45, 0.3, 0.2)),
+                   ((0.7, 0.6, 0.5), (0.0, 0.0, 0.0))]:
+        w, r_d, r_s = blend_weights(kd, ks)
+        assert np.allclose((1 - w) * r_d, kd, atol=1e-15) and np.allclose(w * r_s, ks, atol=1e-15)
+        assert r_d.max() <= 1 and r_s.max() <= 1
+    with pytest.raises(ValueError):
+        blend_weights((0.8, 0.5, 0.5), (0.3, 0.1, 0.1))
+
+
+def test_icosphere_and_ellipsoid_are_exact_closed_surfaces():
+    from fixtures.meshes import ellipsoid, icosphere
+
+    s = icosphere(2.0, 3)
+    assert len(s.faces) == 20 * 4 ** 3
+    assert np.allclose(np.linalg.norm(s.vertices, axis=1), 2.0, atol=1e-12)
+    edges = {tuple(sorted(e)) for f in s.faces for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    assert len(s.vertices) - len(edges) + len(s.faces) == 2  # Euler: a closed genus-0 surface
+    e = ellipsoid((1.25, 0.9, 0.75), 3)
+    a = np.array([1.25, 0.9, 0.75])
+    assert np.allclose(np.sum((e.vertices / a) ** 2, 1), 1.0, atol=1e-12)
+    # Normal = gradient of the implicit function, by central differences.
+    p = e.vertices[:50]
+    grad = np.stack([(np.sum(((p + d) / a) ** 2, 1) - np.sum(((p - d) / a) ** 2, 1)) / 2e-6
+                     for d in np.eye(3) * 1e-6], 1)
+    assert np.allclose(e.normals[:50], grad / np.linalg.norm(grad, axis=1, keepdims=True), atol=1e-6)
+
+
+def test_look_at_and_mitsuba_sensor_frame():
+    from fixtures.mitsuba_scene import PinholeView, look_at, sensor_to_world
+
+    eye, target = np.array([3.0, -4.0, 2.0]), np.array([0.1, 0.2, -0.3])
+    R, t = look_at(eye, target)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1.0)
+    cam = Camera("", "PINHOLE", 320, 240, [300, 300, 161.0, 118.0], R.tolist(), t.tolist())
+    uv, z = cam.world_to_pixel(np.stack([target, target + [0, 0, 0.5]]))
+    assert np.allclose(uv[0], [161.0, 118.0]) and z[0] > 0
+    assert uv[1, 1] < uv[0, 1]  # world up is image up (smaller v)
+    m = sensor_to_world(PinholeView(320, 240, 300.0, 161.0, 118.0, tuple(map(tuple, R)), tuple(t)))
+    assert np.allclose(m[:3, 3], eye)
+    assert np.allclose(m[:3, 2], R[2]) and np.allclose(m[:3, 0], -R[0]) and np.allclose(m[:3, 1], -R[1])
