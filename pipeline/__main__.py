@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import datetime
 import inspect
 import logging
 import os
@@ -233,10 +234,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .run import run_pipeline, summary_table
 
     out = Path(args.out) if args.out else _default_out(args.data)
-    run = run_pipeline(args.data, out, _options_from(args, None), force=args.force,
-                       report=not args.no_report, command=sys.argv)
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    try:
+        run = run_pipeline(args.data, out, _options_from(args, None), force=args.force,
+                           report=not args.no_report, command=sys.argv)
+    except (CaptureError, StageError):
+        _summary_of_failed_run(out, started)
+        raise
     print(summary_table(run, out))
     return 0
+
+
+def _summary_of_failed_run(out: Path, started: str) -> None:
+    """The table of what a failed run did, when it got as far as writing run.json (an
+    older run.json, from before `started`, is not this run's)."""
+    from .files import read_json
+    from .run import run_json_path, summary_table
+
+    path = run_json_path(out)
+    if path.is_file():
+        run = read_json(path)
+        if run.get("status") == "failed" and str(run.get("started", "")) >= started:
+            print(summary_table(run, out))
 
 
 def cmd_stage(args: argparse.Namespace) -> int:

@@ -102,8 +102,11 @@ def test_default_out_is_runs_name_of_data(tmp_path, fake_stages, monkeypatch):
 def test_user_error_exit_2_without_traceback(tmp_path, fake_stages, capsys):
     data, out = make_capture(tmp_path / "cap", "[stages.register]\nmode = 'user_error'\n"), tmp_path / "out"
     assert main(["run", str(data), "--out", str(out), "-q"]) == 2
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
     assert "error:" in err and "fake user error in register" in err and "Traceback" not in err
+    # The summary still says what was done before the failure.
+    assert "pose       ran" in captured.out and "register   failed" in captured.out
     assert main(["run", str(data), "--out", str(out), "-q", "--set", "register.mode=stage_error"]) == 2
     assert "residual 3.2 px" in capsys.readouterr().err
 
