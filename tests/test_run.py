@@ -522,3 +522,43 @@ def test_real_stages_killed_during_estimate_then_resumed(tmp_path):
     assert main(["score", str(out), str(TRUTH), "--json", str(tmp_path / "score.json")]) == 0
     scores = json.loads((tmp_path / "score.json").read_text())["material"]
     assert np.allclose(scores["kd_rel_pct_per_channel"], 100 * kd_err, rtol=1e-9)
+
+
+def _relative(capture) -> str:
+    return json.dumps(dataclasses.asdict(capture), default=str, sort_keys=True).replace(str(capture.root), "<root>")
+
+
+def test_private_capture_loader_matches_load_capture(tmp_path):
+    """Until pipeline/capture.py knows [stages], run.py validates such a capture.toml
+    itself: it must give the Capture that load_capture gives without the table, and the
+    same errors."""
+    import shutil
+
+    from pipeline.capture import load_capture
+    from pipeline.run import load_capture_and_options
+
+    body = ("[object]\ncontext = ['context/m.ply']\n[lighting]\nenvmap = 'lighting/env.exr'\nscale = 2.0\n"
+            "[poses]\npath = 'cams.json'\n[material]\nmodel = 'lambert'\n")
+    plain = make_capture(tmp_path / "plain", body, photos=("photos/a.dng", "photos/b/1.dng", "photos/b/2.dng"))
+    for p in ("context/m.ply", "lighting/env.exr", "cams.json", "calib/charuco/board.toml"):
+        (plain / p).parent.mkdir(parents=True, exist_ok=True)
+        (plain / p).write_text("x")
+    staged = tmp_path / "staged"
+    shutil.copytree(plain, staged)
+    (staged / "capture.toml").write_text(body + "[stages.gather]\nbudget = 5\n")
+    capture, options = load_capture_and_options(staged)
+    reference = load_capture(plain)
+    assert options == {"gather": {"budget": 5}}
+    # The two captures live in different folders: compare with each root replaced by a token.
+    assert _relative(capture) == _relative(reference)
+    assert len(capture.views) == 2 and capture.charuco is not None and capture.poses is not None
+    for bad, match in (("[material]\nmodel = 'phong'\n", "not one of auto"),
+                       ("[object]\nmesh = '../x.ply'\n", "outside the capture"),
+                       ("[camera]\nmodel = 'PINHOLE'\n", "both model and params"),
+                       ("[lighting]\nenvmap = 'lighting/env.exr'\nprobe = 'calib/probe'\n", "not both")):
+        (staged / "capture.toml").write_text(bad + "[stages.gather]\nbudget = 5\n")
+        (plain / "capture.toml").write_text(bad)
+        with pytest.raises(CaptureError, match=match):
+            load_capture_and_options(staged)
+        with pytest.raises(CaptureError, match=match):
+            load_capture(plain)
