@@ -219,3 +219,16 @@ def test_calib_and_score_dispatch(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["calib", "colours", "x", "--out", "y"])
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize("kind,match", [
+    ("intrinsics", "board.toml: missing"),
+    ("colour", "no photos found for the ColorChecker calibration"),
+])
+def test_real_calib_modules_refuse_an_empty_folder(tmp_path, kind, match, capsys):
+    """The real calib.<kind>.calibrate is reached, and its CaptureError is exit 2."""
+    (tmp_path / "empty").mkdir()
+    assert main(["calib", kind, str(tmp_path / "empty"), "--out", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err
+    assert not (tmp_path / "x.json").exists()
