@@ -319,7 +319,14 @@ def material_section(out_dir: Path) -> str:
                 "so kd and ks are measured only up to it.") + "</p>",
              _table(("parameter", "value", "standard error", "identifiable"), rows)]
     if m.get("kd_texture"):
-        parts.append(f"<p>kd texture: {esc(m['kd_texture'])}</p>")
+        tex = out_dir / str(m["kd_texture"])
+        if tex.is_file() and tex.resolve().parent == out_dir.resolve():
+            rgb, _ = read_rgb_mask(tex)
+            # Albedo 1 is display white: the texture is shown as reflectance, not radiance.
+            parts.append(_img(png_data_uri(tonemap(rgb, 1.0)), "kd texture",
+                              f"kd texture ({m['kd_texture']}), albedo 1 = white", "px"))
+        else:
+            parts.append(_missing("kd texture", tex))
     try:
         parts.append(_img(lobe_plot(m), "BRDF lobes", "BRDF in the plane of incidence"))
     except (ValueError, TypeError, KeyError, CaptureError) as exc:

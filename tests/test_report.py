@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import html.parser
+import json
 import os
 import shutil
 import subprocess
@@ -189,6 +190,20 @@ def test_inline_photo_pixels_exact(tmp_path):
                for s in photos]
     assert any(d.shape == ref.shape and np.abs(d[..., ::-1].astype(int) - ref).max() <= TOL["png"]
                for d in decoded)
+
+
+def test_report_shows_kd_texture(tmp_path):
+    run = make_run(tmp_path / "run", names=("v",))
+    material = json.loads((run / "material.json").read_text())
+    write_json(run / "material.json", {**material, "kd_texture": "kd.exr"})
+    tex = np.zeros((8, 8, 3), np.float32)
+    tex[..., 1] = 1.0  # pure green albedo, shown at full green
+    write_exr(run / "kd.exr", tex)
+    p = _Collector()
+    p.feed(build_report(run))
+    decoded = [cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+               for s in p.srcs]
+    assert any(d.shape == (8, 8, 3) and np.all(d[..., ::-1] == (0, 255, 0)) for d in decoded)
 
 
 def test_report_partial_run(tmp_path):
