@@ -49,6 +49,9 @@ class ReportConf:
     """Percentile of |residual| (pooled over views) that sets the residual colormap's range."""
     lighting_width: int = 512
     """Width of the lighting images (height is half)."""
+    max_samples_per_view: int = 1_000_000
+    """Pixels per view (a regular stride) pooled for the white level and residual range:
+    percentiles of a million values are stable to well below a display level."""
 
 
 def esc(value: Any) -> str:
@@ -193,28 +196,72 @@ def view_names(out_dir: Path) -> list[str]:
     return sorted(p.stem for p in (out_dir / "linear").glob("*.exr") if not p.name.startswith("."))
 
 
+@dataclass
+class _ViewDigest:
+    """What the report keeps of one view after reading it at full size: small images
+    and strided samples, so that memory stays bounded by one view at a time."""
+
+    photo: np.ndarray
+    """(h, w, 3) the photo shrunk to the page."""
+    luminance_sample: np.ndarray
+    """Valid photo luminances (a regular stride of them), for the shared white level."""
+    render: np.ndarray | None = None
+    residual: np.ndarray | None = None
+    """(h, w) shrunk luminance residual photo - render (0 off the object)."""
+    on_object: np.ndarray | None = None
+    """(h, w) bool, where the shrunk residual is mostly on valid object pixels."""
+    abs_residual_sample: np.ndarray | None = None
+    row: tuple | None = None
+    """(view, pixels, RMS, RMS / mean %, mean) over every valid object pixel."""
+    problem: str = ""
+
+
+def _stride_sample(values: np.ndarray, max_count: int) -> np.ndarray:
+    step = max(1, math.ceil(values.size / max_count))
+    return values[::step]
+
+
+def _digest_view(out_dir: Path, name: str, conf: ReportConf) -> _ViewDigest:
+    rgb, pmask = read_rgb_mask(out_dir / "linear" / f"{name}.exr")
+    finite = np.all(np.isfinite(rgb), axis=-1)
+    pvalid = finite if pmask is None else (pmask & finite)
+    y = rgb.astype(np.float64) @ LUMA
+    digest = _ViewDigest(photo=shrink(rgb, conf.max_width),
+                         luminance_sample=_stride_sample(y[pvalid], conf.max_samples_per_view))
+    path = out_dir / "estimate" / "render" / f"{name}.exr"
+    if not path.is_file():
+        digest.problem = f"no re-rendering (estimate/render/{name}.exr)"
+        return digest
+    render, rmask = read_rgb_mask(path)
+    if render.shape != rgb.shape:
+        digest.problem = f"re-rendering of {name} is {render.shape[1]}x{render.shape[0]}, the photo {rgb.shape[1]}x{rgb.shape[0]}"
+        return digest
+    # The re-rendering is 0 off the object (DESIGN.md) unless it carries its own mask.
+    valid = pvalid & (rmask if rmask is not None else np.any(render > 0, axis=-1))
+    res = np.where(valid, y - render.astype(np.float64) @ LUMA, 0.0)
+    digest.render = shrink(render, conf.max_width)
+    digest.residual = shrink(res, conf.max_width)
+    digest.on_object = shrink(valid.astype(np.float64), conf.max_width) > 0.5
+    digest.abs_residual_sample = _stride_sample(np.abs(res[valid]), conf.max_samples_per_view)
+    if valid.any():
+        rms, mean = float(np.sqrt(np.mean(res[valid] ** 2))), float(np.mean(y[valid]))
+        digest.row = (name, int(valid.sum()), rms, 100 * rms / mean if mean > 0 else float("nan"),
+                      float(np.mean(res[valid])))
+    return digest
+
+
 def photos_section(out_dir: Path, conf: ReportConf) -> str:
     """Per view: photo, re-rendering and signed residual, under shared tone curves."""
     names = view_names(out_dir)
     if not names:
         return "<h2>Photos</h2>" + _missing("linearized photos", out_dir / "linear")
-    photos = {n: read_rgb_mask(out_dir / "linear" / f"{n}.exr") for n in names}
-    renders = {}
-    for n in names:
-        p = out_dir / "estimate" / "render" / f"{n}.exr"
-        if p.is_file():
-            renders[n] = read_rgb_mask(p)
-    white = white_level(photos.values(), conf.white_percentile)
-    residuals = {}
-    for n, (render, rmask) in renders.items():
-        rgb, pmask = photos[n]
-        if render.shape != rgb.shape:
-            continue
-        on_object = rmask if rmask is not None else np.any(render > 0, axis=-1)
-        valid = on_object & (pmask if pmask is not None else True) & np.all(np.isfinite(rgb), axis=-1)
-        residuals[n] = ((rgb - render) @ LUMA, valid, (rgb @ LUMA)[valid])
-    pooled = np.concatenate([np.abs(r[v]) for r, v, _ in residuals.values()]) if residuals else np.zeros(0)
-    limit = float(np.percentile(pooled, conf.residual_percentile)) if pooled.size else 1.0
+    digests = {n: _digest_view(out_dir, n, conf) for n in names}
+    pooled = np.concatenate([d.luminance_sample for d in digests.values()])
+    pooled = pooled[pooled > 0]
+    white = float(np.percentile(pooled, conf.white_percentile)) if pooled.size else 1.0
+    res_samples = [d.abs_residual_sample for d in digests.values() if d.abs_residual_sample is not None]
+    pooled_res = np.concatenate(res_samples) if res_samples else np.zeros(0)
+    limit = float(np.percentile(pooled_res, conf.residual_percentile)) if pooled_res.size else 1.0
     parts = [
         "<h2>Photos, re-renderings and residuals</h2>",
         f"<p>Photo and re-rendering share one tone curve: {esc(f'{white:.4g}')} photo units "
@@ -225,24 +272,16 @@ def photos_section(out_dir: Path, conf: ReportConf) -> str:
         colourbar(limit),
     ]
     rows = []
-    for n in names:
-        rgb, _ = photos[n]
-        figs = [_img(png_data_uri(tonemap(shrink(rgb, conf.max_width), white)), f"photo {n}", "linearized photo", "px")]
-        if n in renders and n in residuals:
-            render = renders[n][0]
-            res, valid, y = residuals[n]
-            figs.append(_img(png_data_uri(tonemap(shrink(render, conf.max_width), white)), f"render {n}", "re-rendering", "px"))
-            small_valid = shrink(valid.astype(np.float64), conf.max_width) > 0.5
-            small_res = shrink(np.where(valid, res, 0.0), conf.max_width)
-            figs.append(_img(png_data_uri(signed_colormap(small_res, limit, small_valid)), f"residual {n}", "residual", "px"))
-            rms = float(np.sqrt(np.mean(res[valid] ** 2))) if valid.any() else float("nan")
-            mean = float(np.mean(y)) if y.size else float("nan")
-            rows.append((n, int(valid.sum()), rms, 100 * rms / mean if mean > 0 else float("nan"),
-                         float(np.mean(res[valid])) if valid.any() else float("nan")))
-        elif n in renders:
-            figs.append(f'<p class="missing">re-rendering of {esc(n)} has another size than the photo</p>')
+    for n, d in digests.items():
+        figs = [_img(png_data_uri(tonemap(d.photo, white)), f"photo {n}", "linearized photo", "px")]
+        if d.problem:
+            figs.append(f'<p class="missing">{esc(d.problem)}</p>')
         else:
-            figs.append(f'<p class="missing">no re-rendering (estimate/render/{esc(n)}.exr)</p>')
+            figs.append(_img(png_data_uri(tonemap(d.render, white)), f"render {n}", "re-rendering", "px"))
+            figs.append(_img(png_data_uri(signed_colormap(d.residual, limit, d.on_object)), f"residual {n}",
+                             "residual", "px"))
+        if d.row is not None:
+            rows.append(d.row)
         parts.append(f'<div class="view"><h3>{esc(n)}</h3><div class="row">{"".join(figs)}</div></div>')
     if rows:
         parts.append("<h3>Residual per view (on the object)</h3>")
