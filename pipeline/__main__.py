@@ -152,7 +152,11 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
                            examples:
                              python -m pipeline run fixtures/captures/default
                              python -m pipeline run DATA --out runs/mine --set estimate.model=lambert -v
-                             make run DATA=DATA OUT=runs/mine"""))
+                             make run DATA=DATA OUT=runs/mine
+
+                           each stage's options: python -m pipeline <stage> --help; in capture.toml:
+                             [stages.gather]
+                             budget = 100000"""))
     p.add_argument("data", metavar="DATA", help="capture directory (CAPTURE.md)")
     p.add_argument("--out", metavar="OUT", help="run directory (default: runs/<name of DATA>)")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
