@@ -151,7 +151,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
                        epilog=textwrap.dedent("""\
                            examples:
                              python -m pipeline run fixtures/captures/default
-                             python -m pipeline run DATA --out runs/mine --set estimate.model=lambert -v
+                             python -m pipeline run DATA --out runs/mine --set estimate.max_fit_samples=3000 -v
                              make run DATA=DATA OUT=runs/mine
 
                            each stage's options: python -m pipeline <stage> --help; in capture.toml:

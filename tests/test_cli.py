@@ -232,3 +232,23 @@ def test_real_calib_modules_refuse_an_empty_folder(tmp_path, kind, match, capsys
     err = capsys.readouterr().err
     assert match in err and "Traceback" not in err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_help_examples_name_real_options():
+    """Every `--set stage.option` in the help text is an option of the real stage."""
+    import re
+
+    from pipeline.run import check_options, stage_module
+
+    found = re.findall(r"--set (\w+)\.(\w+)=(\S+)", build_help_text())
+    assert len(found) >= 2
+    for stage, option, value in found:
+        check_options(stage_module(stage).Conf, {option: int(value)}, "help example")
+
+
+def build_help_text() -> str:
+    from pipeline.__main__ import build_parser
+
+    parser = build_parser(["run"])
+    subparsers = parser._subparsers._group_actions[0].choices
+    return parser.format_help() + "".join(p.format_help() for p in subparsers.values())
