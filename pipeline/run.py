@@ -19,12 +19,15 @@ or flag) and the key.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import enum
+import fcntl
 import importlib
 import importlib.metadata
 import logging
+import os
 import platform
 import re
 import resource
@@ -35,7 +38,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from . import __version__
 from .capture import (
@@ -751,6 +754,13 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
     # stage's flag should not cost a whole run.
     confs = {name: resolve_conf(name, module, capture_options, options)[0] for name, module in modules.items()}
     out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):
+        return _run_locked(capture, out, modules, confs, capture_options, options, force, report, command)
+
+
+def _run_locked(capture: Capture, out: Path, modules: Mapping[str, types.ModuleType], confs: Mapping[str, Any],
+                capture_options: Mapping[str, Any], options: Options, force: bool, report: bool,
+                command: Sequence[str]) -> dict[str, Any]:
     runlog = RunLog(out, capture, command, keep=False)
     runlog.set_options(options)
     runlog.write()
@@ -787,16 +797,39 @@ def run_single_stage(name: str, data_dir: str | Path, out_dir: str | Path, optio
     check_preset(options.preset, {name: module})
     resolve_conf(name, module, capture_options, options)
     out.mkdir(parents=True, exist_ok=True)
-    runlog = RunLog(out, capture, command, keep=True)
-    runlog.set_options(options)
+    with run_lock(out):
+        runlog = RunLog(out, capture, command, keep=True)
+        runlog.set_options(options)
+        try:
+            run_stage(name, capture, out, capture_options, options, force, runlog, module)
+        except BaseException as exc:
+            runlog.finish("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
+            raise
+        # The later stages have not seen this stage's new outputs: only `run` makes a run complete.
+        runlog.finish("partial")
+        return runlog.data
+
+
+@contextlib.contextmanager
+def run_lock(out: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the run directory for the duration of a run.
+
+    Two runs writing one OUT would interleave their records. The lock is flock(2) on
+    the directory itself (no lock file to leave behind), and the kernel drops it when
+    the process dies, so a run killed with SIGKILL never leaves OUT locked.
+    """
+    fd = os.open(out, os.O_RDONLY)
     try:
-        run_stage(name, capture, out, capture_options, options, force, runlog, module)
-    except BaseException:
-        runlog.finish("failed")
-        raise
-    # The later stages have not seen this stage's new outputs: only `run` makes a run complete.
-    runlog.finish("partial")
-    return runlog.data
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise CaptureError(
+                f"{out}: another pipeline run is writing this run directory; wait for it to finish "
+                f"or give another --out"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def _refuse_out_inside_data(capture: Capture, out: Path) -> None:

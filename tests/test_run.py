@@ -377,6 +377,25 @@ def test_nothing_written_outside_out(tmp_path, fake_stages, monkeypatch):
     assert not [p for p in out.rglob(".*") if p.is_file()], "no temporary file left behind"
 
 
+def test_second_run_on_the_same_out_is_refused(tmp_path, fake_stages):
+    import fcntl
+
+    data, out = make_capture(tmp_path / "cap"), tmp_path / "out"
+    out.mkdir()
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a concurrent run holds it
+        with pytest.raises(CaptureError, match="another pipeline run is writing this run directory"):
+            run_pipeline(data, out, report=False)
+        with pytest.raises(CaptureError, match="another pipeline run"):
+            run_single_stage("linearize", data, out)
+        assert calls(out) == []
+    finally:
+        os.close(fd)
+    run_pipeline(data, out, report=False)  # released: the run goes ahead
+    assert calls(out) == list(STAGES)
+
+
 def test_out_inside_data_is_refused(tmp_path, fake_stages):
     data = make_capture(tmp_path / "cap")
     with pytest.raises(CaptureError, match="lies inside the capture"):
