@@ -65,8 +65,13 @@ class Conf:
     """Best distinct hypotheses of the exhaustive search refined by ICP."""
     fpfh: bool = True
     """Also try FPFH + RANSAC hypotheses (better on dense clouds, weak on sparse ones)."""
-    icp_iterations: int = 60
-    """Gauss-Newton iterations of the scaled ICP per hypothesis."""
+    icp_iterations: int = 300
+    """Gauss-Newton iterations of the scaled ICP per hypothesis at most (it stops when
+    converged; sliding along a flat card to its edges is slow)."""
+    icp_points: int = 500
+    """Sparse points (a fixed random subset) used to score hypotheses and symmetric turns."""
+    alternative_iterations: int = 60
+    """ICP iterations for each symmetric turn: a true symmetry fits at once."""
     inlier_fraction_of_size: float = 0.01
     """A point is an inlier within this distance of a surface, as a fraction of the object size."""
     min_inlier_fraction: float = 0.5
@@ -571,13 +576,17 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
     # Gross outliers (points triangulated on the distant background) would distort the radius.
     core = np.linalg.norm(points - centre, axis=-1) < 6 * radius
     pts, vws = points[core], (views[core] if views is not None else None)
+    # Hypotheses and symmetric turns are scored on a fixed subset; the winner is refined on all.
+    rng = np.random.default_rng(conf.seed)
+    pick = rng.choice(len(pts), size=min(len(pts), conf.icp_points), replace=False)
+    sub, sub_views = pts[pick], (vws[pick] if vws is not None else None)
     best, best_fit, tried = None, None, []
     hypotheses = grid_hypotheses(pts, surfaces, conf, vws)
     if conf.fpfh:
         hypotheses += global_hypotheses(pts, surfaces, conf)
     for hyp in hypotheses:
-        sim, info = similarity_icp(pts, surfaces, hyp, conf.icp_iterations, tau, 0.1 * size, views=vws)
-        fit = fit_residuals(points, surfaces, sim, tau, margin, views)
+        sim, info = similarity_icp(sub, surfaces, hyp, conf.icp_iterations, tau, 0.1 * size, views=sub_views)
+        fit = fit_residuals(sub, surfaces, sim, tau, margin, sub_views)
         tried.append({"initial_scale": hyp.scale, "scale": sim.scale, "inlier_fraction": fit["inlier_fraction"],
                       "rms": fit["rms"], "icp_iterations": info["iterations"]})
         key = (round(fit["inlier_fraction"], 3), -fit["rms"])
@@ -585,12 +594,24 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
             best, best_fit = sim, fit
     if best is None:
         raise StageError(f"registration: no hypothesis from {len(points)} sparse points; too few points to align")
+    alternatives = symmetric_alternatives(sub, surfaces, best, best_fit, conf, sub_views)
+    for _ in range(3):
+        better = [a for a in alternatives if a["inlier_fraction"] > best_fit["inlier_fraction"] + 1e-9]
+        if not better:
+            break
+        # The search missed a turn that fits better: take it and look around it instead.
+        best, _ = similarity_icp(sub, surfaces, max(better, key=lambda a: a["inlier_fraction"])["similarity"],
+                                 conf.icp_iterations, tau, 0.1 * size, views=sub_views)
+        best_fit = fit_residuals(sub, surfaces, best, tau, margin, sub_views)
+        alternatives = symmetric_alternatives(sub, surfaces, best, best_fit, conf, sub_views)
+    best, _ = similarity_icp(pts, surfaces, best, conf.icp_iterations, tau, 0.1 * size, views=vws)
+    best_fit = fit_residuals(points, surfaces, best, tau, margin, views)
     best_fit["hypotheses"] = tried
-    best_fit["alternatives"] = symmetric_alternatives(pts, surfaces, best, best_fit, conf, vws)
+    best_fit["alternatives"] = alternatives
     return best, best_fit
 
 
-SYMMETRY_ORDERS = (2, 3, 4, 5, 6, 8)
+SYMMETRY_ORDERS = (2, 3, 4, 5, 6)
 """Rotational symmetries tried about each principal axis of the surfaces (C_n, n in these)."""
 
 
@@ -604,9 +625,9 @@ def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similar
                            conf: Conf, views: np.ndarray | None = None) -> list[dict]:
     """Other registrations that fit about as well as `best`: the best one turned by
     2 pi k / n (n in SYMMETRY_ORDERS) about each principal axis of the surface samples
-    through their centroid (a symmetric layout's axes are principal axes through the
-    centroid), each refined by ICP. Returns those with at least (1 - ambiguity_margin)
-    of the best inlier fraction and a rotation more than 1 degree away: when the list is
+    and each axis of the mesh frame, through the samples' centroid (a symmetric
+    layout's axes are principal axes through the centroid), each refined by ICP. Returns those with at least (1 - ambiguity_margin)
+    of the best inlier fraction and a rotation more than 5 degrees away: when the list is
     not empty the geometry cannot tell these poses apart."""
     from scipy.spatial.transform import Rotation
 
@@ -614,7 +635,14 @@ def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similar
     tau = conf.inlier_fraction_of_size * size
     margin = conf.object_margin_fraction * size
     centre = surfaces.samples.mean(axis=0)
-    _, axes = np.linalg.eigh(np.cov((surfaces.samples - centre).T))
+    _, pca = np.linalg.eigh(np.cov((surfaces.samples - centre).T))
+    # A nearly symmetric layout tilts its principal axes; scans are usually modelled
+    # with an axis of the frame up, so the frame's axes are tried too.
+    axes = []
+    for axis in list(pca.T) + list(np.eye(3)):
+        if all(abs(axis @ a) < np.cos(np.radians(2.0)) for a in axes):
+            axes.append(axis)
+    axes = np.array(axes).T
     angles = sorted({round(360.0 * k / n, 6) for n in SYMMETRY_ORDERS for k in range(1, n)})
     need = (1 - conf.ambiguity_margin) * best_fit["inlier_fraction"]
     found = []
@@ -622,13 +650,17 @@ def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similar
         for angle in angles:
             G = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix()
             turned = Similarity(best.scale, G @ best.R, G @ (best.t - centre) + centre)
-            if fit_residuals(points, surfaces, turned, tau, margin, views)["inlier_fraction"] < 0.5 * need:
+            # A cheap look first, at five times the inlier distance: the turned start is only
+            # roughly right when the layout is nearly (not exactly) symmetric.
+            if fit_residuals(points, surfaces, turned, 5 * tau, margin, views)["inlier_fraction"] < 0.5 * need:
                 continue
-            sim, _ = similarity_icp(points, surfaces, turned, conf.icp_iterations, tau, 0.1 * size, views=views)
+            sim, _ = similarity_icp(points, surfaces, turned, conf.alternative_iterations, tau, 0.1 * size,
+                                    views=views)
             fit = fit_residuals(points, surfaces, sim, tau, margin, views)
             away = rotation_angle_deg(sim.R, best.R)
-            if fit["inlier_fraction"] >= need and away > 1.0 and \
-                    all(rotation_angle_deg(sim.R, f["similarity"].R) > 1.0 for f in found):
+            # Within 5 degrees it is the best one again, not yet converged.
+            if fit["inlier_fraction"] >= need and away > 5.0 and \
+                    all(rotation_angle_deg(sim.R, f["similarity"].R) > 5.0 for f in found):
                 found.append({"axis": axis.tolist(), "turn_deg": angle, "rotation_from_best_deg": away,
                               "inlier_fraction": fit["inlier_fraction"], "rms": fit["rms"], "similarity": sim})
     return found
@@ -813,7 +845,8 @@ def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_p
                  step_px: float = 0.5, nearest: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """For each image point uv (M, 2) and unit image normal (M, 2): the signed offset (M,)
     along the normal, within +-radius_px, of an intensity step of `image` (H, W, float,
-    pixel centres at +0.5, bilinear), refined to sub-sample precision by a parabola
+    pixel centres at +0.5, bicubic: bilinear biases the peak towards the samples by up
+    to 0.2 px), refined to sub-sample precision by a parabola
     through the peak of |dI/dn| (the moving-edges search of Bouthemy 1989, as in model-
     based trackers such as ViSP), and the step's strength (M,). The step is the
     strongest in the window, or with `nearest` the local maximum nearest to the
@@ -824,7 +857,7 @@ def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_p
     k = np.arange(-radius_px, radius_px + 1e-9, step_px)
     pos = uv[:, None, :] + k[None, :, None] * normal[:, None, :] - 0.5
     vals = cv2.remap(image.astype(np.float32), pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                     cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
     grad = np.abs(vals[:, 2:] - vals[:, :-2])
     if nearest:
         peak = np.zeros_like(grad, dtype=bool)

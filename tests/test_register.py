@@ -1,0 +1,256 @@
+"""Stage register on synthetic scenes with known truth: the similarity sfm -> mesh found
+with no initial guess, its failure modes (symmetric layouts, wrong meshes) and the
+kernels it is built from, each against an independent reference named in the test."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from fixtures.meshes import Card, cards_mesh, ellipsoid, icosphere, marker_cards, write_ply
+from pipeline.camera import Camera, project, save_cameras
+from pipeline.capture import load_capture
+from pipeline.errors import CaptureError, StageError
+from stages import register
+from stages.register import (
+    Conf, DistanceGrid, Similarity, edge_offsets, fit_residuals, load_surfaces, mesh_edges, register_points,
+    rotation_angle_deg, sample_surface, shading_fit, similarity_icp, verify_fit,
+)
+
+TOL = {
+    # Noiseless closed-form identities: float64 rounding on pixel coordinates of ~100.
+    "projection_px": 1e-9,
+    # Area sampling: 40000 draws, binomial standard deviation of the fraction 0.0022: 5 sigma.
+    "area_fraction": 0.011,
+    # DistanceGrid is exact on the grid: the lookup is at most one cell diagonal (sqrt 3 cells) off.
+    "grid_cells": np.sqrt(3.0),
+    # Registration from noisy points (noise 0.1% of the object size, 10% outliers): measured
+    # 0.005-0.02 deg, 2e-4 relative scale, 3e-4 of the size in translation; 5-10x margin.
+    "rotation_deg": 0.1,
+    "scale_rel": 2e-3,
+    "translation_frac": 2e-3,
+    # Edge search on a box-filtered, blurred step: bilinear sampling and parabola peak
+    # interpolation are biased by < 0.05 px.
+    "edge_px": 0.05,
+    # R^2 by nnls against numpy's closed-form correlation.
+    "r2": 1e-9,
+}
+
+
+def scene(tmp_path: Path, sizes=(0.95, 0.75, 0.0, 0.6, 0.0, 0.0)):
+    """A sphere of radius 1 above a ring of up to six marker cards (the fixtures' layout,
+    size 0 leaves a card out): by default three unequal cards at 0, 60 and 180 degrees,
+    a layout without rotational symmetry."""
+    rng = np.random.default_rng(0)
+    cards = marker_cards(rng, 6, 1.85, 0.95, -1.08, texture_px=8)
+    cards = [Card(_scaled(c, s / 0.95), c.texture) for c, s in zip(cards, sizes) if s > 0]
+    obj, ctx = tmp_path / "object.ply", tmp_path / "markers.ply"
+    write_ply(obj, icosphere(1.0, 3))
+    write_ply(ctx, cards_mesh(cards))
+    return obj, ctx
+
+
+def _scaled(card: Card, factor: float) -> np.ndarray:
+    m = card.to_world.copy()
+    m[:2, :2] *= factor
+    return m
+
+
+def sfm_points(surfaces, rng, n=1000, object_share=0.3, noise=0.001, outliers=0.1):
+    """Points seen from above, as COLMAP finds them on the fixtures: most on the textured
+    cards, `object_share` on the object's upper half; Gaussian noise (a fraction of the
+    object size) and uniform outliers; and each point's direction towards its cameras."""
+    q, nrm, geom = surfaces.closest(surfaces.samples)
+    up = nrm[:, 2] > -0.2
+    on_object = np.isin(geom, surfaces.object_ids)
+    pick = np.concatenate([
+        rng.choice(np.flatnonzero(up & on_object), int(object_share * n), replace=False),
+        rng.choice(np.flatnonzero(up & ~on_object), n - int(object_share * n), replace=False)])
+    pts = surfaces.samples[pick] + rng.normal(0, noise * surfaces.object_size, (len(pick), 3))
+    views = nrm[pick] + np.array([0, 0, 0.5])
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    bad = rng.uniform(pts.min(0) - 1, pts.max(0) + 1, (int(outliers * len(pts)), 3))
+    bad_views = rng.normal(size=bad.shape)
+    return np.concatenate([pts, bad]), np.concatenate([views, bad_views / np.linalg.norm(bad_views, axis=1)[:, None]])
+
+
+def to_sfm(points, views, truth: Similarity):
+    """Mesh-frame points and directions -> the SfM frame of x_mesh = s R x_sfm + t."""
+    return (points - truth.t) @ truth.R / truth.scale, views @ truth.R
+
+
+def random_similarity(seed: int) -> Similarity:
+    return Similarity(0.37, Rotation.random(random_state=seed).as_matrix(), np.array([2.0, -1.0, 5.0]))
+
+
+def test_sample_surface_is_area_proportional():
+    # Closed form: two triangles of areas 0.5 and 1.5 get 1/4 and 3/4 of the samples.
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [3, 0, 0], [6, 0, 0], [3, 1, 0]], float)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    pts, nrm = sample_surface(v, f, 40000, np.random.default_rng(1))
+    first = pts[:, 0] < 1.5
+    assert abs(first.mean() - 0.25) < TOL["area_fraction"]
+    assert np.all(pts[first].sum(axis=1) <= 1 + 1e-12) and np.allclose(nrm, [0, 0, 1])
+
+
+def test_similarity_moves_cameras_without_changing_projections():
+    # Identity: a similarity applied to the world and the camera leaves every pixel where it was.
+    rng = np.random.default_rng(2)
+    sim = random_similarity(3)
+    R_cam = Rotation.random(random_state=4).as_matrix()
+    t_cam = np.array([0.1, -0.2, 4.0])
+    x = rng.normal(size=(50, 3))
+    params = [300.0, 300.0, 160.0, 120.0]
+    before = project("PINHOLE", params, x @ R_cam.T + t_cam)
+    R2, t2 = sim.camera(R_cam, t_cam)
+    after = project("PINHOLE", params, sim.apply(x) @ R2.T + t2)
+    assert np.abs(after - before).max() < TOL["projection_px"]
+
+
+def test_distance_grid_against_kdtree():
+    # Reference: scipy's exact nearest-neighbour distances to the same samples.
+    rng = np.random.default_rng(5)
+    samples = rng.normal(size=(3000, 3))
+    samples /= np.linalg.norm(samples, axis=1, keepdims=True)
+    grid = DistanceGrid(samples, cells=64)
+    q = rng.uniform(-1.2, 1.2, (2000, 3))
+    d, off, _ = grid.lookup(q, cap=10.0)
+    ref = cKDTree(samples).query(q)[0]
+    assert np.abs(d - ref).max() < TOL["grid_cells"] * grid.cell
+    assert np.abs(np.linalg.norm(off, axis=1) - ref).max() < 2 * TOL["grid_cells"] * grid.cell
+
+
+def test_icp_recovers_a_perturbed_similarity(tmp_path):
+    obj, ctx = scene(tmp_path)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    rng = np.random.default_rng(6)
+    pts, views = sfm_points(surfaces, rng)
+    truth = random_similarity(7)
+    sfm, sfm_views = to_sfm(pts, views, truth)
+    start = Similarity(truth.scale * 1.05, Rotation.from_rotvec([0.03, -0.04, 0.02]).as_matrix() @ truth.R,
+                       truth.t + 0.05 * surfaces.object_size)
+    size = surfaces.object_size
+    sim, info = similarity_icp(sfm, surfaces, start, Conf().icp_iterations, 0.01 * size, 0.1 * size, views=sfm_views)
+    assert rotation_angle_deg(sim.R, truth.R) < TOL["rotation_deg"]
+    assert abs(sim.scale / truth.scale - 1) < TOL["scale_rel"]
+    assert np.linalg.norm(sim.t - truth.t) / size < TOL["translation_frac"]
+
+
+def test_register_points_without_initial_guess(tmp_path):
+    obj, ctx = scene(tmp_path)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    pts, views = sfm_points(surfaces, np.random.default_rng(8))
+    truth = random_similarity(9)
+    sfm, sfm_views = to_sfm(pts, views, truth)
+    sim, fit = register_points(sfm, surfaces, Conf(), sfm_views)
+    size = surfaces.object_size
+    assert rotation_angle_deg(sim.R, truth.R) < TOL["rotation_deg"]
+    assert abs(sim.scale / truth.scale - 1) < TOL["scale_rel"]
+    assert np.linalg.norm(sim.t - truth.t) / size < TOL["translation_frac"]
+    assert fit["alternatives"] == []  # unequal cards: no symmetric alternative
+    assert verify_fit(fit, size, Conf(), "test") == []
+
+
+def test_symmetric_layout_is_reported(tmp_path):
+    # Six equal cards around a sphere: turns of 60 degrees about z fit as well.
+    obj, ctx = scene(tmp_path, sizes=(0.95,) * 6)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    pts, views = sfm_points(surfaces, np.random.default_rng(10))
+    truth = random_similarity(11)
+    sfm, sfm_views = to_sfm(pts, views, truth)
+    _, fit = register_points(sfm, surfaces, Conf(), sfm_views)
+    turns = sorted(round(a["rotation_from_best_deg"] / 60.0) for a in fit["alternatives"])
+    assert turns and set(turns) <= {1, 2, 3}
+    for a in fit["alternatives"]:
+        assert abs(a["rotation_from_best_deg"] - 60.0 * round(a["rotation_from_best_deg"] / 60.0)) < 1.0
+        assert abs(abs(np.asarray(a["axis"]) @ [0, 0, 1]) - 1) < 1e-3
+
+
+def test_wrong_object_mesh_is_refused(tmp_path):
+    # Points from the sphere, registered against an ellipsoid in its place.
+    obj, ctx = scene(tmp_path)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    pts, views = sfm_points(surfaces, np.random.default_rng(12), outliers=0.0)
+    wrong = tmp_path / "wrong.ply"
+    write_ply(wrong, ellipsoid((1.3, 0.8, 0.7), 3))
+    wrong_surfaces = load_surfaces(wrong, (ctx,), samples=20000)
+    size = wrong_surfaces.object_size
+    identity = Similarity(1.0, np.eye(3), np.zeros(3))
+    fit = fit_residuals(pts, wrong_surfaces, identity, 0.01 * size, 0.1 * size, views)
+    with pytest.raises(StageError, match="do not lie on the object mesh|does not fit"):
+        verify_fit(fit, size, Conf(), "test")
+    # ... and the right mesh passes the same check (the helper can also say yes).
+    size = surfaces.object_size
+    assert verify_fit(fit_residuals(pts, surfaces, identity, 0.01 * size, 0.1 * size, views), size, Conf(), "t") == []
+
+
+def test_shading_fit_is_the_squared_correlation():
+    # Reference: numpy's Pearson correlation; with one predictor and a positive slope the
+    # non-negative least-squares R^2 is r^2; a negative slope is clamped to 0.
+    rng = np.random.default_rng(13)
+    x = rng.normal(size=500)
+    y = 2.0 * x + rng.normal(size=500)
+    r = np.corrcoef(x, y)[0, 1]
+    assert abs(shading_fit(y, x[:, None]) - r * r) < TOL["r2"]
+    assert shading_fit(-y, x[:, None]) < TOL["r2"]
+
+
+def test_edge_offsets_find_a_subpixel_step():
+    # Closed form: a vertical step at x = 40.3, box-filtered over each pixel (what a
+    # renderer's pixel integral gives) and blurred by sigma = 1 px as register does; the
+    # derivative is then symmetric about the edge. Searched from x = 38.5 and 41.8.
+    import cv2
+
+    h, w, edge = 20, 80, 40.3
+    left = np.arange(w)[None, :].astype(float)
+    frac = np.clip(left + 1 - edge, 0, 1)  # covered part of each pixel [j, j+1)
+    image = cv2.GaussianBlur(np.repeat(0.2 + 0.6 * frac, h, axis=0).astype(np.float32), (0, 0), 1.0)
+    uv = np.array([[38.5, 10.5], [41.8, 5.5]])
+    normal = np.array([[1.0, 0.0], [1.0, 0.0]])
+    offset, strength = edge_offsets(image, uv, normal, 4.0)
+    assert np.abs(uv[:, 0] + offset - edge).max() < TOL["edge_px"]
+    assert np.all(strength > 0)
+
+
+def test_mesh_edges_of_a_square():
+    # A square of two triangles: four boundary edges (one face) and one shared diagonal.
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    e = mesh_edges([(v, np.array([[0, 1, 2], [0, 2, 3]]))])
+    boundary = np.isnan(e.n2[:, 0])
+    assert boundary.sum() == 4 and (~boundary).sum() == 1
+    assert np.allclose(e.n1, [0, 0, 1])
+
+
+def given_capture(tmp_path: Path, entries: list[str]) -> Path:
+    root = tmp_path / "cap"
+    (root / "photos").mkdir(parents=True)
+    for name in ("a", "b"):
+        (root / "photos" / f"{name}.dng").write_bytes(b"")
+    write_ply(root / "object.ply", icosphere(1.0, 1))
+    cams = [Camera(p, "PINHOLE", 320, 240, [300, 300, 160, 120], np.eye(3).tolist(), [0, 0, 5]) for p in entries]
+    save_cameras(root / "poses.json", cams)
+    (root / "capture.toml").write_text('[poses]\npath = "poses.json"\n')
+    return root
+
+
+def test_given_poses_are_validated_and_copied(tmp_path):
+    cap = load_capture(given_capture(tmp_path, ["photos/b.dng", "photos/a.dng"]))
+    result = register.run(Conf(), cap, tmp_path / "out")
+    assert result.counts == {"photos": 2, "registered": 2}
+    from pipeline.camera import load_cameras
+
+    assert [c.photo for c in load_cameras(tmp_path / "out" / "cameras.json")] == ["photos/a.dng", "photos/b.dng"]
+
+
+def test_given_poses_missing_a_photo_are_refused(tmp_path):
+    cap = load_capture(given_capture(tmp_path, ["photos/a.dng"]))
+    with pytest.raises(CaptureError, match="photos/b.dng"):
+        register.run(Conf(), cap, tmp_path / "out")
+
+
+def test_unknown_option_is_refused(tmp_path):
+    cap = load_capture(given_capture(tmp_path, ["photos/a.dng", "photos/b.dng"]))
+    with pytest.raises(CaptureError, match="pose_refinement"):
+        register.run(Conf(pose_refinement="magic"), cap, tmp_path / "out")
