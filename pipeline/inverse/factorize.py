@@ -149,6 +149,7 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     BRDF fit under that map refines kd, ks, alpha and ior. Returns the factorization
     and the profile (roughness, GCV) for the record.
     """
+    from scipy.linalg import cho_factor, cho_solve
     from scipy.optimize import minimize_scalar
 
     from .lighting_fit import _diffuse_design, _specular_design
@@ -185,11 +186,11 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
                 rho = math.exp(log_rho)
                 g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
                 r = r_d[c] + rho * r_s
-                chol = np.linalg.cholesky(g + lam_c * np.eye(len(g)))
-                y = np.linalg.solve(chol, r)
-                return btb[c] - float(y @ y)
+                factor = cho_factor(g + lam_c * np.eye(len(g)), lower=True, check_finite=False)
+                return btb[c] - float(r @ cho_solve(factor, r, check_finite=False))
 
-            res = minimize_scalar(penalized, bounds=(-6.0, 1.0), method="bounded", options={"xatol": 0.03})
+            # rho only orders the roughness profile; the final BRDF fit refines ks, so 10 % will do.
+            res = minimize_scalar(penalized, bounds=(-6.0, 1.0), method="bounded", options={"xatol": 0.1})
             rho = math.exp(res.x)
             g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
             gcv, lam = _gcv_ridge(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)

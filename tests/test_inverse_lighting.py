@@ -1,0 +1,76 @@
+"""Lighting from known BRDF (pipeline.inverse.lighting_fit) and the factorization
+(pipeline.inverse.factorize), on brute-force samples (pipeline.reflect.brute) under a
+real map; SH truth from pipeline.reflect.sh.sh_project_latlong of the same map."""
+
+import numpy as np
+import pytest
+
+from pipeline.inverse.basis import downsample_latlong
+from pipeline.inverse.factorize import _gcv_ridge, profile_factorize
+from pipeline.inverse.lighting_fit import fit_lighting
+from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
+from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.microfacet import Material
+from pipeline.reflect.sh import sh_project_latlong
+
+TOL = {
+    "gcv": 1e-8,             # eigen-space GCV vs explicit ridge solves (round-off)
+    "sh2_known_brdf": 0.05,  # order <= 2 lighting, known BRDF, 1 % noise (issue 7: 5 %)
+    "kd_unknown": 0.02,      # factorization, after the best per-channel scale (issue 7)
+    "roughness_unknown": 0.05,
+    "sh2_unknown": 0.05,
+}
+MAP_H = 16
+
+
+@pytest.fixture(scope="module")
+def sunset():
+    return downsample_latlong(load_envmap("/work/shared/lighting/sunset.exr"), MAP_H, 2 * MAP_H)
+
+
+def test_gcv_matches_explicit_ridge():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(60, 8)) @ np.diag(np.logspace(0, -4, 8))
+    b = a @ rng.normal(size=8) + rng.normal(0, 0.01, 60)
+    g, r, btb = a.T @ a, a.T @ b, float(b @ b)
+    score, lam = _gcv_ridge(g, r, btb, 60, 40)
+    x = np.linalg.solve(g + lam * np.eye(8), r)
+    hat = a @ np.linalg.solve(g + lam * np.eye(8), a.T)
+    explicit = np.sum((b - a @ x) ** 2) / (60 - np.trace(hat)) ** 2
+    assert abs(score - explicit) <= TOL["gcv"] * explicit
+
+
+def test_lighting_from_known_brdf(sunset):
+    true_sh = sh_project_latlong(sunset, 8)
+    # Diffuse object: order 2 determined, not beyond.
+    mat_d = Material(kd=(0.6, 0.5, 0.4), ks=(0.0, 0.0, 0.0), model="lambert")
+    s, _ = synthetic_samples(sunset, mat_d, SyntheticScene(n_samples=1500, map_height=MAP_H, noise=0.01, seed=1))
+    kd = np.broadcast_to(np.array(mat_d.kd), (len(s), 3))
+    fit_d = fit_lighting(s, kd, np.zeros(3), None, None, np.ones(len(s)))
+    rel = np.linalg.norm(fit_d.sh[:9] - true_sh[:9], axis=0) / np.linalg.norm(true_sh[:9], axis=0)
+    assert np.all(rel < TOL["sh2_known_brdf"]), rel
+    assert fit_d.identifiable_order <= 2
+    # Glossy object: the highlights determine higher orders.
+    mat_s = Material(kd=(0.3, 0.25, 0.2), ks=(0.3, 0.3, 0.3), roughness=0.1, ior=1.5)
+    s2, _ = synthetic_samples(sunset, mat_s, SyntheticScene(n_samples=1500, map_height=MAP_H, noise=0.01, seed=2))
+    kd2 = np.broadcast_to(np.array(mat_s.kd), (len(s2), 3))
+    fit_s = fit_lighting(s2, kd2, np.array(mat_s.ks), 0.1, 1.5, np.ones(len(s2)))
+    rel2 = np.linalg.norm(fit_s.sh[:9] - true_sh[:9], axis=0) / np.linalg.norm(true_sh[:9], axis=0)
+    assert np.all(rel2 < TOL["sh2_known_brdf"]), rel2
+    assert fit_s.identifiable_order > 2
+    assert np.all(fit_s.radiance >= 0)
+
+
+def test_factorization_recovers_up_to_channel_scale(sunset):
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
+    s, _ = synthetic_samples(sunset, mat, SyntheticScene(n_samples=1500, map_height=MAP_H, noise=0.01, seed=3))
+    fac, profile = profile_factorize(s)
+    true_sh = sh_project_latlong(sunset, 8)
+    scale = true_sh[0] / fac.lighting.sh[0]  # best per-channel scale via the lighting's DC
+    np.testing.assert_allclose(fac.brdf.kd[0] / scale, mat.kd, rtol=TOL["kd_unknown"])
+    assert abs(fac.brdf.roughness / mat.roughness - 1) < TOL["roughness_unknown"]
+    rel = np.linalg.norm(fac.lighting.sh[:9] * scale - true_sh[:9], axis=0) / np.linalg.norm(true_sh[:9], axis=0)
+    assert np.all(rel < TOL["sh2_unknown"]), rel
+    # The profile has an interior minimum (the roughness is determined, not at a bound).
+    best = min(profile, key=lambda p: p["gcv"])
+    assert min(p["roughness"] for p in profile) < best["roughness"] < max(p["roughness"] for p in profile)
