@@ -111,6 +111,11 @@ class Conf:
     it sets how much the mesh's outlines count against COLMAP's tracks."""
     joint_feature_sigma_px: float = 0.5
     """Noise of a feature position in the joint adjustment (pixels)."""
+    edge_fine_px: float = 1.0
+    """Tukey constant of the fine edge iterations (pixels): offsets beyond it are ignored."""
+    min_contour_agreement: float = 0.5
+    """Refuse the registration (wrong object mesh) when, in the median photo, fewer of the
+    object's contour samples than this find an intensity edge within edge_fine_px."""
     max_edge_rms_px: float = 1.0
     """An edge refinement whose final RMS offset exceeds this is not used for that camera (warning)."""
     seed: int = 0
@@ -918,6 +923,9 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         r, w = edge_weights(offset, strength, group, np.einsum("ij,ij->i", uv, tangent), c)
         rim = contour_sign(cam, pts, outward, uv, normal)
         rms = float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-12)))
+        contour = group < 0
+        if contour.any():
+            info["contour_agreement"] = float(np.mean(w[contour] > 0))
         if it == 0:
             info.update(rms_px_before=rms, samples_before=int(np.sum(w > 0)))
         info.update(rms_px_after=rms, samples_after=int(np.sum(w > 0)), iterations=it + 1)
@@ -1058,7 +1066,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     from stages.pose import read_linear_view
 
     edges = mesh_edges([read_mesh(capture.mesh)] + [read_mesh(p) for p in capture.context])
-    before, after, moved_deg, warnings, refined = [], [], [], [], []
+    before, after, moved_deg, warnings, refined, agreement = [], [], [], [], [], []
     for img in recon.images.values():
         if not img.has_pose:
             continue
@@ -1076,7 +1084,10 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
         pose = img.cam_from_world()
         camera = Camera(img.name, cam.model.name, cam.width, cam.height, list(cam.params),
                         pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
-        new, info = refine_camera_to_edges(camera, image, edges, surfaces, conf.edge_iterations, conf.edge_radius_px)
+        new, info = refine_camera_to_edges(camera, image, edges, surfaces, conf.edge_iterations, conf.edge_radius_px,
+                                           conf.edge_fine_px)
+        if "contour_agreement" in info:
+            agreement.append(info["contour_agreement"])
         if "failed" in info or info["rms_px_after"] > conf.max_edge_rms_px:
             why = info.get("failed") or f"RMS offset {info['rms_px_after']:.2f} px > {conf.max_edge_rms_px} px"
             warnings.append(f"edge refinement of {img.name} not used: {why}")
@@ -1084,6 +1095,12 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
         before.append(info["rms_px_before"])
         after.append(info["rms_px_after"])
         refined.append((img, camera, new, image))
+    if agreement and np.median(agreement) < conf.min_contour_agreement:
+        raise StageError(
+            f"registration: the object's silhouette in the photos does not match {capture.mesh}: after fitting "
+            f"each camera to the meshes' edges, only a median {np.median(agreement):.2f} of the contour samples "
+            f"find an intensity edge within {conf.edge_fine_px} px (need {conf.min_contour_agreement}; per photo "
+            f"{np.round(agreement, 2).tolist()}). Is it the mesh of the object photographed?")
     joint = {}
     if conf.joint_adjustment and len(refined) >= 2:
         index = {img.image_id: k for k, (img, _, _, _) in enumerate(refined)}
@@ -1104,6 +1121,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
         moved_deg.append(rotation_angle_deg(new.rotation, camera.rotation))
         img.frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(new.rotation), new.translation)
     metrics = {"edge_refined": len(refined),
+               "contour_agreement": float(np.median(agreement)) if agreement else float("nan"),
                "edge_rms_px_before": float(np.median(before)) if before else float("nan"),
                "edge_rms_px_after": float(np.median(after)) if after else float("nan"),
                "edge_rotation_change_deg_max": float(max(moved_deg)) if moved_deg else 0.0}
