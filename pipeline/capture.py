@@ -8,13 +8,14 @@ naming capture.toml and the key.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import glob as globlib
 import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 from .errors import CaptureError
 
@@ -92,42 +93,108 @@ class CaptureConf:
     poses: PosesConf = field(default_factory=PosesConf)
     lighting: LightingConf = field(default_factory=LightingConf)
     material: MaterialConf = field(default_factory=MaterialConf)
+    stages: dict[str, Any] = field(default_factory=dict)
+    """Optional `[stages.<stage>]` tables of stage options (an extension of CAPTURE.md);
+    pipeline/run.py checks each against that stage's Conf, below presets and flags."""
 
 
-def _check_type(value: Any, annotation: Any, where: str) -> Any:
-    """Check `value` against a simple annotation; convert lists to tuples."""
+def _type_name(annotation: Any) -> str:
+    return getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
+
+
+def check_value(value: Any, annotation: Any, where: str) -> Any:
+    """`value` checked against `annotation`; lists become tuples, integral floats ints.
+
+    Supports the types a stage option uses: bool, int, float, str, Path, Literal,
+    Optional/Union, tuple[T, ...], fixed tuples, list[T], dict, Enum and nested
+    dataclasses (as tables, returned as checked dicts so that layers merge per key).
+    """
     origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if annotation is Any:
+        return value
+    if origin is typing.Literal:
+        if value not in args:
+            raise CaptureError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
     if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(annotation)
+        if value is None and type(None) in args:
+            return None
         errors = []
         for arg in args:
             if arg is type(None):
-                if value is None:
-                    return None
                 continue
             try:
-                return _check_type(value, arg, where)
+                return check_value(value, arg, where)
             except CaptureError as exc:
                 errors.append(str(exc))
         raise CaptureError(errors[0] if errors else f"{where}: unexpected value {value!r}")
-    if origin is tuple:
+    if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise CaptureError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
-        (item,) = [a for a in typing.get_args(annotation) if a is not Ellipsis]
-        return tuple(_check_type(v, item, f"{where}[{i}]") for i, v in enumerate(value))
-    if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise CaptureError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+            raise CaptureError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise CaptureError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
+            items = [check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        else:
+            item = args[0] if args else Any
+            items = [check_value(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or annotation is dict:
+        if not isinstance(value, dict):
+            raise CaptureError(f"{where}: expected a table, got {value!r}")
+        return dict(value)
+    if dataclasses.is_dataclass(annotation):
+        return check_options(annotation, value, where)
     if annotation is bool:
         if not isinstance(value, bool):
             raise CaptureError(f"{where}: expected true or false, got {value!r}")
         return value
+    if annotation is int:
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise CaptureError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CaptureError(f"{where}: expected a number, got {value!r}")
+        return float(value)
     if annotation is str:
         if not isinstance(value, str):
             raise CaptureError(f"{where}: expected a string, got {value!r}")
         return value
-    raise TypeError(f"unsupported annotation {annotation!r}")
+    if annotation is Path:
+        if not isinstance(value, (str, Path)):
+            raise CaptureError(f"{where}: expected a path string, got {value!r}")
+        return Path(value)
+    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+        try:
+            return value if isinstance(value, annotation) else annotation(value)
+        except ValueError:
+            valid = ", ".join(repr(m.value) for m in annotation)
+            raise CaptureError(f"{where}: {value!r} is not one of {valid}") from None
+    if isinstance(annotation, type) and isinstance(value, annotation):
+        return value
+    raise CaptureError(f"{where}: expected {_type_name(annotation)}, got {value!r}")
+
+
+def check_options(cls: type, data: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Check a (possibly partial) table of options for dataclass `cls`.
+
+    Returns the checked values (nested dataclasses as dicts). An unknown key names the
+    valid ones (stage options; capture.toml sections go through dataclass_from_dict).
+    """
+    if not isinstance(data, dict):
+        raise CaptureError(f"{where}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise CaptureError(
+            f"{where}: unknown option(s) {', '.join(unknown)}; valid options are {', '.join(names)}"
+        )
+    return {k: check_value(v, hints[k], f"{where}.{k}") for k, v in data.items()}
 
 
 def dataclass_from_dict(cls: type, data: dict[str, Any], where: str):
@@ -151,7 +218,7 @@ def dataclass_from_dict(cls: type, data: dict[str, Any], where: str):
         if dataclasses.is_dataclass(hint):
             kwargs[name] = dataclass_from_dict(hint, value, f"{where} [{name}]".replace("] [", "."))
         else:
-            kwargs[name] = _check_type(value, hint, f"{where} {name}")
+            kwargs[name] = check_value(value, hint, f"{where} {name}")
     return cls(**kwargs)
 
 

@@ -41,9 +41,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from . import __version__
-from .capture import (
-    Capture, CaptureConf, MATERIAL_MODELS, dataclass_from_dict, find_views, inside, load_capture,
-)
+from .capture import Capture, check_options, load_capture
 from .errors import CaptureError, StageError
 from .files import read_json, write_json
 from .stage import StageResult, fingerprint, up_to_date, write_record
@@ -94,106 +92,6 @@ def stage_module(name: str) -> types.ModuleType:
 
 # ---------------------------------------------------------------------------
 # Option values checked against a dataclass's field types
-
-
-def _type_name(annotation: Any) -> str:
-    return getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
-
-
-def _coerce(value: Any, annotation: Any, where: str) -> Any:
-    """`value` checked against `annotation`; lists become tuples, integral floats ints.
-
-    Supports the types a stage option uses: bool, int, float, str, Path, Literal,
-    Optional/Union, tuple[T, ...], fixed tuples, list[T], dict, Enum and nested
-    dataclasses (as tables, returned as checked dicts so that layers merge per key).
-    """
-    origin = typing.get_origin(annotation)
-    args = typing.get_args(annotation)
-    if annotation is Any:
-        return value
-    if origin is typing.Literal:
-        if value not in args:
-            raise CaptureError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(value, arg, where)
-            except CaptureError as exc:
-                errors.append(str(exc))
-        raise CaptureError(errors[0] if errors else f"{where}: unexpected value {value!r}")
-    if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise CaptureError(f"{where}: expected a list, got {value!r}")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise CaptureError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
-            items = [_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
-        else:
-            item = args[0] if args else Any
-            items = [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(items) if origin is tuple else items
-    if origin is dict or annotation is dict:
-        if not isinstance(value, dict):
-            raise CaptureError(f"{where}: expected a table, got {value!r}")
-        return dict(value)
-    if dataclasses.is_dataclass(annotation):
-        return check_options(annotation, value, where)
-    if annotation is bool:
-        if not isinstance(value, bool):
-            raise CaptureError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if annotation is int:
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise CaptureError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise CaptureError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if annotation is str:
-        if not isinstance(value, str):
-            raise CaptureError(f"{where}: expected a string, got {value!r}")
-        return value
-    if annotation is Path:
-        if not isinstance(value, (str, Path)):
-            raise CaptureError(f"{where}: expected a path string, got {value!r}")
-        return Path(value)
-    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
-        try:
-            return value if isinstance(value, annotation) else annotation(value)
-        except ValueError:
-            valid = ", ".join(repr(m.value) for m in annotation)
-            raise CaptureError(f"{where}: {value!r} is not one of {valid}") from None
-    if isinstance(annotation, type) and isinstance(value, annotation):
-        return value
-    raise CaptureError(f"{where}: expected {_type_name(annotation)}, got {value!r}")
-
-
-def check_options(cls: type, data: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """Check a (possibly partial) table of options for dataclass `cls`.
-
-    Returns the checked values (nested dataclasses as dicts). An unknown key names the
-    valid ones. pipeline.capture.dataclass_from_dict does the same for capture.toml,
-    but stage options also need int, Literal and fixed-length tuples.
-    """
-    if not isinstance(data, dict):
-        raise CaptureError(f"{where}: expected a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise CaptureError(
-            f"{where}: unknown option(s) {', '.join(unknown)}; valid options are {', '.join(names)}"
-        )
-    return {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
 
 
 def _build(cls: type, base: Any, values: Mapping[str, Any]) -> Any:
@@ -305,91 +203,17 @@ def check_preset(preset: str | None, modules: Mapping[str, types.ModuleType]) ->
 # The capture, with its [stages] option tables
 
 
-def _capture_knows_stages() -> bool:
-    return "stages" in {f.name for f in dataclasses.fields(CaptureConf)}
-
-
 def load_capture_and_options(data_dir: str | Path) -> tuple[Capture, dict[str, dict[str, Any]]]:
-    """The validated capture and its capture.toml `[stages.<stage>]` option tables.
-
-    pipeline/capture.py does not know the `[stages]` table yet (it refuses unknown
-    tables, rightly); until it does, a capture.toml that has one is validated here by
-    `_load_capture_private`, which follows pipeline.capture.load_capture step by step.
-    """
-    root = Path(data_dir)
-    path = root / "capture.toml"
-    raw: dict[str, Any] = {}
-    if path.is_file():
-        try:
-            raw = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError:
-            raw = {}  # load_capture reports the decode error with its position
-    tables = raw.get("stages", {})
-    if "stages" not in raw or _capture_knows_stages():
-        capture = load_capture(root)
-    else:
-        capture = _load_capture_private(root, {k: v for k, v in raw.items() if k != "stages"})
-    if not isinstance(tables, dict):
-        raise CaptureError(f"{path} stages: expected tables [stages.<stage>], got {tables!r}")
+    """The validated capture and its capture.toml `[stages.<stage>]` option tables."""
+    capture = load_capture(data_dir)
+    path = Path(data_dir) / "capture.toml"
+    tables = capture.conf.stages
     for key, table in tables.items():
         if key not in STAGES:
             raise CaptureError(f"{path} [stages.{key}]: unknown stage {key!r}; the stages are {', '.join(STAGES)}")
         if not isinstance(table, dict):
             raise CaptureError(f"{path} [stages.{key}]: expected a table of options, got {table!r}")
     return capture, {k: dict(v) for k, v in tables.items()}
-
-
-def _load_capture_private(root: Path, raw: dict[str, Any]) -> Capture:
-    """pipeline.capture.load_capture for a capture.toml whose [stages] table was removed."""
-    path = root / "capture.toml"
-    if not root.is_dir():
-        raise CaptureError(f"{root}: not a directory; give the capture directory (see CAPTURE.md)")
-    conf = dataclass_from_dict(CaptureConf, raw, str(path))
-    if conf.material.model not in MATERIAL_MODELS:
-        raise CaptureError(
-            f"{path} [material] model: {conf.material.model!r} is not one of {', '.join(MATERIAL_MODELS)}"
-        )
-    if conf.material.textured not in ("auto", "true", "false"):
-        raise CaptureError(f"{path} [material] textured: {conf.material.textured!r} is not auto, true or false")
-    if conf.lighting.envmap and conf.lighting.probe:
-        raise CaptureError(f"{path} [lighting]: give envmap or probe, not both")
-    if (conf.camera.model is None) != (conf.camera.params is None):
-        raise CaptureError(f"{path} [camera]: give both model and params, or neither")
-    mesh = inside(root, conf.object.mesh, "[object] mesh")
-    if not mesh.is_file():
-        raise CaptureError(f"{mesh}: the object mesh is missing; set [object] mesh in capture.toml")
-    if mesh.suffix.lower() not in (".ply", ".obj"):
-        raise CaptureError(f"{mesh}: the object mesh must be PLY or OBJ")
-    context = tuple(inside(root, c, "[object] context") for c in conf.object.context)
-    for c in context:
-        if not c.is_file():
-            raise CaptureError(f"{c}: context mesh listed in capture.toml is missing")
-    views = find_views(root.resolve(), conf.photos.glob)
-    if not views:
-        raise CaptureError(
-            f"{root / conf.photos.glob}: no photos found; put RAW files in photos/ or set [photos] glob"
-        )
-
-    def existing(rel: str | None, what: str, is_ok: Callable[[Path], bool], noun: str) -> Path | None:
-        if not rel:
-            return None
-        p = inside(root, rel, what)
-        if not is_ok(p):
-            raise CaptureError(f"{p}: the {noun} named in capture.toml is missing")
-        return p
-
-    def optional_dir(rel: str) -> Path | None:
-        p = root.resolve() / rel
-        return p if p.is_dir() else None
-
-    return Capture(
-        root=root.resolve(), conf=conf, mesh=mesh, context=context, views=views,
-        envmap=existing(conf.lighting.envmap, "[lighting] envmap", Path.is_file, "lighting map"),
-        probe=existing(conf.lighting.probe, "[lighting] probe", Path.is_dir, "probe folder"),
-        poses=existing(conf.poses.path, "[poses] path", Path.is_file, "poses file"),
-        charuco=optional_dir("calib/charuco"), colorchecker=optional_dir("calib/colorchecker"),
-        flatfield=optional_dir("calib/flatfield"),
-    )
 
 
 # ---------------------------------------------------------------------------

@@ -547,10 +547,9 @@ def _relative(capture) -> str:
     return json.dumps(dataclasses.asdict(capture), default=str, sort_keys=True).replace(str(capture.root), "<root>")
 
 
-def test_private_capture_loader_matches_load_capture(tmp_path):
-    """Until pipeline/capture.py knows [stages], run.py validates such a capture.toml
-    itself: it must give the Capture that load_capture gives without the table, and the
-    same errors."""
+def test_stage_tables_leave_the_capture_unchanged(tmp_path):
+    """A capture.toml with [stages.*] tables gives the same capture as without them
+    (apart from the tables), and the same errors."""
     import shutil
 
     from pipeline.capture import load_capture
@@ -569,7 +568,8 @@ def test_private_capture_loader_matches_load_capture(tmp_path):
     reference = load_capture(plain)
     assert options == {"gather": {"budget": 5}}
     # The two captures live in different folders: compare with each root replaced by a token.
-    assert _relative(capture) == _relative(reference)
+    assert _relative(dataclasses.replace(capture, conf=dataclasses.replace(capture.conf, stages={}))) \
+        == _relative(reference)
     assert len(capture.views) == 2 and capture.charuco is not None and capture.poses is not None
     for bad, match in (("[material]\nmodel = 'phong'\n", "not one of auto"),
                        ("[object]\nmesh = '../x.ply'\n", "outside the capture"),
