@@ -78,7 +78,7 @@ def _render(size: tuple[int, int], views: int, spp: int, root: Path) -> tuple[Pa
 
 def _pipeline(cap: Path, out: Path) -> dict:
     """`python -m pipeline run` in a child process: its run.json, with the return code."""
-    cmd = [sys.executable, "-m", "pipeline", "-q", "run", str(cap), "--out", str(out), "--force", "--no-report"]
+    cmd = [sys.executable, "-m", "pipeline", "run", "-q", str(cap), "--out", str(out), "--force", "--no-report"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     data = read_json(out / "run.json") if (out / "run.json").is_file() else {}
     data["returncode"] = proc.returncode
@@ -171,6 +171,10 @@ def run(quick: bool = False, mode: str | None = None) -> list[dict]:
         totals.append((size[0] * size[1], _total(measured)))
     series.append(("pixels", totals))
     for label, pts in series:
+        pts = [(x, y) for x, y in pts if y > 0]  # a run that failed before any stage has no time
+        if len({x for x, _ in pts}) < 2:
+            rows.append({"series": label, "stage": "total", "fit": "fewer than 2 runs finished: no exponent"})
+            continue
         x, y = zip(*pts)
         b, a = power_law_fit(x, y)
         rows.append({"series": label, "stage": "total", "fit": f"total_s ~ {a:.3g} x^{b:.2f}",
