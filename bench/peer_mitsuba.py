@@ -32,7 +32,6 @@ The peer's trajectory is kept in its row: [wall s, CPU s, error %, loss] per Ada
 from __future__ import annotations
 
 import dataclasses
-import os
 import resource
 import time
 from dataclasses import dataclass
@@ -40,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.stability import LLVM19, SCRATCH, subset_capture, synthetic_capture
+from bench.stability import SCRATCH, subset_capture, synthetic_capture
 from fixtures.cases import CASES
 from pipeline.camera import load_cameras
 from pipeline.capture import load_capture
@@ -177,7 +176,6 @@ def run_peer(cap: Path, run_dir: Path, truth_material: dict, target_error: float
     """Adam on (R_d, R_s, alpha) until the parameter error reaches `target_error` or the budget ends."""
     from fixtures import mitsuba_scene as ms
 
-    os.environ.setdefault("DRJIT_LIBLLVM_PATH", LLVM19)
     t0, cpu0 = time.perf_counter(), _cpu_s()
     mi = ms.load_mitsuba("llvm_ad_rgb")
     import drjit as dr

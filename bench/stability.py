@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -39,7 +38,6 @@ from pipeline.score import ACCURACY_TARGETS, failures, score
 HERE = Path(__file__).resolve().parent
 SCRATCH = HERE / "out"
 """Scratch root for rendered captures and runs (bench/out/ is gitignored)."""
-LLVM19 = "/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"
 VARIANT = "llvm_ad_rgb"
 
 
@@ -82,7 +80,6 @@ def synthetic_capture(case: Case, root: Path, size: tuple[int, int] | None = Non
     stamp_path = cap / "bench_stamp.json"
     if truth_path.is_file() and stamp_path.is_file() and read_json(stamp_path) == json.loads(json.dumps(stamp)):
         return cap, truth_path
-    os.environ.setdefault("DRJIT_LIBLLVM_PATH", LLVM19)
     with _image_size(size, background_spp):
         generate.write_case(case, captures, truth_dir, root / "cache", VARIANT)
     if given_poses:
