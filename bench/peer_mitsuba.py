@@ -43,6 +43,7 @@ from bench.stability import SCRATCH, subset_capture, synthetic_capture
 from fixtures.cases import CASES
 from pipeline.camera import load_cameras
 from pipeline.capture import load_capture
+from pipeline.errors import CaptureError
 from pipeline.files import read_json, write_json
 from pipeline.reflect.latlong import load_envmap
 from pipeline.run import Options, run_pipeline
@@ -160,7 +161,8 @@ def _targets(run_dir: Path, cameras, margin: int):
         lin = read_linear(run_dir / "linear" / f"{name}.exr")
         maps = np.load(run_dir / "gather" / "maps" / f"{name}.npz")
         if float(maps["downscale"]) != 1.0:
-            raise ValueError(f"{run_dir}: the peer needs full-size linear photos (downscale 1)")
+            raise CaptureError(f"{run_dir / 'linear' / (name + '.exr')}: downscaled; the peer needs full-size "
+                               "linear photos (run linearize without max_size)")
         mask = maps["object"] & lin.mask & ~maps["edge"]
         rows, cols = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
         crop = (max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, cam.height),
