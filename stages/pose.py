@@ -80,7 +80,8 @@ class Conf:
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (deterministic runs)."""
     threads: int = -1
-    """Threads COLMAP may use (-1: all cores)."""
+    """Threads COLMAP's extraction and matching may use (-1: all cores); the mapper runs
+    on one, so that a run is reproducible."""
 
 
 PRESETS: dict[str, Conf] = {
@@ -342,7 +343,8 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
 
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = conf.seed
-    options.num_threads = conf.threads
+    # The mapper is deterministic only on one thread; it takes well under a second here.
+    options.num_threads = 1
     options.min_model_size = min(options.min_model_size, conf.min_registered)
     options.mapper.init_min_num_inliers = conf.init_min_inliers
     options.mapper.abs_pose_min_num_inliers = conf.abs_pose_min_inliers

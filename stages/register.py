@@ -97,9 +97,9 @@ class Conf:
     """Step 3 (see POSE_REFINEMENTS): "edges" fits each camera to the mesh edges in its
     photo, "surface" bundle-adjusts the poses with the surface-snapped points held
     fixed, "none" keeps COLMAP's poses under the similarity."""
-    edge_iterations: int = 10
+    edge_iterations: int = 12
     """Gauss-Newton iterations of the edge refinement per camera."""
-    edge_radius_px: float = 6.0
+    edge_radius_px: float = 10.0
     """Initial search radius of the edge refinement, pixels of the linear photos."""
     joint_adjustment: bool = True
     """After the per-camera edge fits, adjust all poses and sparse points together (edges

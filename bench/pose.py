@@ -1,0 +1,108 @@
+"""Benchmark of stages pose and register on a fixture capture: seconds per stage and per
+photo, against the rotation and camera-centre errors of the result (truth cameras of
+fixtures/truth/<capture>.json), for each feature-matching choice of pose and each pose
+refinement of register.
+
+    python -m bench.pose [--capture default] [--quick]
+
+`run(quick)` returns one row per (matcher, refinement): rot_mean_deg / rot_max_deg, the
+angle between estimated and true world-to-camera rotations; centre_mean_pct /
+centre_max_pct, the camera-centre distance in percent of the object size. A
+registration the stage refuses is a row with its error message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import load_cameras
+from pipeline.capture import load_capture
+from pipeline.errors import StageError
+from pipeline.files import read_json
+from stages import linearize, pose, register
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+MATCHERS = ("exhaustive", "sequential")
+REFINEMENTS = {
+    "none": register.Conf(pose_refinement="none"),
+    "surface_ba": register.Conf(pose_refinement="surface"),
+    "edges": register.Conf(joint_adjustment=False),
+    "edges+joint": register.Conf(),
+}
+
+
+def pose_errors(cameras_json: Path, truth: dict) -> dict:
+    """Rotation (deg) and centre (% of the object size) errors of a cameras.json."""
+    ref = {c["photo"]: c for c in truth["cameras"]}
+    rot, centre = [], []
+    for cam in load_cameras(cameras_json):
+        t = ref[cam.photo]
+        R = np.asarray(t["R"])
+        c = np.clip((np.trace(cam.rotation @ R.T) - 1) / 2, -1, 1)
+        rot.append(np.degrees(np.arccos(c)))
+        centre.append(100 * np.linalg.norm(cam.centre + R.T @ np.asarray(t["t"])) / truth["object_size"])
+    return {"rot_mean_deg": float(np.mean(rot)), "rot_max_deg": float(np.max(rot)),
+            "centre_mean_pct": float(np.mean(centre)), "centre_max_pct": float(np.max(centre))}
+
+
+def run(quick: bool = False, capture_name: str = "default") -> list[dict]:
+    data = FIXTURES / "captures" / capture_name
+    truth = read_json(FIXTURES / "truth" / f"{capture_name}.json")
+    capture = load_capture(data)
+    n = len(capture.views)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-pose-") as tmp:
+        base = Path(tmp) / "base"
+        t0 = time.perf_counter()
+        linearize.run(linearize.Conf(), capture, base)
+        t_linear = time.perf_counter() - t0
+        matchers = MATCHERS[:1] if quick else MATCHERS
+        refinements = {"edges+joint": REFINEMENTS["edges+joint"]} if quick else REFINEMENTS
+        for matcher in matchers:
+            out = Path(tmp) / matcher
+            shutil.copytree(base / "linear", out / "linear")
+            t0 = time.perf_counter()
+            pres = pose.run(dataclasses.replace(pose.Conf(), matcher=matcher), capture, out)
+            t_pose = time.perf_counter() - t0
+            for name, conf in refinements.items():
+                t0 = time.perf_counter()
+                row = {"capture": capture_name, "photos": n, "matcher": matcher, "refinement": name,
+                       "registered": pres.counts["registered"], "linearize_s": t_linear, "pose_s": t_pose,
+                       "pose_s_per_photo": t_pose / n,
+                       "extract_s": pres.metrics["seconds_extract"], "match_s": pres.metrics["seconds_match"],
+                       "map_s": pres.metrics["seconds_map"]}
+                try:
+                    rres = register.run(conf, capture, out, force=True)
+                except StageError as exc:
+                    row.update(register_s=time.perf_counter() - t0, error=str(exc)[:120])
+                    rows.append(row)
+                    continue
+                t_reg = time.perf_counter() - t0
+                row.update(register_s=t_reg, register_s_per_photo=t_reg / n, total_s=t_pose + t_reg,
+                           rms_pct_of_size=100 * rres.metrics["rms_fraction_of_size"],
+                           inlier_fraction=rres.metrics["inlier_fraction"])
+                row.update(pose_errors(out / "cameras.json", truth))
+                rows.append(row)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--capture", default="default", help="fixture capture name (fixtures/captures/<name>)")
+    parser.add_argument("--quick", action="store_true", help="one matcher and one refinement")
+    args = parser.parse_args(argv)
+    from bench.__main__ import print_table
+
+    print_table(f"pose ({args.capture})", run(args.quick, args.capture))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
