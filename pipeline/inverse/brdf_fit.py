@@ -154,7 +154,7 @@ class BrdfProblem:
         return b
 
 
-def _best_ior(problem: BrdfProblem, alpha: float, robust: np.ndarray, conf: BrdfFitConf) -> tuple[float, float]:
+def best_ior(problem: BrdfProblem, alpha: float, robust: np.ndarray, conf: BrdfFitConf) -> tuple[float, float]:
     res = minimize_scalar(lambda mu: problem.solve(alpha, mu, robust)[2], bounds=(conf.ior_min, conf.ior_max),
                           method="bounded", options={"xatol": 2e-3})
     # The bounded search never evaluates the ends; an ior at the bound is common (F flat in mu).
@@ -190,7 +190,7 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
 
     def outer(log_alpha: float) -> float:
         alpha = math.exp(log_alpha)
-        mu, rss = _best_ior(problem, alpha, robust, conf)
+        mu, rss = best_ior(problem, alpha, robust, conf)
         history.append((alpha, mu, rss))
         return rss
 
@@ -211,12 +211,12 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
         log_alpha = search(max(lo, c - 0.4), min(hi, c + 0.4), 3)
     for _ in range(conf.irls_iterations):
         alpha = math.exp(log_alpha)
-        mu, _ = _best_ior(problem, alpha, robust, conf)
+        mu, _ = best_ior(problem, alpha, robust, conf)
         kd, ks, _, _ = problem.solve(alpha, mu, robust)
         resid = problem.samples.radiance - problem.predict(kd, ks, alpha, mu)
         robust = robust_weights(resid, problem.w0, conf.robust_k)
         log_alpha = search(max(lo, log_alpha - 0.15), min(hi, log_alpha + 0.15), 3)
     alpha = math.exp(log_alpha)
-    mu, _ = _best_ior(problem, alpha, robust, conf)
+    mu, _ = best_ior(problem, alpha, robust, conf)
     kd, ks, rss, _ = problem.solve(alpha, mu, robust)
     return BrdfFit("lambert+beckmann", kd, ks, alpha, mu, rss, robust, len(history), history)

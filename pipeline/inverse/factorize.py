@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .basis import latlong_directions, latlong_solid_angles, sh_eval
-from .brdf_fit import BrdfFit, BrdfFitConf, BrdfProblem, fit_brdf
+from .brdf_fit import BrdfFit, BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
 from .forward import Environment, ForwardConf
 from .lighting_fit import AngularLightingFit, LightingFitConf, fit_diffuse_lighting, fit_lighting
 from .samples import SampleSet
@@ -135,6 +135,18 @@ def _gcv_ridge(g: np.ndarray, r: np.ndarray, btb: float, n: int, lambdas: int) -
     return float(score[i]), float(lams[i, 0])
 
 
+def fit_at_roughness(problem: BrdfProblem, roughness: float, bconf: BrdfFitConf) -> BrdfFit:
+    """kd, ks and ior at a fixed roughness (variable projection in ior, Cauchy IRLS)."""
+    robust = np.ones(len(problem.samples))
+    for it in range(bconf.irls_iterations + 1):
+        mu, _ = best_ior(problem, roughness, robust, bconf)
+        kd, ks, rss, _ = problem.solve(roughness, mu, robust)
+        if it < bconf.irls_iterations:
+            resid = problem.samples.radiance - problem.predict(kd, ks, roughness, mu)
+            robust = robust_weights(resid, problem.w0, bconf.robust_k)
+    return BrdfFit("lambert+beckmann", kd, ks, roughness, mu, rss, robust, bconf.irls_iterations + 1, [])
+
+
 def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bconf: BrdfFitConf = BrdfFitConf(),
                       conf: FactorizeConf = FactorizeConf(), ior: float = 1.5) -> tuple[Factorization, list]:
     """lambert+beckmann under unknown lighting by profiling the roughness.
@@ -216,7 +228,9 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     if samples.vis is not None:
         env = env.with_visibility(samples.vis)
     problem = BrdfProblem(env, samples, np.zeros(n, np.int64), 1, fconf)
-    fit = fit_brdf(problem, "lambert+beckmann", bconf, start=(best.roughness, ior))
+    # The roughness stays the profile's: refitting it under the pixelized lighting would
+    # trade lobe width against the basis's blockiness (measured: +28 % on a 12-row basis).
+    fit = fit_at_roughness(problem, best.roughness, bconf)
     light.radiance = radiance
     light.sh = (sh_eval(pdirs, conf.lighting.sh_order) * pom[:, None]).T @ radiance.reshape(-1, 3)
     light.sh_se = light.sh_se / np.maximum(mean, 1e-300)

@@ -95,7 +95,7 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
 class LightingFitConf:
     """Options of the lighting fit in the angular basis."""
 
-    height: int = 12
+    height: int = 16
     """Rows of the lat-long basis (pixels of 180/height degrees, constant radiance each)."""
     sh_order: int = 8
     """Order of the SH coefficients reported (and tested for identifiability)."""
