@@ -1274,7 +1274,7 @@ def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:
     if fit["object_region_points"] < conf.min_object_points:
         warnings.append(f"only {fit['object_region_points']} sparse points on or outside the object: its shape was "
                         f"not checked against the photos, only the context")
-    if fit["inside_object_points"] > fit["object_points"]:
+    if fit["inside_object_points"] >= conf.min_object_points and fit["inside_object_points"] > fit["object_points"]:
         warnings.append(f"{fit['inside_object_points']} sparse points lie inside the object mesh (and "
                         f"{fit['object_points']} on it): reflections on a glossy surface, or a mesh larger than the "
                         f"object; they were left out of the shape check")
