@@ -32,7 +32,7 @@ import numpy as np
 from pipeline.camera import Camera, check_model, intrinsic_matrix, load_cameras, project, save_cameras
 from pipeline.capture import Capture, load_capture
 from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_json, write_json
+from pipeline.files import read_json
 from pipeline.stage import StageResult, fingerprint, up_to_date, write_record
 
 log = logging.getLogger("pipeline.register")
