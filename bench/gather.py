@@ -9,14 +9,14 @@ over pixels with n.v >= 0.2 (the default grazing threshold).
 `python -m bench.gather [--quick | --size large]` prints the table; `run(quick)` returns
 its rows. trace_rays_per_s is per view with the camera's ray grid already built (the
 stage builds it once per distinct intrinsics; ray_grid_seconds is that cost). The stage
-runs in a child process: stage_peak_rss_mb is the largest child's peak resident memory
-(`--size large`: one 24 MP view).
+runs in a child process: stage_peak_rss_mb is its peak resident memory (Linux VmHWM;
+`--size large`: one 24 MP view).
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import re
 import subprocess
 import sys
 import tempfile
@@ -34,6 +34,8 @@ from pipeline.stage import StageResult
 from stages.gather import camera_ray_grid, trace_view
 from stages.linearize import LinearImage, write_linear
 
+_CHILD = ("import sys\nfrom stages.gather import main\nrc = main(sys.argv[1:])\n"
+          "print(*[line for line in open('/proc/self/status') if line.startswith('VmHWM')])\nsys.exit(rc)")
 PLANE = np.array([[-4, -4, -1.2], [4, -4, -1.2], [4, 4, -1.2], [-4, 4, -1.2]], float)
 PLANE_FACES = np.array([[0, 1, 2], [0, 2, 3]])
 
@@ -124,11 +126,14 @@ def run(quick: bool = False, size: str | None = None) -> list[dict]:
         del tr, grid
         with tempfile.TemporaryDirectory() as tmp:
             data, out = _write_capture(Path(tmp), cameras, mesh)
-            # The stage runs in a child process, so that its peak memory is its own.
+            # The stage runs in a child process, so that its peak memory is its own: the child
+            # reports its address space's high-water mark (Linux VmHWM; getrusage's maxrss of a
+            # child would include the parent's pages at fork time).
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "stages.gather", str(data), str(out), "--force"], check=True,
-                           stdout=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[1])
+            child = subprocess.run([sys.executable, "-c", _CHILD, str(data), str(out), "--force"], check=True,
+                                   capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
             stage_seconds = time.perf_counter() - t0
+            peak_kb = int(re.search(r"VmHWM:\s*(\d+)", child.stdout).group(1))
             result = StageResult.from_json(read_json(out / "gather" / "gather.json")["result"])
         gathered = result.counts["candidates"]
         rows.append({
@@ -140,7 +145,7 @@ def run(quick: bool = False, size: str | None = None) -> list[dict]:
             "stage_ratio": views * width * height / stage_seconds / o3d_rate,
             "shadow_rays_per_s": result.metrics["shadow_rays_per_second"],
             "max_normal_error_deg": error,
-            "stage_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+            "stage_peak_rss_mb": peak_kb / 1024,
         })
     return rows
 
