@@ -146,13 +146,14 @@ class Camera:
 
     def world_to_pixel(self, x_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (..., 3) -> pixel coordinates (..., 2) and depth z (...)."""
-        x_cam = x_world @ self.rotation.T + self.translation
+        # einsum, not matmul: numpy 2.4's (N,3)@(3,3) is ~10x slower on millions of rows.
+        x_cam = np.einsum("ij,...j->...i", self.rotation, x_world) + self.translation
         return project(self.model, self.params, x_cam), x_cam[..., 2]
 
     def pixel_rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (..., 2) -> world ray origin (3,) and unit directions (..., 3)."""
         d_cam = unproject(self.model, self.params, uv)
-        return self.centre, d_cam @ self.rotation
+        return self.centre, np.einsum("ji,...j->...i", self.rotation, d_cam)
 
     def scaled(self, factor: float) -> "Camera":
         """The same camera for an image downscaled by `factor` (>1 shrinks): focal lengths

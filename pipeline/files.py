@@ -94,7 +94,8 @@ def write_exr(
         raise ValueError(f"EXR compression {compression!r} is not one of {', '.join(EXR_COMPRESSIONS)}")
     import OpenImageIO as oiio
 
-    image = np.asarray(image, dtype=np.float32)
+    # OpenImageIO needs C-contiguous pixels (a fancy-indexed slice is not).
+    image = np.ascontiguousarray(image, dtype=np.float32)
     if image.ndim == 2:
         image = image[:, :, None]
     h, w, c = image.shape

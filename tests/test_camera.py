@@ -54,3 +54,13 @@ def test_cameras_json_refuses_wrong_param_count(tmp_path):
         '[{"photo": "a", "model": "PINHOLE", "width": 2, "height": 2, "params": [1, 2, 3]}]')
     with pytest.raises(CaptureError, match="PINHOLE takes 4 params"):
         load_cameras(tmp_path / "cameras.json")
+
+
+def test_pixel_rays_hit_the_points_that_project_there():
+    rot, _ = cv2.Rodrigues(np.array([0.3, 0.1, -0.2]))
+    cam = Camera("a", "OPENCV", 320, 240, [300, 310, 160, 120, -0.1, 0.01, 0.001, 0.0], rot.tolist(), [0.2, -0.1, 4.0])
+    pts = np.random.default_rng(1).normal(size=(100, 3))
+    uv, depth = cam.world_to_pixel(pts)
+    origin, dirs = cam.pixel_rays(uv)
+    along = (pts - origin) / np.linalg.norm(pts - origin, axis=-1, keepdims=True)
+    assert np.abs(dirs - along).max() < 1e-9 and (depth > 0).all()
