@@ -59,8 +59,13 @@ def test_cameras_json_refuses_wrong_param_count(tmp_path):
 def test_pixel_rays_hit_the_points_that_project_there():
     rot, _ = cv2.Rodrigues(np.array([0.3, 0.1, -0.2]))
     cam = Camera("a", "OPENCV", 320, 240, [300, 310, 160, 120, -0.1, 0.01, 0.001, 0.0], rot.tolist(), [0.2, -0.1, 4.0])
-    pts = np.random.default_rng(1).normal(size=(100, 3))
+    pts = np.random.default_rng(1).normal(size=(400, 3))
     uv, depth = cam.world_to_pixel(pts)
+    # Only points seen in the image: far outside it the distortion polynomial folds over
+    # and no camera model has a unique inverse there.
+    seen = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 320) & (uv[:, 1] >= 0) & (uv[:, 1] <= 240)
+    pts, uv, depth = pts[seen], uv[seen], depth[seen]
+    assert len(pts) > 50
     origin, dirs = cam.pixel_rays(uv)
     along = (pts - origin) / np.linalg.norm(pts - origin, axis=-1, keepdims=True)
     assert np.abs(dirs - along).max() < 1e-9 and (depth > 0).all()
