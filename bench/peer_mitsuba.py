@@ -62,12 +62,20 @@ class PeerConf:
     spp: int = 16
     """Samples per pixel of each forward and gradient pass (the tutorials use 4-32)."""
     learning_rate: float = 0.05
-    """Adam's step size, in parameter units (reflectances and alpha are all O(0.1-1)); the
-    tutorials' value for reflectance fits."""
+    """Adam's first step size, in parameter units (reflectances and alpha are all O(0.1-1));
+    the tutorials' value for reflectance fits."""
+    learning_rate_decay: float = 0.92
+    """Step size multiplier per Adam step: with a constant 0.05 Adam's steps keep alpha
+    oscillating by ~0.05 (25 % of 0.2) around its optimum (measured), so it decays."""
+    learning_rate_min: float = 0.005
+    """Floor of the decayed step size."""
     max_iterations: int = 200
     """Adam steps at most (each renders every view once)."""
-    max_seconds: float = 900.0
+    max_seconds: float = 1800.0
     """Wall-time budget of the peer, setup included."""
+    max_cpu_seconds: float = 400.0
+    """CPU-time budget of the peer (all threads), setup included: the budget that means
+    the same on a loaded machine."""
     blend_weight: float = 0.4
     """blendbsdf weight w: R_d = kd / (1 - w), R_s = ks / w stay in [0, 1] for kd <= 0.6, ks <= 0.4."""
     start_kd: float = 0.3
@@ -218,6 +226,7 @@ def run_peer(cap: Path, run_dir: Path, truth_material: dict, target_error: float
             dr.backward(loss)
             loss_total += float(loss.array[0]) if hasattr(loss, "array") else float(loss)
         opt.step()
+        opt.set_learning_rate(max(conf.learning_rate * conf.learning_rate_decay ** (it + 1), conf.learning_rate_min))
         opt[keys["rd"]] = dr.clip(opt[keys["rd"]], 0.0, 1.0)
         opt[keys["rs"]] = dr.clip(opt[keys["rs"]], 0.0, 1.0)
         opt[keys["alpha"]] = dr.clip(opt[keys["alpha"]], *conf.alpha_range)
@@ -229,7 +238,7 @@ def run_peer(cap: Path, run_dir: Path, truth_material: dict, target_error: float
         if reached is None and err["error_pct"] <= target_error:
             reached = (elapsed, cpu)
             break
-        if elapsed > conf.max_seconds:
+        if elapsed > conf.max_seconds or cpu > conf.max_cpu_seconds:
             break
     kd, ks, alpha = current()
     err = parameter_error(kd, ks, alpha, truth_material)
@@ -243,13 +252,17 @@ def run(quick: bool = False) -> list[dict]:
     """Two rows (ours, peer) and the ratio; quick: 4 photos and a 120 s peer budget."""
     root = SCRATCH / ("peer_quick" if quick else "peer")
     views = 4 if quick else None
-    conf = PeerConf(max_iterations=40, max_seconds=120.0) if quick else PeerConf()
+    conf = PeerConf(max_iterations=40, max_seconds=120.0, max_cpu_seconds=60.0) if quick else PeerConf()
     cap, truth_path = _prepare(root, views)
     truth_material = read_json(truth_path)["material"]
     run_dir = root / "run"
     ours = _ours(cap, run_dir, truth_path)
     peer = run_peer(cap, run_dir, truth_material, ours["error_pct"], conf)
-    photos = len(load_cameras(cap / "cameras.json"))
+    return table(ours, peer, conf, truth_path, len(load_cameras(cap / "cameras.json")))
+
+
+def table(ours: dict, peer: dict, conf: PeerConf, truth_path: Path, photos: int) -> list[dict]:
+    """The two rows (ours, peer) from their measurements."""
     base = {"capture": truth_path.stem, "photos": photos, "target_error_pct": ours["error_pct"]}
 
     def ratio(peer_value, ours_value):
@@ -269,7 +282,8 @@ def run(quick: bool = False) -> list[dict]:
          "notes": (f"{peer['iterations']} Adam steps in {peer['seconds']:.0f} s wall / {peer['cpu_s']:.0f} s CPU, "
                    f"setup {peer['setup_s']:.1f} s, best error {peer['best_error_pct']:.3g} %; given the true ior"
                    + ("" if peer["seconds_to_ours"] is not None else
-                      f"; did not reach ours within {conf.max_seconds:.0f} s / {conf.max_iterations} steps")),
+                      f"; did not reach ours within {conf.max_seconds:.0f} s wall, {conf.max_cpu_seconds:.0f} s CPU, "
+                      f"{conf.max_iterations} steps")),
          "trajectory": peer["trajectory"]},
     ]
 
