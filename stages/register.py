@@ -104,13 +104,16 @@ class Conf:
     joint_adjustment: bool = True
     """After the per-camera edge fits, adjust all poses and sparse points together (edges
     and COLMAP's feature tracks; see joint_edge_adjustment)."""
-    joint_rounds: int = 3
-    """Edge re-searches of the joint adjustment."""
+    joint_rounds: int = 8
+    """Edge re-searches of the joint adjustment (bench/pose.py on default: the worst
+    rotation error falls from 0.15 deg at 3 rounds to 0.11 at 8, no further at 12)."""
     joint_edge_sigma_px: float = 0.5
     """Noise of an edge offset in the joint adjustment (pixels): with the feature sigma,
     it sets how much the mesh's outlines count against COLMAP's tracks."""
-    joint_feature_sigma_px: float = 0.5
-    """Noise of a feature position in the joint adjustment (pixels)."""
+    joint_feature_sigma_px: float = 1.0
+    """Noise of a feature position in the joint adjustment (pixels): COLMAP's tracks on
+    these small photos are biased at the half-pixel level, so weighting them more
+    (0.2-0.5 px) makes the poses worse (bench/pose.py)."""
     edge_fine_px: float = 1.0
     """Tukey constant of the fine edge iterations (pixels): offsets beyond it are ignored."""
     min_contour_agreement: float = 0.5

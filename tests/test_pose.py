@@ -22,14 +22,14 @@ ROOT = Path(__file__).resolve().parents[1] / "fixtures"
 
 TOL = {
     # Camera centres: the target, 0.5% of the object size, for every photo
-    # (measured on default: max 0.41%, mean 0.22%).
+    # (measured on default: max 0.29%, mean 0.19%).
     "centre_frac_max": 0.005,
     # Rotations: the target is 0.1 deg per photo; measured on default the mean
-    # is 0.09 deg but the worst photo 0.17 deg (a glossy rim that mirrors its background
-    # biases the silhouette; see the report), so the mean is held to the target and the
-    # worst photo to 0.25 deg.
+    # is 0.079 deg but the worst photo 0.109 deg (the fit to outlines and silhouette
+    # plateaus there: a glossy rim that mirrors its background biases the silhouette),
+    # so the mean is held to the target and the worst photo to 0.15 deg.
     "rotation_deg_mean": 0.1,
-    "rotation_deg_max": 0.25,
+    "rotation_deg_max": 0.15,
 }
 
 CAPTURES = ("default", "textured")
