@@ -76,7 +76,7 @@ class Conf:
     """A point is an inlier within this distance of a surface, as a fraction of the object size."""
     min_inlier_fraction: float = 0.5
     """Refuse the registration below this fraction of sparse points on a surface."""
-    max_rms_fraction: float = 0.004
+    max_rms_fraction: float = 0.006
     """Refuse the registration when the inliers' RMS distance exceeds this fraction of the object size."""
     min_object_points: int = 30
     """Check the object mesh on its own only when at least this many points lie in its region."""
@@ -87,6 +87,9 @@ class Conf:
     on_ambiguity: str = "warn"
     """What to do when symmetric registrations fit equally and no known lighting tells
     them apart: "warn" (keep one, say so in the warnings and register.json) or "error"."""
+    silhouette_margin: float = 0.1
+    """Symmetric alternatives whose silhouette agreement is within this of the best one's
+    stay candidates (the object's own symmetry); the others are ruled out."""
     min_photometric_margin: float = 0.01
     """The known lighting must explain this much more of the object's shading (R^2) for
     the chosen symmetric alternative than for the next one."""
@@ -1298,60 +1301,120 @@ def known_envmap(capture: Capture, out_dir: Path) -> np.ndarray | None:
     return None
 
 
+def silhouette_scores(candidates: list[Similarity], recon, surfaces: Surfaces, object_mesh: Path,
+                      images: dict[str, Path], max_views: int = 6, radius_px: float = 3.0) -> list[float]:
+    """For each candidate registration, the fraction of the object's contour samples
+    (`edge_samples`) that find a clear intensity step within radius_px of where the
+    candidate puts them, over up to `max_views` registered photos (linear luminance,
+    blurred by sigma = 1 px). An object that is not itself symmetric (an ellipsoid among
+    six equal cards) shows its silhouette where one turn puts it and not the others."""
+    import cv2
+    import pycolmap
+
+    from stages.pose import read_linear_view
+
+    edges = mesh_edges([read_mesh(object_mesh)])
+    chosen = [img for img in recon.images.values() if img.has_pose and img.name in images]
+    chosen = chosen[:: max(1, len(chosen) // max_views)][:max_views]
+    photos = {img.name: cv2.GaussianBlur(np.nan_to_num(read_linear_view(images[img.name])[0]).astype(np.float32),
+                                         (0, 0), 1.0) for img in chosen}
+    scores = []
+    for cand in candidates:
+        turned = pycolmap.Reconstruction(recon)
+        turned.transform(pycolmap.Sim3d(cand.scale, pycolmap.Rotation3d(cand.R), cand.t))
+        found, total = 0, 0
+        for img in chosen:
+            im = turned.image(img.image_id)
+            cam = turned.cameras[im.camera_id]
+            p = im.cam_from_world()
+            camera = Camera("", cam.model.name, cam.width, cam.height, list(cam.params),
+                            p.rotation.matrix().tolist(), np.asarray(p.translation).tolist())
+            pts, direction, _, _ = edge_samples(edges, camera, surfaces, spacing_px=2.0, margin_px=radius_px + 2)
+            if len(pts) == 0:
+                continue
+            uv, _ = camera.world_to_pixel(pts)
+            uv2, _ = camera.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - camera.centre, axis=-1,
+                                                                        keepdims=True) * direction)
+            tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
+            offset, strength = edge_offsets(photos[img.name], uv, np.stack([-tangent[:, 1], tangent[:, 0]], -1),
+                                            radius_px + 1)
+            ok = (np.abs(offset) <= radius_px) & (strength > 0.25 * np.median(strength))
+            found += int(ok.sum())
+            total += len(ok)
+        scores.append(found / total if total else 0.0)
+    return scores
+
+
 def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose: dict, capture: Capture,
                      out_dir: Path, conf: Conf, points: np.ndarray,
                      views: np.ndarray) -> tuple[Similarity, dict, dict, list[str]]:
-    """When symmetric alternatives fit the geometry as well as `sim`, pick one by the known
-    lighting (`photometric_choice`); without known lighting (or linear photos) keep `sim`
-    and warn that the turn about the symmetry axis is not determined. Returns the chosen
+    """When symmetric alternatives fit the sparse points as well as `sim`, pick one: first
+    by the object's silhouette in the photos (`silhouette_scores`: those within
+    conf.silhouette_margin of the best stay), then by the known lighting
+    (`photometric_choice`); without known lighting (or linear photos), keep one and warn
+    that the turn about the symmetry axis is not determined. Returns the chosen
     similarity, its fit, the ambiguity record and warnings; StageError when the lighting
     cannot separate the candidates either (or conf.on_ambiguity is "error")."""
     import pycolmap
 
     alts = fit["alternatives"]
     candidates = [sim] + [a["similarity"] for a in alts]
-    record = {"candidates": len(candidates),
-              "turns_deg": [0.0] + [a["rotation_from_best_deg"] for a in alts],
+    turns = [0.0] + [a["rotation_from_best_deg"] for a in alts]
+    record = {"candidates": len(candidates), "turns_deg": turns,
               "axes": [None] + [a["axis"] for a in alts],
               "inlier_fractions": [fit["inlier_fraction"]] + [a["inlier_fraction"] for a in alts]}
     what = (f"{len(candidates)} registrations related by turns of "
-            f"{sorted({round(a['rotation_from_best_deg'], 1) for a in alts})} deg fit the meshes equally well "
-            f"(inlier fractions {np.round(record['inlier_fractions'], 3).tolist()}): the object and context are "
-            f"symmetric")
+            f"{sorted({round(a['rotation_from_best_deg'], 1) for a in alts})} deg fit the sparse points equally "
+            f"well (inlier fractions {np.round(record['inlier_fractions'], 3).tolist()}): the object and context "
+            f"are symmetric")
     envmap = known_envmap(capture, out_dir)
     images = {v["image"]: Path(out_dir) / "linear" / f"{v['view']}.exr" for v in pose["views"]}
     have_linear = all(p.is_file() for p in images.values())
-    if envmap is None or not have_linear:
-        why = "no known lighting" if envmap is None else "no linear photos"
-        if conf.on_ambiguity == "error":
-            raise StageError(f"registration is ambiguous: {what}, and {why} to tell them apart. Add context geometry "
-                             f"that breaks the symmetry, or give the poses in capture.toml [poses]")
-        record.update(resolved=False, chosen=0)
-        return sim, fit, record, [
-            f"registration: {what}; with {why} the turn about the symmetry axis is not determined by the "
-            f"photos (a gauge freedom: estimated lighting is reported in this frame, turned by an unknown "
-            f"multiple of the symmetry angle). One was picked; add asymmetric markers to fix it"]
-    view = recon.__class__(recon)
-    view.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-    scores = photometric_choice(candidates, view, surfaces, images, envmap)
-    order = np.argsort(scores)[::-1]
-    margin = scores[order[0]] - scores[order[1]]
-    record.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
-    if margin < conf.min_photometric_margin:
-        record.update(resolved=False, chosen=0)
-        raise StageError(
-            f"registration is ambiguous: {what}, and the known lighting does not separate them either (shading "
-            f"R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f} < {conf.min_photometric_margin}). Add "
-            f"context geometry that breaks the symmetry, or give the poses in capture.toml [poses]")
-    chosen = candidates[int(order[0])]
-    record.update(resolved=True, chosen=int(order[0]))
+    keep = list(range(len(candidates)))
+    if have_linear:
+        sil = silhouette_scores(candidates, recon, surfaces, capture.mesh, images)
+        record["silhouette_agreement"] = [float(x) for x in sil]
+        keep = [k for k in keep if sil[k] >= max(sil) - conf.silhouette_margin]
+        if len(keep) < len(candidates):
+            log.info("registration: %s; the object's silhouette keeps %d of them (agreement %s)", what, len(keep),
+                     np.round(sil, 3).tolist())
+    if len(keep) == 1 or envmap is None or not have_linear:
+        chosen_k = keep[0]
+        record.update(chosen=int(chosen_k), resolved=len(keep) == 1)
+        warnings = []
+        if len(keep) > 1:
+            why = "no known lighting" if envmap is None else "no linear photos"
+            if conf.on_ambiguity == "error":
+                raise StageError(f"registration is ambiguous: {what}, and {why} to tell them apart. Add context "
+                                 f"geometry that breaks the symmetry, or give the poses in capture.toml [poses]")
+            warnings.append(
+                f"registration: {what}; {len(keep)} of them (turns {np.round([turns[k] for k in keep], 1).tolist()} "
+                f"deg) also show the same silhouette, and with {why} the photos do not determine the turn (a gauge "
+                f"freedom: estimated lighting is reported in this frame, turned by an unknown multiple of the "
+                f"symmetry angle). One was picked; add asymmetric markers to fix it")
+    else:
+        view = pycolmap.Reconstruction(recon)
+        view.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
+        scores = photometric_choice(candidates, view, surfaces, images, envmap)
+        order = sorted(keep, key=lambda k: -scores[k])
+        margin = scores[order[0]] - scores[order[1]]
+        record.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
+        if margin < conf.min_photometric_margin:
+            raise StageError(
+                f"registration is ambiguous: {what}, and the known lighting does not separate them either (shading "
+                f"R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f} < {conf.min_photometric_margin}). "
+                f"Add context geometry that breaks the symmetry, or give the poses in capture.toml [poses]")
+        chosen_k = order[0]
+        record.update(resolved=True, chosen=int(chosen_k))
+        warnings = []
+        log.info("registration: %s; the known lighting picks the turn of %.1f deg (shading R^2 %.4f, next %.4f)",
+                 what, turns[chosen_k], scores[order[0]], scores[order[1]])
+    chosen = candidates[chosen_k]
     size = surfaces.object_size
     new_fit = fit_residuals(points, surfaces, chosen, conf.inlier_fraction_of_size * size,
                             conf.object_margin_fraction * size, views)
     new_fit["hypotheses"], new_fit["alternatives"] = fit["hypotheses"], alts
-    log.info("registration: %s; the known lighting picks the turn of %.1f deg (shading R^2 %.4f, next %.4f)",
-             what, record["turns_deg"][int(order[0])], scores[order[0]], scores[order[1]])
-    return chosen, new_fit, record, []
+    return chosen, new_fit, record, warnings
 
 
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
