@@ -31,8 +31,9 @@ TOL = {
     # i.e. < 0.1 sigma at these noise levels); its std is 1 within a few %, plus the render
     # noise that the photo carries but the truth does not (it is the mean of the same
     # samples, so none) and the rounding of DN (1/12 DN^2, negligible above read noise).
-    "z_mean": 0.1,
-    "z_std": (0.9, 1.15),
+    # Measured: |mean| <= 0.025, std 0.99-1.012 over all cases.
+    "z_mean": 0.06,
+    "z_std": (0.96, 1.04),
     "sh_rel": 1e-6,          # truth SH vs re-projection of the committed map: float32 map, float64 sums
     "mirror_median": 0.015,  # mirror sphere vs map at the reflected direction: 256 spp of box-filter
                              # antialiasing against an 8x8 sub-pixel reference (measured 0.5%)
