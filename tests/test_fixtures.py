@@ -185,6 +185,8 @@ def _convention(name):
     path = TRUTH / "conventions" / f"{name}.exr"
     if not path.is_file():
         pytest.skip(f"{path} not generated (python -m fixtures.conventions)")
+    if not (conv.SHARED_LIGHTING / f"{conv.MAP['name']}.exr").is_file():
+        pytest.skip(f"{conv.SHARED_LIGHTING}: the shared lighting maps are not beside the repository")
     return read_exr(path)[0]
 
 
