@@ -189,6 +189,12 @@ def _errors(run_dir: Path, truth_path: Path) -> dict:
     out["truth_not_identifiable"] = ",".join(
         k for k in ("kd", "ks", "roughness", "ior") if not truth_ident.get(k, True)) or "-"
     out["identifiable_mismatch"] = ",".join(m.get("identifiable_mismatch", [])) or "-"
+    # Error over the run's own standard error: ~1 when the error bar is honest.
+    run_material = read_json(run_dir / "material.json")
+    se = (run_material.get("uncertainty") or {}).get("roughness")
+    if se and m.get("roughness") is not None:
+        truth_alpha = read_json(truth_path)["material"]["roughness"]
+        out["roughness_err_over_se"] = abs(m["roughness"] - truth_alpha) / se
     targets = ACCURACY_TARGETS["known_lighting" if truth_ident.get("scale_known", True) else "unknown_lighting"]
     # The cameras are the truth's here; only the material and lighting targets are judged.
     missed = failures(s, {k: v for k, v in targets.items() if k != "centre_frac_max"})
@@ -196,22 +202,24 @@ def _errors(run_dir: Path, truth_path: Path) -> dict:
     return out
 
 
-def run_case(hard: HardCase, root: Path, preset: str | None) -> dict:
-    """Render (or reuse) one hard case, run linearize..estimate from the true cameras, score it."""
+def run_case(hard: HardCase, root: Path, preset: str | None, rerun: bool = True) -> dict:
+    """Render (or reuse) one hard case, run linearize..estimate from the true cameras
+    (rerun=False: score the run already in root/runs), score it."""
     row: dict = {"case": hard.name, "views": hard.case.views, "roughness_true": hard.case.roughness,
                  "lighting_known": hard.case.lighting_known}
     t0 = time.perf_counter()
     cap, truth_path = synthetic_capture(hard.case, root)
     row["render_s"] = time.perf_counter() - t0
     run_dir = root / "runs" / hard.case.name
-    t0 = time.perf_counter()
-    try:
-        run_pipeline(cap, run_dir, Options(preset=preset), force=True, report=False)
-        row["status"] = "ok"
-    except (CaptureError, StageError) as exc:
-        # A refusal with the numbers is a legitimate outcome on a hard case: it is the flag.
-        row["status"] = f"refused: {type(exc).__name__}: {exc}"
-    row["pipeline_s"] = time.perf_counter() - t0
+    row["status"] = "ok"
+    if rerun:
+        t0 = time.perf_counter()
+        try:
+            run_pipeline(cap, run_dir, Options(preset=preset), force=True, report=False)
+        except (CaptureError, StageError) as exc:
+            # A refusal with the numbers is a legitimate outcome on a hard case: it is the flag.
+            row["status"] = f"refused: {type(exc).__name__}: {exc}"
+        row["pipeline_s"] = time.perf_counter() - t0
     if row["status"] == "ok":
         row.update(_errors(run_dir, truth_path))
     row.update(_flags(run_dir))
@@ -232,8 +240,10 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--case", action="append", help="run only these cases")
+    parser.add_argument("--rescore", action="store_true", help="score the runs already in bench/out, run nothing")
     args = parser.parse_args()
     chosen = [h for h in hard_cases(args.quick) if not args.case or h.name in args.case]
     root = SCRATCH / ("stability_quick" if args.quick else "stability")
     for h in chosen:
-        print(json.dumps(run_case(h, root, "fast" if args.quick else None), default=str), flush=True)
+        print(json.dumps(run_case(h, root, "fast" if args.quick else None, rerun=not args.rescore), default=str),
+              flush=True)
