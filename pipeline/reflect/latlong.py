@@ -137,7 +137,10 @@ def downsample_latlong(image: np.ndarray, height: int, width: int) -> np.ndarray
     # Rows overlap in the measure -cos(theta) (solid angle per unit azimuth), columns in phi.
     rows = _overlap_matrix(-np.cos(np.pi * np.arange(src_h + 1) / src_h), -np.cos(np.pi * np.arange(height + 1) / height))
     cols = _overlap_matrix(np.arange(src_w + 1) / src_w, np.arange(width + 1) / width)
-    out = np.einsum("ri,ijc,sj->rsc", rows, image, cols, optimize=True)
+    # Two matrix products (rows, then columns): milliseconds, where one three-operand
+    # einsum took minutes on a 1024 x 512 map.
+    by_rows = (rows @ image.reshape(src_h, -1)).reshape(height, src_w, -1)
+    out = np.matmul(cols, by_rows)
     out /= rows.sum(axis=1)[:, None, None] * cols.sum(axis=1)[None, :, None]
     return out[..., 0] if flat else out
 
