@@ -87,9 +87,13 @@ class Conf:
     on_ambiguity: str = "warn"
     """What to do when symmetric registrations fit equally and no known lighting tells
     them apart: "warn" (keep one, say so in the warnings and register.json) or "error"."""
-    silhouette_margin: float = 0.1
+    silhouette_margin: float = 0.25
     """Symmetric alternatives whose silhouette agreement is within this of the best one's
-    stay candidates (the object's own symmetry); the others are ruled out."""
+    stay candidates (the object's own symmetry); the others are ruled out. Measured: an
+    ellipsoid's wrong turns agree 0.45 less; a sphere's turns within 0.05 of each other."""
+    silhouette_radius_px: float = 5.0
+    """Search radius of the silhouette agreement (pixels): wider than the poses' error
+    before the edge refinement, narrower than a wrong turn's silhouette shift."""
     min_photometric_margin: float = 0.01
     """The known lighting must explain this much more of the object's shading (R^2) for
     the chosen symmetric alternative than for the next one."""
@@ -1358,7 +1362,12 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     import pycolmap
 
     alts = fit["alternatives"]
-    candidates = [sim] + [a["similarity"] for a in alts]
+    size = surfaces.object_size
+    tau = conf.inlier_fraction_of_size * size
+    # Every candidate refined alike on all points, so that none looks better for being
+    # better converged (the best one was; its turns were only roughly).
+    candidates = [sim] + [similarity_icp(points, surfaces, a["similarity"], conf.icp_iterations, tau, 0.1 * size,
+                                         views=views)[0] for a in alts]
     turns = [0.0] + [a["rotation_from_best_deg"] for a in alts]
     record = {"candidates": len(candidates), "turns_deg": turns,
               "axes": [None] + [a["axis"] for a in alts],
@@ -1372,7 +1381,7 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     have_linear = all(p.is_file() for p in images.values())
     keep = list(range(len(candidates)))
     if have_linear:
-        sil = silhouette_scores(candidates, recon, surfaces, capture.mesh, images)
+        sil = silhouette_scores(candidates, recon, surfaces, capture.mesh, images, radius_px=conf.silhouette_radius_px)
         record["silhouette_agreement"] = [float(x) for x in sil]
         keep = [k for k in keep if sil[k] >= max(sil) - conf.silhouette_margin]
         if len(keep) < len(candidates):
