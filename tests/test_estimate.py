@@ -82,7 +82,7 @@ def test_known_lighting_recovers_material(tmp_path):
 
 def test_unknown_lighting_lambert(tmp_path):
     mat = Material(kd=(0.7, 0.5, 0.35), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
-    data, out, env, truth, samples = make_run(tmp_path, mat, "", SCENE)
+    data, out, env, truth, samples = make_run(tmp_path, mat, '[material]\nmodel = "lambert"\n', SCENE)
     estimate.run(estimate.PRESETS["default"], load_capture(data), out)
     m = json.loads((out / "material.json").read_text())
     lj = json.loads((out / "lighting.json").read_text())

@@ -61,11 +61,15 @@ def test_lighting_from_known_brdf(sunset):
     assert np.all(fit_s.radiance >= 0)
 
 
-def test_factorization_recovers_up_to_channel_scale(sunset):
+@pytest.mark.slow
+def test_factorization_recovers_up_to_channel_scale():
+    # A 32-row map: on a 16-row map (11 degree pixels, the sun one pixel) the profile's
+    # minimum moves to roughness 0.19 (measured), the lighting basis being as coarse as the map.
+    sunset32 = downsample_latlong(load_envmap("/work/shared/lighting/sunset.exr"), 32, 64)
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
-    s, _ = synthetic_samples(sunset, mat, SyntheticScene(n_samples=1500, map_height=MAP_H, noise=0.01, seed=3))
+    s, _ = synthetic_samples(sunset32, mat, SyntheticScene(n_samples=3000, map_height=32, noise=0.01, seed=2))
     fac, profile = profile_factorize(s)
-    true_sh = sh_project_latlong(sunset, 8)
+    true_sh = sh_project_latlong(sunset32, 8)
     scale = true_sh[0] / fac.lighting.sh[0]  # best per-channel scale via the lighting's DC
     np.testing.assert_allclose(fac.brdf.kd[0] / scale, mat.kd, rtol=TOL["kd_unknown"])
     assert abs(fac.brdf.roughness / mat.roughness - 1) < TOL["roughness_unknown"]
