@@ -73,7 +73,10 @@ def test_occluded_radiance_matches_brute_force(maps32):
     vis = forward.Visibility.build(dirs, bits)
     pix = basis.latlong_directions(32, 64).reshape(-1, 3)
     nearest = vis.nearest(pix)
-    pix_vis = open_[:, nearest].reshape(len(normal), 32, 64).astype(float)
+    # The forward model's rule: a visibility direction below the tangent plane records the
+    # surface itself, so the map pixels nearest to it count as open.
+    below = (normal @ dirs.T) <= 0
+    pix_vis = (open_ | below)[:, nearest].reshape(len(normal), 32, 64).astype(float)
     mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.1, 0.1, 0.1), roughness=0.2, ior=1.5)
     ref = radiance_brute(env_map, mat, normal, view, visibility=pix_vis)
     env = forward.Environment.from_latlong(env_map).with_visibility(vis)

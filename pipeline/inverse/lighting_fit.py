@@ -125,7 +125,7 @@ def _diffuse_design(normals: np.ndarray, pdirs: np.ndarray, pom: np.ndarray, vis
     d = np.maximum(normals @ pdirs.T, 0.0) * pom[None]
     if vis is not None:
         near = vis.nearest(pdirs)
-        d *= vis.visible(rows[:, None], near[None, :])
+        d *= vis.visible(rows[:, None], near[None, :], normals[:, None, :])
     return d
 
 
@@ -138,7 +138,8 @@ def _specular_design(samples, alpha: float, ior: float, fconf, height: int):
 
     wi, cos_dh, weight = lobe_directions(samples.normal, samples.view, alpha, fconf)
     if samples.vis is not None:
-        weight = weight * samples.vis.visible(np.arange(len(samples))[:, None], samples.vis.nearest(wi))
+        weight = weight * samples.vis.visible(np.arange(len(samples))[:, None], samples.vis.nearest(wi),
+                                             samples.normal[:, None, :])
     val = fresnel_dielectric(cos_dh, ior) * weight
     r, c = latlong_cell(wi, height, 2 * height)
     cols = (r * 2 * height + c).ravel()
