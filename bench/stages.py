@@ -147,19 +147,14 @@ def run(quick: bool = False, mode: str | None = None) -> list[dict]:
     conf = CONFIGS[mode]
     root = SCRATCH / f"stages_{mode}"
     rows: list[dict] = []
-    series = []
     photo_cap, photo_truth = _render(conf["photo_size"], max(conf["photo_counts"]), conf["spp"], root)
     truth_cams = read_json(photo_truth)["cameras"]
-    totals = []
     for n in conf["photo_counts"]:
         cap = subset_capture(photo_cap, root / "captures" / f"photos_{n}", n, truth_cams, given_poses=False)
         measured = measure_capture(cap, root / "runs" / f"photos_{n}")
         rows += _stage_rows("photos", n, conf["photo_size"], measured)
         rows.append({"series": "photos", "photos": n, "image": "x".join(map(str, conf["photo_size"][::-1])),
                      "stage": "total", "status": measured["status"], "wall_s": _total(measured)})
-        totals.append((n, _total(measured)))
-    series.append(("photos", totals))
-    totals = []
     for size in conf["pixel_sizes"]:
         cap, truth = _render(size, conf["pixel_photos"], conf["spp"], root)
         cap = subset_capture(cap, root / "captures" / f"pixels_{size[1]}x{size[0]}", conf["pixel_photos"],
@@ -168,18 +163,34 @@ def run(quick: bool = False, mode: str | None = None) -> list[dict]:
         rows += _stage_rows("pixels", conf["pixel_photos"], size, measured)
         rows.append({"series": "pixels", "photos": conf["pixel_photos"], "image": f"{size[1]}x{size[0]}",
                      "stage": "total", "status": measured["status"], "wall_s": _total(measured)})
-        totals.append((size[0] * size[1], _total(measured)))
-    series.append(("pixels", totals))
-    for label, pts in series:
-        pts = [(x, y) for x, y in pts if y > 0]  # a run that failed before any stage has no time
-        if len({x for x, _ in pts}) < 2:
-            rows.append({"series": label, "stage": "total", "fit": "fewer than 2 runs finished: no exponent"})
-            continue
-        x, y = zip(*pts)
-        b, a = power_law_fit(x, y)
-        rows.append({"series": label, "stage": "total", "fit": f"total_s ~ {a:.3g} x^{b:.2f}",
-                     "exponent": b, "x": list(x), "wall_s": list(y)})
-    return rows
+    return rows + exponent_rows(rows)
+
+
+def exponent_rows(rows: list[dict]) -> list[dict]:
+    """Per series, the exponent b of wall_s ~ a x^b of the total and of every stage
+    (x: photos for the photo series, pixels per photo for the pixel series)."""
+    out = []
+    for label in ("photos", "pixels"):
+        for stage in ("total",) + STAGES:
+            pts = []
+            for r in rows:
+                if r.get("series") != label or r.get("stage") != stage or "fit" in r or r.get("wall_s", 0) <= 0:
+                    continue
+                # A stage's own scaling only from its real runs: not failed, and not the
+                # instant "given poses" copies of pose and register.
+                if stage != "total" and (r.get("status") != "ran" or r.get("given_poses")
+                                         and stage in ("pose", "register")):
+                    continue
+                w, h = map(int, r["image"].split("x"))
+                pts.append((r["photos"] if label == "photos" else w * h, r["wall_s"]))
+            if len({x for x, _ in pts}) < 2:
+                out.append({"series": label, "stage": stage, "fit": "fewer than 2 runs finished: no exponent"})
+                continue
+            x, y = zip(*pts)
+            b, a = power_law_fit(x, y)
+            out.append({"series": label, "stage": stage, "fit": f"wall_s ~ {a:.3g} x^{b:.2f}", "exponent": b,
+                        "x": list(x), "wall_s": list(y)})
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,7 +16,7 @@ from scipy import stats
 
 from bench.peer_mitsuba import parameter_error
 from bench.stability import hard_cases
-from bench.stages import power_law_fit
+from bench.stages import exponent_rows, power_law_fit
 from fixtures.cases import CASES
 
 TOL = {
@@ -79,3 +79,23 @@ def test_parameter_error_is_the_scorers():
     assert abs(e["ks_rel_pct"] - ks_ref) < TOL["error_pct"]
     assert abs(e["roughness_rel_pct"] - 15.0) < TOL["error_pct"]
     assert e["error_pct"] == max(kd_ref, ks_ref, 15.0)
+
+
+def test_exponent_rows_per_stage_and_total():
+    rows = []
+    for n in (3, 6, 12):
+        rows.append({"series": "photos", "photos": n, "image": "320x240", "stage": "gather", "status": "ran",
+                     "wall_s": 0.5 * n})
+        rows.append({"series": "photos", "photos": n, "image": "320x240", "stage": "pose", "status": "ran",
+                     "wall_s": 0.1 * n ** 2})
+        rows.append({"series": "photos", "photos": n, "image": "320x240", "stage": "total", "status": "ok",
+                     "wall_s": 0.5 * n + 0.1 * n ** 2})
+    # A failed run must not enter its stage's fit.
+    rows.append({"series": "photos", "photos": 24, "image": "320x240", "stage": "pose", "status": "failed",
+                 "wall_s": 1.0})
+    fits = {(r["series"], r["stage"]): r for r in exponent_rows(rows)}
+    assert abs(fits["photos", "gather"]["exponent"] - 1.0) < TOL["exact_exponent"]
+    assert abs(fits["photos", "pose"]["exponent"] - 2.0) < TOL["exact_exponent"]
+    ref = stats.linregress(np.log([3, 6, 12]), np.log([0.5 * n + 0.1 * n ** 2 for n in (3, 6, 12)]))
+    assert abs(fits["photos", "total"]["exponent"] - ref.slope) < TOL["vs_scipy"]
+    assert "exponent" not in fits["pixels", "total"]
