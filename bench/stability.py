@@ -123,7 +123,8 @@ class HardCase:
 
 
 def hard_cases(quick: bool) -> list[HardCase]:
-    """The cases of issue 9 section 5, each the default capture with one thing changed.
+    """The cases of issue 9 section 5, each the default capture with one thing changed,
+    after the unchanged default at the same views and spp (the baseline).
 
     Quick mode renders 4 views at low spp (a smoke run of the whole path); full mode 8
     views (3 for three_photos) at 256 spp, ~3 % render noise per pixel.
@@ -136,6 +137,8 @@ def hard_cases(quick: bool) -> list[HardCase]:
         return dataclasses.replace(base, name=f"stability_{name}", spp=spp, **changes)
 
     return [
+        HardCase("baseline", "the default case itself at the same views and spp: the errors the hard "
+                 "cases are to be read against", case("baseline")),
         HardCase("matte_unknown_light", "kd only, lighting to order 2 up to a per-channel scale; "
                  "ks, roughness, ior must be flagged",
                  case("matte_unknown_light", lighting="forest", scale=25.0, rotation_deg=67.5,

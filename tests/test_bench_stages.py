@@ -10,6 +10,8 @@ themselves need Mitsuba and minutes; these run in well under a second).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -54,8 +56,9 @@ def test_power_law_fit_refuses_bad_input(x, y):
 def test_hard_cases_change_what_they_name():
     base = CASES["default"]
     cases = {h.name: h.case for h in hard_cases(quick=False)}
-    assert len(cases) == 8
-    assert len({c.name for c in cases.values()}) == 8
+    assert len(cases) == 9
+    assert len({c.name for c in cases.values()}) == 9
+    assert dataclasses.replace(cases["baseline"], name=base.name, views=base.views, spp=base.spp) == base
     matte = cases["matte_unknown_light"]
     assert not matte.lighting_known and not any(matte.ks)
     assert cases["near_mirror"].roughness == 0.02
