@@ -94,9 +94,13 @@ class Conf:
     silhouette_radius_px: float = 5.0
     """Search radius of the silhouette agreement (pixels): wider than the poses' error
     before the edge refinement, narrower than a wrong turn's silhouette shift."""
-    min_photometric_margin: float = 0.01
+    min_photometric_margin: float = 0.2
     """The known lighting must explain this much more of the object's shading (R^2) for
-    the chosen symmetric alternative than for the next one."""
+    the chosen symmetric alternative than for the next one (default fixture: 0.96 against
+    0.20; a textured object, whose unknown albedo pattern the shading fit cannot tell
+    from light, gave 0.55 against 0.39 for a wrong turn)."""
+    min_photometric_r2: float = 0.7
+    """... and explain at least this much of it (R^2) at all."""
     ambiguity_margin: float = 0.1
     """A symmetric alternative within this relative margin of the best inlier fraction
     makes the registration ambiguous (StageError), as the geometry cannot tell them apart."""
@@ -1369,9 +1373,10 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     candidates = [sim] + [similarity_icp(points, surfaces, a["similarity"], conf.icp_iterations, tau, 0.1 * size,
                                          views=views)[0] for a in alts]
     turns = [0.0] + [a["rotation_from_best_deg"] for a in alts]
+    margin_m = conf.object_margin_fraction * size
+    inliers = [fit_residuals(points, surfaces, c, tau, margin_m, views)["inlier_fraction"] for c in candidates]
     record = {"candidates": len(candidates), "turns_deg": turns,
-              "axes": [None] + [a["axis"] for a in alts],
-              "inlier_fractions": [fit["inlier_fraction"]] + [a["inlier_fraction"] for a in alts]}
+              "axes": [None] + [a["axis"] for a in alts], "inlier_fractions": inliers}
     what = (f"{len(candidates)} registrations related by turns of "
             f"{sorted({round(a['rotation_from_best_deg'], 1) for a in alts})} deg fit the sparse points equally "
             f"well (inlier fractions {np.round(record['inlier_fractions'], 3).tolist()}): the object and context "
@@ -1379,11 +1384,13 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     envmap = known_envmap(capture, out_dir)
     images = {v["image"]: Path(out_dir) / "linear" / f"{v['view']}.exr" for v in pose["views"]}
     have_linear = all(p.is_file() for p in images.values())
-    keep = list(range(len(candidates)))
-    if have_linear:
+    # Refined alike, the candidates may no longer fit equally: those clearly worse go.
+    keep = [k for k in range(len(candidates)) if inliers[k] >= (1 - conf.ambiguity_margin) * max(inliers)]
+    if have_linear and len(keep) > 1:
         sil = silhouette_scores(candidates, recon, surfaces, capture.mesh, images, radius_px=conf.silhouette_radius_px)
         record["silhouette_agreement"] = [float(x) for x in sil]
-        keep = [k for k in keep if sil[k] >= max(sil) - conf.silhouette_margin]
+        best_sil = max(sil[k] for k in keep)
+        keep = [k for k in keep if sil[k] >= best_sil - conf.silhouette_margin]
         if len(keep) < len(candidates):
             log.info("registration: %s; the object's silhouette keeps %d of them (agreement %s)", what, len(keep),
                      np.round(sil, 3).tolist())
@@ -1408,10 +1415,11 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
         order = sorted(keep, key=lambda k: -scores[k])
         margin = scores[order[0]] - scores[order[1]]
         record.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
-        if margin < conf.min_photometric_margin:
+        if margin < conf.min_photometric_margin or scores[order[0]] < conf.min_photometric_r2:
             raise StageError(
                 f"registration is ambiguous: {what}, and the known lighting does not separate them either (shading "
-                f"R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f} < {conf.min_photometric_margin}). "
+                f"R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f}; need a margin of "
+                f"{conf.min_photometric_margin} and R^2 >= {conf.min_photometric_r2}). "
                 f"Add context geometry that breaks the symmetry, or give the poses in capture.toml [poses]")
         chosen_k = order[0]
         record.update(resolved=True, chosen=int(chosen_k))
