@@ -58,6 +58,10 @@ class Conf:
     """Texels with fewer samples take the mean albedo."""
     max_rel_se: float = 0.1
     """A parameter whose relative standard error exceeds this is reported as not identifiable."""
+    max_rel_se_ior: float = 0.05
+    """ior is reported only with a relative standard error below this (issue 7's 5 % target)."""
+    max_ks_ior_corr: float = 0.995
+    """ior is not identifiable when |corr(ks_c, ior)| exceeds this (only ks x F0(ior) is measured)."""
     min_grazing_deg: float = 60.0
     """ior is determined only if some view is at least this far from the normal."""
     render: bool = True
@@ -156,12 +160,21 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
     return key, problem, fit, unc, evidence
 
 
+def _covariance_record(unc) -> dict:
+    return {"parameters": unc.shared_names, "matrix": unc.shared_cov.tolist(),
+            "jackknife_matrix": None if unc.jackknife_cov is None else unc.jackknife_cov.tolist(),
+            "jackknife_photos": unc.photos,
+            "kd_jackknife_se": None if unc.kd_jackknife_se is None else unc.kd_jackknife_se.tolist(),
+            "reported_se": "the larger of the Gauss-Newton (reduced-chi2 scaled) and leave-one-photo-out "
+                           "jackknife standard errors"}
+
+
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool) -> dict:
     model, tex = key
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
     kd_mean = (fit.kd * w[:, None]).sum(0)
-    kd_se = np.sqrt(((unc.kd_se ** 2) * w[:, None] ** 2).sum(0)) if tex else unc.kd_se[0]
+    kd_se = np.sqrt(((unc.kd_se ** 2) * w[:, None] ** 2).sum(0)) if tex else unc.kd_combined_se()[0]
     ident = {"kd": bool(np.all(kd_se <= conf.max_rel_se * np.maximum(kd_mean, 1e-12)))}
     if not ident["kd"]:
         warnings.append(f"kd is poorly determined (standard errors {np.round(kd_se, 4).tolist()} for "
@@ -175,13 +188,16 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         warnings.append("no specular reflection detected (lambert chosen): ks is 0 and roughness, ior are "
                         "not determined")
     else:
-        se = np.sqrt(np.maximum(np.diag(unc.shared_cov), 0.0))
+        se = unc.shared_se()
         ks_se, a_se, mu_se = se[:3], float(se[3]), float(se[4])
+        corr = unc.shared_corr()
+        ks_ior_corr = float(np.max(np.abs(corr[:3, 4])))
         out.update(ks=fit.ks.tolist(), roughness=fit.roughness, ior=fit.ior)
         grazing = _grazing_deg(samples)
         ident["roughness"] = bool(a_se <= conf.max_rel_se * fit.roughness)
-        ident["ior"] = bool(mu_se <= conf.max_rel_se * fit.ior and grazing >= conf.min_grazing_deg)
-        ident["ks"] = bool(np.all(ks_se <= conf.max_rel_se * np.maximum(fit.ks, 1e-12))) and ident["ior"]
+        ident["ior"] = bool(mu_se <= conf.max_rel_se_ior * fit.ior and grazing >= conf.min_grazing_deg
+                            and ks_ior_corr < conf.max_ks_ior_corr)
+        ident["ks"] = bool(np.all(ks_se <= conf.max_rel_se * np.maximum(fit.ks, 1e-12)))
         if not ident["roughness"]:
             warnings.append(f"roughness is ill-conditioned (standard error {a_se:.3g} for {fit.roughness:.3g}): "
                             "soft lighting or weak highlights do not constrain the lobe width")
@@ -190,8 +206,12 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
                             f"{grazing:.0f} deg < {conf.min_grazing_deg:.0f}); ks and ior trade off, only "
                             "ks x F0(ior) is measured")
         elif not ident["ior"]:
-            warnings.append(f"ior is ill-conditioned (standard error {mu_se:.3g} for {fit.ior:.3g}); ks and ior "
-                            "trade off, only ks x F0(ior) is well measured")
+            warnings.append(f"ior is not determined (standard error {mu_se:.3g} for {fit.ior:.3g}, ks-ior "
+                            f"correlation {ks_ior_corr:.3f}): ks and F(ior) trade off except at grazing "
+                            "half-angles, which these views sample too sparsely; only ks x F0(ior) is well measured")
+        if not ident["ks"]:
+            warnings.append(f"ks is poorly determined (standard errors {np.round(ks_se, 4).tolist()} for "
+                            f"{np.round(fit.ks, 4).tolist()})")
         unc_out.update(ks=ks_se.tolist() if ident["ks"] else None,
                        roughness=a_se if ident["roughness"] else None,
                        ior=mu_se if ident["ior"] else None)
@@ -270,8 +290,7 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     f = max(1, 64 // h)
     image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
     info.update(condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
-                covariance={"parameters": unc.shared_names, "matrix": unc.shared_cov.tolist()},
-                roughness_profile=profile, regularization=light.lam.tolist())
+                covariance=_covariance_record(unc), roughness_profile=profile, regularization=light.lam.tolist())
     return material, lighting, image, fac.env, pred_s, info
 
 
@@ -355,8 +374,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                     "envmap": "lighting.exr", "estimated": False, "warnings": []}
         write_exr(out_dir / "lighting.exr", np.ascontiguousarray(image, dtype=np.float32))
         info.update(selection=evidence, condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
-                    covariance={"parameters": unc.shared_names, "matrix": unc.shared_cov.tolist()},
-                    evaluations=fit.evaluations)
+                        covariance=_covariance_record(unc), evaluations=fit.evaluations)
     else:
         t0 = time.perf_counter()
         material, lighting, image, env, pred, sel_info = _unknown_lighting(conf, capture, sub, warnings)

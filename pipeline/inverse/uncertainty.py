@@ -8,6 +8,17 @@ texel albedo's variance is its own term plus the propagated shared covariance.
 Everything is scaled by the reduced chi^2 (residual chi^2 / degrees of freedom), so
 model error widens the error bars instead of hiding (Press et al., Numerical Recipes
 3rd ed., sec. 15.4-15.5).
+
+Per-sample chi^2 scaling still assumes independent errors; registration error and
+model mismatch are correlated within a photo. The leave-one-photo-out jackknife
+catches those: for each photo p, one Gauss-Newton step from the fit with p's samples
+removed, theta_-p = theta - (H - H_p)^-1 g_p (H, H_p the information of all samples and
+of p's; g_p = J_p^T W_p r_p, and sum_p g_p = 0 at the optimum), exact for the linear
+parameters; cov = (P-1)/P sum_p (d_p - mean d)(d_p - mean d)^T (Efron & Stein 1981;
+the one-step form is Efron's "infinitesimal jackknife" with the photo's own curvature
+kept). Homogeneous fits jackknife kd with the shared parameters; textured fits
+jackknife the shared parameters with the albedos profiled out. The reported standard
+error is the larger of the two (`combined_se`).
 """
 
 from __future__ import annotations
@@ -33,6 +44,54 @@ class FitUncertainty:
     """Condition number of the correlation-normalized information matrix."""
     reduced_chi2: float
     dof: int
+    jackknife_cov: np.ndarray | None = None
+    """(p, p) leave-one-photo-out covariance of the shared parameters (None with one photo)."""
+    kd_jackknife_se: np.ndarray | None = None
+    """(3,) jackknife standard error of the (homogeneous) albedo, None for textures."""
+    photos: int = 1
+    """Photos the jackknife left out in turn."""
+
+    def shared_se(self) -> np.ndarray:
+        """(p,) the larger of the Gauss-Newton and jackknife standard errors."""
+        gn = np.diag(self.shared_cov)
+        jk = gn if self.jackknife_cov is None else np.diag(self.jackknife_cov)
+        return np.sqrt(np.maximum(np.maximum(gn, jk), 0.0))
+
+    def shared_corr(self) -> np.ndarray:
+        """(p, p) correlation of the shared parameters, from the covariance with the larger trace."""
+        cov = self.shared_cov
+        if self.jackknife_cov is not None and np.trace(self.jackknife_cov) > np.trace(cov):
+            cov = self.jackknife_cov
+        sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+        return cov / np.outer(sd, sd)
+
+    def kd_combined_se(self) -> np.ndarray:
+        """(T, 3) albedo standard errors, the jackknife's where larger (homogeneous fits)."""
+        if self.kd_jackknife_se is None:
+            return self.kd_se
+        return np.maximum(self.kd_se, self.kd_jackknife_se[None, :])
+
+
+def photo_jackknife(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, photo: np.ndarray) -> np.ndarray | None:
+    """Leave-one-photo-out covariance (q, q) by one Gauss-Newton step per photo (module docstring).
+
+    jac: (N, 3, q) d prediction / d parameter per channel; w: (N, 3) the fit's weights;
+    resid: (N, 3) data - prediction at the fit; photo: (N,) int. None with fewer than 2 photos.
+    """
+    photos = np.unique(photo)
+    if len(photos) < 2:
+        return None
+    q = jac.shape[2]
+    h_all = np.einsum("ncj,nc,nck->jk", jac, w, jac)
+    steps = np.zeros((len(photos), q))
+    for i, p in enumerate(photos):
+        m = photo == p
+        hp = np.einsum("ncj,nc,nck->jk", jac[m], w[m], jac[m])
+        gp = np.einsum("ncj,nc,nc->j", jac[m], w[m], resid[m])
+        steps[i] = -np.linalg.pinv(h_all - hp, rcond=1e-12) @ gp
+    d = steps - steps.mean(axis=0)
+    n = len(photos)
+    return (n - 1) / n * d.T @ d
 
 
 def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3) -> FitUncertainty:
@@ -98,4 +157,19 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3) -> 
         sc = np.sqrt(np.maximum(np.diag(full), 1e-300))
         ev = np.linalg.eigvalsh(full / np.outer(sc, sc))
         cond = float(ev[-1] / max(ev[0], 1e-300 * ev[-1]))
-    return FitUncertainty(kd_se, names, cov, cond, red, dof)
+    # The jackknife uses the fit's own weights (sample weights included), at whose optimum sum_p g_p = 0.
+    wf = problem.w0 * fit.robust[:, None]
+    kd_jk = None
+    if t == 1:
+        jac = np.concatenate([np.eye(3)[None] * ep[:, :, None], cols], axis=2)
+        jk = photo_jackknife(jac, wf, resid, s.photo)
+        jk_shared = None if jk is None else jk[3:, 3:]
+        if jk is not None:
+            kd_jk = np.sqrt(np.maximum(np.diag(jk)[:3], 0.0))
+    elif p:
+        # Albedos profiled out: d pred / d theta with kd re-solved = J_theta - ep (M_kk^-1 M_kt)[texel].
+        prof = cols - ep[:, :, None] * (m_kt / safe[..., None])[texel]
+        jk_shared = photo_jackknife(prof, wf, resid, s.photo)
+    else:
+        jk_shared = None
+    return FitUncertainty(kd_se, names, cov, cond, red, dof, jk_shared, kd_jk, len(np.unique(s.photo)))
