@@ -349,13 +349,14 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         delta = np.linalg.solve(A, -J.T @ (w * r))
         sigma, omega, dt = delta[0], delta[1:4], delta[4:]
         rot = Rotation.from_rotvec(omega).as_matrix()
+        info["iterations"] = it + 1
+        if not 1 / max_scale_change < s * np.exp(sigma) / init.scale < max_scale_change:
+            # Stop before the step that leaves the range: the last good state is returned.
+            info["diverged"] = True
+            break
         t = c + np.exp(sigma) * rot @ (t - c) + dt
         R = rot @ R
         s = s * np.exp(sigma)
-        info["iterations"] = it + 1
-        if not 1 / max_scale_change < s / init.scale < max_scale_change:
-            info["diverged"] = True
-            break
         step = abs(sigma) + np.linalg.norm(omega) + np.linalg.norm(dt) / max(surfaces.object_size, 1e-30)
         if step < 1e-7:
             info["converged"] = True
