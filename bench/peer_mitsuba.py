@@ -44,7 +44,7 @@ from fixtures.cases import CASES
 from pipeline.camera import load_cameras
 from pipeline.capture import load_capture
 from pipeline.errors import CaptureError
-from pipeline.files import read_json, write_json
+from pipeline.files import read_json
 from pipeline.reflect.latlong import load_envmap
 from pipeline.run import Options, run_pipeline
 from pipeline.score import relative_pct, score

@@ -18,7 +18,8 @@ set (VmHWM after a reset at the stage's start, pipeline.run.Measure).
 Series (quick / default / --full):
 - photos: N photos of one size, N in PHOTO_COUNTS; the photos are the first N of one render;
 - pixels: a fixed number of photos at each size of PIXEL_SIZES.
-The exponent b of total_s ~ a x^b is fitted over each series (`power_law_fit`).
+The exponent b of wall_s ~ a x^b is fitted over each series (`power_law_fit`), for the
+total and for every stage (a stage's own fit uses only its runs that ran, not failed).
 
     python -m bench stages [--quick]          python -m bench.stages --full
 """
