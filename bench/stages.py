@@ -143,7 +143,7 @@ def _total(measured: dict) -> float:
 
 
 def run(quick: bool = False, mode: str | None = None) -> list[dict]:
-    """Per-stage rows of every capture of both series, then one exponent row per series."""
+    """Per-stage rows of every capture of both series, then the exponent rows (exponent_rows)."""
     mode = mode or ("quick" if quick else "default")
     conf = CONFIGS[mode]
     root = SCRATCH / f"stages_{mode}"
