@@ -2,12 +2,16 @@
 (pipeline.inverse.factorize), on brute-force samples (pipeline.reflect.brute) under a
 real map; SH truth from pipeline.reflect.sh.sh_project_latlong of the same map."""
 
+import os
+
 import numpy as np
 import pytest
 
 from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.factorize import _gcv_ridge, profile_factorize
-from pipeline.inverse.lighting_fit import fit_lighting
+from pipeline.inverse.brdf_fit import BrdfFitConf
+from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, profile_factorize
+from pipeline.inverse.forward import ForwardConf
+from pipeline.inverse.lighting_fit import LightingFitConf, fit_lighting
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
@@ -19,6 +23,11 @@ TOL = {
     "kd_unknown": 0.02,      # factorization, after the best per-channel scale (issue 7)
     "roughness_unknown": 0.05,
     "sh2_unknown": 0.05,
+    # The fast factorization (forest, 16-row map, 8-row lighting basis of 22.5 deg pixels,
+    # 1200 samples, lobe 4x6): the basis is as coarse as a roughness-0.3 lobe, which moves
+    # the profile's minimum (measured -19 %); kd and order <= 2 lighting are unaffected
+    # (measured 0.3 % and 1 %).
+    "roughness_coarse_basis": 0.25,
 }
 MAP_H = 16
 
@@ -61,7 +70,28 @@ def test_lighting_from_known_brdf(sunset):
     assert np.all(fit_s.radiance >= 0)
 
 
+def test_factorization_fast_coarse_basis():
+    """The factorization on a small problem (about 15 s): kd and order <= 2 lighting after
+    the best per-channel scale, and an interior roughness minimum."""
+    forest = downsample_latlong(load_envmap("/work/shared/lighting/forest.exr"), 16, 32)
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.15, 0.15, 0.15), roughness=0.3, ior=1.6)
+    s, _ = synthetic_samples(forest, mat, SyntheticScene(n_samples=1200, map_height=16, noise=0.01, seed=2))
+    fac, profile = profile_factorize(s, ForwardConf(lobe_radial=4, lobe_azimuth=6),
+                                     BrdfFitConf(roughness_grid=5, irls_iterations=1),
+                                     FactorizeConf(env_height=16, lighting=LightingFitConf(height=8)))
+    true_sh = sh_project_latlong(forest, 8)
+    scale = true_sh[0] / fac.lighting.sh[0]
+    np.testing.assert_allclose(fac.brdf.kd[0] / scale, mat.kd, rtol=TOL["kd_unknown"])
+    assert abs(fac.brdf.roughness / mat.roughness - 1) < TOL["roughness_coarse_basis"]
+    rel = np.linalg.norm(fac.lighting.sh[:9] * scale - true_sh[:9], axis=0) / np.linalg.norm(true_sh[:9], axis=0)
+    assert np.all(rel < TOL["sh2_unknown"]), rel
+    best = min(profile, key=lambda p: p["gcv"])
+    assert min(p["roughness"] for p in profile) < best["roughness"] < max(p["roughness"] for p in profile)
+
+
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("BRDF_SLOW_TESTS"),
+                    reason="about 4 minutes on the shared 2-core machine; set BRDF_SLOW_TESTS=1 to run")
 def test_factorization_recovers_up_to_channel_scale():
     # A 32-row map: on a 16-row map (11 degree pixels, the sun one pixel) the profile's
     # minimum moves to roughness 0.19 (measured), the lighting basis being as coarse as the map.

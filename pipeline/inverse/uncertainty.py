@@ -16,7 +16,9 @@ removed, theta_-p = theta - (H - H_p)^-1 g_p (H, H_p the information of all samp
 of p's; g_p = J_p^T W_p r_p, and sum_p g_p = 0 at the optimum), exact for the linear
 parameters; cov = (P-1)/P sum_p (d_p - mean d)(d_p - mean d)^T (Efron & Stein 1981;
 the one-step form is Efron's "infinitesimal jackknife" with the photo's own curvature
-kept). Homogeneous fits jackknife kd with the shared parameters; textured fits
+kept). The same is done leaving out one surface region at a time (normals grouped by the
+nearest of 16 directions), which catches errors shared by every photo of a region
+(visibility, geometry, model mismatch). Homogeneous fits jackknife kd with the shared parameters; textured fits
 jackknife the shared parameters with the albedos profiled out. The reported standard
 error is the larger of the two (`combined_se`).
 """
@@ -45,7 +47,8 @@ class FitUncertainty:
     reduced_chi2: float
     dof: int
     jackknife_cov: np.ndarray | None = None
-    """(p, p) leave-one-photo-out covariance of the shared parameters (None with one photo)."""
+    """(p, p) jackknife covariance of the shared parameters: per parameter the larger of
+    leave-one-photo-out and leave-one-surface-region-out (None with one photo and region)."""
     kd_jackknife_se: np.ndarray | None = None
     """(3,) jackknife standard error of the (homogeneous) albedo, None for textures."""
     photos: int = 1
@@ -72,11 +75,29 @@ class FitUncertainty:
         return np.maximum(self.kd_se, self.kd_jackknife_se[None, :])
 
 
+def combine_larger(covs: list) -> np.ndarray:
+    """(q, q): each parameter's largest variance among `covs`, with the correlations of the
+    covariance that is larger overall (sum of variances relative to the element-wise maximum)."""
+    var = np.max([np.diag(c) for c in covs], axis=0)
+    sd_max = np.sqrt(np.maximum(var, 1e-300))
+    best = max(covs, key=lambda c: float(np.sum(np.diag(c) / np.maximum(var, 1e-300))))
+    sd = np.sqrt(np.maximum(np.diag(best), 1e-300))
+    return best / np.outer(sd, sd) * np.outer(sd_max, sd_max)
+
+
+def normal_groups(normals: np.ndarray, n_groups: int) -> np.ndarray:
+    """(N,) int: index of the nearest of `n_groups` Fibonacci-sphere directions to each normal (N, 3)."""
+    from pipeline.reflect.sh import fibonacci_sphere
+
+    return np.argmax(normals @ fibonacci_sphere(n_groups).T, axis=1)
+
+
 def photo_jackknife(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, photo: np.ndarray) -> np.ndarray | None:
-    """Leave-one-photo-out covariance (q, q) by one Gauss-Newton step per photo (module docstring).
+    """Leave-one-group-out covariance (q, q) by one Gauss-Newton step per group (module docstring).
 
     jac: (N, 3, q) d prediction / d parameter per channel; w: (N, 3) the fit's weights;
-    resid: (N, 3) data - prediction at the fit; photo: (N,) int. None with fewer than 2 photos.
+    resid: (N, 3) data - prediction at the fit; photo: (N,) int group (photo or surface
+    region). None with fewer than 2 groups.
     """
     photos = np.unique(photo)
     if len(photos) < 2:
@@ -94,7 +115,7 @@ def photo_jackknife(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, photo: np
     return (n - 1) / n * d.T @ d
 
 
-def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3) -> FitUncertainty:
+def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, region_groups: int = 16) -> FitUncertainty:
     """Gauss-Newton covariance at `fit` on the problem's samples (relative step for d/d roughness)."""
     s = problem.samples
     w = s.fit_weights() / s.weight[:, None] * fit.robust[:, None]
@@ -162,14 +183,20 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3) -> 
     kd_jk = None
     if t == 1:
         jac = np.concatenate([np.eye(3)[None] * ep[:, :, None], cols], axis=2)
-        jk = photo_jackknife(jac, wf, resid, s.photo)
-        jk_shared = None if jk is None else jk[3:, 3:]
-        if jk is not None:
-            kd_jk = np.sqrt(np.maximum(np.diag(jk)[:3], 0.0))
     elif p:
         # Albedos profiled out: d pred / d theta with kd re-solved = J_theta - ep (M_kk^-1 M_kt)[texel].
-        prof = cols - ep[:, :, None] * (m_kt / safe[..., None])[texel]
-        jk_shared = photo_jackknife(prof, wf, resid, s.photo)
+        jac = cols - ep[:, :, None] * (m_kt / safe[..., None])[texel]
     else:
-        jk_shared = None
+        jac = None
+    jk = None
+    if jac is not None:
+        # Leave out photos (registration, exposure) and, separately, surface regions (visibility,
+        # geometry and model mismatch shared by every photo of a region).
+        covs = [c for c in (photo_jackknife(jac, wf, resid, g) for g in (s.photo, normal_groups(s.normal, region_groups)))
+                if c is not None]
+        if covs:
+            jk = combine_larger(covs)
+    jk_shared = None if jk is None else (jk[3:, 3:] if t == 1 else jk)
+    if jk is not None and t == 1:
+        kd_jk = np.sqrt(np.maximum(np.diag(jk)[:3], 0.0))
     return FitUncertainty(kd_se, names, cov, cond, red, dof, jk_shared, kd_jk, len(np.unique(s.photo)))
