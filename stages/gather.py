@@ -65,6 +65,8 @@ OUT/gather/gather.json: the stage record with counts per mask, totals and per vi
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -594,23 +596,14 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m stages.gather DATA OUT [--preset NAME] [--force]`: this stage alone."""
-    import argparse
-    import logging
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m stages.gather DATA --out OUT`: the same as `python -m pipeline gather`
+    (one command line for every stage: options, presets, exit codes)."""
+    import sys
 
-    from pipeline.capture import load_capture
+    from pipeline.__main__ import main as pipeline_main
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("data", type=Path)
-    parser.add_argument("out", type=Path)
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
-    parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    result = run(PRESETS[args.preset], load_capture(args.data), args.out, force=args.force)
-    print(result.counts, result.metrics)
-    return 0
+    return pipeline_main(["gather", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

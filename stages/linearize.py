@@ -1272,27 +1272,13 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m stages.linearize DATA OUT [--max-size N] [--skip-bad]`: the stage alone."""
-    import argparse
+    """`python -m stages.linearize DATA --out OUT`: the same as `python -m pipeline linearize`
+    (one command line for every stage: options, presets, exit codes)."""
     import sys
 
-    from pipeline.capture import load_capture
+    from pipeline.__main__ import main as pipeline_main
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("data", type=Path)
-    parser.add_argument("out", type=Path)
-    parser.add_argument("--max-size", type=int, default=0)
-    parser.add_argument("--skip-bad", action="store_true")
-    parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
-    try:
-        result = run(Conf(max_size=args.max_size, skip_bad=args.skip_bad), load_capture(args.data), args.out,
-                     force=args.force)
-    except CaptureError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(result.to_json(), indent=2))
-    return 0
+    return pipeline_main(["linearize", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ with registered true/false, the intrinsics used at the linear images' size).
 
 from __future__ import annotations
 
-import argparse
+from typing import Sequence
+
 import logging
 import os
 import shutil
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.camera import Camera, check_model
-from pipeline.capture import Capture, View, load_capture
+from pipeline.capture import Capture, View
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_exr, read_json
 from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
@@ -376,18 +377,14 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     return rec, timings
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="COLMAP poses of a capture's photos. "
-                                     "Example: python -m stages.pose fixtures/captures/default --out runs/default")
-    parser.add_argument("data", type=Path)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
-    parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    result = run(PRESETS[args.preset], load_capture(args.data), args.out, force=args.force)
-    print(result.counts, result.metrics)
-    return 0
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m stages.pose DATA --out OUT`: the same as `python -m pipeline pose`
+    (one command line for every stage: options, presets, exit codes)."""
+    import sys
+
+    from pipeline.__main__ import main as pipeline_main
+
+    return pipeline_main(["pose", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

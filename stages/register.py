@@ -20,7 +20,8 @@ they are validated and copied to OUT/cameras.json.
 
 from __future__ import annotations
 
-import argparse
+from typing import Sequence
+
 import dataclasses
 import logging
 import time
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.camera import Camera, check_model, intrinsic_matrix, load_cameras, project, save_cameras
-from pipeline.capture import Capture, load_capture
+from pipeline.capture import Capture
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_json
 from pipeline.stage import StageResult, fingerprint, up_to_date, write_record
@@ -1547,18 +1548,14 @@ def cameras_from_reconstruction(recon, pose: dict, capture: Capture) -> list[Cam
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Register the pose stage's COLMAP model to the meshes. "
-                                     "Example: python -m stages.register fixtures/captures/default --out runs/default")
-    parser.add_argument("data", type=Path)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
-    parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    result = run(PRESETS[args.preset], load_capture(args.data), args.out, force=args.force)
-    print(result.metrics)
-    return 0
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m stages.register DATA --out OUT`: the same as `python -m pipeline register`
+    (one command line for every stage: options, presets, exit codes)."""
+    import sys
+
+    from pipeline.__main__ import main as pipeline_main
+
+    return pipeline_main(["register", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
