@@ -13,7 +13,7 @@ from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf, solve_linear
 from pipeline.inverse.samples import SampleSet
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.inverse.uncertainty import brdf_uncertainty
+from pipeline.inverse.uncertainty import brdf_uncertainty, photo_jackknife
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
 
@@ -27,6 +27,12 @@ TOL = {
     # SE vs spread over 6 repeats: the sample std of 6 draws is within a factor ~1.7 of the
     # true sigma with ~95 % probability (chi^2 with 5 dof); allow 2.
     "se_ratio": 2.0,
+    # The one-step jackknife is exact for a linear fit (lambert): vs explicit delete-one-photo solves.
+    "jackknife_linear": 1e-6,
+    # Per-photo gains of 2 %: the kd error they cause is their weighted mean, sd ~ kd std(g) / sqrt(P)
+    # over 12 photos; the jackknife must see it within a factor 2 (photos differ in weight), the
+    # per-sample Gauss-Newton SE (1 % noise over 1200 samples) cannot.
+    "jackknife_gain_factor": 2.0,
 }
 MAT = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
 MAP_H = 32
@@ -132,3 +138,35 @@ def test_textured_albedo(sunset):
     np.testing.assert_allclose(fit.kd[seen], want[seen], rtol=TOL["texel_kd_rel"])
     image, filled = texture.texture_image(fit.kd, counts, size, 20)
     assert image.shape == (size, size, 3) and np.all(np.isfinite(image)) and filled == int((~seen).sum())
+
+
+def test_photo_jackknife_exact_for_linear_and_catches_photo_gains(sunset):
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.0, 0.0, 0.0), model="lambert")
+    scene = SyntheticScene(n_samples=1200, n_photos=12, map_height=MAP_H, noise=0.01, seed=5)
+    s, truth = synthetic_samples(sunset, mat, scene)
+    rng = np.random.default_rng(9)
+    gains = 1.0 + 0.02 * rng.normal(size=scene.n_photos)
+    s = SampleSet(s.normal, s.view, s.radiance * gains[s.photo][:, None], s.variance, s.weight, s.photo, s.uv, None)
+    env = forward.Environment.from_latlong(sunset)
+    texel = np.zeros(len(s), int)
+    problem = BrdfProblem(env, s, texel, 1)
+    fit = fit_brdf(problem, "lambert", BrdfFitConf(irls_iterations=0))
+    unc = brdf_uncertainty(problem, fit)
+    # Reference: explicit delete-one-photo refits (slow loop over photos), the textbook jackknife.
+    kd_p = []
+    for p in range(scene.n_photos):
+        keep = s.photo != p
+        kd, _, _ = solve_linear(problem.e[keep], None, s.radiance[keep], problem.w0[keep], texel[keep], 1)
+        kd_p.append(kd[0])
+    kd_p = np.array(kd_p)
+    ref = np.sqrt((scene.n_photos - 1) / scene.n_photos * np.sum((kd_p - kd_p.mean(0)) ** 2, axis=0))
+    # The region jackknife may only widen it.
+    resid = s.radiance - problem.predict(fit.kd, fit.ks, None, None)
+    jac = np.eye(3)[None] * (problem.e / math.pi)[:, :, None]
+    photo_only = np.sqrt(np.diag(photo_jackknife(jac, problem.w0, resid, s.photo)))
+    np.testing.assert_allclose(photo_only, ref, rtol=TOL["jackknife_linear"])
+    assert np.all(unc.kd_jackknife_se >= photo_only * (1 - 1e-12))
+    expected = np.array(mat.kd) * np.std(gains, ddof=1) / math.sqrt(scene.n_photos)
+    ratio = unc.kd_combined_se()[0] / expected
+    assert np.all(ratio < TOL["jackknife_gain_factor"]) and np.all(ratio > 1 / TOL["jackknife_gain_factor"]), ratio
+    assert np.all(unc.kd_se[0] < expected / 3)
