@@ -57,8 +57,11 @@ run: $(STAMP)
 test: $(STAMP) $(VENV)/.browser
 	$(BIN)/python -m pytest -q
 
+# The whole bench takes about an hour on 2 cores; `make bench BENCH="--quick"` is a smoke run,
+# `make bench BENCH="irradiance estimate"` runs named modules.
+BENCH ?=
 bench: $(VENV)/.fixtures
-	$(BIN)/python -m bench
+	$(BIN)/python -m bench $(BENCH)
 
 fixtures: $(VENV)/.fixtures
 	$(BIN)/python -m fixtures.generate
