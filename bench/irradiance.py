@@ -18,7 +18,6 @@ The seed (Ramamoorthi and Hanrahan 2001) reports 25 %, 8 % and 1 % for orders 0,
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -26,8 +25,8 @@ from pipeline.reflect.brute import irradiance_brute
 from pipeline.reflect.irradiance import irradiance, irradiance_quadratic
 from pipeline.reflect.latlong import downsample_latlong, load_envmap
 from pipeline.reflect.sh import sh_count, sh_project_latlong
+from fixtures import LIGHTING
 
-LIGHTING = Path(__file__).resolve().parents[1].parent / "shared" / "lighting"
 MAPS = ("studio", "courtyard", "sunset", "forest")
 ORDERS = (0, 1, 2, 4, 8)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec.709 / sRGB primaries

@@ -183,10 +183,9 @@ def test_committed_fixtures_are_small():
 
 def _convention(name):
     path = TRUTH / "conventions" / f"{name}.exr"
-    if not path.is_file():
-        pytest.skip(f"{path} not generated (python -m fixtures.conventions)")
-    if not (conv.SHARED_LIGHTING / f"{conv.MAP['name']}.exr").is_file():
-        pytest.skip(f"{conv.SHARED_LIGHTING}: the shared lighting maps are not beside the repository")
+    # Both are committed: a missing one is a broken checkout, not a reason to skip.
+    assert path.is_file(), f"{path} missing (regenerate with python -m fixtures.conventions)"
+    assert (conv.SHARED_LIGHTING / f"{conv.MAP['name']}.exr").is_file(), f"{conv.SHARED_LIGHTING}: lighting maps missing"
     return read_exr(path)[0]
 
 
