@@ -6,14 +6,15 @@ per channel in closed form with non-negativity (texel albedos eliminated by thei
 normal equations, then ks; a negative coefficient is clamped to 0 and the other
 re-solved). The weighted residual of that solution is minimized over mu (inner,
 bounded Brent, cheap: mu only changes the Fresnel factor of precomputed lobe nodes)
-and alpha (outer: a log-spaced grid, then bounded Brent on log alpha around the best
-grid point). Weights are 1/variance times the gathered sample weight, times robust
+and alpha (outer: a log-spaced grid on a cheap forward model (fewer lobe nodes, a
+subsample), then bounded Brent on log alpha with the full model around its minimum). Weights are 1/variance times the gathered sample weight, times robust
 Huber weights from an IRLS loop (Holland & Welsch 1977) so that clipped or
 misregistered samples do not pull the fit.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -44,6 +45,14 @@ class BrdfFitConf:
     """Cauchy scale in robust standard deviations of the standardized residual."""
     irls_iterations: int = 2
     """Robust reweighting passes after the first fit (0: plain weighted least squares)."""
+    coarse_lobe: tuple[int, int] | None = (4, 6)
+    """Lobe nodes (radial, azimuth) of the cheap forward model the global roughness grid runs on
+    (None: the grid uses the full model); the full model then refines around its minimum."""
+    coarse_samples: int = 3000
+    """Samples (every k-th) the coarse grid runs on."""
+    refine_halfwidth: float = 0.15
+    """Half-width in log(roughness) of the full model's search around the coarse minimum
+    (covers the coarse quadrature's bias, measured within 8 %); re-centred once at an edge."""
 
 
 @dataclass
@@ -188,34 +197,58 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
 
     lo, hi = math.log(conf.roughness_min), math.log(conf.roughness_max)
 
-    def outer(log_alpha: float) -> float:
-        alpha = math.exp(log_alpha)
-        mu, rss = best_ior(problem, alpha, robust, conf)
-        history.append((alpha, mu, rss))
-        return rss
+    def make_outer(prob: BrdfProblem, weights):
+        def outer(log_alpha: float) -> float:
+            alpha = math.exp(log_alpha)
+            mu, rss = best_ior(prob, alpha, weights(), conf)
+            history.append((alpha, mu, rss))
+            return rss
+        return outer
 
-    def search(a_lo: float, a_hi: float, grid: int) -> float:
+    outer = make_outer(problem, lambda: robust)
+
+    def search(fun, a_lo: float, a_hi: float, grid: int, xatol: float) -> float:
         xs = np.linspace(a_lo, a_hi, grid)
-        vals = [outer(x) for x in xs]
+        vals = [fun(x) for x in xs]
         i = int(np.argmin(vals))
         lo_i, hi_i = xs[max(i - 1, 0)], xs[min(i + 1, grid - 1)]
         if hi_i - lo_i < 1e-9:
             return float(xs[i])
-        res = minimize_scalar(outer, bounds=(lo_i, hi_i), method="bounded", options={"xatol": conf.roughness_xtol})
+        res = minimize_scalar(fun, bounds=(lo_i, hi_i), method="bounded", options={"xatol": xatol})
         return float(res.x) if res.fun <= vals[i] else float(xs[i])
 
-    if start is None:
-        log_alpha = search(lo, hi, conf.roughness_grid)
+    def refine(centre: float, half: float) -> float:
+        # Bounded Brent on the full model; once re-centred if the minimum sits at an inner edge.
+        for _ in range(2):
+            a, b = max(lo, centre - half), min(hi, centre + half)
+            res = minimize_scalar(outer, bounds=(a, b), method="bounded", options={"xatol": conf.roughness_xtol})
+            x = float(res.x)
+            at_edge = (x - a < 2 * conf.roughness_xtol and a > lo) or (b - x < 2 * conf.roughness_xtol and b < hi)
+            centre = x
+            if not at_edge:
+                break
+        return centre
+
+    if start is None and conf.coarse_lobe is not None:
+        step = max(1, n // max(conf.coarse_samples, 1))
+        idx = np.arange(0, n, step)
+        coarse = BrdfProblem(problem.env, problem.samples.subset(idx), problem.texel[idx], problem.n_texels,
+                             dataclasses.replace(problem.fconf, lobe_radial=conf.coarse_lobe[0],
+                                                 lobe_azimuth=conf.coarse_lobe[1]))
+        ones = np.ones(len(idx))
+        log_alpha = search(make_outer(coarse, lambda: ones), lo, hi, conf.roughness_grid, 0.02)
+        log_alpha = refine(log_alpha, conf.refine_halfwidth)
+    elif start is None:
+        log_alpha = search(outer, lo, hi, conf.roughness_grid, conf.roughness_xtol)
     else:
-        c = math.log(start[0])
-        log_alpha = search(max(lo, c - 0.4), min(hi, c + 0.4), 3)
+        log_alpha = refine(math.log(start[0]), 0.4)
     for _ in range(conf.irls_iterations):
         alpha = math.exp(log_alpha)
         mu, _ = best_ior(problem, alpha, robust, conf)
         kd, ks, _, _ = problem.solve(alpha, mu, robust)
         resid = problem.samples.radiance - problem.predict(kd, ks, alpha, mu)
         robust = robust_weights(resid, problem.w0, conf.robust_k)
-        log_alpha = search(max(lo, log_alpha - 0.15), min(hi, log_alpha + 0.15), 3)
+        log_alpha = refine(log_alpha, 0.05)
     alpha = math.exp(log_alpha)
     mu, _ = best_ior(problem, alpha, robust, conf)
     kd, ks, rss, _ = problem.solve(alpha, mu, robust)
