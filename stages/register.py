@@ -625,8 +625,14 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
                                  conf.icp_iterations, tau, 0.1 * size, views=sub_views)
         best_fit = fit_residuals(sub, surfaces, best, tau, margin, sub_views)
         alternatives = symmetric_alternatives(sub, surfaces, best, best_fit, conf, sub_views)
-    best, _ = similarity_icp(pts, surfaces, best, conf.icp_iterations, tau, 0.1 * size, views=vws)
+    refined, _ = similarity_icp(pts, surfaces, best, conf.icp_iterations, tau, 0.1 * size, views=vws)
     best_fit = fit_residuals(points, surfaces, best, tau, margin, views)
+    refined_fit = fit_residuals(points, surfaces, refined, tau, margin, views)
+    # The refinement on all points starts where the subset converged; it must not end
+    # worse (it once left the scale range and returned a state with no inliers at all).
+    if (round(refined_fit["inlier_fraction"], 3), -refined_fit["rms"]) >= \
+            (round(best_fit["inlier_fraction"], 3), -best_fit["rms"]):
+        best, best_fit = refined, refined_fit
     best_fit["hypotheses"] = tried
     best_fit["alternatives"] = alternatives
     return best, best_fit
@@ -1265,10 +1271,25 @@ def given_poses(capture: Capture, out_dir: Path) -> StageResult:
 
 
 def fit_numbers(fit: dict, size: float, tau: float) -> str:
-    """The residuals of a fit, in words, for logs and errors."""
-    return (f"RMS point-to-surface {fit['rms']:.4g} mesh units ({100 * fit['rms'] / size:.3f}% of the object "
-            f"size {size:.4g}), inlier fraction {fit['inlier_fraction']:.3f} within {tau:.4g}, object-region "
-            f"inliers {fit['object_inlier_fraction']:.3f} of {fit['object_region_points']} points")
+    """The residuals of a fit, in words, for logs and errors: finite numbers only (an
+    RMS over no inliers or a fraction of no points is said in words, with the median
+    distance of all points, which always exists)."""
+    count = len(fit["distances"])
+    median = (f"median point-to-surface distance {fit['median']:.4g} mesh units "
+              f"({100 * fit['median'] / size:.3f}% of the object size {size:.4g})")
+    if fit["inlier"].any():
+        inliers = (f"RMS point-to-surface {fit['rms']:.4g} mesh units ({100 * fit['rms'] / size:.3f}% of the "
+                   f"object size) over the inliers, inlier fraction {fit['inlier_fraction']:.3f} of {count} "
+                   f"points within {tau:.4g}, {median}")
+    else:
+        inliers = (f"none of the {count} sparse points lies within {tau:.4g} of a surface facing its cameras, "
+                   f"{median}")
+    if fit["object_region_points"]:
+        region = (f"object-region inliers {fit['object_inlier_fraction']:.3f} of "
+                  f"{fit['object_region_points']} points")
+    else:
+        region = "no point in the object's region"
+    return f"{inliers}, {region}"
 
 
 def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:

@@ -36,6 +36,9 @@ TOL = {
     "edge_px": 0.05,
     # R^2 by nnls against numpy's closed-form correlation.
     "r2": 1e-9,
+    # Distance from a far point to the unit icosphere (level 3): its faces lie inside the
+    # unit sphere by at most the sagitta of a 0.16-long edge, 0.004; float32 ray casting.
+    "far_distance": 0.01,
 }
 
 
@@ -136,6 +139,49 @@ def test_icp_recovers_a_perturbed_similarity(tmp_path):
     assert rotation_angle_deg(sim.R, truth.R) < TOL["rotation_deg"]
     assert abs(sim.scale / truth.scale - 1) < TOL["scale_rel"]
     assert np.linalg.norm(sim.t - truth.t) / size < TOL["translation_frac"]
+
+
+def test_icp_step_leaving_the_scale_range_keeps_the_last_good_state(tmp_path):
+    # Regression (register "RMS inf, inlier fraction 0" on every COLMAP-posed quick
+    # benchmark capture): from a coarse start at twice the scale, the first Gauss-Newton
+    # step jumps the scale out of [1/1.5, 1.5] of the start. ICP used to return that
+    # state, which put every point far off the surfaces; the fit of the final refinement
+    # had no inlier and an RMS over nothing (inf). Now it stops before that step.
+    obj, ctx = scene(tmp_path)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    pts, views = sfm_points(surfaces, np.random.default_rng(6), n=200)
+    truth = random_similarity(7)
+    sfm, sfm_views = to_sfm(pts, views, truth)
+    size = surfaces.object_size
+    R = Rotation.from_rotvec(np.random.default_rng(4).normal(size=3) * 0.2).as_matrix() @ truth.R
+    centre = sfm[:200].mean(axis=0)
+    start = Similarity(2.0 * truth.scale, R, truth.apply(centre) - 2.0 * truth.scale * R @ centre)
+    sim, info = similarity_icp(sfm, surfaces, start, 50, 0.01 * size, 0.1 * size, views=sfm_views)
+    assert info.get("diverged")  # the case this test is about did happen
+    assert 1 / 1.5 < sim.scale / start.scale < 1.5
+    before = fit_residuals(sfm, surfaces, start, 0.01 * size, 0.1 * size, sfm_views)
+    after = fit_residuals(sfm, surfaces, sim, 0.01 * size, 0.1 * size, sfm_views)
+    assert after["median"] <= before["median"] and np.isfinite(after["median"])
+
+
+def test_a_fit_with_no_inliers_is_refused_with_finite_numbers(tmp_path):
+    # Every point 99 units above the unit sphere's top (closed form: distance 99 to the
+    # sphere, icosphere faces at most the sagitta farther): no inlier, so the RMS over the
+    # inliers does not exist; the message must say so and give the median distance.
+    obj, ctx = scene(tmp_path)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    size = surfaces.object_size
+    pts = np.tile([0.0, 0.0, 100.0], (40, 1))
+    views = np.tile([0.0, 0.0, 1.0], (40, 1))
+    fit = fit_residuals(pts, surfaces, Similarity(1.0, np.eye(3), np.zeros(3)), 0.01 * size, 0.1 * size, views)
+    assert fit["inlier_fraction"] == 0.0
+    assert 99.0 - 1e-4 <= fit["median"] <= 99.0 + TOL["far_distance"]
+    with pytest.raises(StageError) as err:
+        verify_fit(fit, size, Conf(), "test")
+    message = str(err.value)
+    assert "inf" not in message.replace("inlier", "") and "nan" not in message
+    assert "none of the 40 sparse points" in message and f"{fit['median']:.4g}" in message
+    assert "no point in the object's region" in message
 
 
 def test_register_points_without_initial_guess(tmp_path):
