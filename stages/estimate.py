@@ -66,6 +66,11 @@ class Conf:
     """ior is determined only if some view is at least this far from the normal."""
     render: bool = True
     """Re-render every view from gather/maps for the report."""
+    check_lobe: tuple[int, int] | None = (10, 16)
+    """Lobe nodes of the second quadrature whose fit's difference is the systematic error term
+    (see `quadrature_systematic`); None skips it."""
+    check_samples: int = 2000
+    """Samples (every k-th of the fit's) of the dense-quadrature check."""
     render_lobe: tuple[int, int] = (4, 6)
     """Lobe nodes (radial, azimuth) for the re-renders (cheaper than the fit's)."""
     forward: forward.ForwardConf = field(default_factory=forward.ForwardConf)
@@ -149,12 +154,25 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
         rss = float(np.sum(problem.w0 * common[:, None] * (samples.radiance - pred) ** 2))
         k = select.MODEL_PARAMETERS[model] + 3 * int(np.sum(np.bincount(problem.texel, minlength=problem.n_texels) > 0))
         cands[f"{model}{' textured' if tex else ''}"] = (rss, k)
-    name, scores = select.choose(cands, 3 * len(samples))
+    _, scores = select.choose(cands, 3 * len(samples))
+    uncs, cv = {}, {}
+    for (model, tex), (problem, fit, _) in fits.items():
+        label = f"{model}{' textured' if tex else ''}"
+        uncs[label] = brdf_uncertainty(problem, fit, cv_weights=common)
+        cv[label] = uncs[label].cv_rss
+    if all(np.isfinite(v) for v in cv.values()) and len(np.unique(samples.photo)) >= 3:
+        name = min(cv, key=cv.get)
+        criterion = ("held-out photos: each photo predicted from the fit without it (one Gauss-Newton step), "
+                     "weighted RSS with common robust weights; BIC recorded beside it")
+    else:
+        name = min(scores, key=scores.get)
+        criterion = "BIC (unknown noise scale), n = 3 x fit samples, common robust weights (fewer than 3 photos)"
     key = next(k for k in fits if f"{k[0]}{' textured' if k[1] else ''}" == name)
     problem, fit, seconds = fits[key]
-    unc = brdf_uncertainty(problem, fit)
-    evidence = {"criterion": "BIC (unknown noise scale), n = 3 x fit samples, common robust weights",
-                "chosen": name, "bic": scores, "rss": {k: v[0] for k, v in cands.items()},
+    unc = uncs[name]
+    evidence = {"criterion": criterion, "chosen": name, "held_out_rss": {k: (v if np.isfinite(v) else None)
+                                                                          for k, v in cv.items()},
+                "bic": scores, "rss": {k: v[0] for k, v in cands.items()},
                 "parameters": {k: v[1] for k, v in cands.items()},
                 "fit_seconds": {f"{m}{' textured' if t else ''}": s for (m, t), (_, _, s) in fits.items()}}
     return key, problem, fit, unc, evidence
@@ -165,16 +183,43 @@ def _covariance_record(unc) -> dict:
             "jackknife_matrix": None if unc.jackknife_cov is None else unc.jackknife_cov.tolist(),
             "jackknife_photos": unc.photos,
             "kd_jackknife_se": None if unc.kd_jackknife_se is None else unc.kd_jackknife_se.tolist(),
-            "reported_se": "the larger of the Gauss-Newton (reduced-chi2 scaled) and leave-one-photo-out "
-                           "jackknife standard errors"}
+            "reported_se": "the larger of the Gauss-Newton (reduced-chi2 scaled) and jackknife (leave one photo "
+                           "/ one surface region out) standard errors, with the quadrature_systematic difference "
+                           "added in quadrature"}
 
 
-def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool) -> dict:
+def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
+    """The fit's sensitivity to the lobe quadrature: the same fit with a dense node set
+    (`conf.check_lobe`) on a subsample (`conf.check_samples`), started at the result. The
+    lobe nodes alias the map's sharp features; on fixtures/default (truth poses) the
+    roughness error was -2.4 % with 48 nodes, -2.5 % with 96 and -0.8 % with 160, which no
+    resampling of the data sees. The difference (quadrature error plus the subsample's
+    noise, so conservative) is returned per parameter and added in quadrature to the
+    statistical standard errors; None for lambert."""
+    if fit.model == "lambert" or conf.check_lobe is None:
+        return None
+    fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])
+    idx = np.arange(0, len(problem.samples), max(1, len(problem.samples) // max(conf.check_samples, 1)))
+    alt_problem = BrdfProblem(problem.env, problem.samples.subset(idx), problem.texel[idx], problem.n_texels, fconf)
+    alt = fit_brdf(alt_problem, fit.model, dataclasses.replace(conf.fit, irls_iterations=0),
+                   start=(fit.roughness, fit.ior))
+    counts = np.bincount(problem.texel, minlength=problem.n_texels)
+    w = counts / max(counts.sum(), 1)
+    return {"check_lobe": list(conf.check_lobe), "kd": np.abs((alt.kd - fit.kd) * w[:, None]).sum(0),
+            "ks": np.abs(alt.ks - fit.ks), "roughness": abs(alt.roughness - fit.roughness),
+            "ior": abs(alt.ior - fit.ior)}
+
+
+def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
+                   systematic: dict | None = None) -> dict:
     model, tex = key
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
     kd_mean = (fit.kd * w[:, None]).sum(0)
     kd_se = np.sqrt(((unc.kd_se ** 2) * w[:, None] ** 2).sum(0)) if tex else unc.kd_combined_se()[0]
+    sys_ = systematic or {}
+    if "kd" in sys_:
+        kd_se = np.hypot(kd_se, sys_["kd"])
     ident = {"kd": bool(np.all(kd_se <= conf.max_rel_se * np.maximum(kd_mean, 1e-12)))}
     if not ident["kd"]:
         warnings.append(f"kd is poorly determined (standard errors {np.round(kd_se, 4).tolist()} for "
@@ -190,6 +235,9 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     else:
         se = unc.shared_se()
         ks_se, a_se, mu_se = se[:3], float(se[3]), float(se[4])
+        if sys_:
+            ks_se = np.hypot(ks_se, sys_["ks"])
+            a_se, mu_se = float(np.hypot(a_se, sys_["roughness"])), float(np.hypot(mu_se, sys_["ior"]))
         corr = unc.shared_corr()
         ks_ior_corr = float(np.max(np.abs(corr[:3, 4])))
         out.update(ks=fit.ks.tolist(), roughness=fit.roughness, ior=fit.ior)
@@ -358,7 +406,13 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         t0 = time.perf_counter()
         key, problem, fit, unc, evidence = _known_lighting_fit(conf, capture, env, sub, warnings)
         timings["fit"] = time.perf_counter() - t0
-        material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True)
+        t0 = time.perf_counter()
+        systematic = quadrature_systematic(conf, problem, fit)
+        timings["quadrature_check"] = time.perf_counter() - t0
+        material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True,
+                                  systematic=systematic)
+        if systematic is not None:
+            info["quadrature_systematic"] = {k: np.asarray(v).tolist() for k, v in systematic.items()}
         if key[1]:
             counts = np.bincount(problem.texel, minlength=problem.n_texels)
             kd_image, filled = texture.texture_image(fit.kd, counts, conf.texture_size, conf.min_texel_samples)

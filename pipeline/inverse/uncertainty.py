@@ -53,6 +53,8 @@ class FitUncertainty:
     """(3,) jackknife standard error of the (homogeneous) albedo, None for textures."""
     photos: int = 1
     """Photos the jackknife left out in turn."""
+    cv_rss: float = float("nan")
+    """Held-out-photo weighted RSS (`held_out_rss`, scored with `cv_weights`)."""
 
     def shared_se(self) -> np.ndarray:
         """(p,) the larger of the Gauss-Newton and jackknife standard errors."""
@@ -102,21 +104,48 @@ def photo_jackknife(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, photo: np
     photos = np.unique(photo)
     if len(photos) < 2:
         return None
-    q = jac.shape[2]
-    h_all = np.einsum("ncj,nc,nck->jk", jac, w, jac)
-    steps = np.zeros((len(photos), q))
-    for i, p in enumerate(photos):
-        m = photo == p
-        hp = np.einsum("ncj,nc,nck->jk", jac[m], w[m], jac[m])
-        gp = np.einsum("ncj,nc,nc->j", jac[m], w[m], resid[m])
-        steps[i] = -np.linalg.pinv(h_all - hp, rcond=1e-12) @ gp
+    steps = delete_one_steps(jac, w, resid, photo, photos)
     d = steps - steps.mean(axis=0)
     n = len(photos)
     return (n - 1) / n * d.T @ d
 
 
-def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, region_groups: int = 16) -> FitUncertainty:
-    """Gauss-Newton covariance at `fit` on the problem's samples (relative step for d/d roughness)."""
+def delete_one_steps(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, group: np.ndarray,
+                     groups: np.ndarray) -> np.ndarray:
+    """(G, q) parameter change when each of `groups` is left out (one Gauss-Newton step, see photo_jackknife)."""
+    q = jac.shape[2]
+    h_all = np.einsum("ncj,nc,nck->jk", jac, w, jac)
+    steps = np.zeros((len(groups), q))
+    for i, p in enumerate(groups):
+        m = group == p
+        hp = np.einsum("ncj,nc,nck->jk", jac[m], w[m], jac[m])
+        gp = np.einsum("ncj,nc,nc->j", jac[m], w[m], resid[m])
+        steps[i] = -np.linalg.pinv(h_all - hp, rcond=1e-12) @ gp
+    return steps
+
+
+def held_out_rss(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, photo: np.ndarray,
+                 score_w: np.ndarray) -> float:
+    """Cross-validation by photo: sum over photos p of the `score_w`-weighted squared error
+    of predicting p's samples from the fit without p (resid - J delta_p, one-step refit)."""
+    photos = np.unique(photo)
+    if len(photos) < 2:
+        return float("nan")
+    steps = delete_one_steps(jac, w, resid, photo, photos)
+    total = 0.0
+    for i, p in enumerate(photos):
+        m = photo == p
+        r = resid[m] - np.einsum("ncj,j->nc", jac[m], steps[i])
+        total += float(np.sum(score_w[m] * r ** 2))
+    return total
+
+
+def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, region_groups: int = 16,
+                     cv_weights: np.ndarray | None = None) -> FitUncertainty:
+    """Gauss-Newton covariance at `fit` on the problem's samples (relative step for d/d roughness).
+
+    `cv_weights` (N,): robust weights the held-out-photo score uses (default the fit's), so that
+    candidate models can be compared on equal terms."""
     s = problem.samples
     w = s.fit_weights() / s.weight[:, None] * fit.robust[:, None]
     ep = problem.e / math.pi
@@ -196,7 +225,11 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
                 if c is not None]
         if covs:
             jk = combine_larger(covs)
+    cv = float("nan")
+    if jac is not None:
+        cw = problem.w0 * (fit.robust if cv_weights is None else cv_weights)[:, None]
+        cv = held_out_rss(jac, wf, resid, s.photo, cw)
     jk_shared = None if jk is None else (jk[3:, 3:] if t == 1 else jk)
     if jk is not None and t == 1:
         kd_jk = np.sqrt(np.maximum(np.diag(jk)[:3], 0.0))
-    return FitUncertainty(kd_se, names, cov, cond, red, dof, jk_shared, kd_jk, len(np.unique(s.photo)))
+    return FitUncertainty(kd_se, names, cov, cond, red, dof, jk_shared, kd_jk, len(np.unique(s.photo)), cv)
