@@ -1493,7 +1493,11 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     sim, fit = register_points(points, surfaces, conf, views)
     t_global = time.perf_counter() - t0
 
-    warnings = verify_fit(fit, size, conf, f"registration of {sparse} to {capture.mesh.name}")
+    posed = sum(im.has_pose for im in recon.images.values())
+    warnings = verify_fit(fit, size, conf, f"registration of {sparse} ({posed} of {len(capture.views)} photos posed, "
+                                           f"{len(points)} of {len(recon.points3D)} sparse points seen in >= "
+                                           f"{conf.min_track_length} photos within {conf.max_point_error_px} px) "
+                                           f"to {capture.mesh.name}")
     ambiguity = None
     if fit["alternatives"]:
         sim, fit, ambiguity, more = resolve_symmetry(sim, fit, recon, surfaces, pose, capture, out_dir, conf,
