@@ -74,9 +74,11 @@ def stage_timing(n: int) -> dict:
                  radiance=rad.astype(np.float32), variance=np.full((n, 3), 1e-4, np.float32),
                  photo=(np.arange(n) % 8).astype(np.int32), weight=np.ones(n, np.float32),
                  uv=np.full((n, 2), np.nan, np.float32), photos=np.array([f"v{i}" for i in range(8)]))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         estimate.run(estimate.Conf(render=False), load_capture(data), out, force=True)
-        return {"config": f"stage, {n} samples", "seconds": time.perf_counter() - t0}
+        # The machine is shared: CPU time (this process, all threads) beside the wall time.
+        return {"config": f"stage, {n} samples", "seconds": time.perf_counter() - t0,
+                "cpu_seconds": time.process_time() - c0}
 
 
 def run(quick: bool = False) -> list[dict]:
