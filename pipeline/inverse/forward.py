@@ -160,8 +160,10 @@ class Environment:
         gh = conf.irradiance_height
         normals = basis.latlong_directions(gh, 2 * gh).reshape(-1, 3)
         table = np.empty((len(normals), 3))
+        # float32 products (half the time); every term is non-negative, so the sum keeps ~1e-6 relative.
+        nf, df, pf = normals.astype(np.float32), src_dirs.T.astype(np.float32), src_power.astype(np.float32)
         for s in range(0, len(normals), 2048):
-            table[s:s + 2048] = np.maximum(normals[s:s + 2048] @ src_dirs.T, 0.0) @ src_power
+            table[s:s + 2048] = np.maximum(nf[s:s + 2048] @ df, 0.0) @ pf
         return cls(light_dirs=light_dirs, light_power=light_power,
                    remainder=remainder.astype(np.float32),
                    irradiance_table=table.reshape(gh, 2 * gh, 3).astype(np.float32))
@@ -246,11 +248,21 @@ class FresnelBasis:
         return cls(c, (u[:, :rank] * sv[:rank]).T.copy(), np.log(mu), vt[:rank].copy())
 
     def phi_at(self, cos: np.ndarray) -> np.ndarray:
-        """(R, ...) phi_q at cosines `cos` in [0, 1] (linear interpolation on the uniform grid)."""
+        """(R, ...) float32 phi_q at cosines `cos` in [0, 1] (linear interpolation on the uniform grid;
+        float32 halves the memory traffic of the millions of lobe nodes, 1e-7 against the basis's 5e-5)."""
         x = np.clip(cos, 0.0, 1.0) * (len(self.c_grid) - 1)
         i0 = np.minimum(x.astype(np.int64), len(self.c_grid) - 2)
-        f = (x - i0)[None]
-        return self.phi[:, i0] * (1.0 - f) + self.phi[:, i0 + 1] * f
+        f = (x - i0).astype(np.float32)[None]
+        phi = self._phi32()
+        lo = phi[:, i0]
+        return lo + (phi[:, i0 + 1] - lo) * f
+
+    def _phi32(self) -> np.ndarray:
+        cached = getattr(self, "_phi32_cache", None)
+        if cached is None:
+            cached = self.phi.astype(np.float32)
+            object.__setattr__(self, "_phi32_cache", cached)
+        return cached
 
     def psi_at(self, ior: float) -> np.ndarray:
         """(R,) F(1, mu) psi_q(mu)."""
@@ -297,19 +309,23 @@ def _lookup(image: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     col = np.arctan2(y, x) * (w / (2 * math.pi)) - 0.5
     r0 = np.minimum(row.astype(np.int64), h - 1)
     r1 = np.minimum(r0 + 1, h - 1)
-    fr = (row - r0)[..., None]
+    # Blend in the map's precision (float32 for the remainder): the gathers dominate the cost.
+    fr = (row - r0).astype(flat.dtype)[..., None]
     c0f = np.floor(col)
-    fc = (col - c0f)[..., None]
+    fc = (col - c0f).astype(flat.dtype)[..., None]
     c0 = np.mod(c0f.astype(np.int64), w)
     c1 = np.mod(c0 + 1, w)
-    top = flat[r0 * w + c0] * (1.0 - fc) + flat[r0 * w + c1] * fc
-    bottom = flat[r1 * w + c0] * (1.0 - fc) + flat[r1 * w + c1] * fc
-    return top * (1.0 - fr) + bottom * fr
+    a0, a1 = r0 * w, r1 * w
+    top = flat[a0 + c0]
+    top += (flat[a0 + c1] - top) * fc
+    bottom = flat[a1 + c0]
+    bottom += (flat[a1 + c1] - bottom) * fc
+    return top + (bottom - top) * fr
 
 
 def _accumulate(cos_dh: np.ndarray, weight: np.ndarray, radiance: np.ndarray) -> np.ndarray:
     """(R, N, 3): sum_k phi_q(cos_dh) weight radiance over the node axis."""
-    phi = fresnel_basis().phi_at(cos_dh) * weight[None]  # (R, N, K)
+    phi = fresnel_basis().phi_at(cos_dh) * weight.astype(np.float32)[None]  # (R, N, K)
     return np.matmul(phi.transpose(1, 0, 2), radiance).transpose(1, 0, 2)
 
 
