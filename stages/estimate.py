@@ -193,9 +193,11 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     (`conf.check_lobe`) on a subsample (`conf.check_samples`), started at the result. The
     lobe nodes alias the map's sharp features; on fixtures/default (truth poses) the
     roughness error was -2.4 % with 48 nodes, -2.5 % with 96 and -0.8 % with 160, which no
-    resampling of the data sees. The difference (quadrature error plus the subsample's
-    noise, so conservative) is returned per parameter and added in quadrature to the
-    statistical standard errors; None for lambert."""
+    resampling of the data sees. The check runs without robust reweighting, so the
+    difference holds the quadrature error, the robust weights' effect and the subsample's
+    noise (conservative; on fixtures/default it moved roughness by +0.013, four times its
+    error); it is returned per parameter and added in quadrature to the statistical
+    standard errors; None for lambert."""
     if fit.model == "lambert" or conf.check_lobe is None:
         return None
     fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])

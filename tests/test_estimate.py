@@ -80,6 +80,25 @@ def test_known_lighting_recovers_material(tmp_path):
     assert again.skipped and not result.skipped
 
 
+def test_no_grazing_views_flag_ior(tmp_path):
+    """Views within 40 deg of the normal: F(ior) is nearly flat there, so ior must be
+    reported as not identifiable, with a warning, never as a confident number."""
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
+    data, out, env, truth, samples = make_run(tmp_path, mat, '[lighting]\nenvmap = "env.exr"\n', SCENE)
+    keep = np.sum(samples.normal * samples.view, axis=1) > math.cos(math.radians(40))
+    with np.load(out / "gather" / "samples.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    for k in ("normal", "view", "radiance", "variance", "photo", "weight", "uv"):
+        arrays[k] = arrays[k][keep]
+    arrays["visibility"] = arrays["visibility"][keep]
+    np.savez(out / "gather" / "samples.npz", **arrays)
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    assert m["identifiable"]["ior"] is False and m["uncertainty"]["ior"] is None
+    assert any("ior is not determined" in w for w in m["warnings"])
+    assert np.all(np.isfinite(m["kd"])) and np.isfinite(m["roughness"])
+
+
 def test_unknown_lighting_lambert(tmp_path):
     mat = Material(kd=(0.7, 0.5, 0.35), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
     data, out, env, truth, samples = make_run(tmp_path, mat, '[material]\nmodel = "lambert"\n', SCENE)
