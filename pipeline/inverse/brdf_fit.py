@@ -39,8 +39,9 @@ class BrdfFitConf:
     """Largest relative index searched."""
     roughness_grid: int = 7
     """Log-spaced roughness values tried before the Brent refinement."""
-    roughness_xtol: float = 0.003
-    """Refinement tolerance in log(roughness) (0.3 % relative)."""
+    roughness_xtol: float = 0.005
+    """Refinement tolerance in log(roughness) (0.5 % relative, a fifth of the quadrature's systematic
+    error on fixtures/default)."""
     robust_k: float = 2.385
     """Cauchy scale in robust standard deviations of the standardized residual."""
     irls_iterations: int = 2
@@ -242,13 +243,15 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
         log_alpha = search(outer, lo, hi, conf.roughness_grid, conf.roughness_xtol)
     else:
         log_alpha = refine(math.log(start[0]), 0.4)
-    for _ in range(conf.irls_iterations):
+    for it in range(conf.irls_iterations):
         alpha = math.exp(log_alpha)
         mu, _ = best_ior(problem, alpha, robust, conf)
         kd, ks, _, _ = problem.solve(alpha, mu, robust)
         resid = problem.samples.radiance - problem.predict(kd, ks, alpha, mu)
         robust = robust_weights(resid, problem.w0, conf.robust_k)
-        log_alpha = refine(log_alpha, 0.05)
+        # Reweighting at a fixed roughness reuses its cached lobe terms; only the last pass re-searches it.
+        if it == conf.irls_iterations - 1:
+            log_alpha = refine(log_alpha, 0.05)
     alpha = math.exp(log_alpha)
     mu, _ = best_ior(problem, alpha, robust, conf)
     kd, ks, rss, _ = problem.solve(alpha, mu, robust)
