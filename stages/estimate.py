@@ -32,7 +32,7 @@ from pipeline.errors import CaptureError
 from pipeline.files import write_exr, write_json
 from pipeline.inverse import forward, select, texture
 from pipeline.inverse.basis import clamped_cosine_coeffs, downsample_latlong, sh_eval, sh_orders
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
 from pipeline.inverse.samples import load_samples, stratified_subset
@@ -69,6 +69,8 @@ class Conf:
     check_lobe: tuple[int, int] | None = (10, 16)
     """Lobe nodes of the second quadrature whose fit's difference is the systematic error term
     (see `quadrature_systematic`); None skips it."""
+    min_lobe_over_basis: float = 1.5
+    """Unknown lighting: roughness (radians of slope) below this many lighting-basis pixels is flagged."""
     check_samples: int = 2000
     """Samples (every k-th of the fit's) of the dense-quadrature check."""
     render_lobe: tuple[int, int] = (4, 6)
@@ -212,6 +214,25 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
             "ior": abs(alt.ior - fit.ior)}
 
 
+def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float) -> tuple[np.ndarray, np.ndarray]:
+    """(kd (3,), ks (3,)) largest change of the linear parameters when the roughness moves by
+    its standard error either way (ior re-optimized, kd and ks re-solved: the variable-projection
+    profile). Carries an ill-determined roughness into kd and ks beyond the linear propagation,
+    which a broad, weak lobe trading against the albedo breaks (fixtures/low_snr)."""
+    counts = np.bincount(problem.texel, minlength=problem.n_texels)
+    w = counts / max(counts.sum(), 1)
+    kd0 = (fit.kd * w[:, None]).sum(0)
+    dkd, dks = np.zeros(3), np.zeros(3)
+    for sign in (-1.0, 1.0):
+        alpha = float(np.clip(fit.roughness * math.exp(sign * a_se / fit.roughness),
+                              conf.fit.roughness_min, conf.fit.roughness_max))
+        mu, _ = best_ior(problem, alpha, fit.robust, conf.fit)
+        kd, ks, _, _ = problem.solve(alpha, mu, fit.robust)
+        dkd = np.maximum(dkd, np.abs((kd * w[:, None]).sum(0) - kd0))
+        dks = np.maximum(dks, np.abs(ks - fit.ks))
+    return dkd, dks
+
+
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
                    systematic: dict | None = None) -> dict:
     model, tex = key
@@ -240,6 +261,13 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         if sys_:
             ks_se = np.hypot(ks_se, sys_["ks"])
             a_se, mu_se = float(np.hypot(a_se, sys_["roughness"])), float(np.hypot(mu_se, sys_["ior"]))
+        dkd, dks = roughness_profile_spread(conf, problem, fit, a_se)
+        kd_se, ks_se = np.maximum(kd_se, dkd), np.maximum(ks_se, dks)
+        unc_out["kd"] = kd_se.tolist()
+        if ident["kd"] and not np.all(kd_se <= conf.max_rel_se * np.maximum(kd_mean, 1e-12)):
+            ident["kd"] = False
+            warnings.append(f"kd is poorly determined (standard errors {np.round(kd_se, 4).tolist()} for "
+                            f"{np.round(kd_mean, 4).tolist()}, the roughness's uncertainty included)")
         corr = unc.shared_corr()
         ks_ior_corr = float(np.max(np.abs(corr[:3, 4])))
         out.update(ks=fit.ks.tolist(), roughness=fit.roughness, ior=fit.ior)
@@ -327,6 +355,15 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
                  "(the lighting's own uncertainty is in lighting.json sh_se)")
     material = _material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
                               scale_known=False)
+    pixel = math.pi / conf.lighting.height
+    if material["identifiable"].get("roughness") and fit.roughness < conf.min_lobe_over_basis * pixel:
+        # The lobe is barely wider than the lighting basis's pixels, which then trade against its width
+        # (fixtures/glossy_unknown: roughness 0.22 for 0.25 on 11 deg pixels, 10 conditional SEs off).
+        material["identifiable"]["roughness"] = False
+        material["uncertainty"]["roughness"] = None
+        warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: the lobe is "
+                        f"narrower than {conf.min_lobe_over_basis:g} x the lighting basis pixel ({pixel:.3g} rad), "
+                        "whose blockiness trades against the lobe width")
     lw = [scale_warn]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(f"lighting above SH order {light.identifiable_order} is not determined by these data "
