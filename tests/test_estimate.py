@@ -3,6 +3,10 @@ integrator (pipeline.reflect.brute) under a real map, known and unknown lighting
 
 import json
 import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,3 +132,29 @@ def test_missing_samples_is_a_capture_error(tmp_path):
     (data / "capture.toml").write_text("")
     with pytest.raises(CaptureError, match="samples.npz"):
         estimate.run(estimate.PRESETS["default"], load_capture(data), tmp_path / "out")
+
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+
+
+def test_fixture_few_views_from_truth_poses_meets_targets(tmp_path):
+    """Regression on a committed fixture (3 photos, about 20 s): the whole run from the truth poses, scored by pipeline.score against fixtures/truth/few_views.json with
+    its ACCURACY_TARGETS (measured: kd 0.03 %, ks 1.1 %, roughness 0.4 %, ior 0.5 %)."""
+    from pipeline import score as scoring
+
+    cap = tmp_path / "cap"
+    shutil.copytree(FIXTURES / "captures" / "few_views", cap)
+    truth = json.loads((FIXTURES / "truth" / "few_views.json").read_text())
+    (cap / "cameras.json").write_text(json.dumps(truth["cameras"]))
+    with open(cap / "capture.toml", "a") as f:
+        f.write('\n[poses]\npath = "cameras.json"\n')
+    out = tmp_path / "out"
+    # `run` with [poses] path: pose is skipped, register takes the given cameras.
+    done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out)],
+                          cwd=FIXTURES.parent, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    scores = scoring.score(out, FIXTURES / "truth" / "few_views.json")
+    targets = {k: v for k, v in scoring.targets_for(scores).items() if k.endswith("_rel_pct")}
+    assert scoring.failures(scores, targets) == []
+    m = json.loads((out / "material.json").read_text())
+    assert all(np.isfinite(m["kd"])) and m["identifiable"]["kd"] and m["identifiable"]["roughness"]
