@@ -71,7 +71,7 @@ class Conf:
     (see `quadrature_systematic`); None skips it."""
     min_lobe_over_basis: float = 1.5
     """Unknown lighting: roughness (radians of slope) below this many lighting-basis pixels is flagged."""
-    check_samples: int = 2000
+    check_samples: int = 1200
     """Samples (every k-th of the fit's) of the dense-quadrature check."""
     render_lobe: tuple[int, int] = (4, 6)
     """Lobe nodes (radial, azimuth) for the re-renders (cheaper than the fit's)."""
