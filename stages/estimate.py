@@ -4,7 +4,11 @@ Which inverse problem is solved follows from the capture:
 - known lighting ([lighting] envmap, or probe -> OUT/calib/probe.exr): the BRDF by
   variable projection (pipeline.inverse.brdf_fit), for each candidate model
   (lambert, lambert+beckmann) and texture (homogeneous, per texel) that
-  capture.toml [material] allows, chosen by BIC (pipeline.inverse.select);
+  capture.toml [material] allows, chosen by held-out photos (each photo predicted
+  from the fit without it; BIC, pipeline.inverse.select, with fewer than 3 photos);
+  error bars: the larger of Gauss-Newton and jackknife (photos, surface regions),
+  plus a dense-quadrature check and the roughness profile (see quadrature_systematic,
+  roughness_profile_spread);
 - unknown lighting: the albedo and the lighting to SH order 2, up to one scale per
   channel (pipeline.inverse.lighting_fit, Lambertian). A specular object under
   unknown lighting is reported with that model's limits as warnings.
