@@ -27,8 +27,9 @@ from pipeline.inverse.samples import stratified_subset
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
+from fixtures import LIGHTING
 
-LIGHT = Path(__file__).resolve().parents[1].parent / "shared" / "lighting" / "sunset.exr"
+LIGHT = LIGHTING / "sunset.exr"
 MAT = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
 
 

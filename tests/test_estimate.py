@@ -18,6 +18,7 @@ from pipeline.inverse.basis import downsample_latlong, latlong_directions
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
+from fixtures import LIGHTING
 from stages import estimate
 
 TOL = {
@@ -31,7 +32,7 @@ TOL = {
     "sh2_rel": 0.05,         # order <= 2 lighting, relative to the coefficient vector's norm
     "render_rel": 0.02,      # re-render vs noiseless truth, RMS relative
 }
-LIGHT = "/work/shared/lighting/sunset.exr"
+LIGHT = str(LIGHTING / "sunset.exr")
 MAP_H = 32
 
 

@@ -16,6 +16,7 @@ from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
 from pipeline.inverse.uncertainty import brdf_uncertainty, photo_jackknife
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
+from fixtures import LIGHTING
 
 TOL = {
     "nnls": 1e-8,            # closed-form 2-unknown NNLS vs scipy.optimize.nnls (round-off)
@@ -40,7 +41,7 @@ MAP_H = 32
 
 @pytest.fixture(scope="module")
 def sunset():
-    return downsample_latlong(load_envmap("/work/shared/lighting/sunset.exr"), MAP_H, 2 * MAP_H)
+    return downsample_latlong(load_envmap(str(LIGHTING / "sunset.exr")), MAP_H, 2 * MAP_H)
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,6 @@
 """The forward model on samples (pipeline.inverse.forward) against the brute-force
 integrator pipeline.reflect.brute (a sum over every pixel of the lighting map)."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -10,6 +8,7 @@ from pipeline.inverse import basis, forward
 from pipeline.reflect.brute import irradiance_brute, radiance_brute
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
+from fixtures import LIGHTING
 
 TOL = {
     # Conditions: real maps downsampled to 32x64 (the brute sum uses the same map),
@@ -39,7 +38,7 @@ def random_geometry(n, seed, min_cos=0.3):
 
 @pytest.fixture(scope="module")
 def maps32():
-    return {m: basis.downsample_latlong(load_envmap(f"/work/shared/lighting/{m}.exr"), 32, 64) for m in MAPS}
+    return {m: basis.downsample_latlong(load_envmap(LIGHTING / f"{m}.exr"), 32, 64) for m in MAPS}
 
 
 @pytest.mark.parametrize("name", MAPS)

@@ -16,6 +16,7 @@ from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.microfacet import Material
 from pipeline.reflect.sh import sh_project_latlong
+from fixtures import LIGHTING
 
 TOL = {
     "gcv": 1e-8,             # eigen-space GCV vs explicit ridge solves (round-off)
@@ -34,7 +35,7 @@ MAP_H = 16
 
 @pytest.fixture(scope="module")
 def sunset():
-    return downsample_latlong(load_envmap("/work/shared/lighting/sunset.exr"), MAP_H, 2 * MAP_H)
+    return downsample_latlong(load_envmap(str(LIGHTING / "sunset.exr")), MAP_H, 2 * MAP_H)
 
 
 def test_gcv_matches_explicit_ridge():
@@ -73,7 +74,7 @@ def test_lighting_from_known_brdf(sunset):
 def test_factorization_fast_coarse_basis():
     """The factorization on a small problem (about 15 s): kd and order <= 2 lighting after
     the best per-channel scale, and an interior roughness minimum."""
-    forest = downsample_latlong(load_envmap("/work/shared/lighting/forest.exr"), 16, 32)
+    forest = downsample_latlong(load_envmap(str(LIGHTING / "forest.exr")), 16, 32)
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.15, 0.15, 0.15), roughness=0.3, ior=1.6)
     s, _ = synthetic_samples(forest, mat, SyntheticScene(n_samples=1200, map_height=16, noise=0.01, seed=2))
     fac, profile = profile_factorize(s, ForwardConf(lobe_radial=4, lobe_azimuth=6),
@@ -95,7 +96,7 @@ def test_factorization_fast_coarse_basis():
 def test_factorization_recovers_up_to_channel_scale():
     # A 32-row map: on a 16-row map (11 degree pixels, the sun one pixel) the profile's
     # minimum moves to roughness 0.19 (measured), the lighting basis being as coarse as the map.
-    sunset32 = downsample_latlong(load_envmap("/work/shared/lighting/sunset.exr"), 32, 64)
+    sunset32 = downsample_latlong(load_envmap(str(LIGHTING / "sunset.exr")), 32, 64)
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
     s, _ = synthetic_samples(sunset32, mat, SyntheticScene(n_samples=3000, map_height=32, noise=0.01, seed=2))
     fac, profile = profile_factorize(s)

@@ -509,7 +509,9 @@ def test_real_stages_killed_during_estimate_then_resumed(tmp_path):
         if stages.get("gather", {}).get("status") == "ran":
             break
         time.sleep(0.05)
-    time.sleep(1.0)  # well inside estimate, which takes several seconds here
+    # Just after gather finished: estimate has begun (it takes over a second here even
+    # at these cheap settings: loading samples, tabulating the forward model).
+    time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     proc.stderr.close()
