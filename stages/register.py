@@ -32,6 +32,7 @@ import numpy as np
 
 from pipeline.camera import Camera, check_model, intrinsic_matrix, load_cameras, project, save_cameras
 from pipeline.capture import Capture
+from pipeline.raycast import load_mesh
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_json
 from pipeline.stage import StageResult, fingerprint, up_to_date, write_record
@@ -190,18 +191,10 @@ class Surfaces:
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A PLY/OBJ mesh -> vertices (V, 3) float64 and triangles (F, 3) int64; CaptureError
-    when it cannot be read or has no triangles."""
-    import open3d as o3d
-
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    triangles = np.asarray(mesh.triangles, dtype=np.int64)
-    if len(vertices) == 0 or len(triangles) == 0:
-        raise CaptureError(f"{path}: no triangles could be read; give a triangle mesh (PLY or OBJ)")
-    if not np.all(np.isfinite(vertices)):
-        raise CaptureError(f"{path}: the mesh has non-finite vertex coordinates; fix the scan")
-    return vertices, triangles
+    """A PLY/OBJ mesh -> vertices (V, 3) float64 and triangles (F, 3) int64, read and
+    checked by pipeline.raycast.load_mesh (the loader gather uses too)."""
+    mesh = load_mesh(path)
+    return mesh.vertices, mesh.faces
 
 
 def sample_surface(vertices: np.ndarray, triangles: np.ndarray, count: int,
