@@ -5,17 +5,25 @@ themselves need Mitsuba and minutes; these run in well under a second).
   scipy.stats.linregress on log-log data with noise;
 - bench.stability.hard_cases: each hard case differs from the default capture in the
   property the issue names;
-- bench.peer_mitsuba.parameter_error against pipeline.score's definitions.
+- bench.peer_mitsuba.parameter_error against pipeline.score's definitions;
+- bench.__main__.merge_results: concurrent merges into one results file keep every
+  module's rows (two processes racing), and a merge waits while another holds the lock.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
 
+from bench.__main__ import _locked, merge_results
 from bench.peer_mitsuba import parameter_error
 from bench.stability import hard_cases
 from bench.stages import exponent_rows, power_law_fit
@@ -27,6 +35,12 @@ TOL = {
     "vs_scipy": 1e-10,         # two least-squares solvers on the same 20 points
     "error_pct": 1e-12,        # the same formula evaluated twice
 }
+MERGE = {
+    "merges_per_process": 40,  # enough read-merge-write cycles that unlocked merges overlap and lose rows
+    "blocked_wait_s": 0.3,     # a merge must still be waiting on the held lock after this long
+    "join_timeout_s": 30.0,    # generous bound for the released merge to finish on 2 busy cores
+}
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_power_law_fit_exact():
@@ -102,3 +116,40 @@ def test_exponent_rows_per_stage_and_total():
     ref = stats.linregress(np.log([3, 6, 12]), np.log([0.5 * n + 0.1 * n ** 2 for n in (3, 6, 12)]))
     assert abs(fits["photos", "total"]["exponent"] - ref.slope) < TOL["vs_scipy"]
     assert "exponent" not in fits["pixels", "total"]
+
+
+_MERGER = """
+import sys
+from pathlib import Path
+from bench.__main__ import merge_results
+out, tag, n = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+for k in range(n):
+    merge_results(out, {f"{tag}_{k}": {"rows": [{"k": k}], "quick": True}})
+"""
+
+
+def test_concurrent_merges_keep_every_module(tmp_path):
+    out = tmp_path / "results.json"
+    merge_results(out, {"earlier": {"rows": [{"x": 1}], "quick": False}})
+    n = MERGE["merges_per_process"]
+    procs = [subprocess.Popen([sys.executable, "-c", _MERGER, str(out), tag, str(n)], cwd=REPO)
+             for tag in ("a", "b")]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    benchmarks = json.loads(out.read_text())["benchmarks"]
+    expected = {"earlier"} | {f"{tag}_{k}" for tag in ("a", "b") for k in range(n)}
+    assert set(benchmarks) == expected, sorted(expected - set(benchmarks))
+    assert benchmarks["a_7"]["rows"] == [{"k": 7}]
+
+
+def test_merge_waits_for_the_lock(tmp_path):
+    out = tmp_path / "results.json"
+    merge_results(out, {"first": {"rows": [], "quick": True}})
+    with _locked(out):
+        worker = threading.Thread(target=merge_results, args=(out, {"second": {"rows": [], "quick": True}}))
+        worker.start()
+        worker.join(MERGE["blocked_wait_s"])
+        assert worker.is_alive(), "merge_results wrote while another holder had the lock"
+        assert set(json.loads(out.read_text())["benchmarks"]) == {"first"}
+    worker.join(MERGE["join_timeout_s"])
+    assert not worker.is_alive()
+    assert set(json.loads(out.read_text())["benchmarks"]) == {"first", "second"}
