@@ -20,14 +20,12 @@ issue (pipeline.score.ACCURACY_TARGETS) the run misses.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from fixtures.cases import CASES, Case
 from pipeline.errors import CaptureError, StageError
@@ -41,47 +39,25 @@ SCRATCH = HERE / "out"
 VARIANT = "llvm_ad_rgb"
 
 
-@contextlib.contextmanager
-def _image_size(size: tuple[int, int] | None, background_spp: int | None) -> Iterator[None]:
-    """fixtures.generate renders every case at its module-level IMAGE_SIZE / FOCAL_PX and
-    BACKGROUND_SPP (Case has no such fields); set them for one render and restore them.
-    The focal length scales with the width, so the object covers the same fraction of
-    every frame."""
-    from fixtures import generate
-
-    saved = generate.IMAGE_SIZE, generate.FOCAL_PX, generate.BACKGROUND_SPP
-    try:
-        if size is not None:
-            generate.IMAGE_SIZE = size
-            generate.FOCAL_PX = saved[1] * size[1] / saved[0][1]
-        if background_spp is not None:
-            generate.BACKGROUND_SPP = background_spp
-        yield
-    finally:
-        generate.IMAGE_SIZE, generate.FOCAL_PX, generate.BACKGROUND_SPP = saved
-
-
-def synthetic_capture(case: Case, root: Path, size: tuple[int, int] | None = None,
-                      background_spp: int | None = None, given_poses: bool = True) -> tuple[Path, Path]:
+def synthetic_capture(case: Case, root: Path, given_poses: bool = True) -> tuple[Path, Path]:
     """Render `case` into root/captures/<name> with its truth root/truth/<name>.json.
 
-    size = (height, width) of the photos (None: the generator's). given_poses writes the
-    truth cameras as cameras.json and names it in capture.toml [poses] path. A capture
-    whose stamp (the case, size and spp) is unchanged is not rendered again; Mitsuba's
-    renders are also cached under root/cache. Returns (capture dir, truth file).
+    The photo size and background samples are the case's (Case.image_size,
+    Case.background_spp). given_poses writes the truth cameras as cameras.json and names
+    it in capture.toml [poses] path. A capture whose stamp (the case and given_poses) is
+    unchanged is not rendered again; Mitsuba's renders are also cached under root/cache.
+    Returns (capture dir, truth file).
     """
     from fixtures import generate
 
     root = Path(root)
     captures, truth_dir = root / "captures", root / "truth"
     cap, truth_path = captures / case.name, truth_dir / f"{case.name}.json"
-    stamp = {"case": dataclasses.asdict(case), "size": size, "background_spp": background_spp,
-             "given_poses": given_poses}
+    stamp = {"case": dataclasses.asdict(case), "given_poses": given_poses}
     stamp_path = cap / "bench_stamp.json"
     if truth_path.is_file() and stamp_path.is_file() and read_json(stamp_path) == json.loads(json.dumps(stamp)):
         return cap, truth_path
-    with _image_size(size, background_spp):
-        generate.write_case(case, captures, truth_dir, root / "cache", VARIANT)
+    generate.write_case(case, captures, truth_dir, root / "cache", VARIANT)
     if given_poses:
         truth = read_json(truth_path)
         write_json(cap / "cameras.json", truth["cameras"])

@@ -73,8 +73,9 @@ def power_law_fit(x, y) -> tuple[float, float]:
 
 def _render(size: tuple[int, int], views: int, spp: int, root: Path) -> tuple[Path, Path]:
     h, w = size
-    case = dataclasses.replace(CASES["default"], name=f"stages_{w}x{h}_{views}", views=views, spp=spp)
-    return synthetic_capture(case, root / "rendered", size=size, background_spp=spp, given_poses=False)
+    case = dataclasses.replace(CASES["default"], name=f"stages_{w}x{h}_{views}", views=views, spp=spp,
+                               image_size=size, background_spp=spp)
+    return synthetic_capture(case, root / "rendered", given_poses=False)
 
 
 def _pipeline(cap: Path, out: Path) -> dict:

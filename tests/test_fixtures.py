@@ -302,3 +302,59 @@ def test_look_at_and_mitsuba_sensor_frame():
     m = sensor_to_world(PinholeView(320, 240, 300.0, 161.0, 118.0, tuple(map(tuple, R)), tuple(t)))
     assert np.allclose(m[:3, 3], eye)
     assert np.allclose(m[:3, 2], R[2]) and np.allclose(m[:3, 0], -R[0]) and np.allclose(m[:3, 1], -R[1])
+
+
+# --- the cases' photo size and background samples (Case.image_size, Case.background_spp) --
+
+COMMITTED_CASES = [n for n in CASE_NAMES if (TRUTH / f"{n}.json").is_file()]
+
+
+@pytest.mark.parametrize("name", COMMITTED_CASES)
+def test_case_defaults_reproduce_the_committed_cameras(name):
+    """The committed captures were rendered before Case had image_size / background_spp:
+    with those fields None the generator must rebuild exactly the truth's cameras (size,
+    focal length, principal point, pose), i.e. the DNGs would be rendered unchanged."""
+    from fixtures.cases import CASES
+    from fixtures.generate import BACKGROUND_SPP, background_spp, case_views, image_size
+
+    case = CASES[name]
+    assert case.image_size is None and case.background_spp is None
+    assert background_spp(case) == BACKGROUND_SPP
+    cameras = _truth(name)["cameras"]
+    views = case_views(case)
+    assert len(views) == len(cameras)
+    for view, cam in zip(views, cameras):
+        assert image_size(case) == (cam["height"], cam["width"]) == (view.height, view.width)
+        assert list(view.params) == cam["params"]  # JSON round-trips float64 exactly
+        assert [list(r) for r in view.R] == cam["R"] and list(view.t) == cam["t"]
+
+
+def test_case_image_size_scales_the_focal_length_and_enters_the_render_key():
+    import dataclasses
+
+    from fixtures.cases import CASES
+    from fixtures.generate import FOCAL_PX, IMAGE_SIZE, case_views, render_key
+
+    base = CASES["default"]
+    big = dataclasses.replace(base, image_size=(480, 640))
+    v0, v1 = case_views(base)[0], case_views(big)[0]
+    assert (v1.height, v1.width) == (480, 640)
+    # Same field of view: focal / width is that of the default size.
+    assert v1.params[0] / v1.width == FOCAL_PX / IMAGE_SIZE[1] == v0.params[0] / v0.width
+    # Same jitter draws, so the poses are the default case's.
+    assert v1.R == v0.R and v1.t == v0.t
+    env = np.zeros((2, 4, 3), np.float32)
+    keys = {render_key(c, v, [], env) for c, v in
+            [(base, v0), (dataclasses.replace(base, background_spp=8), v0), (big, v1)]}
+    assert len(keys) == 3
+
+
+@pytest.mark.parametrize("fields", [{"image_size": (241, 320)}, {"image_size": (0, 320)},
+                                    {"background_spp": 1}])
+def test_case_refuses_unrenderable_sizes(fields):
+    import dataclasses
+
+    from fixtures.cases import CASES
+
+    with pytest.raises(ValueError, match="default"):
+        dataclasses.replace(CASES["default"], **fields)
