@@ -17,7 +17,8 @@ Outputs: OUT/material.json, OUT/lighting.json, OUT/lighting.exr (CAPTURE.md),
 OUT/kd.exr for textured objects, OUT/estimate/estimate.json (record, selection
 evidence, covariance, condition numbers, residuals, timings) and
 OUT/estimate/render/<view>.exr, each view re-rendered from gather/maps/<view>.npz
-(occlusion is not in the maps, so the re-render is unoccluded).
+through the fit's forward model, occluded by the maps' per-pixel visibility (vis_index,
+visibility over vis_dirs) when gather wrote it, else unoccluded (with a warning).
 """
 
 from __future__ import annotations
@@ -60,6 +61,10 @@ class Conf:
     """Texels per side of kd.exr for textured objects."""
     min_texel_samples: int = 3
     """Texels with fewer samples take the mean albedo."""
+    diffuse_order: int = 8
+    """Highest SH order of the Lambertian unknown-lighting fit (l <= 1 and even l; only
+    orders <= 2 are reported: the higher ones keep a sun's irradiance from biasing kd and
+    the model choice, not to be read as lighting)."""
     max_rel_se: float = 0.1
     """A parameter whose relative standard error exceeds this is reported as not identifiable."""
     max_rel_se_ior: float = 0.05
@@ -314,13 +319,13 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     models, textured = _candidates(capture, sub)
     if True in textured and False not in textured:
         warnings.append("textured objects under unknown lighting are fitted with one albedo in this version")
-    dl = fit_diffuse_lighting(sub)
-    a = clamped_cosine_coeffs(2)[sh_orders(2)] / math.pi
-    pred_l = (sh_eval(sub.normal, 2) * a) @ (dl.sh * dl.kd)
+    dl = fit_diffuse_lighting(sub, order=conf.diffuse_order)
+    pred_l = dl.predict(sub.normal)
+    n_lambert = 3 * len(dl.columns)
     cands = {}
     w = sub.fit_weights()
     if "lambert" in models:
-        cands["lambert"] = (float(np.sum(w * dl.robust[:, None] * (sub.radiance - pred_l) ** 2)), 27)
+        cands["lambert"] = (float(np.sum(w * dl.robust[:, None] * (sub.radiance - pred_l) ** 2)), n_lambert)
     fac = None
     if "lambert+beckmann" in models:
         fac, profile = profile_factorize(sub, conf.forward, conf.fit, FactorizeConf(lighting=conf.lighting))
@@ -330,13 +335,13 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
         cands["lambert+beckmann"] = (float(np.sum(w * common[:, None] * (sub.radiance - pred_s) ** 2)),
                                      3 * (fac.lighting.identifiable_order + 1) ** 2 + 8)
         if "lambert" in cands:
-            cands["lambert"] = (float(np.sum(w * common[:, None] * (sub.radiance - pred_l) ** 2)), 27)
+            cands["lambert"] = (float(np.sum(w * common[:, None] * (sub.radiance - pred_l) ** 2)), n_lambert)
     name, scores = select.choose(cands, 3 * len(sub))
     info = {"selection": {"chosen": name, "criterion": "BIC (unknown noise scale); lighting parameters counted "
                           "as 3 (identifiable order + 1)^2", "bic": scores,
                           "rss": {k: v[0] for k, v in cands.items()}, "parameters": {k: v[1] for k, v in cands.items()}}}
     if name == "lambert":
-        rel_se = dl.sh_se[1:] / GAUGE_L00
+        rel_se = dl.sh_se[1:9] / GAUGE_L00
         ident_order = 2 if np.all(rel_se < conf.max_rel_se) else 1 if np.all(rel_se[:3] < conf.max_rel_se) else 0
         kd_ok = bool(np.all(dl.kd_se <= conf.max_rel_se * np.maximum(dl.kd, 1e-12)))
         lw = ["lighting estimated from a diffuse object: orders above 2 cannot be determined (the clamped "
@@ -347,10 +352,10 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
                     "ior": None, "uncertainty": {"kd": dl.kd_se.tolist(), "ks": None, "roughness": None, "ior": None},
                     "identifiable": {"kd": kd_ok, "ks": False, "roughness": False, "ior": False},
                     "scale_known": False}
-        lighting = {"sh_order": 2, "sh": dl.sh.tolist(), "sh_se": dl.sh_se.tolist(),
+        lighting = {"sh_order": 2, "sh": dl.sh[:9].tolist(), "sh_se": dl.sh_se[:9].tolist(),
                     "identifiable_order": ident_order, "envmap": "lighting.exr", "estimated": True,
                     "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))", "warnings": lw}
-        image = np.maximum(sh_render_latlong(dl.sh, 64, 128), 0.0)
+        image = np.maximum(sh_render_latlong(dl.sh[:9], 64, 128), 0.0)
         info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2)
         return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
     fit, light = fac.brdf, fac.lighting
@@ -394,6 +399,8 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
     rconf = dataclasses.replace(conf.forward, lobe_radial=conf.render_lobe[0], lobe_azimuth=conf.render_lobe[1])
     kd = np.asarray(material["kd"])
     ks = np.asarray(material["ks"])
+    unoccluded = []
+    tables: dict[bytes, forward.Visibility] = {}  # the nearest-direction table, per set of vis_dirs
     for path in sorted(maps_dir.glob("*.npz")):
         m = np.load(path)
         normal = np.asarray(m["normal"], dtype=np.float64)
@@ -405,18 +412,40 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
             n = normal.reshape(-1, 3)[idx]
             v = np.asarray(m["view"], dtype=np.float64).reshape(-1, 3)[idx]
             good = np.sum(n * v, axis=1) > 0
+            vis, renv = _map_visibility(path, m, idx, env, tables)
+            if vis is None:
+                unoccluded.append(path.stem)
             kdp = kd
             if kd_image is not None:
                 kdp = texture.sample_texture(kd_image, np.asarray(m["uv"], dtype=np.float64).reshape(-1, 2)[idx], kd)
             if material["model"] == "lambert":
-                b = forward.render(env, n, v, kdp, np.zeros(3), 0.5, 1.5, rconf)
+                b = forward.render(renv, n, v, kdp, np.zeros(3), 0.5, 1.5, rconf, vis)
             else:
-                b = forward.render(env, n, v, kdp, ks, material["roughness"], material["ior"], rconf)
+                b = forward.render(renv, n, v, kdp, ks, material["roughness"], material["ior"], rconf, vis)
             img[idx] = np.where(good[:, None], b, 0.0)
         out = out_dir / "estimate" / "render" / f"{path.stem}.exr"
         write_exr(out, img.reshape(h, w, 3))
         outputs[f"render/{path.stem}"] = str(out.relative_to(out_dir))
+    if unoccluded:
+        warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(unoccluded)} "
+                        f"(gather map_visibility_stride = 0, or an older gather); those re-renders ignore occlusion")
     return outputs
+
+
+def _map_visibility(path: Path, m, idx: np.ndarray, env, tables: dict) -> tuple:
+    """The maps' visibility of object pixels `idx` (flat) as a forward.Visibility, and the
+    environment prepared for it; (None, env) when the maps carry none."""
+    if not {"visibility", "vis_index", "vis_dirs"} <= set(m.files) or len(m["vis_dirs"]) == 0:
+        return None, env
+    dirs = np.asarray(m["vis_dirs"], dtype=np.float64)
+    key = dirs.tobytes()
+    if key not in tables:
+        tables[key] = forward.Visibility.build(dirs, np.zeros((0, (len(dirs) + 7) // 8), np.uint8))
+    rows = np.asarray(m["vis_index"]).ravel()[idx]
+    if np.any(rows < 0):
+        raise CaptureError(f"{path}: vis_index is -1 on object pixels; re-run gather with --force")
+    vis = dataclasses.replace(tables[key], bits=np.asarray(m["visibility"], np.uint8)[rows])
+    return vis, env.with_visibility(vis)
 
 
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:

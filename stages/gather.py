@@ -58,7 +58,14 @@ position, normal (H, W, 3) float32, NaN off the object; view (H, W, 3) float32, 
 towards the camera, everywhere; uv (H, W, 2) float32, NaN off the object or without
 UVs; face (H, W) int32, -1 off the object; bool masks hit (any mesh), object (the
 object is the first hit), edge, clipped, grazing, valid (a sample candidate: object and
-none of the three); downscale () float64, linear's factor.
+none of the three); downscale () float64, linear's factor. With `Conf.map_visibility_stride`
+s > 0 also the per-pixel visibility for the re-renders: vis_dirs (D, 3) float32 (the same
+directions as samples.npz), visibility (M, ceil(D/8)) uint8 packed as in samples.npz, and
+vis_index (H, W) int32, the row of `visibility` of each object pixel (-1 off the object).
+Visibility is cast once per anchor: the node of the s-pixel grid (rows and columns 0, s,
+2s, ...) nearest the pixel when that node is on the object, else the pixel itself (the
+object's outline keeps its own rays), so an object pixel's point is at most s/sqrt(2)
+pixel footprints from where its visibility was cast; s = 0 writes none of the three keys.
 
 OUT/gather/gather.json: the stage record with counts per mask, totals and per view.
 """
@@ -106,6 +113,8 @@ def check_conf(conf: "Conf") -> None:
                            f"{2 * conf.normal_bands ** 2}; raise it or lower normal_bands")
     if conf.ray_chunk < 1:
         raise CaptureError(f"{where}: ray_chunk must be >= 1, got {conf.ray_chunk}")
+    if conf.map_visibility_stride < 0:
+        raise CaptureError(f"{where}: map_visibility_stride must be >= 0 (0 = off), got {conf.map_visibility_stride}")
 
 
 @dataclass(frozen=True)
@@ -131,6 +140,11 @@ class Conf:
     """Seed of the stratified subsample's random keys."""
     ray_chunk: int = 1 << 20
     """Rays cast per batch: bounds the temporary memory of a 24 MP photo."""
+    map_visibility_stride: int = 2
+    """Per-pixel visibility in maps/<view>.npz (for occlusion-aware re-renders) is cast on
+    the grid of every s-th pixel of the object (module docstring); 0 leaves it out. 2 casts
+    about a quarter of the object pixels' shadow rays (measured +2.7 s on the 12 views of
+    fixtures/captures/default, against 8.7 s for the samples' visibility)."""
 
     def __post_init__(self) -> None:
         check_conf(self)
@@ -383,6 +397,42 @@ def boundary_pixels(on_object: np.ndarray, depth: np.ndarray, relative_jump: flo
     return edge & on_object
 
 
+def visibility_anchors(on_object: np.ndarray, stride: int) -> np.ndarray:
+    """Flat pixel index (h, w) int64 whose visibility each object pixel uses, -1 off the object.
+
+    The nearest node (rows, cols multiples of `stride`, the last node of each axis for the
+    pixels past it) when that node is on the object, else the pixel itself.
+    """
+    h, w = on_object.shape
+    rows, cols = np.arange(h), np.arange(w)
+    node_r = np.minimum((rows + stride // 2) // stride * stride, (h - 1) // stride * stride)
+    node_c = np.minimum((cols + stride // 2) // stride * stride, (w - 1) // stride * stride)
+    node = node_r[:, None] * w + node_c[None, :]
+    own = rows[:, None] * w + cols[None, :]
+    anchor = np.where(on_object.ravel()[node], node, own)
+    return np.where(on_object, anchor, -1)
+
+
+def map_visibility(scene: Scene, tr: dict[str, np.ndarray], dirs: np.ndarray, offset: float, stride: int,
+                   chunk_rays: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    """Visibility of a view's object pixels over `dirs` (D, 3), cast at `visibility_anchors`.
+
+    tr: trace_view's output at stride 1 (position, face, object). offset: shadow-ray start
+    along the geometric normal, mesh units. Returns packed bits (M, ceil(D/8)) uint8 (as
+    `pipeline.raycast.visibility`) for the M distinct anchors, and index (h, w) int32: each
+    object pixel's row of them, -1 off the object.
+    """
+    anchors = visibility_anchors(tr["object"], stride)
+    on = anchors >= 0
+    unique, inverse = np.unique(anchors[on], return_inverse=True)
+    points = tr["position"].reshape(-1, 3)[unique].astype(np.float64)
+    geometric = scene.mesh.face_normals[tr["face"].ravel()[unique]]
+    bits = visibility(scene, points, geometric, dirs, offset, chunk_rays)
+    index = np.full(anchors.shape, -1, np.int32)
+    index[on] = inverse.astype(np.int32)
+    return bits, index
+
+
 # --- inputs ------------------------------------------------------------------------------------
 
 @dataclass
@@ -514,6 +564,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     per_view, outputs = [], {}
     trace_seconds = 0.0
     ray_grids: dict[tuple, np.ndarray] = {}  # per distinct intrinsics: the views of one camera share it
+    dirs = fibonacci_sphere(conf.visibility_dirs)
+    offset = conf.shadow_offset * scene.mesh.diagonal
+    map_vis_seconds = 0.0
     for p, ((name, cam), path) in enumerate(progress(zip(pairs, linear_paths), "gather", len(pairs), "view")):
         lin = read_linear_view(path)
         view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
@@ -532,9 +585,15 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         n_candidates = _add_view(reservoir, p, tr, lin, masks["valid"], conf.stride, nbins, conf.ray_chunk)
         downscale = lin.downscale
         del lin  # before the maps are compressed: the peak holds one photo, not two
+        vis_keys = {}
+        if conf.map_visibility_stride > 0:
+            t0 = time.perf_counter()
+            bits, index = map_visibility(scene, tr, dirs, offset, conf.map_visibility_stride, conf.ray_chunk)
+            map_vis_seconds += time.perf_counter() - t0
+            vis_keys = {"vis_dirs": dirs.astype(np.float32), "visibility": bits, "vis_index": index}
         map_path = gather_dir / "maps" / f"{name}.npz"
         with atomic_path(map_path) as tmp:
-            np.savez_compressed(tmp, **{k: tr[k] for k in MAP_KEYS},
+            np.savez_compressed(tmp, **{k: tr[k] for k in MAP_KEYS}, **vis_keys,
                                 clipped=masks["clipped"], grazing=masks["grazing"], valid=masks["valid"],
                                 downscale=np.float64(downscale))
         outputs[f"maps/{name}"] = str(map_path.relative_to(out_dir))
@@ -554,11 +613,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                          f"check the poses (cameras.json) and linearize's masks")
     order = np.lexsort((samples["pixel"][:, 1], samples["pixel"][:, 0], samples["photo"], samples["bin"]))
     samples = {k: v[order] for k, v in samples.items()}
-    dirs = fibonacci_sphere(conf.visibility_dirs)
     t0 = time.perf_counter()
     geometric = scene.mesh.face_normals[samples["face"]]
-    vis = visibility(scene, samples["position"].astype(np.float64), geometric,
-                     dirs, conf.shadow_offset * scene.mesh.diagonal, conf.ray_chunk)
+    vis = visibility(scene, samples["position"].astype(np.float64), geometric, dirs, offset, conf.ray_chunk)
     vis_seconds = time.perf_counter() - t0
     n = len(samples["bin"])
     samples_path = gather_dir / "samples.npz"
@@ -583,7 +640,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         counts={**totals, "photos": len(pairs), "samples": n, "occluded_samples": int(occluded.sum()),
                 "normal_bins": nbins, "normal_bins_gathered": bins_gathered, "normal_bins_kept": bins_kept},
         metrics={"trace_seconds": trace_seconds, "rays_per_second": totals["pixels"] / max(trace_seconds, 1e-9),
-                 "visibility_seconds": vis_seconds,
+                 "visibility_seconds": vis_seconds, "map_visibility_seconds": map_vis_seconds,
                  "shadow_rays_per_second": float(above.sum()) / max(vis_seconds, 1e-9),
                  "max_weight": float(samples["weight"].max()), "mean_weight": float(samples["weight"].mean())},
         warnings=warnings)

@@ -8,6 +8,7 @@ water-filling levels; Monte Carlo over uniform directions for the equal-area bin
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -53,6 +54,11 @@ TOL = {
     "facet_floor_deg": 0.002,
     # Water-filling level by bisection to 1e-10 of the largest count.
     "level": 1e-6,
+    # Re-render EXR (float32) vs the same forward model evaluated here in float64: float32 rounding.
+    "render_float32": 1e-5,
+    # A pixel counts as shadowed when occlusion removes more than 1 % of its brightest channel
+    # (the plane hides about half the sky of the sphere's bottom: tens of percent there).
+    "occlusion_visible": 0.01,
 }
 SPHERE_SUBDIV = 5
 PLANE_Z, PLANE_HALF = -1.2, 3.0
@@ -638,3 +644,89 @@ def test_fixture_default_normals_radiance_and_object_mask(tmp_path):
         cos_v = np.clip(np.sum(p_true * -dirs, -1), 1e-6, 1)
         bound = np.degrees(sagitta * np.sqrt(1 - cos_v ** 2) / cos_v) * TOL["facet_bound"] + TOL["facet_floor_deg"]
         assert (angle_deg(n, p_true) <= bound).all()
+
+
+def test_rerender_uses_the_per_pixel_visibility_of_the_maps(tmp_path):
+    """estimate's re-render of a view equals the forward model (pipeline.inverse.forward.render,
+    the fit's path) evaluated with each pixel's visibility, cast independently here by
+    raycast.visibility at the anchor a slow loop picks (the nearest node of the stride-2 grid
+    when on the object, else the pixel); the plane under the sphere darkens its bottom, so
+    the unoccluded render must differ there. With map_visibility_stride = 0 the maps carry
+    no visibility and the re-render is the unoccluded one, with a warning."""
+    from pipeline.inverse import forward
+    from stages import estimate
+    from fixtures import LIGHTING
+    from pipeline.reflect.latlong import load_envmap
+
+    cams = four_cameras()
+    capture, out, _ = write_capture(tmp_path, cams)
+    stride, d = 2, 64
+    run(Conf(visibility_dirs=d, budget=10**6, normal_bands=8, map_visibility_stride=stride), capture, out)
+    econf = estimate.Conf()
+    env = forward.Environment.from_latlong(estimate._fit_height(load_envmap(str(LIGHTING / "sunset.exr")),
+                                                                econf.map_height), econf.forward)
+    material = {"model": "lambert+beckmann", "kd": [0.5, 0.4, 0.3], "ks": [0.2, 0.2, 0.2],
+                "roughness": 0.3, "ior": 1.5}
+    warnings: list[str] = []
+    estimate._render_views(econf, out, env, material, None, warnings)
+    assert warnings == []
+
+    name = "v2"  # from below the equator: the sphere's bottom, which faces the plane, is in view
+    with np.load(out / "gather" / "maps" / f"{name}.npz") as z:
+        m = {k: z[k] for k in z.files}
+    obj = m["object"]
+    h, w = obj.shape
+    anchor_pixels = []
+    for r, c in zip(*np.nonzero(obj)):
+        nr = min((r + stride // 2) // stride * stride, (h - 1) // stride * stride)
+        nc = min((c + stride // 2) // stride * stride, (w - 1) // stride * stride)
+        anchor_pixels.append((nr, nc) if obj[nr, nc] else (r, c))
+    ar, ac = np.array(anchor_pixels).T
+    scene = load_scene(capture.mesh, capture.context)
+    bits = visibility(scene, m["position"][ar, ac].astype(np.float64), scene.mesh.face_normals[m["face"][ar, ac]],
+                      fibonacci_sphere(d), Conf().shadow_offset * scene.mesh.diagonal)
+    vis = forward.Visibility.build(fibonacci_sphere(d), bits)
+    n = m["normal"][obj].astype(np.float64)
+    v = m["view"][obj].astype(np.float64)
+    rconf = dataclasses.replace(econf.forward, lobe_radial=econf.render_lobe[0], lobe_azimuth=econf.render_lobe[1])
+    args = (n, v, np.array(material["kd"]), np.array(material["ks"]), material["roughness"], material["ior"], rconf)
+    good = (np.sum(n * v, axis=1) > 0)[:, None]
+    occluded = np.where(good, forward.render(env.with_visibility(vis), *args, vis), 0.0)
+    unoccluded = np.where(good, forward.render(env, *args), 0.0)
+    rendered = read_exr(out / "estimate" / "render" / f"{name}.exr")[0][obj]
+    np.testing.assert_allclose(rendered, occluded, rtol=TOL["render_float32"], atol=1e-6 * occluded.max())
+    shadowed = np.abs(unoccluded - occluded).max(axis=1) > TOL["occlusion_visible"] * unoccluded.max(axis=1)
+    assert shadowed.sum() > 0.1 * obj.sum()  # a real part of the view is occluded, not a few pixels
+    assert np.all(occluded <= unoccluded * (1 + TOL["render_float32"]) + 1e-6)  # occlusion only removes light
+
+    run(Conf(visibility_dirs=d, budget=10**6, normal_bands=8, map_visibility_stride=0), capture, out, force=True)
+    with np.load(out / "gather" / "maps" / f"{name}.npz") as z:
+        assert not {"visibility", "vis_index", "vis_dirs"} & set(z.files)
+    warnings = []
+    estimate._render_views(econf, out, env, material, None, warnings)
+    assert any("ignore occlusion" in text for text in warnings)
+    np.testing.assert_allclose(read_exr(out / "estimate" / "render" / f"{name}.exr")[0][obj], unoccluded,
+                               rtol=TOL["render_float32"], atol=1e-6 * unoccluded.max())
+
+
+def test_visibility_anchors_match_a_slow_loop():
+    """visibility_anchors vs a per-pixel loop, on a random blob mask, strides 1 to 3."""
+    from stages.gather import visibility_anchors
+
+    rng = np.random.default_rng(3)
+    mask = cv2.GaussianBlur(rng.random((23, 31)), (0, 0), 2.0) > 0.5
+    for stride in (1, 2, 3):
+        got = visibility_anchors(mask, stride)
+        h, w = mask.shape
+        for r in range(h):
+            for c in range(w):
+                if not mask[r, c]:
+                    assert got[r, c] == -1
+                    continue
+                # Nearest node, ties towards the larger index, clipped to the last node.
+                nr = min(int(np.floor(r / stride + 0.5)) * stride, (h - 1) // stride * stride)
+                nc = min(int(np.floor(c / stride + 0.5)) * stride, (w - 1) // stride * stride)
+                want = nr * w + nc if mask[nr, nc] else r * w + c
+                assert got[r, c] == want, (stride, r, c)
+        if stride == 1:
+            assert np.array_equal(got[mask], np.flatnonzero(mask))
