@@ -36,7 +36,7 @@ from pipeline.capture import Capture, load_capture
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr, write_json
 from pipeline.inverse import forward, select, texture
-from pipeline.inverse.basis import clamped_cosine_coeffs, downsample_latlong, sh_eval, sh_orders
+from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting

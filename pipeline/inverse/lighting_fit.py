@@ -30,25 +30,54 @@ class DiffuseLightingFit:
     """(3,) albedo in the gauge above."""
     kd_se: np.ndarray
     sh: np.ndarray
-    """(9, 3) lighting coefficients, L00 = GAUGE_L00."""
+    """(K, 3) lighting coefficients of the bands fitted (`columns`), L00 = GAUGE_L00; the
+    first 9 are orders 0-2, the identifiable ones."""
     sh_se: np.ndarray
-    """(9, 3) their standard errors."""
+    """(K, 3) their standard errors."""
     rss: float
     robust: np.ndarray
     condition: float
     reduced_chi2: float
+    order: int = 2
+    """Highest SH order in the fit."""
+    columns: np.ndarray | None = None
+    """(K,) indices into the (order+1)^2 SH coefficients: l <= 1 and the even l."""
+
+    def predict(self, normals: np.ndarray) -> np.ndarray:
+        """(N, 3) radiance kd/pi E(n) of this fit at unit normals (N, 3)."""
+        return diffuse_design(normals, self.order) @ (self.sh * self.kd)
 
 
-def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385) -> DiffuseLightingFit:
-    """Fit kd x lighting (order 2) to the samples; see the module docstring."""
-    y = sh_eval(samples.normal, 2)
-    a = clamped_cosine_coeffs(2)[sh_orders(2)] / math.pi
-    x = y * a[None]  # (N, 9): B_c = x @ beta_c, beta_c = kd_c L_c
+def diffuse_columns(order: int) -> np.ndarray:
+    """The SH coefficients a Lambertian surface reflects at all: l <= 1 and even l
+    (A_l = 0 for odd l > 1)."""
+    l = sh_orders(order)
+    return np.flatnonzero((l <= 1) | (l % 2 == 0))
+
+
+def diffuse_design(normals: np.ndarray, order: int) -> np.ndarray:
+    """(N, K) design of B = sum_k A_l/pi Y_k(n) beta_k over `diffuse_columns(order)`."""
+    cols = diffuse_columns(order)
+    a = clamped_cosine_coeffs(order)[sh_orders(order)[cols]] / math.pi
+    return sh_eval(normals, order)[:, cols] * a[None]
+
+
+def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385,
+                         order: int = 2) -> DiffuseLightingFit:
+    """Fit kd x lighting to the samples; see the module docstring.
+
+    Orders above 2 are weakly determined (A_4/A_0 = 4.2 %, A_6/A_0 = 1.6 %), but under a
+    sun they still carry several per cent of the irradiance: fitting them (`order` > 2)
+    keeps that from aliasing into kd and the order-2 lighting, and gives the Lambertian
+    model a fair residual when it is compared with a specular one."""
+    cols = diffuse_columns(order)
+    nk = len(cols)
+    x = diffuse_design(samples.normal, order)  # (N, K): B_c = x @ beta_c, beta_c = kd_c L_c
     w_fit = samples.fit_weights()
     w_info = w_fit / samples.weight[:, None]
     robust = np.ones(len(samples))
     for it in range(irls_iterations + 1):
-        beta = np.zeros((9, 3))
+        beta = np.zeros((nk, 3))
         for c in range(3):
             sw = np.sqrt(w_fit[:, c] * robust)
             beta[:, c] = np.linalg.lstsq(x * sw[:, None], samples.radiance[:, c] * sw, rcond=None)[0]
@@ -57,7 +86,7 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
             robust = robust_weights(resid, w_fit, robust_k)
     rss = float(np.sum(w_fit * robust[:, None] * resid ** 2))
     chi2 = float(np.sum(w_info * robust[:, None] * resid ** 2))
-    dof = max(3 * len(samples) - 27, 1)
+    dof = max(3 * len(samples) - 3 * nk, 1)
     red = chi2 / dof
     kd = beta[0] / GAUGE_L00
     cov_beta = []
@@ -68,8 +97,8 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
         ev = np.linalg.eigvalsh(info / np.outer(sc, sc))
         conds.append(ev[-1] / max(ev[0], 1e-300))
         cov_beta.append(red * np.linalg.pinv(info))
-    sh = np.zeros((9, 3))
-    sh_se = np.zeros((9, 3))
+    sh = np.zeros((nk, 3))
+    sh_se = np.zeros((nk, 3))
     kd_se = np.zeros(3)
     for c in range(3):
         if kd[c] <= 0:
@@ -77,15 +106,14 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
             continue
         sh[:, c] = beta[:, c] / kd[c]
         # L_k = L00 beta_k / beta_0: first-order propagation of the covariance of beta.
-        jac = np.zeros((9, 9))
-        jac[:, :] = np.eye(9) * (GAUGE_L00 / beta[0, c])
+        jac = np.eye(nk) * (GAUGE_L00 / beta[0, c])
         jac[:, 0] -= GAUGE_L00 * beta[:, c] / beta[0, c] ** 2
         cov = jac @ cov_beta[c] @ jac.T
         sh_se[:, c] = np.sqrt(np.maximum(np.diag(cov), 0.0))
         kd_se[c] = math.sqrt(max(cov_beta[c][0, 0], 0.0)) / GAUGE_L00
     sh[0] = GAUGE_L00
     sh_se[0] = 0.0
-    return DiffuseLightingFit(kd, kd_se, sh, sh_se, rss, robust, float(max(conds)), red)
+    return DiffuseLightingFit(kd, kd_se, sh, sh_se, rss, robust, float(max(conds)), red, order, cols)
 
 
 # ------------------------------------------------------------------ known BRDF -> lighting
