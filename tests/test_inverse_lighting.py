@@ -13,7 +13,7 @@ from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, profile_factor
 from pipeline.inverse.forward import ForwardConf
 from pipeline.inverse.lighting_fit import LightingFitConf, fit_lighting
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.latlong import latlong_solid_angles, load_envmap
 from pipeline.reflect.microfacet import Material
 from pipeline.reflect.sh import sh_project_latlong
 from fixtures import LIGHTING
@@ -109,3 +109,31 @@ def test_factorization_recovers_up_to_channel_scale():
     # The profile has an interior minimum (the roughness is determined, not at a bound).
     best = min(profile, key=lambda p: p["gcv"])
     assert min(p["roughness"] for p in profile) < best["roughness"] < max(p["roughness"] for p in profile)
+
+
+def test_diffuse_fit_with_higher_even_orders_is_unbiased_under_a_sun():
+    """A Lambertian object seen over one hemisphere of normals (an object on a table)
+    under the sunset map, whose sun puts several per cent of the irradiance in orders
+    4-8. On a half sphere those orders are not orthogonal to orders <= 2, so truncating
+    the fit at order 2 biases kd x L00 (measured 4.9 %); fitting the even orders up to 8
+    does not (measured 0.38 %, the remainder is orders > 8). Reference: brute-force
+    irradiance over the map, independent of the SH code."""
+    from pipeline.inverse.lighting_fit import fit_diffuse_lighting
+    from pipeline.inverse.samples import SampleSet
+    from pipeline.reflect.brute import irradiance_brute
+
+    light = downsample_latlong(load_envmap(LIGHTING / "sunset.exr"), 32, 64)
+    rng = np.random.default_rng(3)
+    n = rng.normal(size=(8000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = n[n[:, 2] > 0][:4000]
+    m = len(n)
+    kd = np.array([0.6, 0.5, 0.4])
+    radiance = kd / np.pi * irradiance_brute(light, n)
+    samples = SampleSet(n, n, radiance, np.full_like(radiance, 1e-6), np.ones(m), np.zeros(m, int),
+                        np.full((m, 2), np.nan))
+    # kd in the gauge: kd_true x (the map's mean radiance), the per-channel scale.
+    mean = (light * latlong_solid_angles(*light.shape[:2])[..., None]).sum((0, 1)) / (4 * np.pi)
+    err2 = np.abs(fit_diffuse_lighting(samples, order=2).kd / (kd * mean) - 1).max()
+    err8 = np.abs(fit_diffuse_lighting(samples, order=8).kd / (kd * mean) - 1).max()
+    assert err8 < 0.01 and err2 > 3 * err8, (err2, err8)
