@@ -325,8 +325,11 @@ def test_case_defaults_reproduce_the_committed_cameras(name):
     assert len(views) == len(cameras)
     for view, cam in zip(views, cameras):
         assert image_size(case) == (cam["height"], cam["width"]) == (view.height, view.width)
-        assert list(view.params) == cam["params"]  # JSON round-trips float64 exactly
-        assert [list(r) for r in view.R] == cam["R"] and list(view.t) == cam["t"]
+        # Exact up to round-off: the rotations come from trigonometry and a cross product,
+        # whose last bit differs between numpy/libm builds (seen: 1 ulp on a new machine).
+        np.testing.assert_allclose(view.params, cam["params"], rtol=1e-13, atol=0)
+        np.testing.assert_allclose(view.R, cam["R"], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(view.t, cam["t"], rtol=1e-13, atol=1e-14)
 
 
 def test_case_image_size_scales_the_focal_length_and_enters_the_render_key():
