@@ -205,7 +205,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         c.set_defaults(func=cmd_calib)
 
     p = sub.add_parser("score", formatter_class=_Formatter, help="errors of a run against a fixture's truth",
-                       description="Score a run directory against a truth file: material (relative %%), "
+                       description="Score a run directory against a truth file: material (relative %), "
                                    "lighting (relative L2 up to order 2), cameras (degrees, fraction of size).",
                        epilog="example:\n  python -m pipeline score runs/default fixtures/truth/default.json")
     p.add_argument("run", metavar="RUN", help="run directory")
