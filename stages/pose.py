@@ -76,6 +76,13 @@ class Conf:
     not the few hundred features of a 320x240 one)."""
     abs_pose_min_inliers: int = 15
     """2D-3D inliers a photo needs to be registered (COLMAP default 30)."""
+    abs_pose_max_error_px: float = 4.0
+    """RANSAC threshold of a photo's absolute pose (pixels of the linear photos). COLMAP's
+    12 px suits multi-megapixel photos; on a 320 px wide one it is 4 % of the frame and
+    admits the mirrored pose of coplanar marker cards (the planar pose ambiguity): on
+    fixtures/captures/default, re-rendered with the asymmetric cards, photo v10 was
+    registered 106 degrees off with 86 such "inliers" at 12 px, and within 1 degree at
+    4 or 2 px. 4 px is COLMAP's own init_max_error and filter_max_reproj_error."""
     min_registered: int = 3
     """Fewer registered photos than this is a StageError (no trustworthy model)."""
     seed: int = 0
@@ -349,6 +356,7 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     options.min_model_size = min(options.min_model_size, conf.min_registered)
     options.mapper.init_min_num_inliers = conf.init_min_inliers
     options.mapper.abs_pose_min_num_inliers = conf.abs_pose_min_inliers
+    options.mapper.abs_pose_max_error = conf.abs_pose_max_error_px
     fixed = model is not None and not refine
     options.ba_refine_focal_length = not fixed
     options.ba_refine_extra_params = not fixed

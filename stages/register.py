@@ -48,10 +48,12 @@ class Conf:
     """Register only sparse points seen in at least this many photos."""
     max_point_error_px: float = 1.5
     """Register only sparse points whose mean reprojection error is at most this (pixels)."""
-    scale_factors: tuple[float, ...] = (0.5, 1.0, 2.0)
+    scale_factors: tuple[float, ...] = (0.5, 0.71, 1.0, 1.41, 2.0)
     """Multiples of the robust radius ratio tried as initial scales: the sparse points
     cover only the textured, visible parts of the surfaces, so their radius is a biased
-    guess of the mesh's."""
+    guess of the mesh's. Steps of sqrt 2: with (0.5, 1, 2), default re-rendered with
+    irregular card azimuths (true scale 1.37 times the guess) found no hypothesis
+    within reach (inlier fraction 0.26, refused); with these steps it registers."""
     target_samples: int = 20000
     """Uniform area samples of the object and context surfaces for the global step."""
     voxel_fraction: float = 0.03
@@ -117,6 +119,15 @@ class Conf:
     joint_adjustment: bool = True
     """After the per-camera edge fits, adjust all poses and sparse points together (edges
     and COLMAP's feature tracks; see joint_edge_adjustment)."""
+    joint_intrinsics: bool = True
+    """When the pose stage self-calibrated the camera (or [camera] refine = true), refine
+    the shared intrinsics in the joint adjustment too, against the mesh; calibrated
+    intrinsics held fixed by pose stay fixed. Measured on the textured case re-rendered
+    with irregular card azimuths (self-calibrated SIMPLE_RADIAL): COLMAP's principal
+    point, held at the frame's centre, is (4, 3) px off and its radial k = -0.058
+    spurious; refined, k -> 0.000, cx to 1.3 px, cy stays 2.7 px off, rotations 0.64 ->
+    0.43 deg mean. On flat-shaded synthetic photos it recovers the principal point to
+    0.08 px (tests/test_register.py)."""
     joint_rounds: int = 8
     """Edge re-searches of the joint adjustment (bench/pose.py on default: the worst
     rotation error falls from 0.15 deg at 3 rounds to 0.11 at 8, no further at 12)."""
@@ -972,42 +983,70 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
     return out, info
 
 
+PRINCIPAL_POINT = {"SIMPLE_PINHOLE": (1, 2), "PINHOLE": (2, 3), "SIMPLE_RADIAL": (1, 2), "RADIAL": (1, 2),
+                   "OPENCV": (2, 3)}
+"""Indices of (cx, cy) in each camera model's parameters (COLMAP's order)."""
+
+
 def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges: MeshEdges,
                           surfaces: Surfaces, tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
                           rounds: int = 3, edge_sigma_px: float = 0.25, feature_sigma_px: float = 0.7,
-                          fine_px: float = 1.0) -> tuple[list[Camera], dict]:
-    """All camera poses (intrinsics fixed) and the sparse points adjusted together: the
+                          fine_px: float = 1.0, refine_intrinsics: bool = False) -> tuple[list[Camera], dict]:
+    """All camera poses and the sparse points adjusted together (and with
+    `refine_intrinsics` the shared intrinsics, every parameter of the model): the
     edge offsets of `refine_camera_to_edges` (searched +-2 px, Tukey c = fine_px, then
     held fixed for one solve) tie each camera to the mesh, and COLMAP's feature tracks
     (reprojection residuals) tie the cameras to each other, so that no camera is left
     with the rotation-translation trade-off of a single view. `tracks`: per sparse point
     its initial position (3,), the indices (T,) of the observing cameras and the
     observed pixels (T, 2). Solved with scipy least_squares (trf, Huber loss, sparse
-    finite-difference Jacobian), `rounds` times re-searching the edges."""
+    finite-difference Jacobian), `rounds` times re-searching the edges.
+
+    The intrinsics are observable here, unlike in COLMAP's self-calibration: the mesh
+    fixes the scene's 3-D shape, so a principal point offset cannot be traded for a
+    turn of every camera with the structure moved to match (the near-degeneracy of an
+    orbit around an object), and the straight card outlines pin the radial distortion."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
     from scipy.spatial.transform import Rotation
 
     n_cam = len(cameras)
-    model, params = cameras[0].model, cameras[0].params
+    model, params0 = cameras[0].model, np.asarray(check_model(cameras[0].model, cameras[0].params), np.float64)
+    n_par = len(params0) if refine_intrinsics else 0
     R0 = np.stack([c.rotation for c in cameras])
     t0 = np.stack([c.translation for c in cameras])
     X0 = np.array([t[0] for t in tracks]).reshape(-1, 3)
     obs_cam = np.concatenate([t[1] for t in tracks]).astype(np.int64) if tracks else np.zeros(0, np.int64)
     obs_pt = np.concatenate([np.full(len(t[1]), i) for i, t in enumerate(tracks)]) if tracks else np.zeros(0, np.int64)
     obs_uv = np.concatenate([t[2] for t in tracks]).reshape(-1, 2) if tracks else np.zeros((0, 2))
-    # Parameters: 6 per camera, 3 per point, and per camera the contour's rim bias.
-    x = np.zeros(6 * n_cam + 3 * len(X0) + n_cam)
+    # Parameters: 6 per camera, 3 per point, per camera the contour's rim bias, then the
+    # shared intrinsics when refined.
+    n_fixed = 6 * n_cam + 3 * len(X0) + n_cam
+    x = np.zeros(n_fixed + n_par)
     x[6 * n_cam: 6 * n_cam + 3 * len(X0)] = X0.ravel()
+    x[n_fixed:] = params0[:n_par]
     info = {"rounds": 0}
+
+    def intrinsics(x):
+        return x[n_fixed:] if n_par else params0
 
     def poses(x):
         rot = Rotation.from_rotvec(x[: 6 * n_cam].reshape(n_cam, 6)[:, :3]).as_matrix()
         dt = x[: 6 * n_cam].reshape(n_cam, 6)[:, 3:]
+        if n_par:
+            # A principal point moved by (a, b) px, every camera turned so that its optical
+            # axis still lands on the same pixel: the near-degenerate valley of pose and
+            # principal point becomes one parameter pair, which a Gauss-Newton step (and
+            # scipy's damped LSMR) can follow instead of crawling along it.
+            i, j = PRINCIPAL_POINT[model]
+            fx, fy = intrinsic_matrix(model, x[n_fixed:])[[0, 1], [0, 1]]
+            a, b = x[n_fixed + i] - params0[i], x[n_fixed + j] - params0[j]
+            rot = rot @ Rotation.from_rotvec([b / fy, -a / fx, 0.0]).as_matrix()
         return np.einsum("kij,kjl->kil", rot, R0), np.einsum("kij,kj->ki", rot, t0) + dt
 
     for rnd in range(rounds):
         R, t = poses(x)
+        params = intrinsics(x).tolist()
         e_cam, e_pts, e_normal, e_target, e_w, e_rim = [], [], [], [], [], []
         for k in range(n_cam):
             cam = Camera("", model, cameras[k].width, cameras[k].height, params, R[k].tolist(), t[k].tolist())
@@ -1034,9 +1073,10 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
 
         def residuals(x):
             R, t = poses(x)
+            params = intrinsics(x)
             X = x[6 * n_cam: 6 * n_cam + 3 * len(X0)].reshape(-1, 3)
             ue = project(model, params, np.einsum("nij,nj->ni", R[e_cam], e_pts) + t[e_cam])
-            bias = x[6 * n_cam + 3 * len(X0):][e_cam] * e_rim
+            bias = x[6 * n_cam + 3 * len(X0): n_fixed][e_cam] * e_rim
             re = e_w * (np.einsum("ij,ij->i", ue - e_target, e_normal) + bias) / edge_sigma_px
             uf = project(model, params, np.einsum("nij,nj->ni", R[obs_cam], X[obs_pt]) + t[obs_cam])
             return np.concatenate([re, ((uf - obs_uv) / feature_sigma_px).ravel()])
@@ -1052,6 +1092,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         for j in range(3):
             sparsity[rows_f, 6 * n_cam + 3 * obs_pt + j] = 1
             sparsity[rows_f + 1, 6 * n_cam + 3 * obs_pt + j] = 1
+        if n_par:
+            sparsity[:, n_fixed:] = 1
         r_start = residuals(x)
         sol = least_squares(residuals, x, jac_sparsity=sparsity, method="trf", loss="huber", f_scale=2.0,
                             x_scale="jac", max_nfev=30)
@@ -1062,19 +1104,24 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
                     feature_rms_px=float(np.sqrt(np.mean((sol.fun[n_e:] * feature_sigma_px) ** 2))) if n_o else float("nan"),
                     cost_before=float(np.sum(r_start ** 2)), cost_after=float(np.sum(sol.fun ** 2)))
     R, t = poses(x)
-    out = [Camera(c.photo, c.model, c.width, c.height, c.params, R[k].tolist(), t[k].tolist(), c.registered)
+    params = intrinsics(x).tolist()
+    if n_par:
+        info["intrinsics_before"], info["intrinsics_after"] = params0.tolist(), params
+    out = [Camera(c.photo, c.model, c.width, c.height, params, R[k].tolist(), t[k].tolist(), c.registered)
            for k, c in enumerate(cameras)]
     return out, info
 
 
 def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[str, Path],
-                      conf: Conf) -> tuple[dict, list[str]]:
+                      conf: Conf, refine_intrinsics: bool = False) -> tuple[dict, list[str]]:
     """`refine_camera_to_edges` for every registered image of a reconstruction already in
     the mesh frame. `images` maps COLMAP image names to photos: linear/<view>.exr (linear
     luminance, where a pixel-integrated step has its steepest point on the edge itself)
     or pose's 8-bit PNGs when linearize has not run; blurred by sigma = 1 px so the step
     search sees a smooth profile. A camera whose refinement fails or ends above
-    conf.max_edge_rms_px keeps its pose, with a warning. Modifies `recon` in place."""
+    conf.max_edge_rms_px keeps its pose, with a warning. With `refine_intrinsics` (and
+    conf.joint_intrinsics) the joint adjustment refines the shared camera too. Modifies
+    `recon` in place."""
     import cv2
     import pycolmap
 
@@ -1130,8 +1177,12 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
         adjusted, joint = joint_edge_adjustment([r[2] for r in refined], [r[3] for r in refined], edges, surfaces,
                                                 tracks, rounds=conf.joint_rounds,
                                                 edge_sigma_px=conf.joint_edge_sigma_px,
-                                                feature_sigma_px=conf.joint_feature_sigma_px)
+                                                feature_sigma_px=conf.joint_feature_sigma_px,
+                                                refine_intrinsics=refine_intrinsics and conf.joint_intrinsics)
         refined = [(img, camera, new, image) for (img, camera, _, image), new in zip(refined, adjusted)]
+        if "intrinsics_after" in joint:
+            for cam_id in {img.camera_id for img, _, _, _ in refined}:
+                recon.cameras[cam_id].params = np.asarray(joint["intrinsics_after"], np.float64)
     for img, camera, new, _ in refined:
         moved_deg.append(rotation_angle_deg(new.rotation, camera.rotation))
         img.frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(new.rotation), new.translation)
@@ -1515,7 +1566,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         linear = {v["image"]: out_dir / "linear" / f"{v['view']}.exr" for v in pose["views"]}
         if not all(p.is_file() for p in linear.values()):
             linear = {v["image"]: out_dir / "pose" / "images" / v["image"] for v in pose["views"]}
-        edge_info, more = refine_with_edges(recon, surfaces, capture, linear, conf)
+        edge_info, more = refine_with_edges(recon, surfaces, capture, linear, conf,
+                                            bool(pose.get("camera", {}).get("refine", False)))
         metrics.update(edge_info)
         warnings += more
     cameras = cameras_from_reconstruction(recon, pose, capture)

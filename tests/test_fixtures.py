@@ -361,3 +361,16 @@ def test_case_refuses_unrenderable_sizes(fields):
 
     with pytest.raises(ValueError, match="default"):
         dataclasses.replace(CASES["default"], **fields)
+
+
+def test_ring_symmetries_finds_the_regular_ring_and_not_an_irregular_one():
+    # Closed form: six equal cards every 60 degrees map onto themselves under 60k degrees
+    # (the committed fixtures' ring, generate.CARD_RING); gaps of 40-85 degrees under
+    # none; three cards every 120 degrees with one of another size under none either.
+    from fixtures.generate import CARD_RING
+    from fixtures.meshes import ring_symmetries
+
+    assert ring_symmetries(CARD_RING["azimuths_deg"], CARD_RING["sizes"], 1.0, 0.01) == [60.0, 120.0, 180.0, 240.0, 300.0]
+    assert ring_symmetries([0, 40, 110, 165, 250, 300], [0.95] * 6, 10.0, 0.02) == []
+    assert ring_symmetries([0, 120, 240], [0.95, 0.95, 0.95], 1.0, 0.01) == [120.0, 240.0]
+    assert ring_symmetries([0, 120, 240], [0.95, 0.95, 0.8], 1.0, 0.01) == []

@@ -47,7 +47,7 @@ def scene(tmp_path: Path, sizes=(0.95, 0.75, 0.0, 0.6, 0.0, 0.0)):
     size 0 leaves a card out): by default three unequal cards at 0, 60 and 180 degrees,
     a layout without rotational symmetry."""
     rng = np.random.default_rng(0)
-    cards = marker_cards(rng, 6, 1.85, 0.95, -1.08, texture_px=8)
+    cards = marker_cards(rng, [60.0 * k for k in range(6)], [0.95] * 6, 1.85, -1.08, texture_px=8)
     cards = [Card(_scaled(c, s / 0.95), c.texture) for c, s in zip(cards, sizes) if s > 0]
     obj, ctx = tmp_path / "object.ply", tmp_path / "markers.ply"
     write_ply(obj, icosphere(1.0, 3))
@@ -300,3 +300,82 @@ def test_unknown_option_is_refused(tmp_path):
     cap = load_capture(given_capture(tmp_path, ["photos/a.dng", "photos/b.dng"]))
     with pytest.raises(CaptureError, match="pose_refinement"):
         register.run(Conf(pose_refinement="magic"), cap, tmp_path / "out")
+
+
+def _flat_render(camera: Camera, surfaces, object_id: int, supersample: int = 4) -> np.ndarray:
+    """(H, W) float32 image of the scene with flat grey levels (object 1.0, cards 0.55,
+    background 0.15), box-filtered over supersample^2 rays per pixel (open3d ray casting),
+    then blurred by sigma = 1 px as refine_with_edges blurs the photos."""
+    import cv2
+    import open3d as o3d
+
+    from pipeline.camera import unproject
+
+    s = supersample
+    v, u = np.meshgrid((np.arange(camera.height * s) + 0.5) / s, (np.arange(camera.width * s) + 0.5) / s,
+                       indexing="ij")
+    d_cam = unproject(camera.model, camera.params, np.stack([u, v], -1).reshape(-1, 2))
+    d = d_cam @ camera.rotation
+    rays = np.concatenate([np.broadcast_to(camera.centre, d.shape), d], -1).astype(np.float32)
+    ids = surfaces.scene.cast_rays(o3d.core.Tensor(rays))["geometry_ids"].numpy().astype(np.int64)
+    grey = np.where(ids == object_id, 1.0, np.where(ids == o3d.t.geometry.RaycastingScene.INVALID_ID, 0.15, 0.55))
+    grey = grey.reshape(camera.height, s, camera.width, s).mean(axis=(1, 3)).astype(np.float32)
+    return cv2.GaussianBlur(grey, (0, 0), 1.0)
+
+
+def test_joint_adjustment_refines_a_self_calibrated_principal_point(tmp_path):
+    # Eight cameras orbit a sphere above asymmetric cards; their photos (flat-shaded ray
+    # casts) are made with the principal point 4 px left of and 3 px above the centre, but
+    # the adjustment starts from the centre with every camera turned to keep its optical
+    # axis on the same pixel (what COLMAP's self-calibration, which holds the principal
+    # point at the centre, returns). Reference: the cameras the photos were cast with.
+    from scipy.spatial.transform import Rotation
+
+    from fixtures.mitsuba_scene import look_at
+    from stages.register import joint_edge_adjustment, read_mesh
+
+    rng = np.random.default_rng(20)
+    obj, ctx = tmp_path / "object.ply", tmp_path / "markers.ply"
+    write_ply(obj, icosphere(1.0, 4))
+    write_ply(ctx, cards_mesh(marker_cards(rng, [0, 40, 110, 165, 250, 300], [0.95] * 6, 1.85, -1.08, texture_px=8)))
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    edges = mesh_edges([read_mesh(obj), read_mesh(ctx)])
+    true_params, start_params = [330.0, 156.0, 117.0, 0.0], [330.0, 160.0, 120.0, 0.0]
+    turn = Rotation.from_rotvec([3.0 / 330.0, -4.0 / 330.0, 0.0]).as_matrix()
+    truth, start, images = [], [], []
+    for k in range(8):
+        az, el = np.deg2rad(45.0 * k + 10.0), np.deg2rad(20.0 if k % 2 else 40.0)
+        R, t = look_at(5.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]), [0, 0, -0.2])
+        cam = Camera(f"v{k}", "SIMPLE_RADIAL", 320, 240, true_params, R.tolist(), t.tolist())
+        truth.append(cam)
+        images.append(_flat_render(cam, surfaces, surfaces.object_ids[0]))
+        start.append(Camera(f"v{k}", "SIMPLE_RADIAL", 320, 240, start_params, (turn @ R).tolist(), (turn @ t).tolist()))
+    # Feature tracks: card points seen by the cameras, at their true pixels + 0.2 px noise.
+    on_cards = surfaces.samples[~np.isin(surfaces.closest(surfaces.samples)[2], surfaces.object_ids)]
+    tracks = []
+    for X in on_cards[rng.choice(len(on_cards), 300, replace=False)]:
+        seen = []
+        for k, cam in enumerate(truth):
+            uv, z = cam.world_to_pixel(X[None])
+            if z[0] > 0 and 8 < uv[0, 0] < 312 and 8 < uv[0, 1] < 232:
+                seen.append((k, uv[0] + rng.normal(0, 0.2, 2)))
+        if len(seen) >= 3:
+            tracks.append((X + rng.normal(0, 0.003, 3), np.array([k for k, _ in seen]), np.array([p for _, p in seen])))
+
+    def errors(cams):
+        return max(rotation_angle_deg(c.rotation, t.rotation) for c, t in zip(cams, truth))
+
+    fixed, _ = joint_edge_adjustment(start, images, edges, surfaces, tracks, rounds=4, edge_sigma_px=0.5,
+                                     feature_sigma_px=1.0)
+    refined, info = joint_edge_adjustment(start, images, edges, surfaces, tracks, rounds=8, edge_sigma_px=0.5,
+                                          feature_sigma_px=1.0, refine_intrinsics=True)
+    # Held at the centre, the principal point's 5 px error stays in the rotations
+    # (measured: 0.87 deg at the start, 0.77 deg after the adjustment).
+    assert errors(start) > 0.8 and errors(fixed) > 0.3
+    # Refined against the meshes' edges it is recovered: the issue's 0.1 deg per photo,
+    # and the principal point within 0.5 px (0.09 deg of turn at f = 330 px). Measured:
+    # 0.08 px and 0.035 deg (SIMPLE_RADIAL, COLMAP's self-calibration model; PINHOLE's
+    # free aspect ratio leaves cy 0.54 px and the rotations 0.13 deg off).
+    assert np.abs(np.array(info["intrinsics_after"]) - true_params).max() < 0.5, info["intrinsics_after"]
+    assert errors(refined) < 0.1, errors(refined)
+    assert all(c.params == info["intrinsics_after"] for c in refined)
