@@ -39,7 +39,11 @@ KNOWN_FAILURES = {
     # to be estimated (not given), and the studio lighting's shading does not separate
     # the turns through the unknown texture: register refuses the registration as
     # ambiguous (StageError), rather than give poses turned by 60-180 degrees. Passing
-    # needs an asymmetric marker layout in the fixture (see the pose/register report).
+    # needs an asymmetric marker layout in the fixture, and more: re-rendered with
+    # irregular card azimuths (fixtures/generate.py CARD_RING's docstring) it registers
+    # 10/10 but at 0.17-0.43 deg mean, 0.63 deg max, the rotations absorbing COLMAP's
+    # self-calibrated principal point (3-4 px off; register.Conf.joint_intrinsics
+    # recovers cx, not cy).
     "textured": "ambiguous registration: symmetric marker ring, texture unknown",
 }
 
