@@ -53,8 +53,9 @@ class Conf:
 
     max_fit_samples: int = 8000
     """Samples (stratified over photos) the nonlinear fit runs on; more only narrows error bars."""
-    map_height: int = 64
-    """Rows the known lighting map is downsampled to before the forward model (a power of 2 dividing H)."""
+    map_height: int = 256
+    """Rows the known lighting map is downsampled to before the forward model (halving H while
+    above): the finest level of the lobe nodes' prefiltered lookups, so it costs memory, not time."""
     sh_order: int = 8
     """Order of the SH coefficients written to lighting.json for known lighting."""
     texture_size: int = 32
@@ -65,6 +66,14 @@ class Conf:
     """Highest SH order of the Lambertian unknown-lighting fit (l <= 1 and even l; only
     orders <= 2 are reported: the higher ones keep a sun's irradiance from biasing kd and
     the model choice, not to be read as lighting)."""
+    radiometric_rel_se: float = 0.005
+    """Relative standard uncertainty of the photo units and of the known lighting's scale
+    together, a floor added in quadrature to kd's and ks's standard errors when the scale is
+    known (a type-B uncertainty, no fit can see it: it scales every sample alike). The
+    tests hold linearize within 1 % per pixel of the simulated camera's radiance, and the
+    gathered radiance of fixtures/default is 0.36 % above Mitsuba's truth (kd +0.2-0.3 %,
+    where the statistical errors alone were 0.03-0.15 %); a real capture's calibration
+    (calib colour, flatfield, the map's own scale) is rarely better."""
     max_rel_se: float = 0.1
     """A parameter whose relative standard error exceeds this is reported as not identifiable."""
     max_rel_se_ior: float = 0.05
@@ -196,19 +205,19 @@ def _covariance_record(unc) -> dict:
             "kd_jackknife_se": None if unc.kd_jackknife_se is None else unc.kd_jackknife_se.tolist(),
             "reported_se": "the larger of the Gauss-Newton (reduced-chi2 scaled) and jackknife (leave one photo "
                            "/ one surface region out) standard errors, with the quadrature_systematic difference "
-                           "added in quadrature"}
+                           "and, for kd and ks under known lighting, the radiometric floor "
+                           "(estimate.radiometric_rel_se) added in quadrature"}
 
 
 def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     """The fit's sensitivity to the lobe quadrature: the same fit with a dense node set
-    (`conf.check_lobe`) on a subsample (`conf.check_samples`), started at the result. The
-    lobe nodes alias the map's sharp features; on fixtures/default (truth poses) the
-    roughness error was -2.4 % with 48 nodes, -2.5 % with 96 and -0.8 % with 160, which no
-    resampling of the data sees. The check runs without robust reweighting, so the
-    difference holds the quadrature error, the robust weights' effect and the subsample's
-    noise (conservative; on fixtures/default it moved roughness by +0.013, four times its
-    error); it is returned per parameter and added in quadrature to the statistical
-    standard errors; None for lambert."""
+    (`conf.check_lobe`) on a subsample (`conf.check_samples`), started at the result. On
+    fixtures/default (truth poses) the roughness error is -0.4 % with 48 nodes, +0.4 % with
+    96 and +0.6 % with 160 (before the lookups were prefiltered and the horizon cut
+    integrated exactly: -4.6 %, -1.3 % with 160). The check runs without robust
+    reweighting, so the difference holds the quadrature error, the robust weights' effect
+    and the subsample's noise (conservative); it is returned per parameter and added in
+    quadrature to the statistical standard errors; None for lambert."""
     if fit.model == "lambert" or conf.check_lobe is None:
         return None
     fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])
@@ -252,6 +261,8 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     sys_ = systematic or {}
     if "kd" in sys_:
         kd_se = np.hypot(kd_se, sys_["kd"])
+    if scale_known:
+        kd_se = np.hypot(kd_se, conf.radiometric_rel_se * kd_mean)
     ident = {"kd": bool(np.all(kd_se <= conf.max_rel_se * np.maximum(kd_mean, 1e-12)))}
     if not ident["kd"]:
         warnings.append(f"kd is poorly determined (standard errors {np.round(kd_se, 4).tolist()} for "
@@ -270,6 +281,8 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         if sys_:
             ks_se = np.hypot(ks_se, sys_["ks"])
             a_se, mu_se = float(np.hypot(a_se, sys_["roughness"])), float(np.hypot(mu_se, sys_["ior"]))
+        if scale_known:
+            ks_se = np.hypot(ks_se, conf.radiometric_rel_se * fit.ks)
         dkd, dks = roughness_profile_spread(conf, problem, fit, a_se)
         kd_se, ks_se = np.maximum(kd_se, dkd), np.maximum(ks_se, dks)
         unc_out["kd"] = kd_se.tolist()

@@ -20,7 +20,12 @@ TOL = {
     "furnace_max": 0.015,      # its worst sample (lobe cut by the horizon; measured 1.1 %)
     "fresnel": 2e-4,           # rank-8 Fresnel basis vs the exact formula, ior 1.33-3 (measured 1.6e-4: grid interpolation)
     "fresnel_low": 0.01,       # ior 1.05, near the table's end where F0 is 6e-4 (measured 0.58 %)
-    "lobe_weights": 1e-12,     # Gauss-Laguerre weights sum to 1 (floating point)
+    "lobe_weights": 1e-12,     # Gauss-Legendre weights sum to 1 (floating point)
+    # The specular term alone (kd 0), alpha 0.3, courtyard and forest at 128 x 256 (the brute
+    # sum on the same map), default 48 nodes, 200 samples with n.wo >= 0.2:
+    "specular_rms": 0.06,      # RMS / RMS of S (measured 3.1 %, 4.3 %; 16x24 nodes: under 1 %)
+    "dlog_specular": 0.40,     # d ln S / d ln alpha, RMS / its RMS (measured 26 %, 34 %)
+    "prefilter_gain": 3.0,     # point lookups' derivative error over the prefiltered one (measured 5.4, 5.0)
 }
 MAPS = ["sunset", "forest", "studio"]
 
@@ -111,3 +116,28 @@ def test_fresnel_basis_and_lobe_weights():
     assert abs(w.sum() - 1.0) < TOL["lobe_weights"]
     with pytest.raises(ValueError, match="ior"):
         fb.psi_at(10.0)
+
+
+@pytest.mark.parametrize("name", ["courtyard", "forest"])
+def test_specular_term_and_its_roughness_derivative_match_brute_force(name):
+    """The lobe quadrature with prefiltered lookups (forward module docstring) against the
+    brute-force sum over every pixel: S and the derivative that drives the roughness fit,
+    from S at alpha / 1.1 and alpha x 1.1. Point lookups alias the map's detail finer than
+    the lobe nodes' cells, which leaves S nearly right but its derivative wrong."""
+    env_map = basis.downsample_latlong(load_envmap(LIGHTING / f"{name}.exr"), 128, 256)
+    normal, view = random_geometry(400, 5, min_cos=0.2)
+    normal, view = normal[:200], view[:200]
+    alphas = (0.3 / 1.1, 0.3 * 1.1)
+    ref = [radiance_brute(env_map, Material(kd=(0, 0, 0), ks=(1, 1, 1), roughness=a, ior=1.5), normal, view)
+           for a in alphas]
+    d_ref = np.log(ref[1] / ref[0])
+    d_err = {}
+    for pixels in (2.0, None):
+        conf = forward.ForwardConf(lobe_footprint_pixels=pixels)
+        env = forward.Environment.from_latlong(env_map, conf)
+        got = [forward.render(env, normal, view, (0, 0, 0), (1, 1, 1), a, 1.5, conf) for a in alphas]
+        if pixels is not None:
+            assert np.sqrt(np.mean((got[1] - ref[1]) ** 2) / np.mean(ref[1] ** 2)) < TOL["specular_rms"]
+        d_err[pixels] = np.sqrt(np.mean((np.log(got[1] / got[0]) - d_ref) ** 2) / np.mean(d_ref ** 2))
+    assert d_err[2.0] < TOL["dlog_specular"], d_err
+    assert d_err[None] > TOL["prefilter_gain"] * d_err[2.0], d_err

@@ -14,6 +14,7 @@ until the weighted residual changes by less than `rtol` between rounds.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -58,6 +59,13 @@ def mean_radiance(radiance: np.ndarray) -> np.ndarray:
     return (radiance * om[..., None]).sum((0, 1)) / (4 * math.pi)
 
 
+def _no_lights(fconf: ForwardConf) -> ForwardConf:
+    """The forward model of an estimated (piecewise-constant) lighting: all of it in the
+    prefiltered lobe lookups, none as point lights, exactly as the lighting fit's design
+    (lighting_fit._specular_design) sees it."""
+    return dataclasses.replace(fconf, max_lights=0)
+
+
 def _upsample(radiance: np.ndarray, height: int) -> np.ndarray:
     f = max(1, height // radiance.shape[0])
     return np.repeat(np.repeat(radiance, f, axis=0), f, axis=1)
@@ -78,7 +86,7 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
     converged = False
     fit = light = env = problem = None
     for rnd in range(conf.max_rounds):
-        env = Environment.from_latlong(_upsample(radiance, conf.env_height), fconf)
+        env = Environment.from_latlong(_upsample(radiance, conf.env_height), _no_lights(fconf))
         if samples.vis is not None:
             env = env.with_visibility(samples.vis)
         problem = BrdfProblem(env, samples, texel, 1, fconf)
@@ -91,7 +99,8 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
         prev = fit.rss
         kd = np.broadcast_to(fit.kd[0], (len(samples), 3))
         light = fit_lighting(samples, kd, fit.ks, None if model == "lambert" else fit.roughness,
-                             None if model == "lambert" else fit.ior, fit.robust, conf.lighting, fconf)
+                             None if model == "lambert" else fit.ior, fit.robust, conf.lighting, fconf,
+                             conf.env_height)
         mean = mean_radiance(light.radiance)
         radiance = light.radiance / np.maximum(mean, 1e-300)
         if model != "lambert":
@@ -100,7 +109,7 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
         raise RuntimeError("factorization ran no lighting step")
     if not converged:
         # The last lighting step came after the last BRDF step: refit the BRDF under it.
-        env = Environment.from_latlong(_upsample(radiance, conf.env_height), fconf)
+        env = Environment.from_latlong(_upsample(radiance, conf.env_height), _no_lights(fconf))
         if samples.vis is not None:
             env = env.with_visibility(samples.vis)
         problem = BrdfProblem(env, samples, texel, 1, fconf)
@@ -183,7 +192,7 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
 
     def at_alpha(log_alpha: float) -> float:
         alpha = math.exp(log_alpha)
-        ss = _specular_design(samples, alpha, ior, fconf, h).toarray() / scale
+        ss = _specular_design(samples, alpha, ior, fconf, h, conf.env_height).toarray() / scale
         total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
         for c in range(3):
             sw = ss * w[:, c:c + 1]
@@ -221,10 +230,11 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     best = min(profile, key=lambda p: p.gcv)
     # The lighting shape at the best roughness, with non-negativity, in the lighting fit's terms.
     kd_unit = np.ones((n, 3))
-    light = fit_lighting(samples, kd_unit, best.ratio, best.roughness, ior, np.ones(n), conf.lighting, fconf)
+    light = fit_lighting(samples, kd_unit, best.ratio, best.roughness, ior, np.ones(n), conf.lighting, fconf,
+                         conf.env_height)
     mean = mean_radiance(light.radiance)
     radiance = light.radiance / np.maximum(mean, 1e-300)
-    env = Environment.from_latlong(_upsample(radiance, conf.env_height), fconf)
+    env = Environment.from_latlong(_upsample(radiance, conf.env_height), _no_lights(fconf))
     if samples.vis is not None:
         env = env.with_visibility(samples.vis)
     problem = BrdfProblem(env, samples, np.zeros(n, np.int64), 1, fconf)

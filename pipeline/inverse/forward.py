@@ -12,12 +12,25 @@ bilinearly per sample; a cosine-convolved map is smooth, so the table is exact t
 interpolation error. (Frequency space, SH to order 2, is what a Lambertian object lets
 one *recover*; rendering to 0.5 % under a sun needs the exact integral, see issue 7.)
 
-The specular term integrates the remainder in angular space with a fixed,
-deterministic quadrature of the Beckmann lobe: half vectors at Gauss-Laguerre nodes of
-u = tan^2(theta_h) / alpha^2 (whose density under D(h) cos(theta_h) d omega_h is
-exactly e^-u) times uniform azimuths, so the quadrature weights sum to one and
-the estimator of S is F G (wo.h) / (n.wo n.h) L(wi) per node (Walter et al. 2007,
-eq. 38-40, with the sampling made deterministic).
+The specular term integrates the remainder in angular space with a deterministic
+quadrature of the Beckmann lobe: in xi = 1 - exp(-u), u = tan^2(theta_h) / alpha^2, the
+density of D(h) cos(theta_h) d omega_h is uniform, and along each of the uniform azimuths
+the lobe is visible (n.wi > 0) exactly for tan(theta_h) below a closed-form bound; so the
+radial nodes are Gauss-Legendre on [0, xi_max(azimuth)], which integrates the horizon cut
+exactly (fixed nodes in u across it cost 10 % RMS at alpha 0.4, measured against brute
+force). The estimator of S is F G (wo.h) / (n.wo n.h) L(wi) per node, weighted by the
+node's share of the lobe (Walter et al. 2007, eq. 38-40, with the sampling made
+deterministic).
+
+Each node stands for a cell of incident directions, not a point: its solid angle is
+d omega_i = 4 (wo.h) d omega_h with d omega_h = alpha^2 cos^3(theta_h) / 2 du dphi. A
+point lookup would alias the map's detail finer than the cells (the node pattern scales
+with alpha, so S(alpha) becomes a staircase and the roughness derivative noise: measured
+against brute force, 30-200 % RMS error in d ln S / d ln alpha with 48 nodes). So every
+node looks the remainder up in a mip pyramid of it (solid-angle box averages, halving the
+rows per level) at the level whose pixel covers 1 / `lobe_footprint_pixels` of the node's
+cell, blending the two nearest levels (filtered importance sampling: Krivanek & Colbert
+2008, "Real-time shading with filtered importance sampling", EGSR; here deterministic).
 
 Visibility (samples.npz `visibility` over `vis_dirs`): a direction is occluded when
 its nearest visibility direction is; occluded point lights and lobe nodes contribute
@@ -41,7 +54,7 @@ class ForwardConf:
     """Resolution of the forward model (bench/estimate.py measures time against error)."""
 
     lobe_radial: int = 6
-    """Gauss-Laguerre nodes in tan^2(theta_h)/alpha^2 per lobe."""
+    """Gauss-Legendre nodes in the visible part of xi = 1 - exp(-tan^2(theta_h)/alpha^2) per azimuth."""
     lobe_azimuth: int = 8
     """Uniform azimuth nodes per radial node (lobe nodes = radial x azimuth)."""
     lights_height: int = 128
@@ -50,8 +63,11 @@ class ForwardConf:
     """At most this many brightest pixels become point lights."""
     light_fraction: float = 2e-3
     """A pixel becomes a point light when it holds at least this fraction of the total power."""
-    remainder_height: int = 64
-    """Rows of the remainder map looked up by the lobe nodes."""
+    remainder_height: int = 256
+    """Rows of the finest level of the remainder map looked up by the lobe nodes (capped by the map's)."""
+    lobe_footprint_pixels: float | None = 2.0
+    """Pixels of the looked-up pyramid level per lobe node's cell (None: point lookups in the
+    finest level, no prefiltering). Bilinear interpolation averages over about two pixels."""
     irradiance_height: int = 128
     """Rows of the normal grid on which E(n) is tabulated."""
     irradiance_source_height: int = 64
@@ -114,6 +130,110 @@ class Visibility:
 
 
 @dataclass(frozen=True)
+class MapPyramid:
+    """Mip levels of a lat-long map, level j at h0 / 2^j rows (down to 4), each a
+    solid-angle box average of the previous one (power-preserving), flattened into one
+    array so that every node of every level is one gather per corner."""
+
+    flat: np.ndarray
+    """(sum_j h_j 2 h_j, C) float32, the levels one after another."""
+    offsets: np.ndarray
+    """(J,) int64: index of each level's first pixel in `flat`."""
+    heights: np.ndarray
+    """(J,) int64: rows of each level."""
+
+    @classmethod
+    def build(cls, image: np.ndarray, min_height: int = 4) -> "MapPyramid":
+        levels = [np.asarray(image, dtype=np.float64)]
+        while levels[-1].shape[0] % 2 == 0 and levels[-1].shape[0] // 2 >= min_height:
+            h = levels[-1].shape[0] // 2
+            levels.append(basis.downsample_latlong(levels[-1], h, 2 * h))
+        heights = np.array([lv.shape[0] for lv in levels], dtype=np.int64)
+        sizes = 2 * heights * heights
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        flat = np.concatenate([lv.reshape(-1, lv.shape[-1]) for lv in levels]).astype(np.float32)
+        return cls(flat, offsets, heights)
+
+    def level_for(self, solid_angle: np.ndarray, pixels: float) -> np.ndarray:
+        """Continuous level whose (equatorial, square) pixel (pi / h_j)^2 is `solid_angle` / `pixels`."""
+        pix0 = (math.pi / self.heights[0]) ** 2
+        lev = 0.5 * np.log2(np.maximum(solid_angle / (pixels * pix0), 1e-30))
+        return np.clip(lev, 0.0, len(self.heights) - 1.0)
+
+    def lookup(self, dirs: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        """Bilinear lookups (..., C) at directions (..., 3), blended linearly between the two
+        levels around the continuous `level` (...,); None looks up level 0 only."""
+        idx, wts = self._taps(dirs, level)
+        flat = self.flat
+        out = flat[idx[0]] * wts[0][..., None]
+        for i, w in zip(idx[1:], wts[1:]):
+            out += flat[i] * w[..., None]
+        return out
+
+    def lookup_matrix(self, dirs: np.ndarray, level: np.ndarray | None, weight: np.ndarray):
+        """Sparse (N, h0 * 2 h0) matrix M with sum_k weight[n, k] lookup(dirs[n, k]) = M[n] @ level-0
+        pixels, for dirs (N, K, 3): the same taps as `lookup`, each level's pixel expanded into
+        the level-0 pixels it averages (so a lighting basis and this forward model agree)."""
+        from scipy.sparse import csr_matrix
+
+        idx, wts = self._taps(dirs, level)
+        n = dirs.shape[0]
+        rows = np.broadcast_to(np.arange(n)[None, :, None], idx.shape).ravel()
+        vals = (wts * weight[None].astype(wts.dtype)).ravel().astype(np.float64)
+        taps = csr_matrix((vals, (rows, idx.ravel())), shape=(n, len(self.flat)))
+        return (taps @ self._expansion()).tocsr()
+
+    def _expansion(self):
+        """Sparse (sum_j pixels_j, pixels_0): level-j pixel = solid-angle mean of its block of level-0 pixels."""
+        from scipy.sparse import csr_matrix
+
+        h0 = int(self.heights[0])
+        r, c = np.divmod(np.arange(2 * h0 * h0), 2 * h0)
+        om = -np.diff(np.cos(np.pi * np.arange(h0 + 1) / h0))  # per-row solid angle per unit azimuth
+        rows, cols, vals = [], [], []
+        for j, (off, h) in enumerate(zip(self.offsets, self.heights)):
+            block = om.reshape(int(h), -1).sum(axis=1)  # rows of level j hold 2^j rows of level 0
+            rows.append(off + (r >> j) * 2 * h + (c >> j))
+            cols.append(np.arange(len(r)))
+            vals.append(om[r] / (block[r >> j] * 2 ** j))
+        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(len(self.flat), len(r)))
+
+    def _taps(self, dirs: np.ndarray, level: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Indices into `flat` and weights, (T, ...) each: 4 bilinear taps on one level, or 8 on two."""
+        theta = np.arccos(np.clip(dirs[..., 2], -1.0, 1.0)) * (1.0 / math.pi)
+        phi = np.arctan2(dirs[..., 1], dirs[..., 0]) * (1.0 / (2 * math.pi))
+        if level is None:
+            return self._bilinear(theta, phi, np.zeros(theta.shape, np.int64))
+        lo = np.minimum(level.astype(np.int64), len(self.heights) - 1)
+        hi = np.minimum(lo + 1, len(self.heights) - 1)
+        t = (level - lo).astype(self.flat.dtype)
+        i0, w0 = self._bilinear(theta, phi, lo)
+        i1, w1 = self._bilinear(theta, phi, hi)
+        return np.concatenate([i0, i1]), np.concatenate([w0 * (1 - t), w1 * t])
+
+    def _bilinear(self, theta: np.ndarray, phi: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # As pipeline.reflect.latlong.latlong_lookup, per node on its level's grid.
+        h = self.heights[level]
+        w = 2 * h
+        row = np.clip(theta * h - 0.5, 0.0, h - 1.0)
+        col = phi * w - 0.5
+        r0 = np.minimum(row.astype(np.int64), h - 1)
+        r1 = np.minimum(r0 + 1, h - 1)
+        # Weights in the map's precision (float32): the gathers dominate the cost.
+        fr = (row - r0).astype(self.flat.dtype)
+        c0f = np.floor(col)
+        fc = (col - c0f).astype(self.flat.dtype)
+        c0 = np.mod(c0f.astype(np.int64), w)
+        c1 = np.mod(c0 + 1, w)
+        off = self.offsets[level]
+        a0, a1 = off + r0 * w, off + r1 * w
+        idx = np.stack([a0 + c0, a0 + c1, a1 + c0, a1 + c1])
+        wts = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc])
+        return idx, wts
+
+
+@dataclass(frozen=True)
 class Environment:
     """Known distant lighting, prepared for the forward model (see module docstring)."""
 
@@ -122,7 +242,9 @@ class Environment:
     light_power: np.ndarray
     """(P, 3) their power, radiance x solid angle."""
     remainder: np.ndarray
-    """(h, 2h, 3) radiance of the map without the point lights."""
+    """(h, 2h, 3) radiance of the map without the point lights (the pyramid's finest level)."""
+    pyramid: "MapPyramid"
+    """The remainder's mip levels, for the lobe nodes' prefiltered lookups."""
     irradiance_table: np.ndarray
     """(g, 2g, 3) irradiance E(n) of the whole lighting on a lat-long grid of normals."""
     occ_dirs: np.ndarray | None = None
@@ -137,8 +259,11 @@ class Environment:
         """Prepare a lat-long radiance map (H, W, 3), H a multiple of the conf's heights."""
         image = np.maximum(np.asarray(image, dtype=np.float64)[..., :3], 0.0)
         h0 = image.shape[0]
-        hl = min(conf.lights_height, h0)
-        mid = basis.downsample_latlong(image, hl, 2 * hl) if hl < h0 else image.copy()
+        hr = min(conf.remainder_height, h0)
+        hl = min(conf.lights_height, hr)
+        hl = hl if hr % hl == 0 else hr
+        fine = basis.downsample_latlong(image, hr, 2 * hr) if hr < h0 else image.copy()
+        mid = basis.downsample_latlong(fine, hl, 2 * hl) if hl < hr else fine
         om = basis.latlong_solid_angles(hl, 2 * hl)
         power = mid * om[..., None]
         lum = power.mean(axis=-1).ravel()
@@ -147,13 +272,15 @@ class Environment:
         dirs = basis.latlong_directions(hl, 2 * hl).reshape(-1, 3)
         light_dirs = dirs[order]
         light_power = power.reshape(-1, 3)[order]
-        rem = mid.reshape(-1, 3).copy()
-        rem[order] = 0.0
-        rem = rem.reshape(mid.shape)
-        rh = min(conf.remainder_height, hl)
-        remainder = basis.downsample_latlong(rem, rh, 2 * rh) if rh < hl else rem
-        sh_ = min(conf.irradiance_source_height, hl)
-        irr_src = basis.downsample_latlong(rem, sh_, 2 * sh_) if sh_ < hl else rem
+        # Remove each light's pixel from the fine map: the block of fine pixels it averages
+        # (downsampling is a solid-angle mean, so the block holds exactly the light's power).
+        f = hr // hl
+        rem = fine.reshape(hl, f, 2 * hl, f, 3).copy()
+        r, c = np.divmod(order, 2 * hl)
+        rem[r, :, c, :] = 0.0
+        rem = rem.reshape(fine.shape)
+        sh_ = min(conf.irradiance_source_height, hr)
+        irr_src = basis.downsample_latlong(rem, sh_, 2 * sh_) if sh_ < hr else rem
         src_dirs = np.concatenate([basis.latlong_directions(sh_, 2 * sh_).reshape(-1, 3), light_dirs])
         src_power = np.concatenate([(irr_src * basis.latlong_solid_angles(sh_, 2 * sh_)[..., None]).reshape(-1, 3),
                                     light_power])
@@ -164,8 +291,9 @@ class Environment:
         nf, df, pf = normals.astype(np.float32), src_dirs.T.astype(np.float32), src_power.astype(np.float32)
         for s in range(0, len(normals), 2048):
             table[s:s + 2048] = np.maximum(nf[s:s + 2048] @ df, 0.0) @ pf
-        return cls(light_dirs=light_dirs, light_power=light_power,
-                   remainder=remainder.astype(np.float32),
+        remainder = rem.astype(np.float32)
+        return cls(light_dirs=light_dirs, light_power=light_power, remainder=remainder,
+                   pyramid=MapPyramid.build(rem),
                    irradiance_table=table.reshape(gh, 2 * gh, 3).astype(np.float32))
 
     def with_visibility(self, vis: Visibility, height: int = 32) -> "Environment":
@@ -212,17 +340,19 @@ def downsample_if_larger(image: np.ndarray, height: int) -> np.ndarray:
 
 
 def lobe_nodes(conf: ForwardConf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fixed quadrature of D(h) cos(theta_h) d omega_h: (u (K,), phi (K,), weight (K,)), weights sum to 1.
+    """Fixed quadrature of the unit square of (t, phi): (t (K,), phi (K,), weight (K,)), weights sum to 1.
 
-    u = tan^2(theta_h)/alpha^2 at Gauss-Laguerre nodes (numpy.polynomial.laguerre),
-    phi uniform and offset by half a step per radial ring to spread the nodes.
+    t in (0, 1) at Gauss-Legendre nodes (numpy.polynomial.legendre), mapped per sample and
+    azimuth onto [0, xi_max] of xi = 1 - exp(-u) by `lobe_directions`; phi uniform and
+    offset by half a step per radial ring to spread the nodes.
     """
-    u, w = np.polynomial.laguerre.laggauss(conf.lobe_radial)
+    x, w = np.polynomial.legendre.leggauss(conf.lobe_radial)
+    t, w = 0.5 * (x + 1.0), 0.5 * w
     na = conf.lobe_azimuth
     phi = 2 * math.pi * (np.arange(na)[None, :] + 0.5 * (np.arange(conf.lobe_radial)[:, None] % 2) + 0.5) / na
-    uu = np.repeat(u[:, None], na, axis=1)
+    tt = np.repeat(t[:, None], na, axis=1)
     ww = np.repeat(w[:, None], na, axis=1) / na
-    return uu.ravel(), phi.ravel(), ww.ravel()
+    return tt.ravel(), phi.ravel(), ww.ravel()
 
 
 @dataclass(frozen=True)
@@ -299,57 +429,49 @@ class SpecularTerms:
         return (self.evaluate(ior + step) - self.evaluate(ior - step)) / (2 * step)
 
 
-def _lookup(image: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """Bilinear lat-long lookup, as pipeline.reflect.latlong.latlong_lookup, on flat
-    indices (one gather per corner), for the millions of lobe nodes."""
-    h, w = image.shape[:2]
-    flat = image.reshape(h * w, -1)
-    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
-    row = np.clip(np.arccos(np.clip(z, -1.0, 1.0)) * (h / math.pi) - 0.5, 0.0, h - 1.0)
-    col = np.arctan2(y, x) * (w / (2 * math.pi)) - 0.5
-    r0 = np.minimum(row.astype(np.int64), h - 1)
-    r1 = np.minimum(r0 + 1, h - 1)
-    # Blend in the map's precision (float32 for the remainder): the gathers dominate the cost.
-    fr = (row - r0).astype(flat.dtype)[..., None]
-    c0f = np.floor(col)
-    fc = (col - c0f).astype(flat.dtype)[..., None]
-    c0 = np.mod(c0f.astype(np.int64), w)
-    c1 = np.mod(c0 + 1, w)
-    a0, a1 = r0 * w, r1 * w
-    top = flat[a0 + c0]
-    top += (flat[a0 + c1] - top) * fc
-    bottom = flat[a1 + c0]
-    bottom += (flat[a1 + c1] - bottom) * fc
-    return top + (bottom - top) * fr
-
-
 def _accumulate(cos_dh: np.ndarray, weight: np.ndarray, radiance: np.ndarray) -> np.ndarray:
     """(R, N, 3): sum_k phi_q(cos_dh) weight radiance over the node axis."""
     phi = fresnel_basis().phi_at(cos_dh) * weight.astype(np.float32)[None]  # (R, N, K)
     return np.matmul(phi.transpose(1, 0, 2), radiance).transpose(1, 0, 2)
 
 
-def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: ForwardConf
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: ForwardConf,
+                    footprint: bool = False) -> tuple[np.ndarray, ...]:
     """Lobe-node incident directions and weights without Fresnel.
 
     Returns wi (N, K, 3), cos_dh = wo.h (N, K), weight (N, K) = w_k G1(n.wi) G1(n.wo) (wo.h)/(n.wo n.h),
-    zero where wi is below the horizon.
+    zero where wi is below the horizon; with `footprint`, also the solid angle (N, K) of
+    incident directions each node's cell covers (module docstring).
     """
-    u, phi, w = lobe_nodes(conf)
+    tq, phi, w = lobe_nodes(conf)
     t, b = basis.tangent_frames(normals)
+    cos_o = np.sum(normals * wo, axis=-1)
+    # wo in the tangent frame, projected on each node's azimuth: a = wo.(cos phi t + sin phi b).
+    a = np.einsum("nc,nc->n", wo, t)[:, None] * np.cos(phi)[None] + np.einsum("nc,nc->n", wo, b)[:, None] * np.sin(phi)[None]
+    c = np.maximum(cos_o, 1e-6)[:, None]
+    # n.wi = 2 (wo.h)(n.h) - n.wo > 0  <=>  tan(theta_h) < (a + sqrt(a^2 + c^2)) / c (which also
+    # keeps wo.h > 0): the visible part of the lobe along each azimuth, integrated exactly in
+    # xi = 1 - exp(-u), u = tan^2(theta_h) / alpha^2, whose density under D cos dw_h is uniform.
+    tan_max = (a + np.sqrt(a * a + c * c)) / c
+    xi_max = -np.expm1(-(tan_max / alpha) ** 2)
+    xi = xi_max * tq[None]
+    u = -np.log1p(-np.minimum(xi, 1.0 - 1e-16))
     tan_h = alpha * np.sqrt(u)
     cos_h = 1.0 / np.sqrt(1.0 + tan_h * tan_h)
     sin_h = tan_h * cos_h
-    hl = np.stack([sin_h * np.cos(phi), sin_h * np.sin(phi), cos_h], axis=-1)  # (K, 3) local
-    h = t[:, None, :] * hl[None, :, 0:1] + b[:, None, :] * hl[None, :, 1:2] + normals[:, None, :] * hl[None, :, 2:3]
+    h = ((sin_h * np.cos(phi)[None])[..., None] * t[:, None, :] + (sin_h * np.sin(phi)[None])[..., None] * b[:, None, :]
+         + cos_h[..., None] * normals[:, None, :])
     cos_dh = np.einsum("nkc,nc->nk", h, wo)
     wi = 2.0 * cos_dh[..., None] * h - wo[:, None, :]
     cos_i = np.einsum("nkc,nc->nk", wi, normals)
-    cos_o = np.sum(normals * wo, axis=-1)
     g = basis.smith_g1_beckmann(cos_i, alpha) * basis.smith_g1_beckmann(cos_o, alpha)[:, None]
-    weight = np.where((cos_i > 0) & (cos_dh > 0), w[None, :] * g * cos_dh / (np.maximum(cos_o, 1e-6)[:, None] * cos_h[None, :]), 0.0)
-    return wi, cos_dh, weight
+    wk = w[None, :] * xi_max
+    weight = np.where((cos_i > 0) & (cos_dh > 0) & (cos_o[:, None] > 0), wk * g * cos_dh / (c * cos_h), 0.0)
+    if not footprint:
+        return wi, cos_dh, weight
+    # dxi dphi = 2 pi wk, du = e^u dxi; d omega_i = 4 (wo.h) alpha^2 cos^3(theta_h) / 2 du dphi.
+    cell = 4.0 * math.pi * alpha * alpha * cos_h ** 3 * np.exp(np.minimum(u, 700.0)) * wk
+    return wi, cos_dh, weight, np.abs(cos_dh) * cell
 
 
 def specular_terms(env: Environment, normals: np.ndarray, wo: np.ndarray, alpha: float,
@@ -361,14 +483,15 @@ def specular_terms(env: Environment, normals: np.ndarray, wo: np.ndarray, alpha:
     n = len(normals)
     rows = np.arange(n) if rows is None else rows
     parts = np.empty((fresnel_basis().phi.shape[0], n, 3))
-    rem = env.remainder
+    pixels = conf.lobe_footprint_pixels
     for s in range(0, n, chunk):
         sl = slice(s, min(n, s + chunk))
         nn, vv, rr = normals[sl], wo[sl], rows[sl]
-        wi, cos_dh, weight = lobe_directions(nn, vv, alpha, conf)
+        wi, cos_dh, weight, cell = lobe_directions(nn, vv, alpha, conf, footprint=True)
         if vis is not None:
             weight = weight * vis.visible(rr[:, None], vis.nearest(wi), nn[:, None, :])
-        radiance = _lookup(rem, wi)
+        level = None if pixels is None else env.pyramid.level_for(cell, pixels)
+        radiance = env.pyramid.lookup(wi, level)
         acc = _accumulate(cos_dh, weight, radiance)
         if len(env.light_dirs):
             lw = env.light_dirs

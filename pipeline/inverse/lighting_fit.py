@@ -157,26 +157,39 @@ def _diffuse_design(normals: np.ndarray, pdirs: np.ndarray, pom: np.ndarray, vis
     return d
 
 
-def _specular_design(samples, alpha: float, ior: float, fconf, height: int):
-    """Sparse (N, M) weights of each basis pixel in S (Fresnel included; ks excluded)."""
+def _specular_design(samples, alpha: float, ior: float, fconf, height: int, env_height: int | None = None):
+    """Sparse (N, M) weights of each basis pixel in S (Fresnel included; ks excluded).
+
+    The same taps as forward.specular_terms on the basis image repeated to `env_height`
+    rows (default `height`) with no point lights: the prefiltered lookups of each lobe node,
+    expanded to the basis pixels, so that the lighting fit and the BRDF fit of the
+    factorization see one forward model."""
     from scipy.sparse import csr_matrix
 
-    from .basis import fresnel_dielectric, latlong_cell
-    from .forward import lobe_directions
+    from .basis import fresnel_dielectric
+    from .forward import MapPyramid, lobe_directions
 
-    wi, cos_dh, weight = lobe_directions(samples.normal, samples.view, alpha, fconf)
+    env_height = env_height or height
+    wi, cos_dh, weight, cell = lobe_directions(samples.normal, samples.view, alpha, fconf, footprint=True)
     if samples.vis is not None:
         weight = weight * samples.vis.visible(np.arange(len(samples))[:, None], samples.vis.nearest(wi),
                                              samples.normal[:, None, :])
     val = fresnel_dielectric(cos_dh, ior) * weight
-    r, c = latlong_cell(wi, height, 2 * height)
-    cols = (r * 2 * height + c).ravel()
-    rows = np.repeat(np.arange(len(samples)), wi.shape[1])
-    return csr_matrix((val.ravel(), (rows, cols)), shape=(len(samples), 2 * height * height))
+    hr = min(fconf.remainder_height, env_height)
+    pyr = MapPyramid.build(np.zeros((hr, 2 * hr, 1)))
+    level = None if fconf.lobe_footprint_pixels is None else pyr.level_for(cell, fconf.lobe_footprint_pixels)
+    taps = pyr.lookup_matrix(wi, level, val)
+    # Env pixel (r, c) repeats basis pixel (r // f, c // f) (factorize._upsample).
+    r, c = np.divmod(np.arange(2 * hr * hr), 2 * hr)
+    g = hr // height
+    up = csr_matrix((np.ones(len(r)), (np.arange(len(r)), (r // g) * 2 * height + c // g)),
+                    shape=(len(r), 2 * height * height))
+    return (taps @ up).tocsr()
 
 
 def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
-                 robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None) -> AngularLightingFit:
+                 robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None,
+                 env_height: int | None = None) -> AngularLightingFit:
     """Known BRDF -> lighting: per channel, Tikhonov-regularized non-negative least squares
     in the angular basis, the regularization chosen by generalized cross-validation
     (Golub, Heath & Wahba 1979), the penalty sum_j Omega_j L_j^2 (the L2 norm on the sphere).
@@ -199,7 +212,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, rows) / math.pi
     spec = None
     if roughness is not None and np.any(ks > 0):
-        spec = _specular_design(samples, roughness, ior, fconf, h)
+        spec = _specular_design(samples, roughness, ior, fconf, h, env_height)
     w_fit = samples.fit_weights() * robust[:, None]
     w_info = w_fit / samples.weight[:, None]
     m = len(pdirs)
