@@ -370,7 +370,8 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     timings["map"] = time.perf_counter() - t
     if not recs:
         raise StageError(
-            f"pose: COLMAP registered none of {len(names)} photos (no initial pair with enough matches). "
+            f"pose: COLMAP registered none of {len(names)} photos (no initial pair with enough matches; "
+            f"{_best_pair(db, options.mapper.init_min_num_inliers, options.mapper.init_min_tri_angle)}). "
             f"The photos need overlapping texture: add views, or textured markers in the scene")
     sizes = sorted(((r.num_reg_images(), k) for k, r in recs.items()), reverse=True)
     rec = recs[sizes[0][1]]
@@ -383,6 +384,27 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     (work / "sparse").mkdir()
     rec.write(work / "sparse")
     return rec, timings
+
+
+def _best_pair(db: Path, need_inliers: int, tri_angle_deg: float) -> str:
+    """What the mapper's initialization had to work with: the photo pair with the most
+    geometrically verified matches in COLMAP's database, as a sentence."""
+    import sqlite3
+
+    con = sqlite3.connect(str(db))
+    try:
+        names = dict(con.execute("SELECT image_id, name FROM images"))
+        rows = con.execute("SELECT pair_id, rows FROM two_view_geometries ORDER BY rows DESC LIMIT 1").fetchall()
+    finally:
+        con.close()
+    if not rows or not rows[0][1]:
+        return "no pair of photos has geometrically verified matches"
+    pair_id, n = rows[0]
+    # COLMAP's pair id: image_id1 * 2147483647 + image_id2, with image_id1 < image_id2.
+    a, b = names.get(pair_id // 2147483647, "?"), names.get(pair_id % 2147483647, "?")
+    return (f"the best pair, {a} and {b}, has {n} verified matches; the mapper needs {need_inliers} at first whose "
+            f"median triangulation angle is {tri_angle_deg:g} degrees or more, and points far away (background) "
+            f"triangulate at ~0 degrees")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
