@@ -129,17 +129,28 @@ def _texture_lookup(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def _texture_error(run_dir: Path, run_material: dict, truth_root: Path, truth_material: dict,
                    scale: np.ndarray) -> float | None:
-    """Median relative error (%) of the run's kd texture against the truth's, over a grid of uvs."""
+    """Median relative error (%) of the run's kd texture against the truth's, texel by texel.
+
+    The estimate is one albedo per texel, the mean over the texel: so the truth is averaged
+    over the same texels (cv2.resize INTER_AREA, both in OBJ uv with v = 0 at the bottom
+    row), and only the texels the run measured count (alpha > 0 when the texture has an
+    alpha channel; the stage writes 0 where a texel had too few samples and holds the mean).
+    Point-sampling a piecewise texture bilinearly would instead score its edges."""
+    import cv2
+
     if "kd_texture" not in truth_material or "kd_texture" not in run_material:
         return None
     est, _, _ = read_exr(run_dir / str(run_material["kd_texture"]))
     ref, _, _ = read_exr(truth_root / str(truth_material["kd_texture"]))
     if est.shape[2] < 3:
         raise CaptureError(f"{run_dir / run_material['kd_texture']}: the kd texture needs R, G, B channels")
-    v, u = np.meshgrid((np.arange(64) + 0.5) / 64, (np.arange(128) + 0.5) / 128, indexing="ij")
-    uv = np.stack([u.ravel(), v.ravel()], -1)
-    a = _texture_lookup(est[:, :, :3].astype(np.float64), uv) / scale
-    b = _texture_lookup(ref[:, :, :3].astype(np.float64), uv)
+    h, w = est.shape[:2]
+    ref_t = cv2.resize(np.ascontiguousarray(ref[:, :, :3], dtype=np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    measured = est[:, :, 3] > 0 if est.shape[2] >= 4 else np.ones((h, w), bool)
+    if not measured.any():
+        return None
+    a = est[:, :, :3].astype(np.float64)[measured] / scale
+    b = ref_t.astype(np.float64)[measured]
     rel = np.linalg.norm(a - b, axis=1) / np.maximum(np.linalg.norm(b, axis=1), 1e-12)
     return 100.0 * float(np.median(rel))
 

@@ -38,6 +38,7 @@ from pipeline.files import write_exr, write_json
 from pipeline.inverse import forward, select, texture
 from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf
+from pipeline.inverse.samples import NoiseModel
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
 from pipeline.inverse.samples import load_samples, stratified_subset
@@ -74,6 +75,9 @@ class Conf:
     gathered radiance of fixtures/default is 0.36 % above Mitsuba's truth (kd +0.2-0.3 %,
     where the statistical errors alone were 0.03-0.15 %); a real capture's calibration
     (calib colour, flatfield, the map's own scale) is rarely better."""
+    model_variance: bool = True
+    """Weight the known-lighting fit by the photos' noise model at its prediction, not at the
+    measured radiance (pipeline.inverse.samples.NoiseModel: removes a low-SNR bias)."""
     max_rel_se: float = 0.1
     """A parameter whose relative standard error exceeds this is reported as not identifiable."""
     max_rel_se_ior: float = 0.05
@@ -158,7 +162,8 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
             n_texels = conf.texture_size ** 2
         else:
             texel, n_texels = np.zeros(len(samples), np.int64), 1
-        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward)
+        noise = NoiseModel.fit(samples) if conf.model_variance else None
+        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward, noise)
         for model in models:
             t0 = time.perf_counter()
             fit = fit_brdf(problem, model, conf.fit)
@@ -166,8 +171,10 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
     # Compare every candidate with the same robust weights (those of the richest fit).
     richest = max(fits, key=lambda k: (k[0] == "lambert+beckmann", k[1]))
     common = fits[richest][1].robust
+    common_w = fits[richest][1].weights
     cands = {}
     for (model, tex), (problem, fit, _) in fits.items():
+        problem.w0 = common_w
         alpha = None if model == "lambert" else fit.roughness
         ior = None if model == "lambert" else fit.ior
         pred = problem.predict(fit.kd, fit.ks, alpha, ior)
@@ -178,6 +185,7 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
     uncs, cv = {}, {}
     for (model, tex), (problem, fit, _) in fits.items():
         label = f"{model}{' textured' if tex else ''}"
+        problem.w0 = common_w
         uncs[label] = brdf_uncertainty(problem, fit, cv_weights=common)
         cv[label] = uncs[label].cv_rss
     if all(np.isfinite(v) for v in cv.values()) and len(np.unique(samples.photo)) >= 3:
@@ -223,6 +231,7 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])
     idx = np.arange(0, len(problem.samples), max(1, len(problem.samples) // max(conf.check_samples, 1)))
     alt_problem = BrdfProblem(problem.env, problem.samples.subset(idx), problem.texel[idx], problem.n_texels, fconf)
+    alt_problem.w0 = problem.w0[idx]  # the same (noise-model) weights: only the quadrature differs
     alt = fit_brdf(alt_problem, fit.model, dataclasses.replace(conf.fit, irls_iterations=0),
                    start=(fit.roughness, fit.ior))
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
@@ -257,7 +266,9 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
     kd_mean = (fit.kd * w[:, None]).sum(0)
-    kd_se = np.sqrt(((unc.kd_se ** 2) * w[:, None] ** 2).sum(0)) if tex else unc.kd_combined_se()[0]
+    # Texels without samples have no standard error (NaN) and no weight in the mean.
+    kd_se = (np.sqrt(np.where(w[:, None] > 0, unc.kd_se ** 2 * w[:, None] ** 2, 0.0).sum(0)) if tex
+             else unc.kd_combined_se()[0])
     sys_ = systematic or {}
     if "kd" in sys_:
         kd_se = np.hypot(kd_se, sys_["kd"])
@@ -503,7 +514,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             kd_image, filled = texture.texture_image(fit.kd, counts, conf.texture_size, conf.min_texel_samples)
             if filled:
                 warnings.append(f"kd.exr: {filled} of {conf.texture_size ** 2} texels had fewer than "
-                                f"{conf.min_texel_samples} samples and hold the mean albedo")
+                                f"{conf.min_texel_samples} samples and hold the mean albedo (alpha 0 there)")
             write_exr(out_dir / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))
             outputs["kd_texture"] = "kd.exr"
         pred = problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,

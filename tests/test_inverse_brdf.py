@@ -19,6 +19,7 @@ from pipeline.reflect.microfacet import Material
 from fixtures import LIGHTING
 
 TOL = {
+    "noise_model_kd": 0.012,  # kd with noise-model weights at SNR 4, 6000 samples: 3 x its ~0.4 % statistical error
     "nnls": 1e-8,            # closed-form 2-unknown NNLS vs scipy.optimize.nnls (round-off)
     "kd_rel": 0.01,          # issue 7 target, known lighting
     "ks_rel": 0.05,
@@ -138,7 +139,9 @@ def test_textured_albedo(sunset):
     assert seen.sum() >= 8
     np.testing.assert_allclose(fit.kd[seen], want[seen], rtol=TOL["texel_kd_rel"])
     image, filled = texture.texture_image(fit.kd, counts, size, 20)
-    assert image.shape == (size, size, 3) and np.all(np.isfinite(image)) and filled == int((~seen).sum())
+    assert image.shape == (size, size, 4) and np.all(np.isfinite(image)) and filled == int((~seen).sum())
+    # Alpha marks the measured texels (the scorer counts only those).
+    assert np.array_equal(image[..., 3].ravel() > 0, counts >= 20)
 
 
 def test_photo_jackknife_exact_for_linear_and_catches_photo_gains(sunset):
@@ -171,3 +174,30 @@ def test_photo_jackknife_exact_for_linear_and_catches_photo_gains(sunset):
     ratio = unc.kd_combined_se()[0] / expected
     assert np.all(ratio < TOL["jackknife_gain_factor"]) and np.all(ratio > 1 / TOL["jackknife_gain_factor"]), ratio
     assert np.all(unc.kd_se[0] < expected / 3)
+
+
+def test_noise_model_weights_remove_the_low_snr_bias(sunset):
+    """Poisson-Gaussian noise at SNR ~4 whose variance is computed from the *measured*
+    values, as linearize does: weighting by it biases kd low (the low pixels get the large
+    weights); weights from the noise model at the prediction (samples.NoiseModel, the
+    IRLS of fit_brdf) do not. Truth: brute-force radiance (synthetic_samples)."""
+    from pipeline.inverse.samples import NoiseModel
+
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.0, 0.0, 0.0), model="lambert")
+    s, truth = synthetic_samples(sunset, mat, SyntheticScene(n_samples=6000, map_height=MAP_H, noise=0.0, seed=4))
+    rng = np.random.default_rng(4)
+    gain = truth.mean(0) / 16.0  # variance = gain x radiance + floor: SNR 4 at the mean
+    floor = (0.05 * truth.mean(0)) ** 2
+    measured = truth + rng.normal(size=truth.shape) * np.sqrt(gain * truth + floor)
+    var = gain * np.maximum(measured, 0) + floor
+    noisy = SampleSet(s.normal, s.view, measured, var, s.weight, s.photo, s.uv)
+    env = forward.Environment.from_latlong(sunset)
+    err = {}
+    for label, noise in (("measured", None), ("model", NoiseModel.fit(noisy))):
+        fit = fit_brdf(BrdfProblem(env, noisy, np.zeros(len(noisy), np.int64), 1, noise=noise), "lambert",
+                       BrdfFitConf(irls_iterations=3, robust_k=1e9))
+        err[label] = fit.kd[0] / np.array(mat.kd) - 1
+    # Measured -8 to -9 % per channel with measured-variance weights, under 0.5 % with the model's
+    # (the statistical error is ~0.4 %).
+    assert np.all(err["measured"] < -0.03), err
+    assert np.all(np.abs(err["model"]) < TOL["noise_model_kd"]), err

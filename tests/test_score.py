@@ -15,7 +15,8 @@ from pipeline.score import ACCURACY_TARGETS, best_channel_scale, failures, main,
 TOL = {
     "exact": 1e-9,       # exact answers: float64 rounding of the error formulas
     "rotation_deg": 1e-9,  # atan2(sin, cos) of the relative rotation: float64 rounding
-    "texture_pct": 0.5,  # bilinear lookups of two textures at different resolutions of the same linear ramp
+    "texture_pct": 0.5,
+    "texture_exact_pct": 1e-3,  # the same texels through a float32 EXR (measured 1e-5 %)  # bilinear lookups of two textures at different resolutions of the same linear ramp
 }
 
 
@@ -200,3 +201,25 @@ def test_cli_prints_and_writes_json(tmp_path, capsys):
     assert main([str(run), str(path), "--json", str(tmp_path / "s.json")]) == 0
     assert "kd_rel_pct" in capsys.readouterr().out
     assert json.loads((tmp_path / "s.json").read_text())["material"]["kd_rel_pct"] < TOL["exact"]
+
+
+def test_texture_scored_per_texel_over_measured_texels(tmp_path):
+    """A texture of 8x8-pixel blocks (as the fixtures' are) estimated exactly at its block
+    resolution: zero error, though bilinear point lookups would score its edges; texels
+    marked unmeasured (alpha 0) do not count, wrong measured ones do."""
+    path, truth = _truth(tmp_path, textured=True)
+    rng = np.random.default_rng(0)
+    blocks = rng.uniform(0.1, 0.7, (4, 8, 3))
+    write_exr(tmp_path / "truth" / "t" / "kd.exr", np.kron(blocks, np.ones((8, 8, 1))))
+    run = _run(tmp_path, truth)
+    (run / "material.json").write_text(json.dumps(dict(truth["material"], kd_texture="kd.exr")))
+    est = np.concatenate([blocks, np.ones((4, 8, 1))], axis=2)
+    write_exr(run / "kd.exr", est)
+    assert score(run, path)["material"]["kd_rel_pct"] < TOL["texture_exact_pct"]
+    est[:2, :, :3] = 0.4  # half the texels filled with a mean...
+    est[:2, :, 3] = 0.0   # ...and marked unmeasured
+    write_exr(run / "kd.exr", est)
+    assert score(run, path)["material"]["kd_rel_pct"] < TOL["texture_exact_pct"]
+    est[:2, :, 3] = 1.0   # the same, claimed measured: scored
+    write_exr(run / "kd.exr", est)
+    assert score(run, path)["material"]["kd_rel_pct"] > 5

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .forward import Environment, ForwardConf, specular_terms
-from .samples import SampleSet
+from .samples import NoiseModel, SampleSet
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,8 @@ class BrdfFit:
     evaluations: int = 0
     history: list = field(default_factory=list)
     """(roughness, ior, rss) of every outer evaluation."""
+    weights: np.ndarray | None = None
+    """(N, 3) the fit weights it ended with (BrdfProblem.w0: noise-model weights at its prediction)."""
 
 
 def solve_linear(e: np.ndarray, s: np.ndarray | None, b: np.ndarray, w: np.ndarray,
@@ -133,11 +135,21 @@ class BrdfProblem:
     """The fit's precomputed state: irradiance per sample and lobe terms per roughness."""
 
     def __init__(self, env: Environment, samples: SampleSet, texel: np.ndarray, n_texels: int,
-                 fconf: ForwardConf = ForwardConf()):
+                 fconf: ForwardConf = ForwardConf(), noise: NoiseModel | None = None):
         self.env, self.samples, self.texel, self.n_texels, self.fconf = env, samples, texel, n_texels, fconf
+        self.noise = noise
         self.e = env.irradiance(samples.normal, samples.vis)
         self.w0 = samples.fit_weights()
         self._terms: dict[float, object] = {}
+
+    def reweight(self, prediction: np.ndarray | None) -> None:
+        """Fit weights from the noise model at `prediction` (samples.NoiseModel); None, or no
+        noise model, restores the measured variances' weights."""
+        if prediction is None or self.noise is None:
+            self.w0 = self.samples.fit_weights()
+            return
+        var = np.maximum(self.noise.variance(self.samples, prediction), 1e-12)
+        self.w0 = self.samples.weight[:, None] / var
 
     def terms(self, alpha: float):
         key = round(float(alpha), 12)
@@ -181,18 +193,23 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
     """Fit `model` ("lambert" or "lambert+beckmann") by variable projection with IRLS.
 
     `start` (roughness, ior) restricts the first search to around that point (used by
-    the factorization's later rounds).
+    the factorization's later rounds); a started fit keeps the problem's current weights (w0).
     """
     n = len(problem.samples)
     robust = np.ones(n)
     history: list = []
+    if start is None:
+        problem.reweight(None)  # a fresh fit starts from the measured variances
     if model == "lambert":
         kd, ks, rss, _ = problem.solve(None, None, robust)
         for _ in range(conf.irls_iterations):
-            resid = problem.samples.radiance - problem.predict(kd, ks, None, None)
+            pred = problem.predict(kd, ks, None, None)
+            problem.reweight(pred)
+            resid = problem.samples.radiance - pred
             robust = robust_weights(resid, problem.w0, conf.robust_k)
             kd, ks, rss, _ = problem.solve(None, None, robust)
-        return BrdfFit("lambert", kd, np.zeros(3), float("nan"), float("nan"), rss, robust, 1, history)
+        return BrdfFit("lambert", kd, np.zeros(3), float("nan"), float("nan"), rss, robust, 1, history,
+                       problem.w0)
     if model != "lambert+beckmann":
         raise ValueError(f"unknown BRDF model {model!r}; valid: lambert, lambert+beckmann")
 
@@ -247,7 +264,9 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
         alpha = math.exp(log_alpha)
         mu, _ = best_ior(problem, alpha, robust, conf)
         kd, ks, _, _ = problem.solve(alpha, mu, robust)
-        resid = problem.samples.radiance - problem.predict(kd, ks, alpha, mu)
+        pred = problem.predict(kd, ks, alpha, mu)
+        problem.reweight(pred)
+        resid = problem.samples.radiance - pred
         robust = robust_weights(resid, problem.w0, conf.robust_k)
         # Reweighting at a fixed roughness reuses its cached lobe terms; only the last pass re-searches it.
         if it == conf.irls_iterations - 1:
@@ -255,4 +274,4 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
     alpha = math.exp(log_alpha)
     mu, _ = best_ior(problem, alpha, robust, conf)
     kd, ks, rss, _ = problem.solve(alpha, mu, robust)
-    return BrdfFit("lambert+beckmann", kd, ks, alpha, mu, rss, robust, len(history), history)
+    return BrdfFit("lambert+beckmann", kd, ks, alpha, mu, rss, robust, len(history), history, problem.w0)

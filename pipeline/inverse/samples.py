@@ -50,6 +50,55 @@ class SampleSet:
         return self.weight[:, None] / np.maximum(self.variance, variance_floor)
 
 
+@dataclass(frozen=True)
+class NoiseModel:
+    """The photos' noise as a linear function of the radiance, per photo and channel:
+    variance = coef @ [max(r, 0), max(g, 0), max(b, 0), 1] (Poisson-Gaussian noise through
+    a colour matrix is exactly that), fitted to the samples' own variances.
+
+    Why: linearize computes each pixel's variance from its *measured* value, so a pixel
+    whose noise came out high gets a large variance and a small weight. Weighted least
+    squares with those weights is biased low by about the relative variance, a few per
+    cent at low SNR (fixtures/low_snr: kd -4 to -5 %). Evaluating the same noise model at
+    the fit's *prediction* (iteratively reweighted, as for a Poisson likelihood) removes
+    the correlation between noise and weight. The linear fit is of the variance's mean
+    given the radiance: a pixel's variance comes from its raw sites before demosaicing
+    and the colour matrix, so it scatters about the line (R^2 0.15-0.3 on
+    fixtures/low_snr) while its mean is the line. A photo and channel with too few samples
+    or a non-positive fit, and any sample where the model is not positive, keep the
+    measured variances."""
+
+    coef: np.ndarray
+    """(P, 3, 4) per photo index and channel."""
+    ok: np.ndarray
+    """(P, 3) bool: the linear model explains that photo's variances."""
+
+    @classmethod
+    def fit(cls, samples: "SampleSet", min_samples: int = 20) -> "NoiseModel":
+        p = int(samples.photo.max()) + 1 if len(samples) else 0
+        coef = np.zeros((p, 3, 4))
+        ok = np.zeros((p, 3), bool)
+        x_all = np.concatenate([np.maximum(samples.radiance, 0.0), np.ones((len(samples), 1))], axis=1)
+        for i in range(p):
+            rows = samples.photo == i
+            if rows.sum() < min_samples:
+                continue
+            x = x_all[rows]
+            for c in range(3):
+                beta = np.linalg.lstsq(x, samples.variance[rows, c], rcond=None)[0]
+                coef[i, c] = beta
+                ok[i, c] = bool(np.median(x @ beta) > 0)
+        return cls(coef, ok)
+
+    def variance(self, samples: "SampleSet", radiance: np.ndarray) -> np.ndarray:
+        """(N, 3) the model's variance at `radiance` (N, 3) for the samples' photos; the
+        measured variance where the model is not `ok`."""
+        x = np.concatenate([np.maximum(radiance, 0.0), np.ones((len(radiance), 1))], axis=1)
+        model = np.einsum("ncj,nj->nc", self.coef[samples.photo], x)
+        good = self.ok[samples.photo] & (model > 0)
+        return np.where(good, model, samples.variance)
+
+
 def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     """Read gather's samples.npz; returns the samples and the photo names.
 

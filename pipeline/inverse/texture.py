@@ -21,18 +21,19 @@ def texel_index(uv: np.ndarray, size: int) -> np.ndarray:
 
 
 def texture_image(kd: np.ndarray, counts: np.ndarray, size: int, min_count: int) -> tuple[np.ndarray, int]:
-    """(size, size, 3) albedo image from per-texel kd (T, 3) and sample counts (T,);
-    texels with fewer than `min_count` samples get the count-weighted mean. Returns the
-    image and how many texels were filled that way."""
+    """(size, size, 4) RGBA albedo image from per-texel kd (T, 3) and sample counts (T,):
+    texels with fewer than `min_count` samples get the count-weighted mean and A = 0 (not
+    measured), the others their fit and A = 1. Returns the image and how many texels were
+    filled."""
     good = counts >= min_count
     mean = (kd[good] * counts[good, None]).sum(0) / max(counts[good].sum(), 1) if good.any() else np.zeros(3)
-    out = np.where(good[:, None], kd, mean[None])
-    return out.reshape(size, size, 3), int((~good).sum())
+    out = np.concatenate([np.where(good[:, None], kd, mean[None]), good[:, None].astype(kd.dtype)], axis=1)
+    return out.reshape(size, size, 4), int((~good).sum())
 
 
 def sample_texture(image: np.ndarray, uv: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """(N, 3) albedo at uv (N, 2) by nearest texel; `fallback` (3,) where uv is NaN."""
     size = image.shape[0]
     idx = texel_index(uv, size)
-    flat = image.reshape(-1, 3)
+    flat = image[..., :3].reshape(-1, 3)
     return np.where((idx >= 0)[:, None], flat[np.maximum(idx, 0)], fallback[None])
