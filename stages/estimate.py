@@ -76,8 +76,9 @@ class Conf:
     where the statistical errors alone were 0.03-0.15 %); a real capture's calibration
     (calib colour, flatfield, the map's own scale) is rarely better."""
     model_variance: bool = True
-    """Weight the known-lighting fit by the photos' noise model at its prediction, not at the
-    measured radiance (pipeline.inverse.samples.NoiseModel: removes a low-SNR bias)."""
+    """Weight the known-lighting fit and the Lambertian unknown-lighting fit by the photos'
+    noise model at their prediction, not at the measured radiance
+    (pipeline.inverse.samples.NoiseModel: removes a low-SNR bias)."""
     max_rel_se: float = 0.1
     """A parameter whose relative standard error exceeds this is reported as not identifiable."""
     max_rel_se_ior: float = 0.05
@@ -343,7 +344,8 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     models, textured = _candidates(capture, sub)
     if True in textured and False not in textured:
         warnings.append("textured objects under unknown lighting are fitted with one albedo in this version")
-    dl = fit_diffuse_lighting(sub, order=conf.diffuse_order)
+    dl = fit_diffuse_lighting(sub, order=conf.diffuse_order,
+                              noise=NoiseModel.fit(sub) if conf.model_variance else None)
     pred_l = dl.predict(sub.normal)
     n_lambert = 3 * len(dl.columns)
     cands = {}

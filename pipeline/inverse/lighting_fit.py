@@ -18,7 +18,7 @@ import numpy as np
 
 from .basis import clamped_cosine_coeffs, sh_eval, sh_orders
 from .brdf_fit import robust_weights
-from .samples import SampleSet
+from .samples import NoiseModel, SampleSet
 
 GAUGE_L00 = 2.0 * math.sqrt(math.pi)
 """L00 that makes the lighting's mean radiance 1 (Y00 = 1 / (2 sqrt(pi)))."""
@@ -63,13 +63,15 @@ def diffuse_design(normals: np.ndarray, order: int) -> np.ndarray:
 
 
 def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385,
-                         order: int = 2) -> DiffuseLightingFit:
+                         order: int = 2, noise: NoiseModel | None = None) -> DiffuseLightingFit:
     """Fit kd x lighting to the samples; see the module docstring.
 
     Orders above 2 are weakly determined (A_4/A_0 = 4.2 %, A_6/A_0 = 1.6 %), but under a
     sun they still carry several per cent of the irradiance: fitting them (`order` > 2)
     keeps that from aliasing into kd and the order-2 lighting, and gives the Lambertian
-    model a fair residual when it is compared with a specular one."""
+    model a fair residual when it is compared with a specular one. With `noise`, each
+    reweighting pass takes the weights from the noise model at the fit's prediction
+    (samples.NoiseModel: measured-value variances bias a low-SNR fit low)."""
     cols = diffuse_columns(order)
     nk = len(cols)
     x = diffuse_design(samples.normal, order)  # (N, K): B_c = x @ beta_c, beta_c = kd_c L_c
@@ -81,8 +83,12 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
         for c in range(3):
             sw = np.sqrt(w_fit[:, c] * robust)
             beta[:, c] = np.linalg.lstsq(x * sw[:, None], samples.radiance[:, c] * sw, rcond=None)[0]
-        resid = samples.radiance - x @ beta
+        pred = x @ beta
+        resid = samples.radiance - pred
         if it < irls_iterations:
+            if noise is not None:
+                w_fit = samples.weight[:, None] / np.maximum(noise.variance(samples, pred), 1e-12)
+                w_info = w_fit / samples.weight[:, None]
             robust = robust_weights(resid, w_fit, robust_k)
     rss = float(np.sum(w_fit * robust[:, None] * resid ** 2))
     chi2 = float(np.sum(w_info * robust[:, None] * resid ** 2))
