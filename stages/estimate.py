@@ -335,6 +335,23 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     return out
 
 
+def _texture_confounded(material: dict, lighting: dict, warnings: list[str]) -> None:
+    """A texture asked for under unknown lighting: B = kd(x)/pi E(n(x)) + S, and for any smooth
+    E' the texture kd' = kd E / E' gives the same diffuse radiance, so neither the texture nor
+    the lighting's diffuse orders are determined (only a specular lobe, if any, sees the
+    lighting apart from kd). One albedo is fitted, and it and the lighting are flagged."""
+    msg = ("textured object under unknown lighting: an albedo texture and the lighting's low orders are "
+           "confounded (any smooth irradiance fits with the texture rescaled point by point), so one albedo "
+           "is fitted and neither it nor the lighting's diffuse orders are determined; give the lighting "
+           "(lighting/env.exr or a probe) to measure the texture")
+    material["identifiable"]["kd"] = False
+    material["uncertainty"]["kd"] = None
+    if material.get("model") == "lambert":
+        lighting["identifiable_order"] = 0
+        lighting.setdefault("warnings", []).append(msg)
+    warnings.append(msg)
+
+
 def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     """Unknown lighting: the diffuse order-2 fit and, if the model allows, the factorization
     with a specular lobe; chosen by BIC. Returns material, lighting (JSON), lighting map,
@@ -342,8 +359,7 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     scale_warn = ("unknown lighting: the per-channel scale is not determined (gauge: mean lighting radiance 1 "
                   "in every channel; kd and ks carry the light's colour and level)")
     models, textured = _candidates(capture, sub)
-    if True in textured and False not in textured:
-        warnings.append("textured objects under unknown lighting are fitted with one albedo in this version")
+    texture_asked = True in textured and False not in textured
     dl = fit_diffuse_lighting(sub, order=conf.diffuse_order,
                               noise=NoiseModel.fit(sub) if conf.model_variance else None)
     pred_l = dl.predict(sub.normal)
@@ -383,6 +399,8 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
                     "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))", "warnings": lw}
         image = np.maximum(sh_render_latlong(dl.sh[:9], 64, 128), 0.0)
         info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2)
+        if texture_asked:
+            _texture_confounded(material, lighting, warnings)
         return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
     fit, light = fac.brdf, fac.lighting
     unc = brdf_uncertainty(fac.problem, fit)
@@ -413,6 +431,8 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
     info.update(condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
                 covariance=_covariance_record(unc), roughness_profile=profile, regularization=light.lam.tolist())
+    if texture_asked:
+        _texture_confounded(material, lighting, warnings)
     return material, lighting, image, fac.env, pred_s, info
 
 

@@ -159,3 +159,22 @@ def test_fixture_few_views_from_truth_poses_meets_targets(tmp_path):
     assert scoring.failures(scores, targets) == []
     m = json.loads((out / "material.json").read_text())
     assert all(np.isfinite(m["kd"])) and m["identifiable"]["kd"] and m["identifiable"]["roughness"]
+
+
+def test_texture_under_unknown_lighting_is_flagged(tmp_path):
+    """B = kd(x)/pi E(n(x)): a texture and the irradiance are confounded point by point, so a
+    textured object under unknown lighting must not report a measured albedo or lighting."""
+    mat = Material(kd=(0.7, 0.5, 0.35), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
+    data, out, env, truth, samples = make_run(tmp_path, mat, '[material]\nmodel = "lambert"\ntextured = "true"\n',
+                                              SCENE)
+    with np.load(out / "gather" / "samples.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    n = arrays["normal"]
+    arrays["uv"] = np.stack([np.arctan2(n[:, 1], n[:, 0]) / (2 * np.pi) + 0.5, 0.5 + 0.5 * n[:, 2]], axis=1)
+    np.savez(out / "gather" / "samples.npz", **arrays)
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    lj = json.loads((out / "lighting.json").read_text())
+    assert m["identifiable"]["kd"] is False and m["uncertainty"]["kd"] is None
+    assert lj["identifiable_order"] == 0 and any("confounded" in w for w in m["warnings"])
+    assert np.all(np.isfinite(m["kd"]))
