@@ -164,11 +164,8 @@ class MapPyramid:
         """Bilinear lookups (..., C) at directions (..., 3), blended linearly between the two
         levels around the continuous `level` (...,); None looks up level 0 only."""
         idx, wts = self._taps(dirs, level)
-        flat = self.flat
-        out = flat[idx[0]] * wts[0][..., None]
-        for i, w in zip(idx[1:], wts[1:]):
-            out += flat[i] * w[..., None]
-        return out
+        # One gather of every tap, then the weighted sum (fewer temporaries than tap by tap).
+        return np.einsum("t...c,t...->...c", self.flat[idx], wts)
 
     def lookup_matrix(self, dirs: np.ndarray, level: np.ndarray | None, weight: np.ndarray):
         """Sparse (N, h0 * 2 h0) matrix M with sum_k weight[n, k] lookup(dirs[n, k]) = M[n] @ level-0
@@ -201,8 +198,10 @@ class MapPyramid:
 
     def _taps(self, dirs: np.ndarray, level: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Indices into `flat` and weights, (T, ...) each: 4 bilinear taps on one level, or 8 on two."""
-        theta = np.arccos(np.clip(dirs[..., 2], -1.0, 1.0)) * (1.0 / math.pi)
-        phi = np.arctan2(dirs[..., 1], dirs[..., 0]) * (1.0 / (2 * math.pi))
+        # float32 angles: 1e-7 rad, far below any level's pixel, and half the time of float64.
+        d32 = dirs.astype(np.float32)
+        theta = np.arccos(np.clip(d32[..., 2], -1.0, 1.0)) * np.float32(1.0 / math.pi)
+        phi = np.arctan2(d32[..., 1], d32[..., 0]) * np.float32(1.0 / (2 * math.pi))
         if level is None:
             return self._bilinear(theta, phi, np.zeros(theta.shape, np.int64))
         lo = np.minimum(level.astype(np.int64), len(self.heights) - 1)
@@ -216,14 +215,15 @@ class MapPyramid:
         # As pipeline.reflect.latlong.latlong_lookup, per node on its level's grid.
         h = self.heights[level]
         w = 2 * h
-        row = np.clip(theta * h - 0.5, 0.0, h - 1.0)
-        col = phi * w - 0.5
+        hf = h.astype(np.float32)
+        # float32 coordinates and weights (the map's precision); integer indices in int64.
+        row = np.clip(theta * hf - np.float32(0.5), np.float32(0.0), hf - np.float32(1.0))
+        col = phi * (2 * hf) - np.float32(0.5)
         r0 = np.minimum(row.astype(np.int64), h - 1)
         r1 = np.minimum(r0 + 1, h - 1)
-        # Weights in the map's precision (float32): the gathers dominate the cost.
-        fr = (row - r0).astype(self.flat.dtype)
+        fr = row - r0.astype(np.float32)
         c0f = np.floor(col)
-        fc = (col - c0f).astype(self.flat.dtype)
+        fc = col - c0f
         c0 = np.mod(c0f.astype(np.int64), w)
         c1 = np.mod(c0 + 1, w)
         off = self.offsets[level]
