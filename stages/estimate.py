@@ -78,7 +78,13 @@ class Conf:
     model_variance: bool = True
     """Weight the known-lighting fit and the Lambertian unknown-lighting fit by the photos'
     noise model at their prediction, not at the measured radiance
-    (pipeline.inverse.samples.NoiseModel: removes a low-SNR bias)."""
+    (pipeline.inverse.samples.NoiseModel: removes a low-SNR bias), when the samples' median
+    relative variance exceeds `model_variance_min_rel`."""
+    model_variance_min_rel: float = 1e-3
+    """The bias of measured-variance weights is about the relative variance (-4 to -5 % on
+    fixtures/low_snr, median 0.067); below 1e-3 (0.1 %, a fifth of the radiometric floor) the
+    linear noise model's scatter costs more than it removes (fixtures/textured, 5.7e-4:
+    per-texel kd 1.5 % with measured weights, 2.2 % with the model's)."""
     max_rel_se: float = 0.1
     """A parameter whose relative standard error exceeds this is reported as not identifiable."""
     max_rel_se_ior: float = 0.05
@@ -151,6 +157,12 @@ def _candidates(capture: Capture, samples) -> tuple[list[str], list[bool]]:
     return models, textured
 
 
+def _noise_model(conf: Conf, samples) -> NoiseModel | None:
+    """The photos' noise model for the fit weights, when the SNR is low enough to need it (Conf.model_variance)."""
+    rel = np.median(samples.variance / np.maximum(samples.radiance, 1e-12) ** 2)
+    return NoiseModel.fit(samples) if conf.model_variance and rel > conf.model_variance_min_rel else None
+
+
 def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, samples, warnings: list[str]):
     """Fit every candidate on the subsample, choose by BIC, and compute error bars."""
     models, textured = _candidates(capture, samples)
@@ -163,8 +175,7 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
             n_texels = conf.texture_size ** 2
         else:
             texel, n_texels = np.zeros(len(samples), np.int64), 1
-        noise = NoiseModel.fit(samples) if conf.model_variance else None
-        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward, noise)
+        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward, _noise_model(conf, samples))
         for model in models:
             t0 = time.perf_counter()
             fit = fit_brdf(problem, model, conf.fit)
@@ -360,8 +371,7 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
                   "in every channel; kd and ks carry the light's colour and level)")
     models, textured = _candidates(capture, sub)
     texture_asked = True in textured and False not in textured
-    dl = fit_diffuse_lighting(sub, order=conf.diffuse_order,
-                              noise=NoiseModel.fit(sub) if conf.model_variance else None)
+    dl = fit_diffuse_lighting(sub, order=conf.diffuse_order, noise=_noise_model(conf, sub))
     pred_l = dl.predict(sub.normal)
     n_lambert = 3 * len(dl.columns)
     cands = {}
@@ -533,10 +543,12 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             info["quadrature_systematic"] = {k: np.asarray(v).tolist() for k, v in systematic.items()}
         if key[1]:
             counts = np.bincount(problem.texel, minlength=problem.n_texels)
-            kd_image, filled = texture.texture_image(fit.kd, counts, conf.texture_size, conf.min_texel_samples)
+            kd_image, filled = texture.texture_image(fit.kd, counts, conf.texture_size, conf.min_texel_samples,
+                                                     unc.kd_se, conf.max_rel_se)
             if filled:
                 warnings.append(f"kd.exr: {filled} of {conf.texture_size ** 2} texels had fewer than "
-                                f"{conf.min_texel_samples} samples and hold the mean albedo (alpha 0 there)")
+                                f"{conf.min_texel_samples} samples or a relative standard error above "
+                                f"{conf.max_rel_se:g}, and hold the mean albedo (alpha 0 there)")
             write_exr(out_dir / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))
             outputs["kd_texture"] = "kd.exr"
         pred = problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,

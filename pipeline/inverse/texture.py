@@ -20,12 +20,16 @@ def texel_index(uv: np.ndarray, size: int) -> np.ndarray:
     return np.where(ok, row * size + col, -1)
 
 
-def texture_image(kd: np.ndarray, counts: np.ndarray, size: int, min_count: int) -> tuple[np.ndarray, int]:
+def texture_image(kd: np.ndarray, counts: np.ndarray, size: int, min_count: int,
+                  kd_se: np.ndarray | None = None, max_rel_se: float | None = None) -> tuple[np.ndarray, int]:
     """(size, size, 4) RGBA albedo image from per-texel kd (T, 3) and sample counts (T,):
-    texels with fewer than `min_count` samples get the count-weighted mean and A = 0 (not
-    measured), the others their fit and A = 1. Returns the image and how many texels were
-    filled."""
+    texels with fewer than `min_count` samples, or (given kd_se (T, 3) and max_rel_se) a
+    relative standard error above `max_rel_se` in any channel, get the count-weighted mean
+    of the others and A = 0 (not measured); the others their fit and A = 1. Returns the
+    image and how many texels were filled."""
     good = counts >= min_count
+    if kd_se is not None and max_rel_se is not None:
+        good &= np.all(np.nan_to_num(kd_se, nan=np.inf) <= max_rel_se * np.maximum(kd, 1e-12), axis=1)
     mean = (kd[good] * counts[good, None]).sum(0) / max(counts[good].sum(), 1) if good.any() else np.zeros(3)
     out = np.concatenate([np.where(good[:, None], kd, mean[None]), good[:, None].astype(kd.dtype)], axis=1)
     return out.reshape(size, size, 4), int((~good).sum())
