@@ -8,10 +8,14 @@ Which inverse problem is solved follows from the capture:
   from the fit without it; BIC, pipeline.inverse.select, with fewer than 3 photos);
   error bars: the larger of Gauss-Newton and jackknife (photos, surface regions),
   plus a dense-quadrature check and the roughness profile (see quadrature_systematic,
-  roughness_profile_spread);
-- unknown lighting: the albedo and the lighting to SH order 2, up to one scale per
-  channel (pipeline.inverse.lighting_fit, Lambertian). A specular object under
-  unknown lighting is reported with that model's limits as warnings.
+  roughness_profile_spread), and a radiometric floor on kd and ks;
+- unknown lighting: the Lambertian fit of the albedo and the lighting (even orders to
+  `diffuse_order`, orders <= 2 reported; pipeline.inverse.lighting_fit) against the
+  factorization with a Beckmann lobe (pipeline.inverse.factorize: the roughness profile
+  by GCV, then alternating BRDF and lighting fits), chosen by BIC; both up to one scale
+  per channel. A texture asked for under unknown lighting is flagged (confounded).
+Fit weights come from the photos' noise model at the prediction when the SNR is low
+(`model_variance`, pipeline.inverse.samples.NoiseModel).
 
 Outputs: OUT/material.json, OUT/lighting.json, OUT/lighting.exr (CAPTURE.md),
 OUT/kd.exr for textured objects, OUT/estimate/estimate.json (record, selection
