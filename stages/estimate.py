@@ -95,6 +95,15 @@ class Conf:
     """ior is reported only with a relative standard error below this (issue 7's 5 % target)."""
     max_ks_ior_corr: float = 0.995
     """ior is not identifiable when |corr(ks_c, ior)| exceeds this (only ks x F0(ior) is measured)."""
+    min_lobe_over_pixel: float = 3.0
+    """Roughness is reported only if it exceeds this many times the median change of the
+    surface normal across one pixel (gather/maps). Within a pixel's footprint the normals
+    spread, which widens the observed lobe: slope variances add, as in Toksvig's filtering
+    of normal maps; measured on a roughness-0.02 sphere at 0.0143 rad per pixel, the fit
+    gave 0.0283, i.e. alpha_fit^2 = alpha^2 + 2 step^2 (9 of its standard errors off). At 3
+    steps that widening is 12 % of the fitted value, flagged; above, the same widening
+    (alpha_fit - sqrt(alpha_fit^2 - 2 step^2)) is added in quadrature to the standard
+    error."""
     min_grazing_deg: float = 60.0
     """ior is determined only if some view is at least this far from the normal."""
     render: bool = True
@@ -159,6 +168,26 @@ def _candidates(capture: Capture, samples) -> tuple[list[str], list[bool]]:
                            "give the mesh texture coordinates (OBJ vt) or set textured = \"auto\"")
     textured = [True] if mc.textured == "true" else [False] if mc.textured == "false" or not has_uv else [False, True]
     return models, textured
+
+
+def pixel_normal_step(maps_dir: Path, stride: int = 2) -> float | None:
+    """Median angle (rad) between the normals of horizontally or vertically adjacent object
+    pixels over every view of gather/maps (every `stride`-th row and column), None without maps."""
+    steps = []
+    for path in sorted(Path(maps_dir).glob("*.npz")):
+        with np.load(path) as m:
+            if "normal" not in m.files:
+                continue
+            n = np.asarray(m["normal"][::stride, ::stride], dtype=np.float64)
+            ok = np.all(np.isfinite(n), axis=-1) & (np.asarray(m["object"][::stride, ::stride]) if "object" in m.files
+                                                     else True)
+        for a, b, va, vb in ((n[:, :-1], n[:, 1:], ok[:, :-1], ok[:, 1:]), (n[:-1], n[1:], ok[:-1], ok[1:])):
+            both = va & vb
+            cos = np.clip(np.sum(a[both] * b[both], axis=-1), -1.0, 1.0)
+            steps.append(np.arccos(cos) / stride)
+    if not steps or not sum(len(x) for x in steps):
+        return None
+    return float(np.median(np.concatenate(steps)))
 
 
 def _noise_model(conf: Conf, samples) -> NoiseModel | None:
@@ -277,7 +306,7 @@ def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float)
 
 
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
-                   systematic: dict | None = None) -> dict:
+                   systematic: dict | None = None, normal_step: float | None = None) -> dict:
     model, tex = key
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
@@ -308,6 +337,9 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         if sys_:
             ks_se = np.hypot(ks_se, sys_["ks"])
             a_se, mu_se = float(np.hypot(a_se, sys_["roughness"])), float(np.hypot(mu_se, sys_["ior"]))
+        if normal_step is not None:
+            widening = fit.roughness - math.sqrt(max(fit.roughness ** 2 - 2.0 * normal_step ** 2, 0.0))
+            a_se = float(np.hypot(a_se, widening))
         if scale_known:
             ks_se = np.hypot(ks_se, conf.radiometric_rel_se * fit.ks)
         dkd, dks = roughness_profile_spread(conf, problem, fit, a_se)
@@ -325,9 +357,16 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         ident["ior"] = bool(mu_se <= conf.max_rel_se_ior * fit.ior and grazing >= conf.min_grazing_deg
                             and ks_ior_corr < conf.max_ks_ior_corr)
         ident["ks"] = bool(np.all(ks_se <= conf.max_rel_se * np.maximum(fit.ks, 1e-12)))
-        if not ident["roughness"]:
+        if not ident["roughness"] and not (normal_step is not None
+                                           and fit.roughness < conf.min_lobe_over_pixel * normal_step):
             warnings.append(f"roughness is ill-conditioned (standard error {a_se:.3g} for {fit.roughness:.3g}): "
                             "soft lighting or weak highlights do not constrain the lobe width")
+        elif normal_step is not None and fit.roughness < conf.min_lobe_over_pixel * normal_step:
+            ident["roughness"] = False
+            warnings.append(f"roughness {fit.roughness:.3g} is not resolved: the surface normal turns by "
+                            f"{normal_step:.3g} rad across one pixel, and a lobe narrower than "
+                            f"{conf.min_lobe_over_pixel:g} x that is widened by the pixels' footprint; "
+                            "the value is an upper bound (photograph closer or at a higher resolution)")
         if grazing < conf.min_grazing_deg:
             warnings.append(f"ior is not determined: no grazing views (largest view angle from the normal "
                             f"{grazing:.0f} deg < {conf.min_grazing_deg:.0f}); ks and ior trade off, only "
@@ -542,7 +581,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         systematic = quadrature_systematic(conf, problem, fit)
         timings["quadrature_check"] = time.perf_counter() - t0
         material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True,
-                                  systematic=systematic)
+                                  systematic=systematic, normal_step=pixel_normal_step(out_dir / "gather" / "maps"))
         if systematic is not None:
             info["quadrature_systematic"] = {k: np.asarray(v).tolist() for k, v in systematic.items()}
         if key[1]:

@@ -51,8 +51,9 @@ def make_run(tmp_path, material, toml, scene):
              variance=samples.variance, photo=samples.photo.astype(np.int32), weight=samples.weight,
              uv=np.full_like(samples.uv, np.nan), photos=np.array(["a"]), vis_dirs=np.zeros((0, 3)),
              visibility=np.zeros((len(samples), 0), np.uint8), nbins=np.int64(1))
-    # A 24x48 "view" whose pixels are the directions of a sphere seen from +X.
-    d = latlong_directions(24, 48)
+    # A 96x192 "view" whose pixels are the directions of a sphere seen from +X (1.9 deg
+    # per pixel: estimate's pixel-footprint rule for roughness reads these maps).
+    d = latlong_directions(96, 192)
     normal = np.where(d[..., :1] > 0.1, d, np.nan).astype(np.float32)
     view = np.broadcast_to(np.array([1.0, 0.0, 0.0], np.float32), d.shape).copy()
     np.savez(out / "gather" / "maps" / "a.npz", normal=normal, view=view, uv=np.full(d.shape[:2] + (2,), np.nan),
@@ -80,7 +81,7 @@ def test_known_lighting_recovers_material(tmp_path):
     assert rec["residual"]["rms_relative"] < TOL["render_rel"]
     assert "bic" in rec["selection"]
     img, _, _ = read_exr(out / "estimate" / "render" / "a.exr")
-    assert img.shape == (24, 48, 3) and np.all(np.isfinite(img)) and img.max() > 0
+    assert img.shape == (96, 192, 3) and np.all(np.isfinite(img)) and img.max() > 0
     again = estimate.run(estimate.PRESETS["default"], load_capture(data), out)
     assert again.skipped and not result.skipped
 
@@ -178,3 +179,22 @@ def test_texture_under_unknown_lighting_is_flagged(tmp_path):
     assert m["identifiable"]["kd"] is False and m["uncertainty"]["kd"] is None
     assert lj["identifiable_order"] == 0 and any("confounded" in w for w in m["warnings"])
     assert np.all(np.isfinite(m["kd"]))
+
+
+def test_lobe_narrower_than_the_pixel_footprint_is_flagged(tmp_path):
+    """The same known-lighting capture, its maps at 12x24 pixels (15 deg, 0.26 rad per
+    pixel): a roughness-0.15 lobe is narrower than 3 pixels' normal change, so roughness is
+    reported as an upper bound, not identifiable; pixel_normal_step reads the maps."""
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
+    data, out, env, truth, _ = make_run(tmp_path, mat, '[lighting]\nenvmap = "env.exr"\n', SCENE)
+    d = latlong_directions(12, 24)
+    normal = np.where(d[..., :1] > 0.1, d, np.nan).astype(np.float32)
+    np.savez(out / "gather" / "maps" / "a.npz", normal=normal, view=np.broadcast_to(
+        np.array([1.0, 0.0, 0.0], np.float32), d.shape).copy(), uv=np.full(d.shape[:2] + (2,), np.nan),
+        object=np.isfinite(normal[..., 0]))
+    step = estimate.pixel_normal_step(out / "gather" / "maps", stride=1)
+    assert abs(step - math.pi / 12) < 0.02  # the grid's 15 deg rows and (at the equator) columns
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    assert m["identifiable"]["roughness"] is False and m["uncertainty"]["roughness"] is None
+    assert any("not resolved" in w for w in m["warnings"])
