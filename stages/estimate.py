@@ -378,6 +378,11 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         if not ident["ks"]:
             warnings.append(f"ks is poorly determined (standard errors {np.round(ks_se, 4).tolist()} for "
                             f"{np.round(fit.ks, 4).tolist()})")
+            if ident["roughness"] or ident["ior"]:
+                # The lobe's shape means nothing without its strength (bench stability,
+                # matte under unknown light: a noise-level lobe of roughness 0.57 for ks 0).
+                ident["roughness"] = ident["ior"] = False
+                warnings.append("roughness and ior are not determined: the lobe they shape is not (ks)")
         unc_out.update(ks=ks_se.tolist() if ident["ks"] else None,
                        roughness=a_se if ident["roughness"] else None,
                        ior=mu_se if ident["ior"] else None)
@@ -484,6 +489,13 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
     info.update(condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
                 covariance=_covariance_record(unc), roughness_profile=profile, regularization=light.lam.tolist())
+    if not material["identifiable"]["ks"] and lighting["identifiable_order"] > 2:
+        # Orders above 2 are seen only through the lobe; an undetermined lobe cannot carry them.
+        lighting["identifiable_order"] = 2
+        msg = ("lighting above order 2 is not determined: only the specular lobe sees it, and the lobe is not "
+               "determined (ks)")
+        lighting["warnings"].append(msg)
+        warnings.append(msg)
     if texture_asked:
         _texture_confounded(material, lighting, warnings)
     return material, lighting, image, fac.env, pred_s, info

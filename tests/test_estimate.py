@@ -198,3 +198,16 @@ def test_lobe_narrower_than_the_pixel_footprint_is_flagged(tmp_path):
     m = json.loads((out / "material.json").read_text())
     assert m["identifiable"]["roughness"] is False and m["uncertainty"]["roughness"] is None
     assert any("not resolved" in w for w in m["warnings"])
+
+
+def test_undetermined_lobe_flags_its_shape(tmp_path):
+    """A nearly matte sphere forced to lambert+beckmann under known lighting: ks is at the
+    noise level, so neither roughness nor ior may be reported as measured."""
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.0005, 0.0005, 0.0005), roughness=0.3, ior=1.5)
+    data, out, env, truth, _ = make_run(tmp_path, mat, '[lighting]\nenvmap = "env.exr"\n'
+                                        '[material]\nmodel = "lambert+beckmann"\n', SCENE)
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    assert m["identifiable"]["ks"] is False
+    assert m["identifiable"]["roughness"] is False and m["identifiable"]["ior"] is False
+    assert m["uncertainty"]["roughness"] is None and np.all(np.isfinite(m["kd"]))
