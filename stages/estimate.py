@@ -199,6 +199,7 @@ def _noise_model(conf: Conf, samples) -> NoiseModel | None:
 def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, samples, warnings: list[str]):
     """Fit every candidate on the subsample, choose by BIC, and compute error bars."""
     models, textured = _candidates(capture, samples)
+    noise = _noise_model(conf, samples)
     fits = {}
     for tex in textured:
         if tex:
@@ -208,7 +209,7 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
             n_texels = conf.texture_size ** 2
         else:
             texel, n_texels = np.zeros(len(samples), np.int64), 1
-        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward, _noise_model(conf, samples))
+        problem = BrdfProblem(env, samples, texel, n_texels, conf.forward, noise)
         for model in models:
             t0 = time.perf_counter()
             fit = fit_brdf(problem, model, conf.fit)
@@ -357,16 +358,16 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         ident["ior"] = bool(mu_se <= conf.max_rel_se_ior * fit.ior and grazing >= conf.min_grazing_deg
                             and ks_ior_corr < conf.max_ks_ior_corr)
         ident["ks"] = bool(np.all(ks_se <= conf.max_rel_se * np.maximum(fit.ks, 1e-12)))
-        if not ident["roughness"] and not (normal_step is not None
-                                           and fit.roughness < conf.min_lobe_over_pixel * normal_step):
-            warnings.append(f"roughness is ill-conditioned (standard error {a_se:.3g} for {fit.roughness:.3g}): "
-                            "soft lighting or weak highlights do not constrain the lobe width")
-        elif normal_step is not None and fit.roughness < conf.min_lobe_over_pixel * normal_step:
+        unresolved = normal_step is not None and fit.roughness < conf.min_lobe_over_pixel * normal_step
+        if unresolved:
             ident["roughness"] = False
             warnings.append(f"roughness {fit.roughness:.3g} is not resolved: the surface normal turns by "
                             f"{normal_step:.3g} rad across one pixel, and a lobe narrower than "
                             f"{conf.min_lobe_over_pixel:g} x that is widened by the pixels' footprint; "
                             "the value is an upper bound (photograph closer or at a higher resolution)")
+        elif not ident["roughness"]:
+            warnings.append(f"roughness is ill-conditioned (standard error {a_se:.3g} for {fit.roughness:.3g}): "
+                            "soft lighting or weak highlights do not constrain the lobe width")
         if grazing < conf.min_grazing_deg:
             warnings.append(f"ior is not determined: no grazing views (largest view angle from the normal "
                             f"{grazing:.0f} deg < {conf.min_grazing_deg:.0f}); ks and ior trade off, only "

@@ -148,8 +148,7 @@ class BrdfProblem:
         if prediction is None or self.noise is None:
             self.w0 = self.samples.fit_weights()
             return
-        var = np.maximum(self.noise.variance(self.samples, prediction), 1e-12)
-        self.w0 = self.samples.weight[:, None] / var
+        self.w0 = self.noise.fit_weights(self.samples, prediction)
 
     def terms(self, alpha: float):
         key = round(float(alpha), 12)

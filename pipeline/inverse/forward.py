@@ -41,6 +41,7 @@ cell (power-weighted cell centroid, clamped cosine).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -167,21 +168,22 @@ class MapPyramid:
         # One gather of every tap, then the weighted sum (fewer temporaries than tap by tap).
         return np.einsum("t...c,t...->...c", self.flat[idx], wts)
 
-    def lookup_matrix(self, dirs: np.ndarray, level: np.ndarray | None, weight: np.ndarray):
-        """Sparse (N, h0 * 2 h0) matrix M with sum_k weight[n, k] lookup(dirs[n, k]) = M[n] @ level-0
-        pixels, for dirs (N, K, 3): the same taps as `lookup`, each level's pixel expanded into
-        the level-0 pixels it averages (so a lighting basis and this forward model agree)."""
+    def tap_matrix(self, dirs: np.ndarray, level: np.ndarray | None, weight: np.ndarray):
+        """Sparse (N, len(flat)) matrix T with sum_k weight[n, k] lookup(dirs[n, k]) = T[n] @ flat,
+        for dirs (N, K, 3): the same taps as `lookup`."""
         from scipy.sparse import csr_matrix
 
         idx, wts = self._taps(dirs, level)
         n = dirs.shape[0]
         rows = np.broadcast_to(np.arange(n)[None, :, None], idx.shape).ravel()
         vals = (wts * weight[None].astype(wts.dtype)).ravel().astype(np.float64)
-        taps = csr_matrix((vals, (rows, idx.ravel())), shape=(n, len(self.flat)))
-        return (taps @ self._expansion()).tocsr()
+        return csr_matrix((vals, (rows, idx.ravel())), shape=(n, len(self.flat)))
 
-    def _expansion(self):
-        """Sparse (sum_j pixels_j, pixels_0): level-j pixel = solid-angle mean of its block of level-0 pixels."""
+    @functools.cached_property
+    def expansion(self):
+        """Sparse (sum_j pixels_j, pixels_0): level-j pixel = solid-angle mean of its block of level-0
+        pixels; `tap_matrix` @ expansion maps level-0 pixels to the lookups (so a lighting basis
+        and this forward model agree, lighting_fit._specular_design)."""
         from scipy.sparse import csr_matrix
 
         h0 = int(self.heights[0])

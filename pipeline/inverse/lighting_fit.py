@@ -11,6 +11,7 @@ per-channel scale of the light (CAPTURE.md scale_known false).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -87,7 +88,7 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
         resid = samples.radiance - pred
         if it < irls_iterations:
             if noise is not None:
-                w_fit = samples.weight[:, None] / np.maximum(noise.variance(samples, pred), 1e-12)
+                w_fit = noise.fit_weights(samples, pred)
                 w_info = w_fit / samples.weight[:, None]
             robust = robust_weights(resid, w_fit, robust_k)
     rss = float(np.sum(w_fit * robust[:, None] * resid ** 2))
@@ -170,10 +171,8 @@ def _specular_design(samples, alpha: float, ior: float, fconf, height: int, env_
     rows (default `height`) with no point lights: the prefiltered lookups of each lobe node,
     expanded to the basis pixels, so that the lighting fit and the BRDF fit of the
     factorization see one forward model."""
-    from scipy.sparse import csr_matrix
-
     from .basis import fresnel_dielectric
-    from .forward import MapPyramid, lobe_directions
+    from .forward import lobe_directions
 
     env_height = env_height or height
     wi, cos_dh, weight, cell = lobe_directions(samples.normal, samples.view, alpha, fconf, footprint=True)
@@ -181,16 +180,27 @@ def _specular_design(samples, alpha: float, ior: float, fconf, height: int, env_
         weight = weight * samples.vis.visible(np.arange(len(samples))[:, None], samples.vis.nearest(wi),
                                              samples.normal[:, None, :])
     val = fresnel_dielectric(cos_dh, ior) * weight
-    hr = min(fconf.remainder_height, env_height)
-    pyr = MapPyramid.build(np.zeros((hr, 2 * hr, 1)))
+    pyr, to_basis = _design_geometry(min(fconf.remainder_height, env_height), height)
     level = None if fconf.lobe_footprint_pixels is None else pyr.level_for(cell, fconf.lobe_footprint_pixels)
-    taps = pyr.lookup_matrix(wi, level, val)
-    # Env pixel (r, c) repeats basis pixel (r // f, c // f) (factorize._upsample).
-    r, c = np.divmod(np.arange(2 * hr * hr), 2 * hr)
-    g = hr // height
+    return (pyr.tap_matrix(wi, level, val) @ to_basis).tocsr()
+
+
+@functools.lru_cache(maxsize=8)
+def _design_geometry(env_height: int, height: int):
+    """The pyramid of an `env_height`-row map (geometry only) and the sparse map from its
+    levels' pixels to the `height`-row basis pixels: each level pixel is a solid-angle mean
+    of env pixels (MapPyramid.expansion), and env pixel (r, c) repeats basis pixel
+    (r // f, c // f) (factorize._upsample). Shared by every roughness of a profile."""
+    from scipy.sparse import csr_matrix
+
+    from .forward import MapPyramid
+
+    pyr = MapPyramid.build(np.zeros((env_height, 2 * env_height, 1)))
+    r, c = np.divmod(np.arange(2 * env_height * env_height), 2 * env_height)
+    g = env_height // height
     up = csr_matrix((np.ones(len(r)), (np.arange(len(r)), (r // g) * 2 * height + c // g)),
                     shape=(len(r), 2 * height * height))
-    return (taps @ up).tocsr()
+    return pyr, (pyr.expansion @ up).tocsr()
 
 
 def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,

@@ -98,6 +98,10 @@ class NoiseModel:
         good = self.ok[samples.photo] & (model > 0)
         return np.where(good, model, samples.variance)
 
+    def fit_weights(self, samples: "SampleSet", radiance: np.ndarray, variance_floor: float = 1e-12) -> np.ndarray:
+        """(N, 3) least-squares weights at `radiance`: as SampleSet.fit_weights, with the model's variance."""
+        return samples.weight[:, None] / np.maximum(self.variance(samples, radiance), variance_floor)
+
 
 def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     """Read gather's samples.npz; returns the samples and the photo names.
