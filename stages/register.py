@@ -988,6 +988,45 @@ PRINCIPAL_POINT = {"SIMPLE_PINHOLE": (1, 2), "PINHOLE": (2, 3), "SIMPLE_RADIAL":
 """Indices of (cx, cy) in each camera model's parameters (COLMAP's order)."""
 
 
+def outline_weights(outline: np.ndarray, offset: np.ndarray, sqrt_w: np.ndarray, n_edges: int,
+                    min_outlines: int = 5) -> tuple[np.ndarray, dict]:
+    """Tukey weights of whole straight outlines, from how far each one's line lies from
+    where the current poses put it. `outline` (M,): camera index * n_edges + boundary
+    edge index, -1 on the object's contour (left as it is); `offset` (M,): each sample's target
+    offset (its outline's line value, pixels, see `edge_weights`); `sqrt_w` (M,): the
+    samples' square-root weights. Returns the new square-root weights and a record.
+
+    A card outline whose own border blends into the background (a dark border row on a
+    dark floor) has no step of its own, and the search finds the straight edge of the
+    texture block one row inside instead: a clean line, 1 to 1.5 px off, that the
+    per-sample Tukey weights (c = fine_px) keep. Measured on fixtures/captures/default at
+    the truth poses: 10 of 198 outlines 0.8-1.5 px off, and one card edge 0.4-1.5 px off
+    in 8 of the 12 views (so the error does not average out over views); most outlines
+    within 0.2 px. One such outline alone turned view v09 by 0.27 deg. Each outline is one measurement
+    (its samples share one line); its weighted mean offset is its residual at the
+    current poses, and outlines are weighted by Tukey's biweight (c = 4.685 robust
+    standard deviations, 95 % efficiency for Gaussian residuals) of it, with the scale
+    the MAD of that camera's outlines (at least `min_outlines` of them, else left as
+    they are): a camera still far from its pose has every outline off, and keeps them
+    all; no constant of the scene's size."""
+    keys, inv = np.unique(outline, return_inverse=True)
+    w = sqrt_w ** 2
+    mean = np.bincount(inv, w * offset) / np.maximum(np.bincount(inv, w), 1e-300)
+    line = keys >= 0
+    camera = np.where(line, keys // max(n_edges, 1), -1)
+    sigma = np.full(len(keys), np.inf)
+    for k in np.unique(camera[line]):
+        mine = camera == k
+        if mine.sum() >= min_outlines:
+            sigma[mine] = max(1.4826 * float(np.median(np.abs(mean[mine]))), 1e-3)
+    c = 4.685 * sigma
+    tukey = np.where(line & np.isfinite(c), np.where(np.abs(mean) < c, (1 - (mean / c) ** 2) ** 2, 0.0), 1.0)
+    finite = np.isfinite(sigma) & line
+    return sqrt_w * np.sqrt(tukey[inv]), {
+        "outline_sigma_px": float(np.median(sigma[finite])) if finite.any() else float("nan"),
+        "outlines": int(line.sum()), "outlines_rejected": int(np.sum(line & (tukey == 0)))}
+
+
 def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges: MeshEdges,
                           surfaces: Surfaces, tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
                           rounds: int = 3, edge_sigma_px: float = 0.25, feature_sigma_px: float = 0.7,
@@ -1047,7 +1086,7 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
     for rnd in range(rounds):
         R, t = poses(x)
         params = intrinsics(x).tolist()
-        e_cam, e_pts, e_normal, e_target, e_w, e_rim = [], [], [], [], [], []
+        e_cam, e_pts, e_normal, e_target, e_w, e_rim, e_outline, e_offset = [], [], [], [], [], [], [], []
         for k in range(n_cam):
             cam = Camera("", model, cameras[k].width, cameras[k].height, params, R[k].tolist(), t[k].tolist())
             pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=4.0)
@@ -1061,6 +1100,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
             offset, w = edge_weights(offset, strength, group, np.einsum("ij,ij->i", uv, tangent), fine_px)
             rim = contour_sign(cam, pts, outward, uv, normal)
             keep = w > 0
+            e_outline.append(np.where(group[keep] >= 0, group[keep] + k * len(edges.a), -1))
+            e_offset.append(offset[keep])
             e_rim.append(rim[keep])
             e_cam.append(np.full(keep.sum(), k))
             e_pts.append(pts[keep])
@@ -1070,6 +1111,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         e_cam, e_pts = np.concatenate(e_cam), np.concatenate(e_pts)
         e_normal, e_target, e_w = np.concatenate(e_normal), np.concatenate(e_target), np.concatenate(e_w)
         e_rim = np.concatenate(e_rim)
+        e_w, outline_info = outline_weights(np.concatenate(e_outline), np.concatenate(e_offset), e_w, len(edges.a))
+        info.update(outline_info)
 
         def residuals(x):
             R, t = poses(x)

@@ -15,8 +15,8 @@ from pipeline.capture import load_capture
 from pipeline.errors import CaptureError, StageError
 from stages import register
 from stages.register import (
-    Conf, DistanceGrid, Similarity, edge_offsets, fit_residuals, load_surfaces, mesh_edges, register_points,
-    rotation_angle_deg, sample_surface, shading_fit, similarity_icp, verify_fit,
+    Conf, DistanceGrid, Similarity, edge_offsets, fit_residuals, load_surfaces, mesh_edges, outline_weights,
+    register_points, rotation_angle_deg, sample_surface, shading_fit, similarity_icp, verify_fit,
 )
 
 TOL = {
@@ -126,11 +126,15 @@ def test_distance_grid_against_kdtree():
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "on this machine (open3d 0.20.0, numpy 2.4, scipy 1.17) ICP alone does not converge in its 300 "
-    "iterations and slides in yaw, which three flat cards and a sphere constrain only through the "
-    "card edges: measured 0.15-0.23 deg from a 3 deg start, 0.02-0.06 deg from the truth (0.005-0.02 "
-    "deg on the machine that set the tolerance; the same on older commits). Issue 5 stays open; the "
-    "fixture registrations refine with silhouettes after ICP and meet their targets."))
+    "ICP does not converge here and wanders in yaw (about +z, which three flat cards and a sphere "
+    "constrain only through the points near the card edges): 0.151 deg after 300 iterations, 0.236 "
+    "after 1000, 0.053 after 3000, never 'converged' (open3d 0.20, measured 2026-12-18). The "
+    "expectation is sound: the inlier points' sum of squared distances has its minimum at the truth "
+    "(0.012099 at 0, 0.012123 at 0.1 deg, 0.012212 at 0.2 deg), 0.5 % above it where ICP stops. "
+    "Likely cause (not yet tested): a point crossing a card edge switches from a point-to-plane to a "
+    "point-to-edge residual, so Gauss-Newton steps overshoot and cycle; similarity_icp has no step control (a step is taken "
+    "whether or not it lowers the cost). Issue 5 stays open; the fixture registrations refine with "
+    "edges after ICP."))
 def test_icp_recovers_a_perturbed_similarity(tmp_path):
     obj, ctx = scene(tmp_path)
     surfaces = load_surfaces(obj, (ctx,), samples=20000)
@@ -264,6 +268,30 @@ def test_edge_offsets_find_a_subpixel_step():
     offset, strength = edge_offsets(image, uv, normal, 4.0)
     assert np.abs(uv[:, 0] + offset - edge).max() < TOL["edge_px"]
     assert np.all(strength > 0)
+
+
+def test_outline_weights_drop_an_outline_locked_on_a_texture_edge():
+    # Camera 0: twelve outlines whose lines lie within 0.1 px of the pose, and one 1.2 px
+    # off (the texture block edge one row inside a card's border); camera 1: every outline
+    # about 2 px off, as before its pose has converged; contour samples (-1) in both.
+    # Reference: Tukey's biweight in closed form, scale 1.4826 * median |mean offset|.
+    rng = np.random.default_rng(21)
+    n_edges, per = 100, 20
+    means0 = np.r_[rng.uniform(-0.1, 0.1, 12), 1.2]
+    means1 = rng.choice([-1, 1], 8) * rng.uniform(1.8, 2.2, 8)
+    outline = np.concatenate([np.repeat(np.arange(13), per), np.repeat(n_edges + np.arange(8), per),
+                              np.full(30, -1)])
+    offset = np.concatenate([np.repeat(means0, per), np.repeat(means1, per), rng.normal(0, 0.5, 30)])
+    sqrt_w = rng.uniform(0.5, 1.0, len(outline))
+    new, info = outline_weights(outline, offset, sqrt_w, n_edges)
+    c = 4.685 * 1.4826 * np.median(np.abs(means0))
+    expected0 = np.repeat(np.where(np.abs(means0) < c, (1 - (means0 / c) ** 2) ** 2, 0.0), per)
+    assert np.allclose(new[: 13 * per] ** 2, sqrt_w[: 13 * per] ** 2 * expected0, rtol=1e-12)
+    assert np.all(new[12 * per: 13 * per] == 0) and np.all(new[: 12 * per] > 0)
+    # camera 1's outlines agree with each other's scale: none is singled out
+    assert np.all(new[13 * per: 21 * per] > 0.5 * sqrt_w[13 * per: 21 * per])
+    assert np.array_equal(new[-30:], sqrt_w[-30:])  # the contour is left alone
+    assert info["outlines"] == 21 and info["outlines_rejected"] == 1
 
 
 def test_mesh_edges_of_a_square():
