@@ -327,12 +327,25 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
     s, R, t = float(init.scale), np.array(init.R, dtype=np.float64), np.array(init.t, dtype=np.float64)
     c = surfaces.samples.mean(axis=0)
     tau = max_distance
-    info = {"iterations": 0, "converged": False}
-    for it in range(iterations):
+    info = {"iterations": 0, "converged": False, "step_halvings": 0}
+    h = inlier_distance
+
+    def state(s, R, t):
         x = s * points @ R.T + t
         q, n, _ = surfaces.closest(x)
         dist = np.linalg.norm(x - q, axis=-1)
         front = np.einsum("ij,ij->i", n, views @ R.T) > 0 if views is not None else np.ones(len(x), bool)
+        return x, q, n, dist, front
+
+    def cost(dist, front, ratio, tau):
+        # The Huber loss of each distance in SfM units (expressed at the current scale:
+        # `ratio` = current / trial scale), capped at the gate (a point beyond it, or on a
+        # face turned from its cameras, costs the cap).
+        d = np.where(front, np.minimum(dist * ratio, tau), tau)
+        return float(np.sum(np.where(d <= h, 0.5 * d * d, h * (d - 0.5 * h))))
+
+    x, q, n, dist, front = state(s, R, t)
+    for it in range(iterations):
         # Off a face's boundary the closest point is on an edge and the face normal misses
         # the lateral offset (points slide off a flat card for free): use the direction to
         # the closest point, which equals +-n wherever the closest point is inside a face.
@@ -347,21 +360,35 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         r = np.einsum("ij,ij->i", nk, x[keep] - q[keep])
         J = np.concatenate([np.einsum("ij,ij->i", nk, qc)[:, None], np.cross(xc, nk), nk], axis=1)
         # Huber weights on the point-to-plane residual keep the last outliers inside tau mild.
-        h = inlier_distance
         w = np.where(np.abs(r) <= h, 1.0, h / np.maximum(np.abs(r), 1e-300))
         A = J.T @ (J * w[:, None])
         A += 1e-9 * np.trace(A) / 7 * np.eye(7)
         delta = np.linalg.solve(A, -J.T @ (w * r))
-        sigma, omega, dt = delta[0], delta[1:4], delta[4:]
-        rot = Rotation.from_rotvec(omega).as_matrix()
         info["iterations"] = it + 1
-        if not 1 / max_scale_change < s * np.exp(sigma) / init.scale < max_scale_change:
+        # Step control: the linearisation holds only while no point crosses a card's edge
+        # (where its residual switches from point-to-plane to point-to-edge), so a full
+        # step can overshoot, and undamped steps then cycle without converging (yaw on flat
+        # cards wandered 0.05-0.24 deg over 300-3000 iterations). A step is taken only if
+        # it lowers the capped Huber cost at this gate; else it is halved, up to 8 times.
+        before = cost(dist, front, 1.0, tau)
+        for _ in range(9):
+            sigma, omega, dt = delta[0], delta[1:4], delta[4:]
+            rot = Rotation.from_rotvec(omega).as_matrix()
+            s1, R1, t1 = s * np.exp(sigma), rot @ R, c + np.exp(sigma) * rot @ (t - c) + dt
+            trial = state(s1, R1, t1)
+            if cost(trial[3], trial[4], s / s1, tau) <= before:
+                break
+            delta = 0.5 * delta
+            info["step_halvings"] += 1
+        else:
+            info["converged"] = True     # no step along the Gauss-Newton direction lowers the cost
+            break
+        if not 1 / max_scale_change < s1 / init.scale < max_scale_change:
             # Stop before the step that leaves the range: the last good state is returned.
             info["diverged"] = True
             break
-        t = c + np.exp(sigma) * rot @ (t - c) + dt
-        R = rot @ R
-        s = s * np.exp(sigma)
+        s, R, t = s1, R1, t1
+        x, q, n, dist, front = trial
         step = abs(sigma) + np.linalg.norm(omega) + np.linalg.norm(dt) / max(surfaces.object_size, 1e-30)
         if step < 1e-7:
             info["converged"] = True

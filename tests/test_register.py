@@ -125,16 +125,6 @@ def test_distance_grid_against_kdtree():
     assert np.abs(np.linalg.norm(off, axis=1) - ref).max() < 2 * TOL["grid_cells"] * grid.cell
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "ICP does not converge here and wanders in yaw (about +z, which three flat cards and a sphere "
-    "constrain only through the points near the card edges): 0.151 deg after 300 iterations, 0.236 "
-    "after 1000, 0.053 after 3000, never 'converged' (open3d 0.20, measured 2026-12-18). The "
-    "expectation is sound: the inlier points' sum of squared distances has its minimum at the truth "
-    "(0.012099 at 0, 0.012123 at 0.1 deg, 0.012212 at 0.2 deg), 0.5 % above it where ICP stops. "
-    "Likely cause (not yet tested): a point crossing a card edge switches from a point-to-plane to a "
-    "point-to-edge residual, so Gauss-Newton steps overshoot and cycle; similarity_icp has no step control (a step is taken "
-    "whether or not it lowers the cost). Issue 5 stays open; the fixture registrations refine with "
-    "edges after ICP."))
 def test_icp_recovers_a_perturbed_similarity(tmp_path):
     obj, ctx = scene(tmp_path)
     surfaces = load_surfaces(obj, (ctx,), samples=20000)
@@ -146,6 +136,9 @@ def test_icp_recovers_a_perturbed_similarity(tmp_path):
                        truth.t + 0.05 * surfaces.object_size)
     size = surfaces.object_size
     sim, info = similarity_icp(sfm, surfaces, start, Conf().icp_iterations, 0.01 * size, 0.1 * size, views=sfm_views)
+    # Yaw about +z is held only by the points near the three cards' edges: without step
+    # control ICP never converged here and wandered 0.05-0.24 deg (300-3000 iterations).
+    assert info["converged"], info
     assert rotation_angle_deg(sim.R, truth.R) < TOL["rotation_deg"]
     assert abs(sim.scale / truth.scale - 1) < TOL["scale_rel"]
     assert np.linalg.norm(sim.t - truth.t) / size < TOL["translation_frac"]
@@ -156,7 +149,10 @@ def test_icp_step_leaving_the_scale_range_keeps_the_last_good_state(tmp_path):
     # benchmark capture): from a coarse start at twice the scale, the first Gauss-Newton
     # step jumps the scale out of [1/1.5, 1.5] of the start. ICP used to return that
     # state, which put every point far off the surfaces; the fit of the final refinement
-    # had no inlier and an RMS over nothing (inf). Now it stops before that step.
+    # had no inlier and an RMS over nothing (inf). Now it stops before that step. (With
+    # step control that overshooting step is halved instead; a range of [1/1.1, 1.1]
+    # around a start at twice the true scale makes even a step that lowers the cost
+    # leave it, which is the branch tested.)
     obj, ctx = scene(tmp_path)
     surfaces = load_surfaces(obj, (ctx,), samples=20000)
     pts, views = sfm_points(surfaces, np.random.default_rng(6), n=200)
@@ -166,9 +162,10 @@ def test_icp_step_leaving_the_scale_range_keeps_the_last_good_state(tmp_path):
     R = Rotation.from_rotvec(np.random.default_rng(4).normal(size=3) * 0.2).as_matrix() @ truth.R
     centre = sfm[:200].mean(axis=0)
     start = Similarity(2.0 * truth.scale, R, truth.apply(centre) - 2.0 * truth.scale * R @ centre)
-    sim, info = similarity_icp(sfm, surfaces, start, 50, 0.01 * size, 0.1 * size, views=sfm_views)
+    sim, info = similarity_icp(sfm, surfaces, start, 50, 0.01 * size, 0.1 * size, max_scale_change=1.1,
+                               views=sfm_views)
     assert info.get("diverged")  # the case this test is about did happen
-    assert 1 / 1.5 < sim.scale / start.scale < 1.5
+    assert 1 / 1.1 < sim.scale / start.scale < 1.1
     before = fit_residuals(sfm, surfaces, start, 0.01 * size, 0.1 * size, sfm_views)
     after = fit_residuals(sfm, surfaces, sim, 0.01 * size, 0.1 * size, sfm_views)
     assert after["median"] <= before["median"] and np.isfinite(after["median"])
