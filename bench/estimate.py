@@ -61,7 +61,8 @@ def _pareto(rows: list[dict]) -> None:
 def stage_timing(n: int, glossy: bool) -> dict:
     """Wall time of stages.estimate.run on n synthetic samples under known lighting, model
     lambert+beckmann: a glossy sphere (MAT, rendered by the forward model: timing only), or
-    a diffuse one, the worst case of the roughness search (ks -> 0 leaves it flat)."""
+    a diffuse one, the worst case of the roughness search (ks -> 0 leaves it flat); with Gaussian
+    noise of the variances it declares."""
     from pipeline.capture import load_capture
     from pipeline.files import write_exr
     from stages import estimate
@@ -86,8 +87,12 @@ def stage_timing(n: int, glossy: bool) -> dict:
         (data / "capture.toml").write_text('[lighting]\nenvmap = "env.exr"\n[material]\nmodel = "lambert+beckmann"\n'
                                            'textured = "false"\n')
         (out / "gather").mkdir(parents=True)
+        # Noise as the variances say (shot noise, a few % at these levels): noise-free radiance would
+        # make every lobe misfit significant and no search resolved.
+        variance = np.maximum(1e-4 * rad, 1e-8)
+        noisy = rad + rng.normal(size=rad.shape) * np.sqrt(variance)
         np.savez(out / "gather" / "samples.npz", normal=normal.astype(np.float32), view=view.astype(np.float32),
-                 radiance=rad.astype(np.float32), variance=np.maximum(1e-4 * rad, 1e-8).astype(np.float32),
+                 radiance=noisy.astype(np.float32), variance=variance.astype(np.float32),
                  photo=(np.arange(n) % 8).astype(np.int32), weight=np.ones(n, np.float32),
                  uv=np.full((n, 2), np.nan, np.float32), photos=np.array([f"v{i}" for i in range(8)]))
         t0, c0 = time.perf_counter(), time.process_time()

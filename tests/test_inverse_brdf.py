@@ -10,7 +10,7 @@ from scipy.optimize import nnls
 
 from pipeline.inverse import forward, texture
 from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf, solve_linear
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, bounded_search, fit_brdf, solve_linear
 from pipeline.inverse.samples import SampleSet
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
 from pipeline.inverse.uncertainty import brdf_uncertainty, photo_jackknife
@@ -99,6 +99,38 @@ def test_known_lighting_recovery_and_outliers(sunset, truth_samples):
     fit_bad = fit_brdf(BrdfProblem(env, s_bad, np.zeros(len(s), int), 1), "lambert+beckmann")
     np.testing.assert_allclose(fit_bad.kd[0], MAT.kd, rtol=TOL["outlier_kd_rel"])
     assert np.median(fit_bad.robust[bad]) < 0.2 < np.median(np.delete(fit_bad.robust, bad))
+
+
+def test_search_stops_once_the_data_cannot_place_the_minimum():
+    # A weighted RSS over n values: a 1-sigma step changes it by one unit, so a profile that
+    # changes by 1e-4 units over the whole bracket cannot place its minimum at all.
+    n = 3000
+    calls = []
+
+    def flat(x):
+        calls.append(x)
+        return n + 1e-4 * (x - 0.3) ** 2
+
+    bounded_search(flat, -1.0, 1.0, 1e-4, n, 0.01)
+    assert len(calls) <= 4, calls
+    # A sharply determined minimum (curvature 1e6 units) is still located to xatol, as Brent alone does.
+    x, v = bounded_search(lambda x: n + 1e6 * (x - 0.3) ** 2, -1.0, 1.0, 1e-4, n, 0.01)
+    assert abs(x - 0.3) < 2e-4 and v < n + 1.0
+
+
+def test_a_lobe_on_a_matte_object_is_not_refined(sunset, truth_samples):
+    samples, truth = truth_samples
+    env = forward.Environment.from_latlong(sunset)
+    matte = Material(kd=MAT.kd, ks=(0.0, 0.0, 0.0), roughness=0.15, ior=1.6)
+    m_samples, m_truth = synthetic_samples(sunset, matte, SyntheticScene(n_samples=1800, map_height=MAP_H,
+                                                                         noise=0.01, seed=11))
+    fit = fit_brdf(BrdfProblem(env, noisy(m_samples, m_truth, 3), np.zeros(len(m_samples), int), 1),
+                   "lambert+beckmann")
+    assert not fit.lobe_determined
+    np.testing.assert_allclose(fit.kd[0], MAT.kd, rtol=TOL["kd_rel"])
+    # The glossy sphere's lobe, 8 % of the albedo, is determined and refined.
+    glossy = fit_brdf(BrdfProblem(env, noisy(samples, truth, 3), np.zeros(len(samples), int), 1), "lambert+beckmann")
+    assert glossy.lobe_determined and glossy.evaluations > fit.evaluations
 
 
 def test_standard_errors_match_repeat_spread(sunset, truth_samples):

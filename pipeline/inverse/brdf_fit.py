@@ -54,6 +54,19 @@ class BrdfFitConf:
     refine_halfwidth: float = 0.15
     """Half-width in log(roughness) of the full model's search around the coarse minimum
     (covers the coarse quadrature's bias, measured within 8 %); re-centred once at an edge."""
+    resolution_chi2: float = 0.01
+    """A roughness search stops once the best roughness's evaluated neighbours on both sides
+    are within this many reduced-chi^2 units of it: the data then cannot place the minimum
+    better (a 1-sigma step changes the weighted RSS by one unit, so the best point is within
+    about sqrt(0.01) = 0.1 standard error of the minimum). It ends a flat search (ks -> 0: a
+    matte object fitted with a lobe) after a few evaluations, where the xtol alone took ~80
+    lobe evaluations; a well-determined roughness reaches `roughness_xtol` first."""
+    lobe_min_t: float = 2.0
+    """A lobe whose ks is under this many standard errors in every channel at the coarse
+    minimum (lobe_t_statistic) is not refined: its roughness is undetermined (stage estimate
+    flags it, as its ks misses the identifiability bound by far), and refining only chases the
+    noise (a matte sphere fitted with a lobe: 44 lobe evaluations, most crawling to the
+    roughness bound, against 7 once this holds)."""
 
 
 @dataclass
@@ -76,6 +89,9 @@ class BrdfFit:
     """(roughness, ior, rss) of every outer evaluation."""
     weights: np.ndarray | None = None
     """(N, 3) the fit weights it ended with (BrdfProblem.w0: noise-model weights at its prediction)."""
+    lobe_determined: bool = True
+    """False when the lobe's ks was under BrdfFitConf.lobe_min_t standard errors at the coarse
+    minimum, so the roughness was not refined (it is undetermined)."""
 
 
 def solve_linear(e: np.ndarray, s: np.ndarray | None, b: np.ndarray, w: np.ndarray,
@@ -175,6 +191,72 @@ class BrdfProblem:
         return b
 
 
+def lobe_t_statistic(problem: "BrdfProblem", alpha: float, ior: float, robust: np.ndarray) -> np.ndarray:
+    """(3,) ks_c over its standard error at (alpha, ior): the Schur complement of the per-texel
+    albedos in the normal equations, the noise scale from the reduced chi^2 (0 where ks is 0)."""
+    w = problem.w0 * robust[:, None]
+    kd, ks, rss, s = problem.solve(alpha, ior, robust)
+    ep = problem.e / math.pi
+    t = problem.n_texels
+    used = 0
+    z = np.zeros(3)
+    for c in range(3):
+        wc = w[:, c]
+        a_t = np.bincount(problem.texel, wc * ep[:, c] ** 2, t)
+        c_t = np.bincount(problem.texel, wc * ep[:, c] * s[:, c], t)
+        den = np.sum(wc * s[:, c] ** 2) - np.sum(np.where(a_t > 0, c_t ** 2 / np.where(a_t > 0, a_t, 1.0), 0.0))
+        used += int(np.sum(a_t > 0))
+        z[c] = den
+    red = rss / max(3 * len(problem.samples) - used - 5, 1)
+    good = (z > 0) & (red > 0)
+    return np.where(good, ks / np.sqrt(np.where(good, red / np.where(good, z, 1.0), 1.0)), 0.0)
+
+
+class _Located(Exception):
+    """Raised by a search's objective once the data cannot place the minimum better."""
+
+    def __init__(self, x: float):
+        super().__init__(x)
+        self.x = x
+
+
+def resolved_minimum(points: list[tuple[float, float]], ftol: float) -> float | None:
+    """x of the best of the evaluated (x, f) points when its nearest evaluated neighbours on
+    both sides are within ftol of it (the minimum is located to the data's resolution), else None."""
+    pts = sorted(points)
+    i = min(range(len(pts)), key=lambda j: pts[j][1])
+    if 0 < i < len(pts) - 1 and pts[i - 1][1] - pts[i][1] < ftol and pts[i + 1][1] - pts[i][1] < ftol:
+        return pts[i][0]
+    return None
+
+
+def bounded_search(fun, a: float, b: float, xatol: float, n_values: int, resolution_chi2: float,
+                   known: list[tuple[float, float]] = ()) -> tuple[float, float]:
+    """Bounded Brent minimum (x, fun(x)) of fun on [a, b] to xatol, stopped early once
+    resolved_minimum holds at resolution_chi2 reduced-chi^2 units (fun: a weighted RSS over
+    n_values values) over the evaluated points and the `known` (x, fun(x)) ones."""
+    points = [(float(x), float(v)) for x, v in known]
+
+    def check() -> None:
+        if points:
+            x_best = resolved_minimum(points, resolution_chi2 * min(p[1] for p in points) / max(n_values, 1))
+            if x_best is not None:
+                raise _Located(x_best)
+
+    def watched(x: float) -> float:
+        v = float(fun(x))
+        points.append((float(x), v))
+        check()
+        return v
+
+    try:
+        check()
+        res = minimize_scalar(watched, bounds=(a, b), method="bounded", options={"xatol": xatol})
+    except _Located as done:
+        return done.x, dict(points)[done.x]
+    return float(res.x), float(res.fun)
+
+
 def best_ior(problem: BrdfProblem, alpha: float, robust: np.ndarray, conf: BrdfFitConf) -> tuple[float, float]:
     res = minimize_scalar(lambda mu: problem.solve(alpha, mu, robust)[2], bounds=(conf.ior_min, conf.ior_max),
                           method="bounded", options={"xatol": 2e-3})
@@ -224,22 +306,26 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
 
     outer = make_outer(problem, lambda: robust)
 
-    def search(fun, a_lo: float, a_hi: float, grid: int, xatol: float) -> float:
+    def search(fun, a_lo: float, a_hi: float, grid: int, xatol: float, n_values: int) -> float:
         xs = np.linspace(a_lo, a_hi, grid)
         vals = [fun(x) for x in xs]
         i = int(np.argmin(vals))
         lo_i, hi_i = xs[max(i - 1, 0)], xs[min(i + 1, grid - 1)]
         if hi_i - lo_i < 1e-9:
             return float(xs[i])
-        res = minimize_scalar(fun, bounds=(lo_i, hi_i), method="bounded", options={"xatol": xatol})
-        return float(res.x) if res.fun <= vals[i] else float(xs[i])
+        x, v = bounded_search(fun, lo_i, hi_i, xatol, n_values, conf.resolution_chi2, list(zip(xs, vals)))
+        return x if v <= vals[i] else float(xs[i])
+
+    def lobe_determined(log_alpha: float) -> bool:
+        alpha = math.exp(log_alpha)
+        mu, _ = best_ior(problem, alpha, robust, conf)
+        return bool(np.any(lobe_t_statistic(problem, alpha, mu, robust) > conf.lobe_min_t))
 
     def refine(centre: float, half: float) -> float:
         # Bounded Brent on the full model; once re-centred if the minimum sits at an inner edge.
         for _ in range(2):
             a, b = max(lo, centre - half), min(hi, centre + half)
-            res = minimize_scalar(outer, bounds=(a, b), method="bounded", options={"xatol": conf.roughness_xtol})
-            x = float(res.x)
+            x, _ = bounded_search(outer, a, b, conf.roughness_xtol, 3 * n, conf.resolution_chi2)
             at_edge = (x - a < 2 * conf.roughness_xtol and a > lo) or (b - x < 2 * conf.roughness_xtol and b < hi)
             centre = x
             if not at_edge:
@@ -253,12 +339,18 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
                              dataclasses.replace(problem.fconf, lobe_radial=conf.coarse_lobe[0],
                                                  lobe_azimuth=conf.coarse_lobe[1]))
         ones = np.ones(len(idx))
-        log_alpha = search(make_outer(coarse, lambda: ones), lo, hi, conf.roughness_grid, 0.02)
-        log_alpha = refine(log_alpha, conf.refine_halfwidth)
+        log_alpha = search(make_outer(coarse, lambda: ones), lo, hi, conf.roughness_grid, 0.02, 3 * len(idx))
+        determined = lobe_determined(log_alpha)
+        if determined:
+            log_alpha = refine(log_alpha, conf.refine_halfwidth)
     elif start is None:
-        log_alpha = search(outer, lo, hi, conf.roughness_grid, conf.roughness_xtol)
+        log_alpha = search(outer, lo, hi, conf.roughness_grid, conf.roughness_xtol, 3 * n)
+        determined = True
     else:
-        log_alpha = refine(math.log(start[0]), 0.4)
+        log_alpha = math.log(start[0])
+        determined = lobe_determined(log_alpha)
+        if determined:
+            log_alpha = refine(log_alpha, 0.4)
     for it in range(conf.irls_iterations):
         alpha = math.exp(log_alpha)
         mu, _ = best_ior(problem, alpha, robust, conf)
@@ -268,9 +360,10 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
         resid = problem.samples.radiance - pred
         robust = robust_weights(resid, problem.w0, conf.robust_k)
         # Reweighting at a fixed roughness reuses its cached lobe terms; only the last pass re-searches it.
-        if it == conf.irls_iterations - 1:
+        if it == conf.irls_iterations - 1 and determined:
             log_alpha = refine(log_alpha, 0.05)
     alpha = math.exp(log_alpha)
     mu, _ = best_ior(problem, alpha, robust, conf)
     kd, ks, rss, _ = problem.solve(alpha, mu, robust)
-    return BrdfFit("lambert+beckmann", kd, ks, alpha, mu, rss, robust, len(history), history, problem.w0)
+    return BrdfFit("lambert+beckmann", kd, ks, alpha, mu, rss, robust, len(history), history, problem.w0,
+                   determined)
