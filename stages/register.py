@@ -319,6 +319,9 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
     iteration (info["diverged"]): the scale hypotheses cover that range already. With
     `views` (N, 3), the directions from each point towards its cameras, a point whose
     closest face turns its back to them is left out: it cannot lie on that face.
+    A step is taken only if it lowers the Huber cost capped at the gate (else it is
+    halved; when no halving lowers it, info["converged"]): points crossing a card's edge
+    change residual type, and undamped steps cycled there without converging.
     The linearised residual of the update x' = c + e^sigma Rot(omega)(x - c) + dt about
     the target centroid c is [n.(x - q) + sigma n.(q - c) + omega.((x - c) x n) + n.dt] / s.
     """
