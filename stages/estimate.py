@@ -8,7 +8,9 @@ Which inverse problem is solved follows from the capture:
   from the fit without it; BIC, pipeline.inverse.select, with fewer than 3 photos);
   error bars: the larger of Gauss-Newton and jackknife (photos, surface regions),
   plus a dense-quadrature check and the roughness profile (see quadrature_systematic,
-  roughness_profile_spread), and a radiometric floor on kd and ks;
+  roughness_profile_spread), and a radiometric floor on kd and ks; a chosen texture's
+  texels are then solved again from more of the gathered samples with the specular
+  parameters held, at the kd.exr resolution held-out photos choose (`_texture_pass`);
 - unknown lighting: the Lambertian fit of the albedo and the lighting (even orders to
   `diffuse_order`, orders <= 2 reported; pipeline.inverse.lighting_fit) against the
   factorization with a Beckmann lobe (pipeline.inverse.factorize: the roughness profile
@@ -46,7 +48,7 @@ from pipeline.inverse.samples import NoiseModel
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
 from pipeline.inverse.samples import load_samples, stratified_subset
-from pipeline.inverse.uncertainty import brdf_uncertainty
+from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
 from pipeline.stage import StageResult, fingerprint, log, up_to_date, write_record
@@ -64,9 +66,21 @@ class Conf:
     sh_order: int = 8
     """Order of the SH coefficients written to lighting.json for known lighting."""
     texture_size: int = 32
-    """Texels per side of kd.exr for textured objects."""
+    """Texels per side of the joint fit's albedo grid for textured objects (and of kd.exr when
+    fewer than 3 photos leave no held-out choice)."""
+    texture_sizes: tuple[int, ...] = (8, 16, 32, 64)
+    """kd.exr resolutions the texture pass chooses among by held-out photos: finer resolves more
+    of the texture, coarser averages more samples per texel."""
     min_texel_samples: int = 3
     """Texels with fewer samples take the mean albedo."""
+    texture_samples_per_texel: int = 64
+    """After the joint fit (on max_fit_samples, ~8 per texel), each texel's albedo is solved again
+    with the specular parameters held, from up to this many of all the gathered samples on it
+    (texture.texel_albedos), at a cost bounded by the texels (<= 65 k samples at 32 x 32).
+    fixtures/textured (truth poses): median per-texel kd error 1.49 % without the pass, 1.32 % at
+    64, 1.22 % at 128, 1.18 % with all 135 k samples; the error falls as 1/sqrt(samples) per texel
+    (3.2 % under 50 samples, 0.6 % over 200) because the texture's detail inside a texel acts as
+    noise (reduced chi^2 ~58), so 64 keeps the pass's cost bounded for 2 M-sample captures."""
     diffuse_order: int = 8
     """Highest SH order of the Lambertian unknown-lighting fit (l <= 1 and even l; only
     orders <= 2 are reported: the higher ones keep a sun's irradiance from biasing kd and
@@ -271,8 +285,10 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     integrated exactly: -4.6 %, -1.3 % with 160). The check runs without robust
     reweighting, so the difference holds the quadrature error, the robust weights' effect
     and the subsample's noise (conservative); it is returned per parameter and added in
-    quadrature to the statistical standard errors; None for lambert."""
-    if fit.model == "lambert" or conf.check_lobe is None:
+    quadrature to the statistical standard errors; None for lambert, and for a lobe the
+    fit found undetermined (BrdfFit.lobe_determined: its roughness is flagged, and the
+    check would only measure the noise it was fitted to)."""
+    if fit.model == "lambert" or conf.check_lobe is None or not fit.lobe_determined:
         return None
     fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])
     idx = np.arange(0, len(problem.samples), max(1, len(problem.samples) // max(conf.check_samples, 1)))
@@ -294,7 +310,8 @@ def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float)
     which a broad, weak lobe trading against the albedo breaks (fixtures/low_snr)."""
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
-    kd0 = (fit.kd * w[:, None]).sum(0)
+    # The profile's own albedo at the fit (fit.kd may come from a later texture pass).
+    kd0 = (problem.solve(fit.roughness, fit.ior, fit.robust)[0] * w[:, None]).sum(0)
     dkd, dks = np.zeros(3), np.zeros(3)
     for sign in (-1.0, 1.0):
         alpha = float(np.clip(fit.roughness * math.exp(sign * a_se / fit.roughness),
@@ -306,10 +323,46 @@ def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float)
     return dkd, dks
 
 
+def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: BrdfProblem, fit, unc):
+    """The texels' albedos again from up to conf.texture_samples_per_texel of all samples each
+    (per texel of the joint fit's grid), with the joint fit's specular parameters held
+    (texture.texel_albedos), at each resolution of conf.texture_sizes; the one whose per-texel
+    albedos predict held-out photos best (texture.held_out_rss, common weights) is kept.
+    Returns the fit and the uncertainty with its kd and kd_se, the texels' sample counts, the
+    chosen size and the evidence."""
+    texel_base = texture.texel_index(samples_all.uv, conf.texture_size)
+    idx = texture.per_texel_subset(texel_base, conf.texture_samples_per_texel, conf.seed)
+    tex_samples = samples_all.subset(idx)
+    tex_problem = BrdfProblem(env, tex_samples, texel_base[idx], problem.n_texels, conf.forward, problem.noise)
+    cov = unc.shared_cov if unc.jackknife_cov is None else combine_larger([unc.shared_cov, unc.jackknife_cov])
+    base = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k)
+    weights = base[3]
+    ep = tex_problem.e / math.pi
+    target = tex_samples.radiance - (fit.ks * tex_problem.specular(fit.roughness, fit.ior)
+                                     if fit.model != "lambert" and np.any(fit.ks > 0) else 0.0)
+    results, held_out = {}, {}
+    for size in sorted(set(conf.texture_sizes) | {conf.texture_size}):
+        texel = texture.texel_index(tex_samples.uv, size)
+        results[size] = base if size == conf.texture_size else texture.texel_albedos(
+            tex_problem, fit, cov, conf.fit.robust_k, texel, size * size)
+        held_out[size] = texture.held_out_rss(ep, target, weights, texel, tex_samples.photo, size * size)
+    size = min(held_out, key=held_out.get) if len(np.unique(tex_samples.photo)) >= 3 else conf.texture_size
+    kd, kd_se, counts, _ = results[size]
+    evidence = {"criterion": "held-out photos: each sample predicted by its texel's albedo fitted without "
+                             "its photo (specular parameters held), weighted RSS with common weights",
+                "chosen_size": size, "held_out_rss": {str(k): v for k, v in held_out.items()},
+                "samples": len(tex_samples)}
+    return dataclasses.replace(fit, kd=kd), dataclasses.replace(unc, kd_se=kd_se), counts, size, evidence
+
+
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
-                   systematic: dict | None = None, normal_step: float | None = None) -> dict:
+                   systematic: dict | None = None, normal_step: float | None = None,
+                   counts: np.ndarray | None = None) -> dict:
+    """material.json's record; `counts` (T,): the texels' sample counts behind fit.kd (default:
+    the problem's own)."""
     model, tex = key
-    counts = np.bincount(problem.texel, minlength=problem.n_texels)
+    if counts is None:
+        counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
     kd_mean = (fit.kd * w[:, None]).sum(0)
     # Texels without samples have no standard error (NaN) and no weight in the mean.
@@ -593,16 +646,23 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         t0 = time.perf_counter()
         systematic = quadrature_systematic(conf, problem, fit)
         timings["quadrature_check"] = time.perf_counter() - t0
+        texel_counts = None
+        if key[1]:
+            t0 = time.perf_counter()
+            fit, unc, texel_counts, tex_size, info["texture_resolution"] = _texture_pass(
+                conf, env, samples_all, problem, fit, unc)
+            timings["texture_pass"] = time.perf_counter() - t0
         material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True,
-                                  systematic=systematic, normal_step=pixel_normal_step(out_dir / "gather" / "maps"))
+                                  systematic=systematic, normal_step=pixel_normal_step(out_dir / "gather" / "maps"),
+                                  counts=texel_counts)
         if systematic is not None:
             info["quadrature_systematic"] = {k: np.asarray(v).tolist() for k, v in systematic.items()}
         if key[1]:
-            counts = np.bincount(problem.texel, minlength=problem.n_texels)
-            kd_image, filled = texture.texture_image(fit.kd, counts, conf.texture_size, conf.min_texel_samples,
+            counts = texel_counts
+            kd_image, filled = texture.texture_image(fit.kd, counts, tex_size, conf.min_texel_samples,
                                                      unc.kd_se, conf.max_rel_se)
             if filled:
-                warnings.append(f"kd.exr: {filled} of {conf.texture_size ** 2} texels had fewer than "
+                warnings.append(f"kd.exr: {filled} of {tex_size ** 2} texels had fewer than "
                                 f"{conf.min_texel_samples} samples or a relative standard error above "
                                 f"{conf.max_rel_se:g}, and hold the mean albedo (alpha 0 there)")
             write_exr(out_dir / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))

@@ -176,6 +176,67 @@ def test_textured_albedo(sunset):
     assert np.array_equal(image[..., 3].ravel() > 0, counts >= 20)
 
 
+def test_held_out_rss_is_exact_leave_one_photo_out():
+    rng = np.random.default_rng(3)
+    n, t, p = 300, 5, 4
+    ep = rng.uniform(0.2, 1.0, (n, 3))
+    y = rng.uniform(0.0, 0.5, (n, 3))
+    w = rng.uniform(0.5, 2.0, (n, 3))
+    texel = rng.integers(0, t, n)
+    photo = rng.integers(0, p, n)
+    texel[photo == 3] = 4  # texel 4 is seen by photo 3 alone: predicted by the mean albedo without photo 3
+    texel[(texel == 4) & (photo != 3)] = 0
+    want = 0.0
+    for q in range(p):
+        out, held = photo != q, photo == q
+        for c in range(3):
+            mean = np.sum(w[out, c] * ep[out, c] * y[out, c]) / np.sum(w[out, c] * ep[out, c] ** 2)
+            for k in range(t):
+                sel_fit, sel_pred = out & (texel == k), held & (texel == k)
+                a = np.sum(w[sel_fit, c] * ep[sel_fit, c] ** 2)
+                kd = max(np.sum(w[sel_fit, c] * ep[sel_fit, c] * y[sel_fit, c]) / a, 0.0) if a > 0 else mean
+                want += np.sum(w[sel_pred, c] * (y[sel_pred, c] - kd * ep[sel_pred, c]) ** 2)
+    assert texture.held_out_rss(ep, y, w, texel, photo, t) == pytest.approx(want, rel=1e-10)
+
+
+def test_per_texel_subset_caps_every_texel():
+    texel = np.repeat(np.arange(-1, 6), [7, 1, 50, 3, 200, 0, 9])
+    idx = texture.per_texel_subset(texel, 8, seed=1)
+    counts = np.bincount(texel[idx] + 1, minlength=7)
+    assert counts.tolist() == [0, 1, 8, 3, 8, 0, 8] and np.all(np.diff(idx) > 0)
+
+
+def test_texture_resolution_chosen_by_held_out_photos(sunset):
+    # A 4 x 4 checker: 2 x 2 texels cannot represent it, 8 x 8 and 16 x 16 can but average
+    # fewer samples each, so held-out photos must prefer 4 x 4; its texels then match the
+    # checker, and their standard errors cover the errors.
+    def checker(uv):
+        on = ((np.floor(uv[:, 0] * 4) + np.floor(uv[:, 1] * 4)) % 2)[:, None]
+        return np.where(on > 0, np.array([0.7, 0.5, 0.3]), np.array([0.2, 0.3, 0.4]))
+
+    mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.06, 0.06, 0.06), roughness=0.2, ior=1.5)
+    s, truth = synthetic_samples(sunset, mat, SyntheticScene(n_samples=3000, n_photos=8, map_height=MAP_H,
+                                                             noise=0.03, seed=6), texture=checker)
+    s = noisy(s, truth, 7, noise=0.03)
+    env = forward.Environment.from_latlong(sunset)
+    problem = BrdfProblem(env, s, texture.texel_index(s.uv, 4), 16)
+    fit = fit_brdf(problem, "lambert+beckmann")
+    ep = problem.e / math.pi
+    target = s.radiance - fit.ks * problem.specular(fit.roughness, fit.ior)
+    _, _, _, weights = texture.texel_albedos(problem, fit, None, 2.385)
+    held = {size: texture.held_out_rss(ep, target, weights, texture.texel_index(s.uv, size), s.photo, size * size)
+            for size in (2, 4, 8, 16)}
+    assert min(held, key=held.get) == 4, held
+    kd, kd_se, counts, _ = texture.texel_albedos(problem, fit, None, 2.385)
+    centres = np.stack(np.meshgrid((np.arange(4) + 0.5) / 4, 1 - (np.arange(4) + 0.5) / 4), -1)
+    want = checker(centres.reshape(-1, 2))
+    seen = counts >= 20
+    assert seen.sum() >= 8
+    z = np.abs(kd[seen] - want[seen]) / kd_se[seen]
+    # 3 sigma for ~50 values, ks held at its fitted value (its error is not in kd_se without shared_cov).
+    assert np.all(z < 4.0), z.max()
+
+
 def test_photo_jackknife_exact_for_linear_and_catches_photo_gains(sunset):
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.0, 0.0, 0.0), model="lambert")
     scene = SyntheticScene(n_samples=1200, n_photos=12, map_height=MAP_H, noise=0.01, seed=5)
