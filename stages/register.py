@@ -950,6 +950,15 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
     to fine, see the loop). Intrinsics stay fixed. Returns the new
     camera and the RMS offset (px) and sample counts before and after.
 
+    Outlines are fitted as lines (`edge_weights`) while the pose moves; once a fine step
+    moves the edges by less than fine_px / 2 (RMS), every sample keeps its own offset,
+    Tukey-weighted. The line fit pulls a whole outline in from afar, but near the pose it
+    extends a texture edge found on part of an outline (a card's border row that blends
+    into the floor, the block edge 1.5 px inside) to the whole outline with full weight:
+    at the truth poses of fixtures/captures/default the Tukey cost of the per-sample
+    offsets is lowest at the truth (views v03, v09 and, on the re-rendered ring, v11),
+    while the line-target fit converged 0.11-0.35 deg away from it.
+
     The object's contour gets one nuisance parameter per solve, a shift of the whole
     silhouette along its outward normal (`contour_sign`): at grazing angles a glossy
     rim mirrors its background, and the visible step sits a fraction of a pixel inside
@@ -958,6 +967,7 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
 
     R, t = camera.rotation.copy(), camera.translation.copy()
     info = {}
+    settled = False
     for it in range(iterations):
         cam = Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist())
         pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=radius_px + 2)
@@ -976,7 +986,8 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         radius = radius_px * (1 - it / max(iterations, 1)) if coarse else 2.0
         c = radius if coarse else fine_px
         offset, strength = edge_offsets(image, uv, normal, max(radius, 2.0), nearest=not coarse)
-        r, w = edge_weights(offset, strength, group, np.einsum("ij,ij->i", uv, tangent), c)
+        r, w = edge_weights(offset, strength, group if (coarse or not settled) else np.full_like(group, -1),
+                            np.einsum("ij,ij->i", uv, tangent), c)
         rim = contour_sign(cam, pts, outward, uv, normal)
         rms = float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-12)))
         contour = group < 0
@@ -1003,6 +1014,9 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         A += 1e-9 * np.trace(A) / 7 * np.eye(7)
         delta = np.linalg.solve(A, J.T @ (w * r))
         info["rim_bias_px"] = float(delta[6])
+        # Once a fine step moves the edges by less than half the Tukey constant, each
+        # sample keeps its own offset (no line fit; see refine_camera_to_edges' docstring).
+        settled = settled or (not coarse and float(np.sqrt(np.mean((J[:, :6] @ delta[:6]) ** 2))) < 0.5 * fine_px)
         delta = delta[:6]
         rot = Rotation.from_rotvec(delta[:3]).as_matrix()
         R, t = rot @ R, rot @ t + delta[3:]
@@ -1074,7 +1088,13 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
     The intrinsics are observable here, unlike in COLMAP's self-calibration: the mesh
     fixes the scene's 3-D shape, so a principal point offset cannot be traded for a
     turn of every camera with the structure moved to match (the near-degeneracy of an
-    orbit around an object), and the straight card outlines pin the radial distortion."""
+    orbit around an object), and the straight card outlines pin the radial distortion.
+
+    As in `refine_camera_to_edges`, outlines are fitted as lines until a round moves every
+    camera's edges by less than fine_px / 2 (RMS), then each sample keeps its own offset;
+    except while the intrinsics are refined, where the line targets stay (measured on the
+    textured case re-rendered with an irregular ring: per-sample targets let cy run 4 px
+    off, line targets keep it within 0.7 px)."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
     from scipy.spatial.transform import Rotation
@@ -1095,6 +1115,7 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
     x[6 * n_cam: 6 * n_cam + 3 * len(X0)] = X0.ravel()
     x[n_fixed:] = params0[:n_par]
     info = {"rounds": 0}
+    settled = False
 
     def intrinsics(x):
         return x[n_fixed:] if n_par else params0
@@ -1127,7 +1148,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
             tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
             normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
             offset, strength = edge_offsets(images[k], uv, normal, 2.0, nearest=True)
-            offset, w = edge_weights(offset, strength, group, np.einsum("ij,ij->i", uv, tangent), fine_px)
+            offset, w = edge_weights(offset, strength, group if not settled else np.full_like(group, -1),
+                                     np.einsum("ij,ij->i", uv, tangent), fine_px)
             rim = contour_sign(cam, pts, outward, uv, normal)
             keep = w > 0
             e_outline.append(np.where(group[keep] >= 0, group[keep] + k * len(edges.a), -1))
@@ -1170,6 +1192,19 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         r_start = residuals(x)
         sol = least_squares(residuals, x, jac_sparsity=sparsity, method="trf", loss="huber", f_scale=2.0,
                             x_scale="jac", max_nfev=30)
+        R_new, t_new = poses(sol.x)
+        moved = project(model, intrinsics(sol.x), np.einsum("nij,nj->ni", R_new[e_cam], e_pts) + t_new[e_cam]) - \
+            project(model, intrinsics(x), np.einsum("nij,nj->ni", R[e_cam], e_pts) + t[e_cam])
+        moved = np.linalg.norm(moved, axis=-1)
+        worst = max(float(np.sqrt(np.mean(moved[e_cam == k] ** 2))) for k in np.unique(e_cam))
+        # Per-sample targets from the round after every camera's edges moved less than
+        # fine_px / 2 (see refine_camera_to_edges), but not while the shared intrinsics are
+        # refined: on the textured case
+        # (self-calibrated), per-sample targets let the principal point run off (cy 121.3
+        # px against the truth's 117.0; with line targets 117.7).
+        settled = settled or (worst < 0.5 * fine_px and not n_par)
+        if settled and "settled_round" not in info:
+            info["settled_round"] = rnd + 1
         x = sol.x
         re = sol.fun[:n_e] * edge_sigma_px / np.maximum(e_w, 1e-12)
         info.update(rounds=rnd + 1, edge_samples=int(n_e), feature_observations=int(n_o),
