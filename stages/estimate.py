@@ -131,6 +131,11 @@ class Conf:
     """Samples (every k-th of the fit's) of the dense-quadrature check."""
     render_lobe: tuple[int, int] = (4, 6)
     """Lobe nodes (radial, azimuth) for the re-renders (cheaper than the fit's)."""
+    render_max_pixels: int = 1_000_000
+    """A view larger than this is re-rendered on every s-th pixel in rows and columns (s the
+    smallest making it fit), each value held over its s x s block in the full-size EXR: the
+    report shows views at most 360 px wide, and a 6 MP view rendered pixel by pixel took
+    longer than its fit (bench stages --full)."""
     forward: forward.ForwardConf = field(default_factory=forward.ForwardConf)
     """Resolution of the forward model used by the fit."""
     fit: BrdfFitConf = field(default_factory=BrdfFitConf)
@@ -571,7 +576,10 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
         normal = np.asarray(m["normal"], dtype=np.float64)
         h, w = normal.shape[:2]
         mask = np.asarray(m["object"] if "object" in m.files else m["hit"], bool) & np.all(np.isfinite(normal), -1)
-        idx = np.nonzero(mask.ravel())[0]
+        stride = max(1, math.ceil(math.sqrt(h * w / max(conf.render_max_pixels, 1))))
+        block = np.zeros((h, w), bool)
+        block[::stride, ::stride] = True
+        idx = np.nonzero((mask & block).ravel())[0]
         img = np.zeros((h * w, 3), np.float32)
         if len(idx):
             n = normal.reshape(-1, 3)[idx]
@@ -588,8 +596,13 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
             else:
                 b = forward.render(renv, n, v, kdp, ks, material["roughness"], material["ior"], rconf, vis)
             img[idx] = np.where(good[:, None], b, 0.0)
+        img = img.reshape(h, w, 3)
+        if stride > 1:
+            # Each rendered pixel over its block, on the object only (a block whose corner pixel
+            # is off the object stays 0: an edge band under `stride` pixels wide).
+            img = np.repeat(np.repeat(img[::stride, ::stride], stride, 0), stride, 1)[:h, :w] * mask[..., None]
         out = out_dir / "estimate" / "render" / f"{path.stem}.exr"
-        write_exr(out, img.reshape(h, w, 3))
+        write_exr(out, np.ascontiguousarray(img, dtype=np.float32))
         outputs[f"render/{path.stem}"] = str(out.relative_to(out_dir))
     if unoccluded:
         warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(unoccluded)} "

@@ -708,6 +708,15 @@ def test_rerender_uses_the_per_pixel_visibility_of_the_maps(tmp_path):
     np.testing.assert_allclose(read_exr(out / "estimate" / "render" / f"{name}.exr")[0][obj], unoccluded,
                                rtol=TOL["render_float32"], atol=1e-6 * unoccluded.max())
 
+    # A view over render_max_pixels is rendered on every 2nd pixel, each value held over its
+    # 2 x 2 block on the object (the report shows views shrunk; 6 MP views took minutes each).
+    full = read_exr(out / "estimate" / "render" / f"{name}.exr")[0]
+    estimate._render_views(dataclasses.replace(econf, render_max_pixels=-(-h * w // 4)), out, env, material,
+                           None, [])
+    coarse = read_exr(out / "estimate" / "render" / f"{name}.exr")[0]
+    np.testing.assert_array_equal(coarse[::2, ::2], full[::2, ::2] * obj[::2, ::2, None])
+    np.testing.assert_array_equal(coarse, np.repeat(np.repeat(coarse[::2, ::2], 2, 0), 2, 1)[:h, :w] * obj[..., None])
+
 
 def test_visibility_anchors_match_a_slow_loop():
     """visibility_anchors vs a per-pixel loop, on a random blob mask, strides 1 to 3."""
