@@ -44,8 +44,9 @@ KNOWN_FAILURES = {
     # 10/10, but (measured 2026-12-18, register at c97664f) at 0.145 deg median / 0.32
     # max, centre 0.80 % of the size, for azimuths (0, 40, 110, 165, 250, 300), and
     # 0.32 / 0.58 deg, centre 2.0 %, for (0, 52, 98, 163, 221, 290) with unequal sizes:
-    # the joint adjustment leaves the self-calibrated principal point 0.5-1.5 px off (truth
-    # 156.0, 117.0 px; COLMAP holds it at the centre, 160, 120). The default case on those
+    # the joint adjustment leaves the self-calibrated principal point 0.5-2.3 px off (truth
+    # 156.0, 117.0 px; COLMAP holds it at the centre, 160, 120), and on the second ring the
+    # focal length 3 px (0.9 %) short, which the centres absorb. The default case on those
     # rings: 0.077 / 0.157 and 0.082 / 0.150 deg.
     "textured": "ambiguous registration: symmetric marker ring, texture unknown",
 }
