@@ -453,6 +453,27 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     return out
 
 
+def _gauge_level_se(conf: Conf, material: dict, l00_rel_se: np.ndarray | None, warnings: list[str]) -> None:
+    """Under unknown lighting the gauge fixes the lighting's level (L00), so the level's uncertainty
+    (its relative SE from the lighting fit, the other coefficients free) moves into kd and ks,
+    which scale with it: each standard error becomes at least value x that relative SE. The fit's
+    own SEs hold the lighting fixed (bench calibration, 8 fresh-noise repeats: kd's 1.55-1.9x
+    narrower than the spread). Not added in quadrature: both measure the same diffuse level."""
+    if l00_rel_se is None:
+        return
+    unc, ident = material["uncertainty"], material["identifiable"]
+    for name in ("kd", "ks"):
+        if unc.get(name) is None:
+            continue
+        value = np.asarray(material[name], dtype=np.float64)
+        se = np.maximum(np.asarray(unc[name], dtype=np.float64), value * l00_rel_se)
+        unc[name] = se.tolist()
+        if ident.get(name) and not np.all(se <= conf.max_rel_se * np.maximum(value, 1e-12)):
+            ident[name] = False
+            warnings.append(f"{name} is poorly determined under unknown lighting (standard errors "
+                            f"{np.round(se, 4).tolist()} for {np.round(value, 4).tolist()}, the lighting's level included)")
+
+
 def _texture_confounded(material: dict, lighting: dict, warnings: list[str]) -> None:
     """A texture asked for under unknown lighting: B = kd(x)/pi E(n(x)) + S, and for any smooth
     E' the texture kd' = kd E / E' gives the same diffuse radiance, so neither the texture nor
@@ -521,10 +542,12 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
         return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
     fit, light = fac.brdf, fac.lighting
     unc = brdf_uncertainty(fac.problem, fit)
-    cond_warn = ("standard errors of kd, ks, roughness and ior are conditional on the recovered lighting "
-                 "(the lighting's own uncertainty is in lighting.json sh_se)")
+    cond_warn = ("standard errors of roughness and ior are conditional on the recovered lighting, those of kd "
+                 "and ks include the lighting's overall level (the lighting's own uncertainty is in "
+                 "lighting.json sh_se)")
     material = _material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
                               scale_known=False)
+    _gauge_level_se(conf, material, light.l00_rel_se, warnings)
     pixel = math.pi / conf.lighting.height
     if material["identifiable"].get("roughness") and fit.roughness < conf.min_lobe_over_basis * pixel:
         # The lobe is barely wider than the lighting basis's pixels, which then trade against its width

@@ -144,3 +144,29 @@ def test_diffuse_fit_with_higher_even_orders_is_unbiased_under_a_sun():
     err2 = np.abs(fit_diffuse_lighting(samples, order=2).kd / (kd * mean) - 1).max()
     err8 = np.abs(fit_diffuse_lighting(samples, order=8).kd / (kd * mean) - 1).max()
     assert err8 < 0.01 and err2 > 3 * err8, (err2, err8)
+
+
+def test_gauge_standard_errors_match_monte_carlo():
+    # Coefficients drawn from their covariance, then put in the gauge L00 = GAUGE_L00: the
+    # delta-method SEs must match the spread (20000 draws: the sample std is within ~1 % of
+    # the true one; the delta method's own error at these 2-5 % relative SEs is ~0.1 %); L00's is 0.
+    from pipeline.inverse.lighting_fit import GAUGE_L00, gauge_sh_se
+
+    rng = np.random.default_rng(4)
+    k = 4
+    sh = np.array([[3.0, 2.5, 4.0], [0.8, -0.5, 1.2], [-0.3, 0.4, 0.1], [0.5, 0.2, -0.6]])
+    cov = np.zeros((3, k, k))
+    for c in range(3):
+        a = rng.normal(size=(k, k)) * 0.05
+        cov[c] = a @ a.T + np.eye(k) * 0.002
+    se = np.sqrt(np.stack([np.diag(cov[c]) for c in range(3)], 1))
+    got = gauge_sh_se(sh, cov, se)
+    draws = np.stack([rng.multivariate_normal(sh[:, c], cov[c], 20000) for c in range(3)], 2)  # (D, K, 3)
+    gauged = GAUGE_L00 * draws / draws[:, :1, :]
+    np.testing.assert_allclose(got[1:], gauged.std(0)[1:], rtol=0.03)
+    assert np.all(got[0] == 0.0)
+    # Dividing by the level alone, as before, misses L00's share.
+    assert np.any(np.abs(se[1:] * GAUGE_L00 / sh[0] - gauged.std(0)[1:]) > 0.1 * gauged.std(0)[1:])
+    se_inf = se.copy()
+    se_inf[3, 1] = np.inf
+    assert np.isinf(gauge_sh_se(sh, cov, se_inf)[3, 1])

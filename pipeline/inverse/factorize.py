@@ -23,7 +23,7 @@ import numpy as np
 from .basis import latlong_directions, latlong_solid_angles, sh_eval
 from .brdf_fit import BrdfFit, BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
 from .forward import Environment, ForwardConf
-from .lighting_fit import AngularLightingFit, LightingFitConf, fit_diffuse_lighting, fit_lighting
+from .lighting_fit import AngularLightingFit, LightingFitConf, fit_diffuse_lighting, fit_lighting, gauge_sh_se
 from .samples import SampleSet
 
 
@@ -115,10 +115,12 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
         problem = BrdfProblem(env, samples, texel, 1, fconf)
         fit = fit_brdf(problem, model, bconf, start=start)
     # Gauge: the lighting used by the last BRDF step has mean radiance 1 per channel.
+    # The SEs in the gauge from the unscaled fit's coefficients and covariance.
+    light.l00_rel_se = light.sh_se[0] / np.maximum(np.abs(light.sh[0]), 1e-300)
+    light.sh_se = gauge_sh_se(light.sh, light.sh_cov, light.sh_se)
     light.radiance = radiance
     light.sh = (sh_eval(pdirs.reshape(-1, 3), conf.lighting.sh_order)
                 * latlong_solid_angles(h, 2 * h).reshape(-1, 1)).T @ radiance.reshape(-1, 3)
-    light.sh_se = light.sh_se / np.maximum(mean, 1e-300)
     return Factorization(fit, light, env, problem, len(history), history, converged)
 
 
@@ -241,8 +243,9 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     # The roughness stays the profile's: refitting it under the pixelized lighting would
     # trade lobe width against the basis's blockiness (measured: +28 % on a 12-row basis).
     fit = fit_at_roughness(problem, best.roughness, bconf)
+    light.l00_rel_se = light.sh_se[0] / np.maximum(np.abs(light.sh[0]), 1e-300)
+    light.sh_se = gauge_sh_se(light.sh, light.sh_cov, light.sh_se)
     light.radiance = radiance
     light.sh = (sh_eval(pdirs, conf.lighting.sh_order) * pom[:, None]).T @ radiance.reshape(-1, 3)
-    light.sh_se = light.sh_se / np.maximum(mean, 1e-300)
     history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist()} for p in profile]
     return Factorization(fit, light, env, problem, len(profile), history, bool(res.success)), history

@@ -153,6 +153,11 @@ class AngularLightingFit:
     """(3,) GCV-chosen regularization per channel."""
     gcv: list
     rss: float
+    sh_cov: np.ndarray | None = None
+    """(3, K, K) the covariance behind sh_se, per channel."""
+    l00_rel_se: np.ndarray | None = None
+    """(3,) L00's relative standard error before a gauge fixed it (factorize): the lighting's
+    overall level, which the gauge moves into the material's scale."""
 
 
 def _diffuse_design(normals: np.ndarray, pdirs: np.ndarray, pom: np.ndarray, vis, rows) -> np.ndarray:
@@ -275,6 +280,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     ypix = sh_eval(pdirs, conf.sh_order)  # (M, K)
     sh = (ypix * pom[:, None]).T @ out
     sh_se = np.zeros_like(sh)
+    sh_cov = np.zeros((3, sh.shape[0], sh.shape[0]))
     dof = max(3 * len(samples) - 3 * m, 1)
     chi2 = 0.0
     for c in range(3):
@@ -285,6 +291,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
         g_info, _ = grams[c]
         g_sh = ypix.T @ g_info @ ypix
         cov = red * np.linalg.pinv(g_sh, rcond=1e-12, hermitian=True)
+        sh_cov[c] = cov
         sh_se[:, c] = np.sqrt(np.maximum(np.diag(cov), 0.0))
         # Directions the data do not see at all have zero information: pinv gives them
         # zero variance, so mark them explicitly as unbounded.
@@ -298,4 +305,27 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
             ident = l
         else:
             break
-    return AngularLightingFit(out.reshape(h, 2 * h, 3), sh, sh_se, max(ident, 0), lam_out, gcv_curves, rss_total)
+    return AngularLightingFit(out.reshape(h, 2 * h, 3), sh, sh_se, max(ident, 0), lam_out, gcv_curves, rss_total,
+                              sh_cov)
+
+
+def gauge_sh_se(sh: np.ndarray, sh_cov: np.ndarray, sh_se: np.ndarray) -> np.ndarray:
+    """(K, 3) standard errors of the coefficients in the gauge L00 = GAUGE_L00 (g = GAUGE_L00 L / L00),
+    from the unscaled coefficients sh (K, 3), their covariance sh_cov (3, K, K) and standard errors
+    sh_se (K, 3) (inf kept where the data do not see a coefficient). The delta method through
+    J = (GAUGE_L00 / L00) (I - L e0^T / L00), as fit_diffuse_lighting does: L00's SE is 0, and the
+    others carry their correlation with L00's uncertainty (dividing the SEs by the mean alone
+    reported L00 with a nonzero SE and the rest ~1.4x too narrow, bench calibration)."""
+    out = np.zeros_like(sh_se)
+    k = sh.shape[0]
+    for c in range(3):
+        l0 = sh[0, c]
+        if not np.isfinite(l0) or abs(l0) < 1e-300:
+            out[:, c] = np.inf
+            continue
+        jac = np.eye(k) * (GAUGE_L00 / l0)
+        jac[:, 0] -= GAUGE_L00 * sh[:, c] / l0 ** 2
+        out[:, c] = np.sqrt(np.maximum(np.diag(jac @ sh_cov[c] @ jac.T), 0.0))
+    out[~np.isfinite(sh_se)] = np.inf
+    out[0] = 0.0
+    return out
