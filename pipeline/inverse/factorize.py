@@ -66,6 +66,25 @@ def _no_lights(fconf: ForwardConf) -> ForwardConf:
     return dataclasses.replace(fconf, max_lights=0)
 
 
+def _environment(radiance: np.ndarray, env_height: int, fconf: ForwardConf, samples: SampleSet) -> Environment:
+    """The BRDF step's Environment of an estimated basis map: upsampled to env_height rows, no
+    point lights (`_no_lights`), occluded by the samples' visibility when they carry it."""
+    env = Environment.from_latlong(_upsample(radiance, env_height), _no_lights(fconf))
+    return env.with_visibility(samples.vis) if samples.vis is not None else env
+
+
+def _to_gauge(light: AngularLightingFit, radiance: np.ndarray, sh_order: int) -> None:
+    """Put `light` in the gauge of `radiance` (its map over its mean radiance, which the last BRDF
+    step used): the SEs by the delta method from the unscaled fit's coefficients and covariance
+    (lighting_fit.gauge_sh_se), the level's relative SE kept as l00_rel_se, the map and its SH."""
+    light.l00_rel_se = light.sh_se[0] / np.maximum(np.abs(light.sh[0]), 1e-300)
+    light.sh_se = gauge_sh_se(light.sh, light.sh_cov, light.sh_se)
+    h = radiance.shape[0]
+    light.radiance = radiance
+    light.sh = (sh_eval(latlong_directions(h, 2 * h).reshape(-1, 3), sh_order)
+                * latlong_solid_angles(h, 2 * h).reshape(-1, 1)).T @ radiance.reshape(-1, 3)
+
+
 def _upsample(radiance: np.ndarray, height: int) -> np.ndarray:
     f = max(1, height // radiance.shape[0])
     return np.repeat(np.repeat(radiance, f, axis=0), f, axis=1)
@@ -86,9 +105,7 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
     converged = False
     fit = light = env = problem = None
     for rnd in range(conf.max_rounds):
-        env = Environment.from_latlong(_upsample(radiance, conf.env_height), _no_lights(fconf))
-        if samples.vis is not None:
-            env = env.with_visibility(samples.vis)
+        env = _environment(radiance, conf.env_height, fconf, samples)
         problem = BrdfProblem(env, samples, texel, 1, fconf)
         fit = fit_brdf(problem, model, bconf, start=start)
         history.append({"round": rnd, "rss": fit.rss, "roughness": fit.roughness, "ior": fit.ior,
@@ -109,18 +126,11 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
         raise RuntimeError("factorization ran no lighting step")
     if not converged:
         # The last lighting step came after the last BRDF step: refit the BRDF under it.
-        env = Environment.from_latlong(_upsample(radiance, conf.env_height), _no_lights(fconf))
-        if samples.vis is not None:
-            env = env.with_visibility(samples.vis)
+        env = _environment(radiance, conf.env_height, fconf, samples)
         problem = BrdfProblem(env, samples, texel, 1, fconf)
         fit = fit_brdf(problem, model, bconf, start=start)
     # Gauge: the lighting used by the last BRDF step has mean radiance 1 per channel.
-    # The SEs in the gauge from the unscaled fit's coefficients and covariance.
-    light.l00_rel_se = light.sh_se[0] / np.maximum(np.abs(light.sh[0]), 1e-300)
-    light.sh_se = gauge_sh_se(light.sh, light.sh_cov, light.sh_se)
-    light.radiance = radiance
-    light.sh = (sh_eval(pdirs.reshape(-1, 3), conf.lighting.sh_order)
-                * latlong_solid_angles(h, 2 * h).reshape(-1, 1)).T @ radiance.reshape(-1, 3)
+    _to_gauge(light, radiance, conf.lighting.sh_order)
     return Factorization(fit, light, env, problem, len(history), history, converged)
 
 
@@ -236,16 +246,11 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
                          conf.env_height)
     mean = mean_radiance(light.radiance)
     radiance = light.radiance / np.maximum(mean, 1e-300)
-    env = Environment.from_latlong(_upsample(radiance, conf.env_height), _no_lights(fconf))
-    if samples.vis is not None:
-        env = env.with_visibility(samples.vis)
+    env = _environment(radiance, conf.env_height, fconf, samples)
     problem = BrdfProblem(env, samples, np.zeros(n, np.int64), 1, fconf)
     # The roughness stays the profile's: refitting it under the pixelized lighting would
     # trade lobe width against the basis's blockiness (measured: +28 % on a 12-row basis).
     fit = fit_at_roughness(problem, best.roughness, bconf)
-    light.l00_rel_se = light.sh_se[0] / np.maximum(np.abs(light.sh[0]), 1e-300)
-    light.sh_se = gauge_sh_se(light.sh, light.sh_cov, light.sh_se)
-    light.radiance = radiance
-    light.sh = (sh_eval(pdirs, conf.lighting.sh_order) * pom[:, None]).T @ radiance.reshape(-1, 3)
+    _to_gauge(light, radiance, conf.lighting.sh_order)
     history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist()} for p in profile]
     return Factorization(fit, light, env, problem, len(profile), history, bool(res.success)), history

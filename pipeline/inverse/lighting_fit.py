@@ -63,6 +63,14 @@ def diffuse_design(normals: np.ndarray, order: int) -> np.ndarray:
     return sh_eval(normals, order)[:, cols] * a[None]
 
 
+def _gauged_se(coef: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(K,) standard errors of GAUGE_L00 coef / coef[0] from the covariance (K, K) of coef (K,):
+    the delta method through J = (GAUGE_L00 / c0) (I - coef e0^T / c0); the first is 0."""
+    jac = np.eye(len(coef)) * (GAUGE_L00 / coef[0])
+    jac[:, 0] -= GAUGE_L00 * coef / coef[0] ** 2
+    return np.sqrt(np.maximum(np.diag(jac @ cov @ jac.T), 0.0))
+
+
 def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385,
                          order: int = 2, noise: NoiseModel | None = None) -> DiffuseLightingFit:
     """Fit kd x lighting to the samples; see the module docstring.
@@ -113,10 +121,7 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
             continue
         sh[:, c] = beta[:, c] / kd[c]
         # L_k = L00 beta_k / beta_0: first-order propagation of the covariance of beta.
-        jac = np.eye(nk) * (GAUGE_L00 / beta[0, c])
-        jac[:, 0] -= GAUGE_L00 * beta[:, c] / beta[0, c] ** 2
-        cov = jac @ cov_beta[c] @ jac.T
-        sh_se[:, c] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        sh_se[:, c] = _gauged_se(beta[:, c], cov_beta[c])
         kd_se[c] = math.sqrt(max(cov_beta[c][0, 0], 0.0)) / GAUGE_L00
     sh[0] = GAUGE_L00
     sh_se[0] = 0.0
@@ -313,19 +318,16 @@ def gauge_sh_se(sh: np.ndarray, sh_cov: np.ndarray, sh_se: np.ndarray) -> np.nda
     """(K, 3) standard errors of the coefficients in the gauge L00 = GAUGE_L00 (g = GAUGE_L00 L / L00),
     from the unscaled coefficients sh (K, 3), their covariance sh_cov (3, K, K) and standard errors
     sh_se (K, 3) (inf kept where the data do not see a coefficient). The delta method through
-    J = (GAUGE_L00 / L00) (I - L e0^T / L00), as fit_diffuse_lighting does: L00's SE is 0, and the
-    others carry their correlation with L00's uncertainty (dividing the SEs by the mean alone
-    reported L00 with a nonzero SE and the rest ~1.4x too narrow, bench calibration)."""
+    J = (GAUGE_L00 / L00) (I - L e0^T / L00) (`_gauged_se`, as fit_diffuse_lighting): L00's SE is 0,
+    and the others carry their correlation with L00's uncertainty (dividing the SEs by the mean
+    alone reported L00 with a nonzero SE and the rest ~1.4x too narrow, bench calibration)."""
     out = np.zeros_like(sh_se)
-    k = sh.shape[0]
     for c in range(3):
         l0 = sh[0, c]
         if not np.isfinite(l0) or abs(l0) < 1e-300:
             out[:, c] = np.inf
             continue
-        jac = np.eye(k) * (GAUGE_L00 / l0)
-        jac[:, 0] -= GAUGE_L00 * sh[:, c] / l0 ** 2
-        out[:, c] = np.sqrt(np.maximum(np.diag(jac @ sh_cov[c] @ jac.T), 0.0))
+        out[:, c] = _gauged_se(sh[:, c], sh_cov[c])
     out[~np.isfinite(sh_se)] = np.inf
     out[0] = 0.0
     return out
