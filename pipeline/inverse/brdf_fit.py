@@ -58,15 +58,15 @@ class BrdfFitConf:
     """A roughness search stops once the best roughness's evaluated neighbours on both sides
     are within this many reduced-chi^2 units of it: the data then cannot place the minimum
     better (a 1-sigma step changes the weighted RSS by one unit, so the best point is within
-    about sqrt(0.01) = 0.1 standard error of the minimum). It ends a flat search (ks -> 0: a
-    matte object fitted with a lobe) after a few evaluations, where the xtol alone took ~80
-    lobe evaluations; a well-determined roughness reaches `roughness_xtol` first."""
+    about sqrt(0.01) = 0.1 standard error of the minimum). A well-determined roughness reaches
+    `roughness_xtol` first; on the matte worst case of bench estimate it saved 10 of 67 lobe
+    evaluations on noise-free samples and none on noisy ones (`lobe_min_t` ends that search)."""
     lobe_min_t: float = 2.0
     """A lobe whose ks is under this many standard errors in every channel at the coarse
     minimum (lobe_t_statistic) is not refined: its roughness is undetermined (stage estimate
     flags it, as its ks misses the identifiability bound by far), and refining only chases the
-    noise (a matte sphere fitted with a lobe: 44 lobe evaluations, most crawling to the
-    roughness bound, against 7 once this holds)."""
+    noise (a matte sphere fitted with a lobe, bench estimate's worst case: 44 full-model lobe
+    evaluations, most crawling to the roughness bound, against 3 once this holds)."""
 
 
 @dataclass
@@ -94,6 +94,17 @@ class BrdfFit:
     minimum, so the roughness was not refined (it is undetermined)."""
 
 
+def _lobe_information(ep_c: np.ndarray, s_c: np.ndarray, w_c: np.ndarray, texel: np.ndarray,
+                      a_t: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """One channel's ks information with the texel albedos eliminated: (c_t (T,), the texels'
+    cross terms sum w (E/pi) S; d = sum w S^2; den = d - sum_t c_t^2 / a_t, the Schur complement),
+    from a_t (T,) = sum w (E/pi)^2 per texel."""
+    c_t = np.bincount(texel, w_c * ep_c * s_c, len(a_t))
+    d = float(np.sum(w_c * s_c ** 2))
+    den = d - np.sum(np.where(a_t > 0, c_t ** 2 / np.where(a_t > 0, a_t, 1.0), 0.0))
+    return c_t, d, den
+
+
 def solve_linear(e: np.ndarray, s: np.ndarray | None, b: np.ndarray, w: np.ndarray,
                  texel: np.ndarray, n_texels: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Non-negative weighted LS for kd (T, 3) and ks (3,) in b = kd[texel] e / pi + ks s.
@@ -110,10 +121,8 @@ def solve_linear(e: np.ndarray, s: np.ndarray | None, b: np.ndarray, w: np.ndarr
         bt = np.bincount(texel, wc * ep[:, c] * b[:, c], n_texels)
         safe = np.where(a_t > 0, a_t, 1.0)
         if s is not None:
-            c_t = np.bincount(texel, wc * ep[:, c] * s[:, c], n_texels)
-            d = np.sum(wc * s[:, c] ** 2)
+            c_t, d, den = _lobe_information(ep[:, c], s[:, c], wc, texel, a_t)
             e_ = np.sum(wc * s[:, c] * b[:, c])
-            den = d - np.sum(np.where(a_t > 0, c_t ** 2 / safe, 0.0))
             k = (e_ - np.sum(np.where(a_t > 0, c_t * bt / safe, 0.0))) / den if den > 0 else 0.0
             k = max(k, 0.0)
             kdc = np.where(a_t > 0, (bt - k * c_t) / safe, 0.0)
@@ -197,19 +206,15 @@ def lobe_t_statistic(problem: "BrdfProblem", alpha: float, ior: float, robust: n
     w = problem.w0 * robust[:, None]
     kd, ks, rss, s = problem.solve(alpha, ior, robust)
     ep = problem.e / math.pi
-    t = problem.n_texels
     used = 0
-    z = np.zeros(3)
+    info = np.zeros(3)
     for c in range(3):
-        wc = w[:, c]
-        a_t = np.bincount(problem.texel, wc * ep[:, c] ** 2, t)
-        c_t = np.bincount(problem.texel, wc * ep[:, c] * s[:, c], t)
-        den = np.sum(wc * s[:, c] ** 2) - np.sum(np.where(a_t > 0, c_t ** 2 / np.where(a_t > 0, a_t, 1.0), 0.0))
+        a_t = np.bincount(problem.texel, w[:, c] * ep[:, c] ** 2, problem.n_texels)
+        info[c] = _lobe_information(ep[:, c], s[:, c], w[:, c], problem.texel, a_t)[2]
         used += int(np.sum(a_t > 0))
-        z[c] = den
     red = rss / max(3 * len(problem.samples) - used - 5, 1)
-    good = (z > 0) & (red > 0)
-    return np.where(good, ks / np.sqrt(np.where(good, red / np.where(good, z, 1.0), 1.0)), 0.0)
+    good = (info > 0) & (red > 0)
+    return np.where(good, ks / np.sqrt(np.where(good, red / np.where(good, info, 1.0), 1.0)), 0.0)
 
 
 class _Located(Exception):
