@@ -44,10 +44,9 @@ from pipeline.files import write_exr, write_json
 from pipeline.inverse import forward, select, texture
 from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf
-from pipeline.inverse.samples import NoiseModel
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
-from pipeline.inverse.samples import load_samples, stratified_subset
+from pipeline.inverse.samples import NoiseModel, load_samples, stratified_subset
 from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
@@ -343,8 +342,7 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     base = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k)
     weights = base[3]
     ep = tex_problem.e / math.pi
-    target = tex_samples.radiance - (fit.ks * tex_problem.specular(fit.roughness, fit.ior)
-                                     if fit.model != "lambert" and np.any(fit.ks > 0) else 0.0)
+    _, target = texture.specular_removed(tex_problem, fit)
     results, held_out = {}, {}
     for size in sorted(set(conf.texture_sizes) | {conf.texture_size}):
         texel = texture.texel_index(tex_samples.uv, size)
@@ -362,9 +360,13 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
 
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
                    systematic: dict | None = None, normal_step: float | None = None,
-                   counts: np.ndarray | None = None) -> dict:
+                   counts: np.ndarray | None = None, level_rel_se: np.ndarray | None = None) -> dict:
     """material.json's record; `counts` (T,): the texels' sample counts behind fit.kd (default:
-    the problem's own)."""
+    the problem's own). `level_rel_se` (3,), under unknown lighting: the lighting level's
+    relative SE (factorize, before the gauge fixed L00), which the gauge moves into kd and ks,
+    so each of their SEs is at least value x it. The fit's own SEs hold the lighting fixed (bench
+    calibration, 8 fresh-noise repeats: kd's 1.55-1.9x narrower than the spread without it);
+    a floor, not added in quadrature: both measure the same diffuse level."""
     model, tex = key
     if counts is None:
         counts = np.bincount(problem.texel, minlength=problem.n_texels)
@@ -378,6 +380,8 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         kd_se = np.hypot(kd_se, sys_["kd"])
     if scale_known:
         kd_se = np.hypot(kd_se, conf.radiometric_rel_se * kd_mean)
+    if level_rel_se is not None:
+        kd_se = np.maximum(kd_se, level_rel_se * kd_mean)
     ident = {"kd": bool(np.all(kd_se <= conf.max_rel_se * np.maximum(kd_mean, 1e-12)))}
     if not ident["kd"]:
         warnings.append(f"kd is poorly determined (standard errors {np.round(kd_se, 4).tolist()} for "
@@ -401,6 +405,8 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
             a_se = float(np.hypot(a_se, widening))
         if scale_known:
             ks_se = np.hypot(ks_se, conf.radiometric_rel_se * fit.ks)
+        if level_rel_se is not None:
+            ks_se = np.maximum(ks_se, level_rel_se * fit.ks)
         dkd, dks = roughness_profile_spread(conf, problem, fit, a_se)
         kd_se, ks_se = np.maximum(kd_se, dkd), np.maximum(ks_se, dks)
         unc_out["kd"] = kd_se.tolist()
@@ -451,27 +457,6 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     if tex:
         out["kd_texture"] = "kd.exr"
     return out
-
-
-def _gauge_level_se(conf: Conf, material: dict, l00_rel_se: np.ndarray | None, warnings: list[str]) -> None:
-    """Under unknown lighting the gauge fixes the lighting's level (L00), so the level's uncertainty
-    (its relative SE from the lighting fit, the other coefficients free) moves into kd and ks,
-    which scale with it: each standard error becomes at least value x that relative SE. The fit's
-    own SEs hold the lighting fixed (bench calibration, 8 fresh-noise repeats: kd's 1.55-1.9x
-    narrower than the spread). Not added in quadrature: both measure the same diffuse level."""
-    if l00_rel_se is None:
-        return
-    unc, ident = material["uncertainty"], material["identifiable"]
-    for name in ("kd", "ks"):
-        if unc.get(name) is None:
-            continue
-        value = np.asarray(material[name], dtype=np.float64)
-        se = np.maximum(np.asarray(unc[name], dtype=np.float64), value * l00_rel_se)
-        unc[name] = se.tolist()
-        if ident.get(name) and not np.all(se <= conf.max_rel_se * np.maximum(value, 1e-12)):
-            ident[name] = False
-            warnings.append(f"{name} is poorly determined under unknown lighting (standard errors "
-                            f"{np.round(se, 4).tolist()} for {np.round(value, 4).tolist()}, the lighting's level included)")
 
 
 def _texture_confounded(material: dict, lighting: dict, warnings: list[str]) -> None:
@@ -546,8 +531,7 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
                  "and ks include the lighting's overall level (the lighting's own uncertainty is in "
                  "lighting.json sh_se)")
     material = _material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
-                              scale_known=False)
-    _gauge_level_se(conf, material, light.l00_rel_se, warnings)
+                              scale_known=False, level_rel_se=light.l00_rel_se)
     pixel = math.pi / conf.lighting.height
     if material["identifiable"].get("roughness") and fit.roughness < conf.min_lobe_over_basis * pixel:
         # The lobe is barely wider than the lighting basis's pixels, which then trade against its width

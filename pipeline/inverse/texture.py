@@ -79,6 +79,18 @@ def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, texel: np.nd
     return total
 
 
+def has_lobe(fit) -> bool:
+    """Whether `fit` (a brdf_fit.BrdfFit) has a specular lobe to hold."""
+    return fit.model != "lambert" and bool(np.any(fit.ks > 0))
+
+
+def specular_removed(problem, fit) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) the lobe's integral S at `fit`'s roughness and ior on `problem`'s samples (zeros
+    without a lobe), and the radiance with ks S taken away: what the texel albedos explain."""
+    spec = problem.specular(fit.roughness, fit.ior) if has_lobe(fit) else np.zeros_like(problem.e)
+    return spec, problem.samples.radiance - fit.ks * spec
+
+
 def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, texel: np.ndarray | None = None,
                   n_texels: int | None = None, step: float = 2e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-texel albedo (T, 3), its standard error (T, 3), sample counts (T,) and the final fit
@@ -98,9 +110,8 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
     s = problem.samples
     texel, t = (problem.texel, problem.n_texels) if texel is None else (texel, n_texels)
     ep = problem.e / np.pi
-    lobe = fit.model != "lambert" and bool(np.any(fit.ks > 0))
-    spec = problem.specular(fit.roughness, fit.ior) if lobe else np.zeros_like(ep)
-    target = s.radiance - fit.ks * spec
+    lobe = has_lobe(fit)
+    spec, target = specular_removed(problem, fit)
     robust = np.ones(len(s))
     problem.reweight(None)
     for it in range(3):
