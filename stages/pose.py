@@ -88,15 +88,22 @@ class Conf:
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (deterministic runs)."""
     threads: int = -1
-    """Threads COLMAP's extraction and matching may use (-1: all cores); the mapper runs
-    on one, so that a run is reproducible."""
+    """Threads COLMAP's feature extraction may use (-1: all cores). Extraction is per photo
+    and gives the same features on any number of threads."""
+    match_threads: int = 1
+    """Threads of COLMAP's matching and two-view verification. On more than one, the
+    verification's RANSAC draws depend on the threads' scheduling: fixtures/captures/default
+    with both cores busy gave 553 instead of 557 points and a camera 0.12 (rotation-matrix
+    units) off in 1 of 3 runs, and make run's poses differed by up to 0.2 deg between runs.
+    On one thread, 5 of 5 loaded runs were identical; matching takes about twice as long
+    (2.1 -> 5.4 s on that capture). -1 (all cores) trades reproducibility for speed."""
 
 
 PRESETS: dict[str, Conf] = {
     "default": Conf(),
     "exhaustive": Conf(matcher="exhaustive"),
     "sequential": Conf(matcher="sequential"),
-    "fast": Conf(max_features=2048),
+    "fast": Conf(max_features=2048, match_threads=-1),
 }
 
 
@@ -334,7 +341,7 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     timings["extract"] = time.perf_counter() - t
 
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = conf.threads
+    matching.num_threads = conf.match_threads
     matching.guided_matching = conf.affine_shape
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf.seed
