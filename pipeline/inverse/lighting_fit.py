@@ -7,6 +7,14 @@ zero for odd l > 1 and below 1 % of A_0 beyond), so the fit is a weighted linear
 least squares in the 9 products per channel. The gauge, fixed explicitly: the
 lighting's mean radiance (L00 Y00) is 1 in every channel, so kd carries the unknown
 per-channel scale of the light (CAPTURE.md scale_known false).
+
+Covariances, here and in the angular fit (fit_lighting): per coefficient the larger of
+the Gauss-Newton one (reduced-chi^2 scaled) and the leave-one-photo-out jackknife
+(uncertainty.photo_jackknife, one Gauss-Newton step per photo), as for the BRDF: the
+demosaic correlates neighbouring pixels' noise and registration error is shared by a
+photo's samples, which a per-sample chi^2 cannot see (bench/calibration.py measured the
+unknown-lighting SH SEs 1.25x narrower than their spread over fresh noise with
+Gauss-Newton alone).
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import numpy as np
 from .basis import clamped_cosine_coeffs, sh_eval, sh_orders
 from .brdf_fit import robust_weights
 from .samples import NoiseModel, SampleSet
+from .uncertainty import combine_larger, photo_jackknife
 
 GAUGE_L00 = 2.0 * math.sqrt(math.pi)
 """L00 that makes the lighting's mean radiance 1 (Y00 = 1 / (2 sqrt(pi)))."""
@@ -71,6 +80,15 @@ def _gauged_se(coef: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.diag(jac @ cov @ jac.T), 0.0))
 
 
+def _with_jackknife(cov: np.ndarray, design: np.ndarray, w: np.ndarray, resid: np.ndarray,
+                    photo: np.ndarray) -> np.ndarray:
+    """(K, K) the larger, per coefficient, of the Gauss-Newton covariance `cov` and the
+    leave-one-photo-out jackknife of the linear fit resid ~ design (N, K) with weights w (N,)
+    (module docstring); `cov` alone with fewer than 2 photos."""
+    jk = photo_jackknife(design[:, None, :], w[:, None], resid[:, None], photo)
+    return cov if jk is None else combine_larger([cov, jk])
+
+
 def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385,
                          order: int = 2, noise: NoiseModel | None = None) -> DiffuseLightingFit:
     """Fit kd x lighting to the samples; see the module docstring.
@@ -111,7 +129,8 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
         sc = np.sqrt(np.maximum(np.diag(info), 1e-300))
         ev = np.linalg.eigvalsh(info / np.outer(sc, sc))
         conds.append(ev[-1] / max(ev[0], 1e-300))
-        cov_beta.append(red * np.linalg.pinv(info))
+        cov_beta.append(_with_jackknife(red * np.linalg.pinv(info), x, w_fit[:, c] * robust, resid[:, c],
+                                        samples.photo))
     sh = np.zeros((nk, 3))
     sh_se = np.zeros((nk, 3))
     kd_se = np.zeros(3)
@@ -152,7 +171,8 @@ class AngularLightingFit:
     sh: np.ndarray
     """(K, 3) SH coefficients of the piecewise-constant map."""
     sh_se: np.ndarray
-    """(K, 3) their standard errors (unregularized Gauss-Newton, scaled by reduced chi^2)."""
+    """(K, 3) their standard errors (unregularized: Gauss-Newton scaled by reduced chi^2, or the
+    photo jackknife where larger; module docstring)."""
     identifiable_order: int
     lam: np.ndarray
     """(3,) GCV-chosen regularization per channel."""
@@ -286,6 +306,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     sh = (ypix * pom[:, None]).T @ out
     sh_se = np.zeros_like(sh)
     sh_cov = np.zeros((3, sh.shape[0], sh.shape[0]))
+    gn_se = np.zeros_like(sh)
     dof = max(3 * len(samples) - 3 * m, 1)
     chi2 = 0.0
     for c in range(3):
@@ -293,18 +314,30 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
         chi2 += float(np.sum(w_info[:, c] * (samples.radiance[:, c] - a @ out[:, c]) ** 2))
     red = chi2 / dof
     for c in range(3):
-        g_info, _ = grams[c]
+        g_info, a = grams[c]
         g_sh = ypix.T @ g_info @ ypix
-        cov = red * np.linalg.pinv(g_sh, rcond=1e-12, hermitian=True)
+        # The jackknife's design is the map's SH coefficients' (a Y, the map x = Y s),
+        # its residuals the regularized fit's.
+        gn = red * np.linalg.pinv(g_sh, rcond=1e-12, hermitian=True)
+        cov = _with_jackknife(gn, a @ ypix, w_fit[:, c], samples.radiance[:, c] - a @ out[:, c], samples.photo)
         sh_cov[c] = cov
         sh_se[:, c] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        gn_se[:, c] = np.sqrt(np.maximum(np.diag(gn), 0.0))
         # Directions the data do not see at all have zero information: pinv gives them
         # zero variance, so mark them explicitly as unbounded.
-        sh_se[np.diag(g_sh) <= 1e-12 * max(np.diag(g_sh).max(), 1e-300), c] = np.inf
+        unseen = np.diag(g_sh) <= 1e-12 * max(np.diag(g_sh).max(), 1e-300)
+        sh_se[unseen, c] = gn_se[unseen, c] = np.inf
+    # Which orders the data determine is a property of the design (the seed's criterion: the
+    # BRDF's energy at each order, seen through the samples), so it is read off the
+    # information (Gauss-Newton); the jackknife widens the reported SEs, not the orders. On
+    # tests/test_inverse_lighting.py's glossy sphere (6 photos, 1 % noise, 6 seeds) the
+    # order 3-7 errors were 1.4-3.4x Gauss-Newton's SE and 0.4-0.6x the jackknife's (the
+    # delete-one jackknife over-estimates with few photos, Efron & Stein 1981); orders 0-2's
+    # errors 0.9-1.4x the jackknife's (Gauss-Newton: 1.8-5x).
     ident = -1
     l00 = np.abs(sh[0])
     for l in range(conf.sh_order + 1):
-        block = sh_se[l * l:(l + 1) ** 2]
+        block = gn_se[l * l:(l + 1) ** 2]
         rel = np.sqrt(np.mean(block ** 2, axis=0)) / np.maximum(l00, 1e-300)
         if np.all(rel < conf.max_rel_se):
             ident = l
