@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import itertools
 import logging
 import os
 import shutil
@@ -376,10 +377,7 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     recs = pycolmap.incremental_mapping(db, work / "images", models_dir, options)
     timings["map"] = time.perf_counter() - t
     if not recs:
-        raise StageError(
-            f"pose: COLMAP registered none of {len(names)} photos (no initial pair with enough matches; "
-            f"{_best_pair(db, options.mapper.init_min_num_inliers, options.mapper.init_min_tri_angle)}). "
-            f"The photos need overlapping texture: add views, or textured markers in the scene")
+        raise StageError(f"pose: COLMAP registered none of {len(names)} photos. {_why_no_model(db, options)}")
     sizes = sorted(((r.num_reg_images(), k) for k, r in recs.items()), reverse=True)
     rec = recs[sizes[0][1]]
     if len(recs) > 1:
@@ -387,7 +385,7 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
                         f"the largest is kept")
     if rec.num_reg_images() < conf.min_registered:
         raise StageError(f"pose: COLMAP registered only {rec.num_reg_images()} of {len(names)} photos "
-                         f"(need {conf.min_registered}); add overlapping views")
+                         f"(need {conf.min_registered}). {_why_no_model(db, options)}")
     (work / "sparse").mkdir()
     rec.write(work / "sparse")
     return rec, timings
@@ -410,8 +408,136 @@ def _best_pair(db: Path, need_inliers: int, tri_angle_deg: float) -> str:
     # COLMAP's pair id: image_id1 * 2147483647 + image_id2, with image_id1 < image_id2.
     a, b = names.get(pair_id // 2147483647, "?"), names.get(pair_id % 2147483647, "?")
     return (f"the best pair, {a} and {b}, has {n} verified matches; the mapper needs {need_inliers} at first whose "
-            f"median triangulation angle is {tri_angle_deg:g} degrees or more, and points far away (background) "
-            f"triangulate at ~0 degrees")
+            f"median triangulation angle is {tri_angle_deg:g} degrees or more")
+
+
+def tracks_in_three_photos(matches: dict[tuple[int, int], np.ndarray]) -> tuple[dict, dict]:
+    """Feature tracks of the verified matches, counted where they join three or more photos.
+
+    `matches` maps a photo pair (id1, id2) to its verified matches (M, 2) (feature indices
+    in photo id1 and id2). Tracks are the connected components of the features under
+    these matches (COLMAP's transitive correspondences). Returns (pairs, triples): for each
+    photo pair, the number of tracks through both photos and at least one more; for each
+    photo triple (sorted ids), the number of tracks through all three. These are what
+    COLMAP's incremental mapper needs: the initial pair's triangulation skips two-view
+    tracks (IncrementalTriangulator ignore_two_view_tracks) and a pair with fewer than
+    abs_pose_min_num_inliers points left is a bad initial pair; a photo added later needs as
+    many points of the model seen in it."""
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+    def find(x):
+        root = x
+        while parent.setdefault(root, root) != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    for (i, j), m in matches.items():
+        for fi, fj in np.asarray(m, dtype=np.int64).reshape(-1, 2):
+            ra, rb = find((i, int(fi))), find((j, int(fj)))
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    photos: dict[tuple[int, int], set[int]] = {}
+    for node in list(parent):
+        photos.setdefault(find(node), set()).add(node[0])
+    pairs: dict[tuple[int, int], int] = {}
+    triples: dict[tuple[int, int, int], int] = {}
+    for ids in photos.values():
+        if len(ids) < 3:
+            continue
+        ids = sorted(ids)
+        for pair in itertools.combinations(ids, 2):
+            pairs[pair] = pairs.get(pair, 0) + 1
+        for triple in itertools.combinations(ids, 3):
+            triples[triple] = triples.get(triple, 0) + 1
+    return pairs, triples
+
+
+def _why_no_model(db_path: Path, options) -> str:
+    """Why the mapper made no model of three or more photos, with the numbers, from
+    COLMAP's database: the points that join three photos (what the mapper needs), the
+    verified pairs, the photos that match no other, and COLMAP's initial-pair test on the
+    best pair, repeated as the mapper runs it (IncrementalMapperImpl::
+    EstimateInitialTwoViewGeometry: RANSAC at init_max_error, 30 trials at least)."""
+    import pycolmap
+
+    need = options.mapper.abs_pose_min_num_inliers
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        images = {im.image_id: im for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        matches = {}
+        for pair_id, geometry in zip(pair_ids, geometries):
+            if len(geometry.inlier_matches):
+                matches[tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))] = geometry.inlier_matches
+        init = _initial_pair_test(db, images, matches, options) if matches else ""
+    finally:
+        db.close()
+    name = lambda i: images[i].name
+    n_pairs = len(images) * (len(images) - 1) // 2
+    if not matches:
+        return (f"No pair of the {len(images)} photos has geometrically verified matches (at least 15 inliers); "
+                f"{_ADVICE}")
+    pairs, triples = tracks_in_three_photos(matches)
+    ranked = sorted(matches.items(), key=lambda kv: (-len(kv[1]), kv[0]))
+    listed = ", ".join(f"{name(i)}-{name(j)} {len(m)}" for (i, j), m in ranked[:4])
+    matched = {i for ij in matches for i in ij}
+    alone = [name(i) for i in sorted(images) if i not in matched]
+    if triples:
+        (best, n3) = min(triples.items(), key=lambda kv: (-kv[1], kv[0]))
+        three = (f"at most {n3} points are seen in three photos ({', '.join(name(i) for i in best)}), and no pair "
+                 f"has more than {max(pairs.values())} of its matches seen in a third photo")
+    else:
+        three = "no point is seen in three photos"
+    return (f"An SfM model needs points seen in three or more photos: the initial pair needs {need} of its matches "
+            f"also seen in a third photo, and each photo added {need} points of the model seen in it "
+            f"(abs_pose_min_inliers); here {three}. Verified matches join {len(matches)} of {n_pairs} photo pairs ({listed}"
+            f"{', ...' if len(ranked) > 4 else ''})"
+            + (f"; {', '.join(alone)} match{'es' if len(alone) == 1 else ''} no other photo" if alone else "")
+            + f". {init}{_ADVICE}")
+
+
+_ADVICE = ("The photos are too far apart for their features to match across three views: take more photos, with "
+           "under ~30 degrees between neighbours (fixtures/captures/default: 12 photos 30 degrees apart, all "
+           "registered), or give the poses in capture.toml ([poses] path = \"cameras.json\").")
+
+
+def _initial_pair_test(db, images: dict, matches: dict, options) -> str:
+    """COLMAP's initial-pair test on the pair with the most verified matches, as a
+    sentence with its numbers and the thresholds it misses (empty when it passes)."""
+    import pycolmap
+
+    mapper = options.mapper
+    (i, j), m = min(matches.items(), key=lambda kv: (-len(kv[1]), kv[0]))
+    cam_i, cam_j = db.read_camera(images[i].camera_id), db.read_camera(images[j].camera_id)
+    pts_i = db.read_keypoints(i)[:, :2].astype(np.float64)
+    pts_j = db.read_keypoints(j)[:, :2].astype(np.float64)
+    two_view = pycolmap.TwoViewGeometryOptions()
+    two_view.ransac.min_num_trials = 30
+    two_view.ransac.max_error = mapper.init_max_error
+    two_view.ransac.random_seed = options.random_seed
+    geometry = pycolmap.estimate_calibrated_two_view_geometry(cam_i, pts_i, cam_j, pts_j, m, two_view)
+    pair = f"{images[i].name} and {images[j].name}"
+    if not pycolmap.estimate_two_view_geometry_pose(cam_i, pts_i, cam_j, pts_j, geometry):
+        return f"The best pair, {pair}, gives no relative pose. "
+    config = pycolmap.TwoViewGeometryConfiguration(int(geometry.config)).name.lower()
+    n_in = len(geometry.inlier_matches)
+    angle = float(np.degrees(geometry.tri_angle))
+    t = np.asarray(geometry.cam2_from_cam1.translation, dtype=np.float64)
+    misses = []
+    if n_in < mapper.init_min_num_inliers:
+        misses.append(f"{n_in} inliers < {mapper.init_min_num_inliers}")
+    if angle <= mapper.init_min_tri_angle:
+        misses.append(f"triangulation angle {angle:.1f} <= {mapper.init_min_tri_angle:g} degrees")
+    if abs(t[2]) >= mapper.init_max_forward_motion:
+        why = (" (a planar pair's translation from the homography is in units of the plane's distance, not 1: "
+               f"as a unit vector {abs(t[2]) / np.linalg.norm(t):.2f})") if "planar" in config else ""
+        misses.append(f"forward motion {abs(t[2]):.2f} >= {mapper.init_max_forward_motion:g}{why}")
+    verdict = ("fails the mapper's initial-pair test: " + "; ".join(misses)) if misses else \
+        "passes the mapper's initial-pair test, but too few of its matches are seen in a third photo"
+    return (f"The best pair, {pair} ({config}, {n_in} inliers at {mapper.init_max_error:g} px, triangulation "
+            f"angle {angle:.1f} degrees), {verdict}. ")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
