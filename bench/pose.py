@@ -9,16 +9,23 @@ refinement of register.
 angle between estimated and true world-to-camera rotations; centre_mean_pct /
 centre_max_pct, the camera-centre distance in percent of the object size. A
 registration the stage refuses is a row with its error message.
+
+Then (not with --quick) the photo-spacing series: every 2nd and 3rd photo of the same
+capture (default: 60 and 90 degrees apart instead of 30), exhaustive matching and the
+default refinement. A pose refusal is a row with its reason, the points seen in three
+photos (what COLMAP's mapper needs 15 of); `--every K` runs one spacing alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import shutil
 import tempfile
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -52,10 +59,28 @@ def pose_errors(cameras_json: Path, truth: dict) -> dict:
             "centre_mean_pct": float(np.mean(centre)), "centre_max_pct": float(np.max(centre))}
 
 
-def run(quick: bool = False, capture_name: str = "default") -> list[dict]:
+SPACINGS = (2, 3)
+"""Photo subsets of the spacing series: every k-th photo of the capture."""
+
+
+def run(quick: bool = False, capture_name: str = "default", every: int | None = None) -> list[dict]:
+    if every is not None:
+        return _rows(capture_name, every, MATCHERS[:1], {"edges+joint": REFINEMENTS["edges+joint"]})
+    matchers = MATCHERS[:1] if quick else MATCHERS
+    refinements = {"edges+joint": REFINEMENTS["edges+joint"]} if quick else REFINEMENTS
+    rows = _rows(capture_name, 1, matchers, refinements)
+    if not quick:
+        for k in SPACINGS:
+            rows += _rows(capture_name, k, MATCHERS[:1], {"edges+joint": REFINEMENTS["edges+joint"]})
+    return rows
+
+
+def _rows(capture_name: str, every: int, matchers: Sequence[str], refinements: dict) -> list[dict]:
+    """Rows of one photo subset (every `every`-th photo) for each matcher and refinement."""
     data = FIXTURES / "captures" / capture_name
     truth = read_json(FIXTURES / "truth" / f"{capture_name}.json")
     capture = load_capture(data)
+    capture = dataclasses.replace(capture, views=capture.views[::every])
     n = len(capture.views)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-pose-") as tmp:
@@ -63,17 +88,22 @@ def run(quick: bool = False, capture_name: str = "default") -> list[dict]:
         t0 = time.perf_counter()
         linearize.run(linearize.Conf(), capture, base)
         t_linear = time.perf_counter() - t0
-        matchers = MATCHERS[:1] if quick else MATCHERS
-        refinements = {"edges+joint": REFINEMENTS["edges+joint"]} if quick else REFINEMENTS
         for matcher in matchers:
             out = Path(tmp) / matcher
             shutil.copytree(base / "linear", out / "linear")
             t0 = time.perf_counter()
-            pres = pose.run(dataclasses.replace(pose.Conf(), matcher=matcher), capture, out)
+            try:
+                pres = pose.run(dataclasses.replace(pose.Conf(), matcher=matcher), capture, out)
+            except StageError as exc:
+                reason = re.search(r"here (.*?)\. Verified", str(exc))
+                rows.append({"capture": capture_name, "every": every, "photos": n, "matcher": matcher,
+                             "registered": 0, "linearize_s": t_linear, "pose_s": time.perf_counter() - t0,
+                             "error": reason.group(1) if reason else str(exc)[:120]})
+                continue
             t_pose = time.perf_counter() - t0
             for name, conf in refinements.items():
                 t0 = time.perf_counter()
-                row = {"capture": capture_name, "photos": n, "matcher": matcher, "refinement": name,
+                row = {"capture": capture_name, "every": every, "photos": n, "matcher": matcher, "refinement": name,
                        "registered": pres.counts["registered"], "linearize_s": t_linear, "pose_s": t_pose,
                        "pose_s_per_photo": t_pose / n,
                        "extract_s": pres.metrics["seconds_extract"], "match_s": pres.metrics["seconds_match"],
@@ -97,10 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--capture", default="default", help="fixture capture name (fixtures/captures/<name>)")
     parser.add_argument("--quick", action="store_true", help="one matcher and one refinement")
+    parser.add_argument("--every", type=int, default=None, help="only every K-th photo (one row)")
     args = parser.parse_args(argv)
     from bench.__main__ import print_table
 
-    print_table(f"pose ({args.capture})", run(args.quick, args.capture))
+    print_table(f"pose ({args.capture})", run(args.quick, args.capture, args.every))
     return 0
 
 

@@ -454,6 +454,13 @@ def tracks_in_three_photos(matches: dict[tuple[int, int], np.ndarray]) -> tuple[
     return pairs, triples
 
 
+_ADVICE = ("The photos are too far apart, or too plain, for their features to match across three views: take "
+           "more photos, with under ~30 degrees between neighbours (fixtures/captures/default: 12 photos 30 degrees "
+           "apart, all registered; its every other photo, 60 degrees apart, is refused with 2 points in three "
+           "photos), add textured markers, or give the poses in capture.toml ([poses] path = \"cameras.json\").")
+"""The end of a refusal for want of points seen in three photos: what to do."""
+
+
 def _why_no_model(db_path: Path, options) -> str:
     """Why the mapper made no model of three or more photos, with the numbers, from
     COLMAP's database: the points that join three photos (what the mapper needs), the
@@ -474,33 +481,28 @@ def _why_no_model(db_path: Path, options) -> str:
         init = _initial_pair_test(db, images, matches, options) if matches else ""
     finally:
         db.close()
-    name = lambda i: images[i].name
+    name = {i: im.name for i, im in images.items()}
     n_pairs = len(images) * (len(images) - 1) // 2
     if not matches:
-        return (f"No pair of the {len(images)} photos has geometrically verified matches (at least 15 inliers); "
-                f"{_ADVICE}")
+        return (f"No pair of the {len(images)} photos has geometrically verified matches (COLMAP's min_num_inliers, "
+                f"{pycolmap.TwoViewGeometryOptions().min_num_inliers}). {_ADVICE}")
     pairs, triples = tracks_in_three_photos(matches)
     ranked = sorted(matches.items(), key=lambda kv: (-len(kv[1]), kv[0]))
-    listed = ", ".join(f"{name(i)}-{name(j)} {len(m)}" for (i, j), m in ranked[:4])
+    listed = ", ".join(f"{name[i]}-{name[j]} {len(m)}" for (i, j), m in ranked[:4])
+    listed += ", ..." if len(ranked) > 4 else ""
     matched = {i for ij in matches for i in ij}
-    alone = [name(i) for i in sorted(images) if i not in matched]
+    alone = [name[i] for i in sorted(images) if i not in matched]
+    alone = f"; {', '.join(alone)} match{'es' if len(alone) == 1 else ''} no other photo" if alone else ""
     if triples:
-        (best, n3) = min(triples.items(), key=lambda kv: (-kv[1], kv[0]))
-        three = (f"at most {n3} points are seen in three photos ({', '.join(name(i) for i in best)}), and no pair "
+        best, n3 = min(triples.items(), key=lambda kv: (-kv[1], kv[0]))
+        three = (f"at most {n3} points are seen in three photos ({', '.join(name[i] for i in best)}), and no pair "
                  f"has more than {max(pairs.values())} of its matches seen in a third photo")
     else:
         three = "no point is seen in three photos"
     return (f"An SfM model needs points seen in three or more photos: the initial pair needs {need} of its matches "
             f"also seen in a third photo, and each photo added {need} points of the model seen in it "
-            f"(abs_pose_min_inliers); here {three}. Verified matches join {len(matches)} of {n_pairs} photo pairs ({listed}"
-            f"{', ...' if len(ranked) > 4 else ''})"
-            + (f"; {', '.join(alone)} match{'es' if len(alone) == 1 else ''} no other photo" if alone else "")
-            + f". {init}{_ADVICE}")
-
-
-_ADVICE = ("The photos are too far apart for their features to match across three views: take more photos, with "
-           "under ~30 degrees between neighbours (fixtures/captures/default: 12 photos 30 degrees apart, all "
-           "registered), or give the poses in capture.toml ([poses] path = \"cameras.json\").")
+            f"(abs_pose_min_inliers); here {three}. Verified matches join {len(matches)} of {n_pairs} photo pairs "
+            f"({listed}){alone}. {init}{_ADVICE}")
 
 
 def _initial_pair_test(db, images: dict, matches: dict, options) -> str:
