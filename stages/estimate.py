@@ -30,6 +30,7 @@ visibility over vis_dirs) when gather wrote it, else unoccluded (with a warning)
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import time
@@ -70,6 +71,18 @@ class Conf:
     texture_sizes: tuple[int, ...] = (8, 16, 32, 64)
     """kd.exr resolutions the texture pass chooses among by held-out photos: finer resolves more
     of the texture, coarser averages more samples per texel."""
+    texture_models: tuple[str, ...] = ("box", "affine")
+    """In-texel albedo models (texture.TEXEL_MODELS) the texture pass chooses among by held-out
+    photos at kd.exr's resolution (chosen first, by the box model: kd.exr holds one value per
+    texel): box, the samples' weighted mean, or affine, plus slopes along u and v, whose
+    intercept is the texel's area average however the samples crowd inside it (a texel seen
+    obliquely or half hidden). Measured with the real samples of fixtures/textured (truth poses)
+    and their noise, on its texture shifted off the texel grid by (5, 3) and (11, 6) texture
+    pixels and blurred as its photos are (Gaussian, 1 texture pixel: the best fit to their
+    residuals): the box gave 1.8 and 1.9 % median per-texel error at the chosen 64 x 64, the
+    affine 1.2 and 1.05 % (held-out RSS 16 % lower). On fixtures/textured itself, whose patch
+    edges all lie on texel borders, held-out photos keep the box (32 x 32 box 7.71e6 vs affine
+    7.83e6): the affine's slopes follow the blur across those borders."""
     min_texel_samples: int = 3
     """Texels with fewer samples take the mean albedo."""
     texture_samples_per_texel: int = 64
@@ -78,8 +91,13 @@ class Conf:
     (texture.texel_albedos), at a cost bounded by the texels (<= 65 k samples at 32 x 32).
     fixtures/textured (truth poses): median per-texel kd error 1.49 % without the pass, 1.32 % at
     64, 1.22 % at 128, 1.18 % with all 135 k samples; the error falls as 1/sqrt(samples) per texel
-    (3.2 % under 50 samples, 0.6 % over 200) because the texture's detail inside a texel acts as
-    noise (reduced chi^2 ~58), so 64 keeps the pass's cost bounded for 2 M-sample captures."""
+    (3.2 % under 50 samples, 0.6 % over 200). The box fit's reduced chi^2 (~58) is the texture
+    inside the texels, not photo noise: against the truth texture at the gathered uvs the
+    residuals are the noise's (MAD 0.8-1.1 sigma) more than 2 texture pixels from a patch edge,
+    and within 1 pixel of one 23-28 % exceed 4 sigma (the photos' blur, ~1 texture pixel);
+    removing the lobe shifts them by up to 0.7 % only where it is over 10 % of the radiance (1 %
+    of the samples). The pass's cost is the forward model per sample (irradiance and the lobe at
+    two roughnesses), so 64 keeps it bounded for 2 M-sample captures."""
     diffuse_order: int = 8
     """Highest SH order of the Lambertian unknown-lighting fit (l <= 1 and even l; only
     orders <= 2 are reported: the higher ones keep a sun's irradiance from biasing kd and
@@ -330,10 +348,13 @@ def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float)
 def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: BrdfProblem, fit, unc):
     """The texels' albedos again from up to conf.texture_samples_per_texel of all samples each
     (per texel of the joint fit's grid), with the joint fit's specular parameters held
-    (texture.texel_albedos), at each resolution of conf.texture_sizes; the one whose per-texel
-    albedos predict held-out photos best (texture.held_out_rss, common weights) is kept.
-    Returns the fit and the uncertainty with its kd and kd_se, the texels' sample counts, the
-    chosen size and the evidence."""
+    (texture.texel_albedos). kd.exr's resolution is the one of conf.texture_sizes whose box
+    albedos (what kd.exr holds: one value per texel) predict held-out photos best
+    (texture.held_out_rss, common weights); at that resolution the in-texel model of
+    conf.texture_models that predicts them best gives the texels' values (the affine model's
+    slopes are not written, only its intercept, the texel's area average). Returns the fit and
+    the uncertainty with its kd and kd_se, the texels' sample counts, the chosen size and the
+    evidence."""
     texel_base = texture.texel_index(samples_all.uv, conf.texture_size)
     idx = texture.per_texel_subset(texel_base, conf.texture_samples_per_texel, conf.seed)
     tex_samples = samples_all.subset(idx)
@@ -343,19 +364,32 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     weights = base[3]
     ep = tex_problem.e / math.pi
     _, target = texture.specular_removed(tex_problem, fit)
-    results, held_out = {}, {}
-    for size in sorted(set(conf.texture_sizes) | {conf.texture_size}):
+    results, held_out = {(conf.texture_size, "box"): base}, {}
+
+    def candidate(size: int, model: str) -> None:
         texel = texture.texel_index(tex_samples.uv, size)
-        results[size] = base if size == conf.texture_size else texture.texel_albedos(
-            tex_problem, fit, cov, conf.fit.robust_k, texel, size * size)
-        held_out[size] = texture.held_out_rss(ep, target, weights, texel, tex_samples.photo, size * size)
-    size = min(held_out, key=held_out.get) if len(np.unique(tex_samples.photo)) >= 3 else conf.texture_size
-    kd, kd_se, counts, _ = results[size]
+        if (size, model) not in results:
+            results[size, model] = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, texel,
+                                                         size * size, model=model)
+        held_out[size, model] = texture.held_out_rss(ep, target, weights, texel, tex_samples.photo, size * size,
+                                                     texture.texel_design(tex_samples.uv, size, model))
+
+    choice = (conf.texture_size, "box")
+    if len(np.unique(tex_samples.photo)) >= 3:
+        for size in sorted(set(conf.texture_sizes) | {conf.texture_size}):
+            candidate(size, "box")
+        size = min((k for k in held_out if k[1] == "box"), key=held_out.get)[0]
+        for model in conf.texture_models:
+            candidate(size, model)
+        choice = min((k for k in held_out if k[0] == size and k[1] in conf.texture_models), key=held_out.get)
+    kd, kd_se, counts, _ = results[choice]
     evidence = {"criterion": "held-out photos: each sample predicted by its texel's albedo fitted without "
-                             "its photo (specular parameters held), weighted RSS with common weights",
-                "chosen_size": size, "held_out_rss": {str(k): v for k, v in held_out.items()},
+                             "its photo (specular parameters held), weighted RSS with common weights; the "
+                             "resolution by the box model's, then the in-texel model at it",
+                "chosen_size": choice[0], "chosen_model": choice[1],
+                "held_out_rss": {f"{k[0]} {k[1]}": v for k, v in held_out.items()},
                 "samples": len(tex_samples)}
-    return dataclasses.replace(fit, kd=kd), dataclasses.replace(unc, kd_se=kd_se), counts, size, evidence
+    return dataclasses.replace(fit, kd=kd), dataclasses.replace(unc, kd_se=kd_se), counts, choice[0], evidence
 
 
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
@@ -687,8 +721,14 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                                 f"{conf.max_rel_se:g}, and hold the mean albedo (alpha 0 there)")
             write_exr(out_dir / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))
             outputs["kd_texture"] = "kd.exr"
-        pred = problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,
-                               None if fit.model == "lambert" else fit.ior)
+        pred_problem = problem
+        if key[1] and tex_size ** 2 != problem.n_texels:
+            # fit.kd is on kd.exr's grid now, which held-out photos may have chosen finer or coarser.
+            pred_problem = copy.copy(problem)
+            pred_problem.texel = np.maximum(texture.texel_index(sub.uv, tex_size), 0)
+            pred_problem.n_texels = tex_size ** 2
+        pred = pred_problem.predict(fit.kd, fit.ks, None if fit.model == "lambert" else fit.roughness,
+                                    None if fit.model == "lambert" else fit.ior)
         sh = sh_project_latlong(image, conf.sh_order)
         lighting = {"sh_order": conf.sh_order, "sh": sh.tolist(), "identifiable_order": conf.sh_order,
                     "envmap": "lighting.exr", "estimated": False, "warnings": []}

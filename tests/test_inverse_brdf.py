@@ -26,6 +26,13 @@ TOL = {
     "roughness_rel": 0.03,
     "outlier_kd_rel": 0.01,  # 5 % of samples x3 (misregistered / clipped), Cauchy IRLS
     "texel_kd_rel": 0.03,    # per texel, ~40 samples per texel at 1 % noise
+    # Affine texel model, 0.5 % noise, >= 258 skewed samples per texel (seeds 21-23): median
+    # error 0.03-0.04 % (intercept SE ~0.03 %), so 0.3 % leaves room for the sphere's geometry
+    # without admitting the box's bias (slope x centroid offset, measured 2.8-2.9 % median):
+    # the test fails with the box estimator. z: the largest of 48 was 3.5-4.7 over those seeds
+    # (the reduced chi^2 is shared by all texels); 5 allows that, not a missing error term.
+    "affine_texel": {"rel": 0.003, "box_bias_min": 0.01, "z": 5.0},
+    "held_out_exact": 1e-9,  # closed-form leave-one-photo-out vs explicit refits (round-off)
     # SE vs spread over 6 repeats: the sample std of 6 draws is within a factor ~1.7 of the
     # true sigma with ~95 % probability (chi^2 with 5 dof); allow 2.
     "se_ratio": 2.0,
@@ -294,3 +301,74 @@ def test_noise_model_weights_remove_the_low_snr_bias(sunset):
     # (the statistical error is ~0.4 %).
     assert np.all(err["measured"] < -0.03), err
     assert np.all(np.abs(err["model"]) < TOL["noise_model_kd"]), err
+
+
+def _skewed_gradient_samples(sunset, size, seed):
+    """Lambertian sphere samples with kd linear in uv (so affine inside every texel; a texel's
+    area average is its centre value), kept with probability 0.1 + 0.9 (du + 1/2)^2 (du the
+    in-texel offset): the samples crowd towards each texel's u = high side, as a texel seen
+    obliquely or half hidden is sampled. Returns the samples, the truth and the texel grid."""
+    def linear(uv):
+        return 0.25 + np.array([0.4, 0.3, 0.2]) * uv[:, :1] + np.array([0.1, 0.2, 0.3]) * uv[:, 1:]
+
+    mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
+    s, truth = synthetic_samples(sunset, mat, SyntheticScene(n_samples=24000, n_photos=8, map_height=MAP_H,
+                                                             noise=0.005, seed=seed), texture=linear)
+    du = texture.texel_design(s.uv, size, "affine")[:, 1]
+    keep = np.random.default_rng(seed + 1).uniform(size=len(du)) < 0.1 + 0.9 * (du + 0.5) ** 2
+    idx = np.flatnonzero(keep)
+    s = SampleSet(s.normal[idx], s.view[idx], s.radiance[idx], s.variance[idx], s.weight[idx], s.photo[idx],
+                  s.uv[idx], None)
+    centres = np.stack(np.meshgrid((np.arange(size) + 0.5) / size, 1 - (np.arange(size) + 0.5) / size), -1)
+    return s, linear(centres.reshape(-1, 2))
+
+
+def test_affine_texel_model_recovers_area_average_under_skewed_sampling(sunset):
+    # The box albedo is the samples' weighted mean, so with the samples crowded to one side of
+    # a texel it is off by slope x centroid offset (~2.8 % here); the affine intercept is the
+    # centre value whatever the sampling. Tolerances in TOL["affine_texel"].
+    size = 4
+    s, want = _skewed_gradient_samples(sunset, size, seed=21)
+    env = forward.Environment.from_latlong(sunset)
+    problem = BrdfProblem(env, s, texture.texel_index(s.uv, size), size * size)
+    fit = fit_brdf(problem, "lambert")
+    err, z = {}, None
+    for model in ("box", "affine"):
+        kd, kd_se, counts, _ = texture.texel_albedos(problem, fit, None, 2.385, model=model)
+        seen = counts >= 200
+        assert seen.sum() >= 8
+        err[model] = float(np.median(np.abs(kd[seen] / want[seen] - 1)))
+        if model == "affine":
+            z = np.abs(kd[seen] - want[seen]) / kd_se[seen]
+    assert err["box"] > TOL["affine_texel"]["box_bias_min"], err
+    assert err["affine"] < TOL["affine_texel"]["rel"], err
+    assert np.all(z < TOL["affine_texel"]["z"]), z.max()
+
+
+def test_affine_held_out_rss_is_exact_leave_one_photo_out():
+    # Reference: each left-out fit by np.linalg.lstsq on the rows augmented with the slope ridge
+    # (sqrt(AFFINE_SLOPE_RIDGE a00) per slope), an independent form of the same least squares.
+    rng = np.random.default_rng(5)
+    n, size, p = 400, 2, 4
+    t = size * size
+    uv = rng.uniform(0, 1, (n, 2))
+    ep = rng.uniform(0.2, 1.0, (n, 3))
+    y = rng.uniform(0.1, 0.5, (n, 3))
+    w = rng.uniform(0.5, 2.0, (n, 3))
+    photo = rng.integers(0, p, n)
+    texel = texture.texel_index(uv, size)
+    x = texture.texel_design(uv, size, "affine")
+    want = 0.0
+    for q in range(p):
+        out, held = photo != q, photo == q
+        for c in range(3):
+            for k in range(t):
+                f, h = out & (texel == k), held & (texel == k)
+                sw = np.sqrt(w[f, c])
+                a00 = np.sum(w[f, c] * ep[f, c] ** 2)
+                rows = np.vstack([x[f] * (sw * ep[f, c])[:, None],
+                                  np.sqrt(texture.AFFINE_SLOPE_RIDGE * a00) * np.eye(3)[1:]])
+                beta = np.linalg.lstsq(rows, np.concatenate([sw * y[f, c], [0.0, 0.0]]), rcond=None)[0]
+                want += np.sum(w[h, c] * (y[h, c] - ep[h, c] * (x[h] @ beta)) ** 2)
+    got = texture.held_out_rss(ep, y, w, texel, photo, t, x)
+    assert got == pytest.approx(want, rel=TOL["held_out_exact"])
