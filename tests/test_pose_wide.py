@@ -87,9 +87,9 @@ def _pose_error(name: str, tmp_path: Path) -> str:
 
 
 def test_few_views_refusal_names_the_reason(tmp_path):
-    # Measured (stage at this commit): 46 verified matches between v00 and v01 only
-    # (8 of them on the marker cards by the truth cameras, the rest on the background);
-    # v02, 45 degrees from v01, matches neither photo.
+    # Measured (stage at this commit): 46 verified matches between v00 and v01 only (by
+    # the truth cameras, 8 agree on the marker cards, 19 on the background at infinity,
+    # the rest are wrong); v02, 45 degrees from v01, matches neither photo.
     text = _pose_error("few_views", tmp_path)
     assert "registered none of 3 photos" in text
     assert "no point is seen in three photos" in text
