@@ -183,6 +183,8 @@ class Surfaces:
     """(M, 3) unit face normals at the samples."""
     object_bounds: np.ndarray
     """(2, 3) min and max corner of the object mesh's bounding box."""
+    context_scene: object | None = None
+    """open3d.t.geometry.RaycastingScene over the context meshes alone (None: no context)."""
 
     @property
     def object_size(self) -> float:
@@ -199,6 +201,19 @@ class Surfaces:
         n = ans["primitive_normals"].numpy().astype(np.float64)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
         return q, n, ans["geometry_ids"].numpy().astype(np.int64)
+
+    def context_plane_distance(self, points: np.ndarray) -> np.ndarray:
+        """Points (N, 3) -> (N,) distance from each point to the plane of its closest
+        context face, that plane extended beyond the face's edges (inf without context)."""
+        import open3d as o3d
+
+        if self.context_scene is None:
+            return np.full(len(points), np.inf)
+        ans = self.context_scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+        q = ans["points"].numpy().astype(np.float64)
+        n = ans["primitive_normals"].numpy().astype(np.float64)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+        return np.abs(np.einsum("ij,ij->i", n, np.asarray(points, dtype=np.float64) - q))
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -262,9 +277,15 @@ def load_surfaces(object_mesh: Path, context: tuple[Path, ...] = (), samples: in
     areas = np.array([_area(v, f) for v, f in meshes])
     counts = np.maximum(1, np.round(samples * areas / areas.sum()).astype(int))
     pts, nrm = zip(*(sample_surface(v, f, int(n), rng) for (v, f), n in zip(meshes, counts)))
+    context_scene = None
+    if len(meshes) > 1:
+        context_scene = o3d.t.geometry.RaycastingScene()
+        for vertices, triangles in meshes[1:]:
+            context_scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                                        o3d.core.Tensor(triangles.astype(np.uint32)))
     obj_v = meshes[0][0]
     return Surfaces(scene, (int(ids[0]),), np.concatenate(pts), np.concatenate(nrm),
-                    np.stack([obj_v.min(0), obj_v.max(0)]))
+                    np.stack([obj_v.min(0), obj_v.max(0)]), context_scene)
 
 
 def _area(vertices: np.ndarray, triangles: np.ndarray) -> float:
@@ -406,12 +427,29 @@ def fit_residuals(points: np.ndarray, surfaces: Surfaces, sim: Similarity, inlie
 
     Returns distances (N,), the inlier mask, the overall inlier fraction, the inliers'
     RMS distance, and the object check: among the points inside the object's bounding
-    box grown by `margin` whose closest surface is the object's (not the context's) and
-    that are not inside it, the fraction on the object's surface. Points inside the object (behind its outward normals) are
-    left out of that check and counted: on a glossy object they are the virtual images
-    of reflections, which SfM triangulates behind the mirror. With `views` (N, 3, SfM
-    frame, towards the cameras), a point on a face that turns its back to its cameras
-    is no inlier: a flat card fits its points upside down too, with the cameras below it.
+    box grown by `margin` whose closest surface is the object's (not the context's), the
+    fraction on the object's surface. Two kinds of point in that box are left out of the
+    check, and counted, because a right mesh produces them as readily as a wrong one:
+    - points inside the object (behind its outward normals): on a glossy object they are
+      the virtual images of reflections, which SfM triangulates behind the mirror;
+    - points off every surface but within `inlier_distance` of the plane of their closest
+      context face, that plane extended past the face's edges. On marker cards that all
+      lie in one plane, COLMAP verifies most photo pairs by that plane's homography
+      (PLANAR_OR_PANORAMIC) and its guided matching then accepts any pair of features
+      that the homography maps onto each other, wherever they are in the frame: render
+      noise on an untextured object, blocky background. Such tracks triangulate on the
+      plane where no card is: under the object, hidden behind it, and between the cards.
+      Measured on the default case at 24 photos of 640x480 (8 spp, bench/stages.py),
+      aligned by the true cameras: 2135 of the 2150 reliable points lie within 0.03 of the
+      card plane, 353 of them off every card; in 147 of the 239 verified pairs the
+      geometry was planar, and the region points' matches are among those pairs' verified
+      inliers but not among the raw matches (guided matching added them). The stage had
+      refused the right mesh for them ("object-region inliers 0.000 of 108"); 107 of the
+      108 lie on the plane. A wrong object mesh is still seen by the object's own points,
+      which lie on the object, not on the context's plane.
+    With `views` (N, 3, SfM frame, towards the cameras), a point on a face that turns its
+    back to its cameras is no inlier: a flat card fits its points upside down too, with
+    the cameras below it.
     """
     x = sim.apply(points)
     q, n, geom = surfaces.closest(x)
@@ -424,7 +462,12 @@ def fit_residuals(points: np.ndarray, surfaces: Surfaces, sim: Similarity, inlie
     inside = is_object & ~inlier & (np.einsum("ij,ij->i", n, x - q) < 0)
     lo, hi = surfaces.object_bounds[0] - margin, surfaces.object_bounds[1] + margin
     near = np.all((x >= lo) & (x <= hi), axis=-1)
-    region = near & is_object & ~inside
+    candidates = near & is_object & ~inside
+    on_plane = np.zeros(len(x), bool)
+    if candidates.any():
+        on_plane[candidates] = surfaces.context_plane_distance(x[candidates]) < inlier_distance
+    on_plane &= ~inlier
+    region = candidates & ~on_plane
     n_region = int(region.sum())
     return {
         "distances": dist,
@@ -436,6 +479,7 @@ def fit_residuals(points: np.ndarray, surfaces: Surfaces, sim: Similarity, inlie
         "object_inlier_fraction": float(on_object[region].mean()) if n_region else float("nan"),
         "object_points": int(on_object.sum()),
         "inside_object_points": int((inside & near).sum()),
+        "context_plane_points": int(on_plane.sum()),
         "context_points": int(on_context.sum()),
         "back_facing_points": int(((dist < inlier_distance) & ~front).sum()),
     }
@@ -1441,6 +1485,8 @@ def fit_numbers(fit: dict, size: float, tau: float) -> str:
                   f"{fit['object_region_points']} points")
     else:
         region = "no point in the object's region"
+    if fit["context_plane_points"]:
+        region += f" ({fit['context_plane_points']} more on the context's planes beyond its faces, left out)"
     return f"{inliers}, {region}"
 
 
@@ -1467,6 +1513,10 @@ def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:
         warnings.append(f"{fit['inside_object_points']} sparse points lie inside the object mesh (and "
                         f"{fit['object_points']} on it): reflections on a glossy surface, or a mesh larger than the "
                         f"object; they were left out of the shape check")
+    if fit["context_plane_points"] >= conf.min_object_points:
+        warnings.append(f"{fit['context_plane_points']} sparse points near the object lie off every surface on the "
+                        f"plane of the context (past its faces' edges): matches that fit the context plane's "
+                        f"homography, not the object; they were left out of the shape check")
     return warnings
 
 
@@ -1665,6 +1715,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         "object_region_points": fit["object_region_points"],
         "object_inlier_fraction": fit["object_inlier_fraction"],
         "inside_object_points": fit["inside_object_points"],
+        "context_plane_points": fit["context_plane_points"],
         "symmetric_alternatives": len(fit["alternatives"]),
     }
     recon.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))

@@ -239,6 +239,60 @@ def test_wrong_object_mesh_is_refused(tmp_path):
     assert verify_fit(fit_residuals(pts, surfaces, identity, 0.01 * size, 0.1 * size, views), size, Conf(), "t") == []
 
 
+def card_plane_band(rng, count: int, noise: float, height: float = -1.08, radius: float = 0.8):
+    """`count` points scattered uniformly over a disc of `radius` under the unit sphere at
+    z = `height` (the plane of scene()'s cards, inside their ring where no card is: the
+    sphere is closer to every point than any card, also 0.1 below the plane), with
+    Gaussian noise of `noise` in every axis, seen from above: the tracks that COLMAP's
+    homography-guided matching made on the default case at 24 photos (fit_residuals)."""
+    r, a = radius * np.sqrt(rng.random(count)), rng.uniform(0, 2 * np.pi, count)
+    pts = np.stack([r * np.cos(a), r * np.sin(a), np.full(count, height)], axis=1) + rng.normal(0, noise, (count, 3))
+    views = np.tile([0.0, 0.0, 1.0], (count, 1))
+    return pts, views
+
+
+def test_points_on_the_context_plane_do_not_refuse_the_right_mesh(tmp_path):
+    # Regression (bench stages, default case at 24 photos: "108 object-region points off
+    # the object"): a band of sparse points on the card plane's extension under the
+    # untextured sphere, 0.08-0.5 below it and off every card, made the right mesh look
+    # wrong. They lie on the context's plane, which explains them; the object's own
+    # points still decide: a wrong mesh with the same band is refused.
+    obj, ctx = scene(tmp_path)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    size = surfaces.object_size
+    rng = np.random.default_rng(21)
+    pts, views = sfm_points(surfaces, rng, outliers=0.0)
+    # The noise of sfm_points (0.1% of the size), a tenth of the inlier distance: every
+    # band point is within it of the plane, none within it of a surface (the sphere's
+    # bottom is 0.08 above the plane, 2.3 inlier distances).
+    band, band_views = card_plane_band(rng, 120, 0.001 * size)
+    pts, views = np.concatenate([pts, band]), np.concatenate([views, band_views])
+    identity = Similarity(1.0, np.eye(3), np.zeros(3))
+    tau, margin = 0.01 * size, 0.1 * size
+    fit = fit_residuals(pts, surfaces, identity, tau, margin, views)
+    assert fit["context_plane_points"] == len(band)
+    assert verify_fit(fit, size, Conf(), "test") == [
+        f"{len(band)} sparse points near the object lie off every surface on the plane of the context (past its "
+        f"faces' edges): matches that fit the context plane's homography, not the object; they were left out of "
+        f"the shape check"]
+    # The same band lowered 3 inlier distances off the plane (30 noise sigmas; 0.18-0.43
+    # from the sphere) is explained by no surface and no plane: it stays in the
+    # object's check and counts against the mesh (300 of 420 points on the object).
+    lowered = fit_residuals(np.concatenate([pts[:-len(band)], band - [0, 0, 3 * tau]]), surfaces, identity, tau,
+                            margin, views)
+    assert lowered["context_plane_points"] == 0
+    assert lowered["object_region_points"] == fit["object_region_points"] + len(band)
+    assert lowered["object_points"] == fit["object_points"] == fit["object_region_points"]
+    # A wrong object mesh is refused with the band present, by the sphere's own points.
+    wrong = tmp_path / "wrong.ply"
+    write_ply(wrong, ellipsoid((1.3, 0.8, 0.7), 3))
+    wrong_surfaces = load_surfaces(wrong, (ctx,), samples=20000)
+    size = wrong_surfaces.object_size
+    wrong_fit = fit_residuals(pts, wrong_surfaces, identity, 0.01 * size, 0.1 * size, views)
+    with pytest.raises(StageError, match="do not lie on the object mesh"):
+        verify_fit(wrong_fit, size, Conf(), "test")
+
+
 def test_shading_fit_is_the_squared_correlation():
     # Reference: numpy's Pearson correlation; with one predictor and a positive slope the
     # non-negative least-squares R^2 is r^2; a negative slope is clamped to 0.
