@@ -79,10 +79,12 @@ class Conf:
     obliquely or half hidden). Measured with the real samples of fixtures/textured (truth poses)
     and their noise, on its texture shifted off the texel grid by (5, 3) and (11, 6) texture
     pixels and blurred as its photos are (Gaussian, 1 texture pixel: the best fit to their
-    residuals): the box gave 1.8 and 1.9 % median per-texel error at the chosen 64 x 64, the
-    affine 1.2 and 1.05 % (held-out RSS 16 % lower). On fixtures/textured itself, whose patch
-    edges all lie on texel borders, held-out photos keep the box (32 x 32 box 7.71e6 vs affine
-    7.83e6): the affine's slopes follow the blur across those borders."""
+    residuals): the box gave 1.55 and 1.63 % median per-texel error at the chosen 64 x 64, the
+    affine 1.14 and 0.99 % (held-out RSS 16 % lower); at a fixed 32 x 32, 3.5 and 2.8 % against
+    1.4 and 1.3 % (the box's robust weights keep each texel's majority patch). On
+    fixtures/textured itself, whose patch edges all lie on texel borders, held-out photos keep
+    the box (32 x 32 box 7.71e6 vs affine 7.83e6; 1.32 vs 1.89 %): the affine's slopes follow
+    the blur across those borders, which the box's robust weights reject (bench texture_models)."""
     min_texel_samples: int = 3
     """Texels with fewer samples take the mean albedo."""
     texture_samples_per_texel: int = 64

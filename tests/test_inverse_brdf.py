@@ -372,3 +372,5 @@ def test_affine_held_out_rss_is_exact_leave_one_photo_out():
                 want += np.sum(w[h, c] * (y[h, c] - ep[h, c] * (x[h] @ beta)) ** 2)
     got = texture.held_out_rss(ep, y, w, texel, photo, t, x)
     assert got == pytest.approx(want, rel=TOL["held_out_exact"])
+    with pytest.raises(ValueError, match="box, affine"):
+        texture.texel_design(uv, size, "bilinear")

@@ -1,0 +1,127 @@
+"""Textured objects: the texture pass's in-texel models (box, affine) against the truth, on
+fixtures/textured and on off-grid versions of its texture seen through the same samples.
+
+fixtures/textured from its true cameras through linearize and gather, the estimate stage's
+joint fit, then `estimate._texture_pass` on the 64-per-texel subset it draws, scored as
+pipeline.score does (`_texture_error`: kd.exr against the truth's area average on kd.exr's
+grid, median per-texel relative error over the measured texels), for
+
+- **fixture**: the gathered radiance;
+- **shift (du, dv)**: the same samples (uvs, irradiance, lobe, noise variances) with the
+  radiance replaced by the truth texture shifted by (du, dv) texture pixels, blurred by a
+  Gaussian of `BLUR_PX` texture pixels, read bilinearly at the samples' uvs, times E/pi, plus
+  the fit's lobe and Gaussian noise of the samples' variances. `BLUR_PX` is the isotropic blur
+  that best fits the fixture's own residuals against its truth (mean squared standardized
+  residual, G 8.3 unblurred, 3.8 at 1.0 px, 4.4 at 1.4 px): pixel footprint, reconstruction
+  filter and demosaicing together. (0, 0) keeps the fixture's patch edges on texel borders
+  at 8-64 texels; the others put them inside texels, as a real texture has them.
+
+Each case runs the pass with conf.texture_models ("box",) (the pass before the affine model)
+and ("box", "affine") (now), and at a fixed 32 x 32 with each model alone (--quick: the first
+two, on the fixture and shift 5,3). Measured: fixture 1.32 % (32 box) either way, affine alone
+at 32 1.89 %; shift 5,3 and 11,6: 1.55 and 1.63 % (64 box) before, 1.14 and 0.99 % (64 affine)
+now; at 32 the box 3.5 and 2.8 %, the affine 1.4 and 1.3 %; the affine candidate adds under
+1 s to the pass (8-12 s each here on a loaded 2-core machine, mostly the forward model).
+`python -m bench texture_models [--quick]`; `run(quick)` returns the rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+BLUR_PX = 1.0
+SHIFTS = ((0, 0), (5, 3), (11, 6))
+
+
+def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N, C) `image` (H, W, C), OBJ convention (row 0 at v = 1), read bilinearly at uv (N, 2),
+    texel centres at ((i + 1/2) / W, 1 - (j + 1/2) / H), clamped at the border."""
+    h, w = image.shape[:2]
+    x = np.clip(uv[:, 0] * w - 0.5, 0, w - 1)
+    y = np.clip((1 - uv[:, 1]) * h - 0.5, 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(int), w - 2)
+    y0 = np.minimum(np.floor(y).astype(int), h - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
+            + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
+
+
+def _score(tmp: Path, kd_image: np.ndarray, truth: np.ndarray) -> float:
+    from pipeline.files import write_exr
+    from pipeline.score import _texture_error
+
+    write_exr(tmp / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))
+    write_exr(tmp / "truth.exr", np.ascontiguousarray(truth, dtype=np.float32))
+    return _texture_error(tmp, {"kd_texture": "kd.exr"}, tmp, {"kd_texture": "truth.exr"}, np.ones(3))
+
+
+def run(quick: bool = False) -> list[dict]:
+    import cv2
+
+    from pipeline.capture import load_capture
+    from pipeline.files import read_exr
+    from pipeline.inverse import forward, texture
+    from pipeline.inverse.brdf_fit import BrdfProblem
+    from pipeline.inverse.samples import load_samples, stratified_subset
+    from stages import estimate, gather, linearize, pose, register
+
+    root = Path(__file__).resolve().parents[1] / "fixtures"
+    truth = json.loads((root / "truth" / "textured.json").read_text())
+    ref = read_exr(root / truth["material"]["kd_texture"])[0][:, :, :3].astype(np.float64)
+    conf = estimate.PRESETS["default"]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        cap, out = tmp / "cap", tmp / "out"
+        shutil.copytree(root / "captures" / "textured", cap)
+        (cap / "cameras.json").write_text(json.dumps(truth["cameras"]))
+        with open(cap / "capture.toml", "a") as f:
+            f.write('\n[poses]\npath = "cameras.json"\n')
+        capture = load_capture(cap)
+        for stage in (linearize, pose, register, gather):
+            stage.run(stage.Conf(), capture, out)
+        image, _ = estimate._known_lighting(capture, out)
+        samples, _ = load_samples(out / "gather" / "samples.npz")
+        sub = samples.subset(stratified_subset(samples, conf.max_fit_samples, conf.seed))
+        env = forward.Environment.from_latlong(estimate._fit_height(image, conf.map_height), conf.forward)
+        if sub.vis is not None:
+            env = env.with_visibility(sub.vis)
+        key, problem, fit, unc, _ = estimate._known_lighting_fit(conf, capture, env, sub, [])
+        if not key[1]:
+            raise RuntimeError("fixtures/textured: the homogeneous model was chosen, no texture pass to measure")
+        tex = samples.subset(texture.per_texel_subset(texture.texel_index(samples.uv, conf.texture_size),
+                                                      conf.texture_samples_per_texel, conf.seed))
+        tex_problem = BrdfProblem(env, tex, np.zeros(len(tex), int), 1, conf.forward, problem.noise)
+        lobe, _ = texture.specular_removed(tex_problem, fit)
+        rng = np.random.default_rng(0)
+        noise = rng.normal(size=tex.radiance.shape) * np.sqrt(tex.variance)
+        cases = [("fixture", None)] + [(f"shift {du},{dv}", (du, dv)) for du, dv in (SHIFTS[1:2] if quick else SHIFTS)]
+        runs = [("box", (("box",), conf.texture_sizes)), ("box,affine", (("box", "affine"), conf.texture_sizes))]
+        if not quick:
+            runs += [("box @32", (("box",), (32,))), ("affine @32", (("affine",), (32,)))]
+        for name, shift in cases:
+            if shift is None:
+                case_samples, case_truth = tex, ref
+            else:
+                case_truth = np.roll(ref, (shift[1], shift[0]), axis=(0, 1))
+                seen = cv2.GaussianBlur(case_truth.astype(np.float32), (0, 0), BLUR_PX).astype(np.float64)
+                radiance = bilinear(seen, tex.uv) * tex_problem.e / np.pi + fit.ks * lobe + noise
+                case_samples = dataclasses.replace(tex, radiance=radiance)
+            for label, (models, sizes) in runs:
+                c = dataclasses.replace(conf, texture_models=models, texture_sizes=sizes)
+                t0 = time.perf_counter()
+                f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc)
+                seconds = time.perf_counter() - t0
+                kd_image, _ = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se, c.max_rel_se)
+                rows.append({"case": name, "models": label, "size": size, "model": evidence["chosen_model"],
+                             "kd_texel_median_%": _score(tmp, kd_image, case_truth),
+                             "held_out_rss": evidence["held_out_rss"][f"{size} {evidence['chosen_model']}"],
+                             "seconds": seconds})
+    return rows
