@@ -20,7 +20,9 @@ Each case runs the pass with conf.texture_models ("box",) (the pass before the a
 and ("box", "affine") (now), and at a fixed 32 x 32 with each model alone (--quick: the first
 two, on the fixture and shift 5,3). Measured: fixture 1.32 % (32 box) either way, affine alone
 at 32 1.89 %; shift 5,3 and 11,6: 1.55 and 1.63 % (64 box) before, 1.14 and 0.99 % (64 affine)
-now; at 32 the box 3.5 and 2.8 %, the affine 1.4 and 1.3 %; the affine candidate adds under
+now, over more texels (shift 5,3: 2769 of 4096 measured against 2621: the slopes lower the
+reduced chi^2 that scales the SEs kd.exr's alpha tests); at 32 the box 3.5 and 2.8 %, the
+affine 1.4 and 1.3 %; the affine candidate adds under
 1 s to the pass (8-12 s each here on a loaded 2-core machine, mostly the forward model).
 `python -m bench texture_models [--quick]`; `run(quick)` returns the rows.
 """
@@ -119,9 +121,11 @@ def run(quick: bool = False) -> list[dict]:
                 t0 = time.perf_counter()
                 f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc)
                 seconds = time.perf_counter() - t0
-                kd_image, _ = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se, c.max_rel_se)
+                kd_image, filled = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se,
+                                                         c.max_rel_se)
                 rows.append({"case": name, "models": label, "size": size, "model": evidence["chosen_model"],
                              "kd_texel_median_%": _score(tmp, kd_image, case_truth),
+                             "measured_texels": size * size - filled,
                              "held_out_rss": evidence["held_out_rss"][f"{size} {evidence['chosen_model']}"],
                              "seconds": seconds})
     return rows

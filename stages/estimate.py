@@ -357,6 +357,11 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     slopes are not written, only its intercept, the texel's area average). Returns the fit and
     the uncertainty with its kd and kd_se, the texels' sample counts, the chosen size and the
     evidence."""
+    unknown = sorted(set(conf.texture_models) - set(texture.TEXEL_MODELS))
+    if unknown or not conf.texture_models:
+        raise CaptureError(f"[estimate] texture_models = {list(conf.texture_models)}: "
+                           f"{'unknown ' + ', '.join(unknown) if unknown else 'empty'}; valid: "
+                           f"{', '.join(texture.TEXEL_MODELS)}")
     texel_base = texture.texel_index(samples_all.uv, conf.texture_size)
     idx = texture.per_texel_subset(texel_base, conf.texture_samples_per_texel, conf.seed)
     tex_samples = samples_all.subset(idx)
