@@ -22,8 +22,8 @@ two, on the fixture and shift 5,3). Measured: fixture 1.32 % (32 box) either way
 at 32 1.89 %; shift 5,3 and 11,6: 1.55 and 1.63 % (64 box) before, 1.14 and 0.99 % (64 affine)
 now, over more texels (shift 5,3: 2769 of 4096 measured against 2621: the slopes lower the
 reduced chi^2 that scales the SEs kd.exr's alpha tests); at 32 the box 3.5 and 2.8 %, the
-affine 1.4 and 1.3 %; the affine candidate adds under
-1 s to the pass (8-12 s each here on a loaded 2-core machine, mostly the forward model).
+affine 1.4 and 1.3 %; the affine candidate adds under 1 s to the pass (8-12 s each here on a
+loaded 2-core machine, mostly the forward model).
 `python -m bench texture_models [--quick]`; `run(quick)` returns the rows.
 """
 
