@@ -8,7 +8,10 @@ Which inverse problem is solved follows from the capture:
   from the fit without it; BIC, pipeline.inverse.select, with fewer than 3 photos);
   error bars: the larger of Gauss-Newton and jackknife (photos, surface regions),
   plus a dense-quadrature check and the roughness profile (see quadrature_systematic,
-  roughness_profile_spread), and a radiometric floor on kd and ks; a chosen texture's
+  roughness_profile_spread), and a radiometric floor on kd and ks; then each photo is
+  aligned to the chosen fit by a sub-pixel shift and the fit redone on the re-read
+  samples (`_align_photos`, pipeline.inverse.align; the shifts marginalized in the error
+  bars) when some shift is significant; a chosen texture's
   texels are then solved again from more of the gathered samples with the specular
   parameters held, at the kd.exr resolution held-out photos choose (`_texture_pass`);
 - unknown lighting: the Lambertian fit of the albedo and the lighting (even orders to
@@ -42,7 +45,7 @@ import numpy as np
 from pipeline.capture import Capture, load_capture
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr, write_json
-from pipeline.inverse import forward, select, texture
+from pipeline.inverse import align, forward, select, texture
 from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
@@ -60,6 +63,26 @@ class Conf:
 
     max_fit_samples: int = 8000
     """Samples (stratified over photos) the nonlinear fit runs on; more only narrows error bars."""
+    align_photos: bool = True
+    """Known lighting: after the fit, align each photo to it by a sub-pixel image shift
+    (pipeline.inverse.align), read the samples again there and refit, the shifts'
+    uncertainty marginalized into the error bars. fixtures/default with COLMAP poses (rotation
+    0.056 deg median, 0.1-0.25 px on the object): ks 6.7 -> 3.2 % off, ior -1.5 -> -0.8 %,
+    roughness 0.39 -> 0.24 %, kd 0.20 %; with its truth poses ks 2.3 -> 1.2 %, ior -0.71 ->
+    -0.45 %, roughness 0.42 -> 0.32 %. The shifts found on the truth poses are -0.04 to -0.09
+    px in rows on 11 photos (a common offset of the rendered fixture or a shading misfit the
+    shift absorbs; not traced) and -0.31 px on v04; on COLMAP's poses they follow the poses'
+    own displacement on the object (e.g. v06 -0.18/-0.11 px against -0.12/-0.10 px). Costs one
+    read of the photos, 1-4 linear re-solves and one started refit (a few seconds)."""
+    align_iterations: int = 4
+    """Shift-and-re-solve rounds at most (the image gradient's noise attenuates each step)."""
+    align_min_t: float = 3.0
+    """Alignment is applied only when some photo's first shift exceeds this many of its standard errors."""
+    align_tol_px: float = 0.02
+    """Rounds stop when no photo's shift changes by more than this (pixels)."""
+    align_max_px: float = 1.0
+    """A photo whose shift exceeds this is left unshifted, with a warning: its registration is
+    off by more than a sub-pixel correction should mend (and the patches hold 1 px)."""
     map_height: int = 256
     """Rows the known lighting map is downsampled to before the forward model (halving H while
     above): the finest level of the lobe nodes' prefiltered lookups, so it costs memory, not time."""
@@ -232,6 +255,56 @@ def _noise_model(conf: Conf, samples) -> NoiseModel | None:
     """The photos' noise model for the fit weights, when the SNR is low enough to need it (Conf.model_variance)."""
     rel = np.median(samples.variance / np.maximum(samples.radiance, 1e-12) ** 2)
     return NoiseModel.fit(samples) if conf.model_variance and rel > conf.model_variance_min_rel else None
+
+
+def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProblem, fit, warnings: list[str]):
+    """Sub-pixel shifts of the photos to the fit (Conf.align_*, pipeline.inverse.align): returns
+    (aligned samples, shifts (P, 2), their nuisance columns, record), or (None, record) when no
+    photo's first shift is significant. Leaves `problem` as it found it."""
+    s = problem.samples
+    load = align.linear_loader(out_dir / "linear", names)
+    patches = align.Patches.read(s.pixel, s.photo, load)
+    base = patches.value(np.zeros((len(s), 2))).astype(np.float64)
+    n_photos = len(names)
+    lobe = fit.model != "lambert"
+    alpha, ior = (fit.roughness, fit.ior) if lobe else (None, None)
+    kd, ks = fit.kd, fit.ks
+    w = problem.w0 * fit.robust[:, None]
+    shift = np.zeros((n_photos, 2))
+    rounds = []
+    try:
+        for it in range(conf.align_iterations):
+            cur = align.shifted(s, patches, base, shift)
+            problem.samples = cur
+            resid = cur.radiance - problem.predict(kd, ks, alpha, ior)
+            step = align.shift_step(resid, w, patches.gradient(-shift[s.photo]), cur.photo, n_photos)
+            ok = np.all(np.isfinite(step.se), axis=1)
+            t = np.where(ok[:, None], np.abs(step.shift) / np.where(ok[:, None], step.se, 1.0), 0.0)
+            rounds.append({"step_px": step.shift.tolist(), "se_px": np.where(ok[:, None], step.se, None).tolist()})
+            if it == 0 and not np.any(t > conf.align_min_t):
+                return None, {"applied": False, "reason": f"no photo's shift exceeds {conf.align_min_t:g} standard "
+                                                          "errors", "rounds": rounds}
+            shift[ok] += step.shift[ok]
+            problem.samples = align.shifted(s, patches, base, shift)
+            kd, ks, _, _ = problem.solve(alpha, ior, fit.robust)
+            if not np.any(np.abs(step.shift[ok]) > conf.align_tol_px):
+                break
+    finally:
+        problem.samples = s
+    far = np.linalg.norm(shift, axis=1) > conf.align_max_px
+    if far.any():
+        warnings.append(f"alignment: photos {', '.join(names[p] for p in np.flatnonzero(far))} would shift by "
+                        f"{', '.join(f'{np.linalg.norm(shift[p]):.2f}' for p in np.flatnonzero(far))} px "
+                        f"(> {conf.align_max_px:g}); left unshifted: check their registration")
+        shift[far] = 0.0
+    aligned = align.shifted(s, patches, base, shift)
+    cols = align.shift_columns(patches.gradient(-shift[s.photo]), s.photo, np.unique(s.photo))
+    record = {"applied": True, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
+              "left_unshifted": [names[p] for p in np.flatnonzero(far)], "rounds": rounds,
+              "method": "per-photo image shift (row, col) fitted to the residuals by the photo's gradient, "
+                        "samples re-read at pixel - shift, the linear parameters re-solved each round, then the "
+                        "fit redone from its roughness and ior; the shifts marginalized in the error bars"}
+    return aligned, shift, cols, record
 
 
 def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, samples, warnings: list[str]):
@@ -704,6 +777,18 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         t0 = time.perf_counter()
         key, problem, fit, unc, evidence = _known_lighting_fit(conf, capture, env, sub, warnings)
         timings["fit"] = time.perf_counter() - t0
+        if conf.align_photos and sub.pixel is not None and (out_dir / "linear").is_dir():
+            t0 = time.perf_counter()
+            aligned = _align_photos(conf, out_dir, photo_names, problem, fit, warnings)
+            info["photo_alignment"] = aligned[-1]
+            if aligned[0] is not None:
+                sub, shift, cols, _ = aligned
+                problem.samples = sub
+                fit = fit_brdf(problem, fit.model, conf.fit, start=None if fit.model == "lambert"
+                               else (fit.roughness, fit.ior))
+                unc = brdf_uncertainty(problem, fit, nuisance=cols)
+                samples_all = align.resample(samples_all, shift, align.linear_loader(out_dir / "linear", photo_names))
+            timings["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         systematic = quadrature_systematic(conf, problem, fit)
         timings["quadrature_check"] = time.perf_counter() - t0

@@ -36,6 +36,8 @@ class SampleSet:
     """(N, 2) texture coordinates, NaN without."""
     vis: Visibility | None = None
     """Visibility bits, or None when no occlusion was traced."""
+    pixel: np.ndarray | None = None
+    """(N, 2) int (row, column) of each sample in its photo's linear image, None when unknown."""
 
     def __len__(self) -> int:
         return len(self.normal)
@@ -43,7 +45,8 @@ class SampleSet:
     def subset(self, index: np.ndarray) -> "SampleSet":
         return SampleSet(self.normal[index], self.view[index], self.radiance[index], self.variance[index],
                          self.weight[index], self.photo[index], self.uv[index],
-                         None if self.vis is None else self.vis.subset(index))
+                         None if self.vis is None else self.vis.subset(index),
+                         None if self.pixel is None else self.pixel[index])
 
     def fit_weights(self, variance_floor: float = 1e-12) -> np.ndarray:
         """(N, 3) least-squares weights: sample weight / noise variance (floored)."""
@@ -136,7 +139,8 @@ def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     cos_o = np.sum(normal * view, axis=1)
     good = (np.all(np.isfinite(normal), 1) & np.all(np.isfinite(view), 1) & np.all(np.isfinite(radiance), 1)
             & np.all(np.isfinite(variance), 1) & (cos_o > 1e-3) & np.isfinite(weight) & (weight > 0))
-    s = SampleSet(normal, view, radiance, variance, weight, photo, uv, vis)
+    pixel = np.asarray(data["pixel"], dtype=np.int64) if "pixel" in data.files and data["pixel"].shape == (n, 2) else None
+    s = SampleSet(normal, view, radiance, variance, weight, photo, uv, vis, pixel)
     if not good.all():
         s = s.subset(np.nonzero(good)[0])
     if len(s) == 0:

@@ -150,11 +150,14 @@ def held_out_rss(jac: np.ndarray, w: np.ndarray, resid: np.ndarray, photo: np.nd
 
 
 def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, region_groups: int = 16,
-                     cv_weights: np.ndarray | None = None) -> FitUncertainty:
+                     cv_weights: np.ndarray | None = None, nuisance: np.ndarray | None = None) -> FitUncertainty:
     """Gauss-Newton covariance at `fit` on the problem's samples (relative step for d/d roughness).
 
     `cv_weights` (N,): robust weights the held-out-photo score uses (default the fit's), so that
-    candidate models can be compared on equal terms."""
+    candidate models can be compared on equal terms. `nuisance` (N, 3, m): d prediction / d
+    parameters fitted beside the BRDF but not reported (align.shift_columns: the photos'
+    sub-pixel shifts); they join the shared block and are marginalized out of every covariance,
+    the jackknife's included, and the condition number is the BRDF's own."""
     s = problem.samples
     w = s.fit_weights() / s.weight[:, None] * fit.robust[:, None]
     ep = problem.e / math.pi
@@ -178,6 +181,9 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
         cols[:, :, 3] = fit.ks * (sp - sm) / (2 * a * step)
         cols[:, :, 4] = fit.ks * terms.derivative_ior(fit.ior)
         names = ["ks_r", "ks_g", "ks_b", "roughness", "ior"]
+    p_own = cols.shape[2]
+    if nuisance is not None and nuisance.shape[2]:
+        cols = np.concatenate([cols, nuisance], axis=2)
     p = cols.shape[2]
     kd_used = np.zeros((t, 3), bool)
     m_kk = np.zeros((t, 3))
@@ -197,7 +203,7 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
     if p:
         scale = np.sqrt(np.maximum(np.diag(schur), 1e-300))
         corr = schur / np.outer(scale, scale)
-        ev = np.linalg.eigvalsh(corr)
+        ev = np.linalg.eigvalsh(corr[:p_own, :p_own]) if p_own else np.ones(1)
         cond = float(ev[-1] / max(ev[0], 1e-300 * ev[-1])) if ev[-1] > 0 else float("inf")
         cov = red * np.linalg.pinv(corr, rcond=1e-14) / np.outer(scale, scale)
     else:
@@ -206,13 +212,13 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
     u = m_kt / safe[..., None]
     kd_var = red / safe + np.einsum("tcj,jk,tck->tc", u, cov, u)
     kd_se = np.where(kd_used, np.sqrt(np.maximum(kd_var, 0.0)), np.where(m_kk > 0, np.sqrt(red / safe), np.inf))
-    if t == 1 and p:
+    if t == 1 and p_own:
         # Homogeneous: the full information matrix's condition number (kd included).
-        full = np.zeros((3 + p, 3 + p))
+        full = np.zeros((3 + p_own, 3 + p_own))
         full[:3, :3] = np.diag(m_kk[0])
-        full[:3, 3:] = m_kt[0]
-        full[3:, :3] = m_kt[0].T
-        full[3:, 3:] = m_tt
+        full[:3, 3:] = m_kt[0][:, :p_own]
+        full[3:, :3] = m_kt[0][:, :p_own].T
+        full[3:, 3:] = m_tt[:p_own, :p_own]
         sc = np.sqrt(np.maximum(np.diag(full), 1e-300))
         ev = np.linalg.eigvalsh(full / np.outer(sc, sc))
         cond = float(ev[-1] / max(ev[0], 1e-300 * ev[-1]))
@@ -221,7 +227,7 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
     kd_jk = None
     if t == 1:
         jac = np.concatenate([np.eye(3)[None] * ep[:, :, None], cols], axis=2)
-    elif p:
+    elif p_own:
         # Albedos profiled out: d pred / d theta with kd re-solved = J_theta - ep (M_kk^-1 M_kt)[texel].
         jac = cols - ep[:, :, None] * (m_kt / safe[..., None])[texel]
     else:
@@ -238,7 +244,8 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
     if jac is not None:
         cw = problem.w0 * (fit.robust if cv_weights is None else cv_weights)[:, None]
         cv = held_out_rss(jac, wf, resid, s.photo, cw)
-    jk_shared = None if jk is None else (jk[3:, 3:] if t == 1 else jk)
+    jk_shared = None if jk is None else (jk[3:3 + p_own, 3:3 + p_own] if t == 1 else jk[:p_own, :p_own])
     if jk is not None and t == 1:
         kd_jk = np.sqrt(np.maximum(np.diag(jk)[:3], 0.0))
-    return FitUncertainty(kd_se, names, cov, cond, red, dof, jk_shared, kd_jk, len(np.unique(s.photo)), cv)
+    return FitUncertainty(kd_se, names, cov[:p_own, :p_own], cond, red, dof, jk_shared, kd_jk,
+                          len(np.unique(s.photo)), cv)

@@ -1,0 +1,162 @@
+"""Sub-pixel alignment of each photo to the fitted model: the last step of registration.
+
+Register's poses are good to a few tenths of a pixel (fixtures/default with COLMAP poses:
+0.056 deg median rotation error, 0.1-0.25 px on the object), and that is enough to move
+the ks / ior split by several standard errors: the split rests on how bright the
+highlights are from photo to photo, and a highlight read a fraction of a pixel off its
+predicted place loses brightness in the fit. With a fit in hand the photos can be aligned
+to it. Each photo's residual r = data - prediction is, to first order, grad I . d for a
+shift d of where the photo is read (grad I the photo's own gradient at each sample, by a
+3x3 Sobel): a weighted linear least squares of two parameters per photo, with the fit's
+weights. The samples are then read again at pixel - d (bilinear) and the fit redone;
+repeated while the shifts change. The image gradient is a noisy regressor (errors in
+variables): it attenuates d towards 0, so the iteration converges from below.
+
+A pure image shift stands for the small rotations about the camera's x and y axes that
+dominate a registration's error; the roll about the optical axis and the centre's error
+move the object's pixels by less (the object subtends a few degrees).
+
+The shifts are nuisance parameters of the fit: `shift_columns` gives their Jacobian, which
+uncertainty.brdf_uncertainty marginalizes out of the BRDF's covariance (Gauss-Newton and
+the jackknife), so the error bars carry the registration's remaining uncertainty.
+
+Memory: the photos are read one at a time and only a 7 x 7 patch around each fit sample
+is kept (147 floats a sample); `resample` re-reads each photo once for all samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+PATCH = 3
+"""Half-width of the patch kept around each sample: a bilinear lookup of the Sobel gradient
+at shifts up to 1 px needs 1 + 1 + 1 pixels each side."""
+
+
+@dataclass
+class Patches:
+    """(N, 7, 7, 3) float32 neighbourhoods of the samples in their linear photos (edge pixels
+    replicated past the image), centred on each sample's pixel."""
+
+    values: np.ndarray
+
+    @classmethod
+    def read(cls, pixel: np.ndarray, photo: np.ndarray, load: Callable[[int], np.ndarray]) -> "Patches":
+        """pixel (N, 2) int (row, col), photo (N,) int; load(p) -> (H, W, 3) linear image of photo p."""
+        k = 2 * PATCH + 1
+        out = np.zeros((len(pixel), k, k, 3), np.float32)
+        off = np.arange(-PATCH, PATCH + 1)
+        for p in np.unique(photo):
+            m = np.flatnonzero(photo == p)
+            img = np.asarray(load(int(p)), dtype=np.float32)
+            h, w = img.shape[:2]
+            rows = np.clip(pixel[m, 0, None] + off[None], 0, h - 1)
+            cols = np.clip(pixel[m, 1, None] + off[None], 0, w - 1)
+            out[m] = img[rows[:, :, None], cols[:, None, :]]
+        return cls(out)
+
+    def _bilinear(self, grid: np.ndarray, d: np.ndarray, centre: int) -> np.ndarray:
+        """(N, 3) bilinear lookup of grid (N, k, k, 3) at offset d (N, 2) (row, col) from `centre`."""
+        y = centre + d[:, 0]
+        x = centre + d[:, 1]
+        y0 = np.clip(np.floor(y).astype(np.int64), 0, grid.shape[1] - 2)
+        x0 = np.clip(np.floor(x).astype(np.int64), 0, grid.shape[2] - 2)
+        fy, fx = (y - y0)[:, None], (x - x0)[:, None]
+        i = np.arange(len(d))
+        return ((1 - fy) * (1 - fx) * grid[i, y0, x0] + (1 - fy) * fx * grid[i, y0, x0 + 1]
+                + fy * (1 - fx) * grid[i, y0 + 1, x0] + fy * fx * grid[i, y0 + 1, x0 + 1])
+
+    def value(self, d: np.ndarray) -> np.ndarray:
+        """(N, 3) the photo read at pixel + d (N, 2), |d| <= 1."""
+        return self._bilinear(self.values, np.clip(d, -1.0, 1.0), PATCH)
+
+    def gradient(self, d: np.ndarray) -> np.ndarray:
+        """(N, 3, 2) d I / d (row, col) at pixel + d: the 3x3 Sobel (/8) of the patch, read bilinearly."""
+        v = self.values
+        dy = ((v[:, 2:, :-2] + 2 * v[:, 2:, 1:-1] + v[:, 2:, 2:]) - (v[:, :-2, :-2] + 2 * v[:, :-2, 1:-1] + v[:, :-2, 2:])) / 8
+        dx = ((v[:, :-2, 2:] + 2 * v[:, 1:-1, 2:] + v[:, 2:, 2:]) - (v[:, :-2, :-2] + 2 * v[:, 1:-1, :-2] + v[:, 2:, :-2])) / 8
+        d = np.clip(d, -1.0, 1.0)
+        return np.stack([self._bilinear(dy, d, PATCH - 1), self._bilinear(dx, d, PATCH - 1)], axis=-1)
+
+
+@dataclass
+class ShiftStep:
+    shift: np.ndarray
+    """(P, 2) the step (row, col) in pixels, per photo index."""
+    se: np.ndarray
+    """(P, 2) its standard error (reduced-chi^2 scaled)."""
+
+
+def shift_step(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.ndarray, n_photos: int) -> ShiftStep:
+    """Per photo, the shift d minimizing sum w (resid - grad d)^2 over its samples and channels.
+
+    resid (N, 3), w (N, 3) weights, grad (N, 3, 2), photo (N,) in [0, n_photos). Photos with
+    too little gradient information (a singular 2 x 2 system) get 0 with an infinite SE."""
+    a = np.zeros((n_photos, 2, 2))
+    b = np.zeros((n_photos, 2))
+    rr = np.zeros(n_photos)
+    for i in range(2):
+        b[:, i] = np.bincount(photo, np.sum(w * grad[:, :, i] * resid, axis=1), n_photos)
+        for j in range(2):
+            a[:, i, j] = np.bincount(photo, np.sum(w * grad[:, :, i] * grad[:, :, j], axis=1), n_photos)
+    rr = np.bincount(photo, np.sum(w * resid ** 2, axis=1), n_photos)
+    counts = np.bincount(photo, minlength=n_photos)
+    shift = np.zeros((n_photos, 2))
+    se = np.full((n_photos, 2), np.inf)
+    for p in range(n_photos):
+        det = np.linalg.det(a[p])
+        if counts[p] < 3 or not det > 1e-12 * max(np.trace(a[p]) ** 2, 1e-300):
+            continue
+        inv = np.linalg.inv(a[p])
+        shift[p] = inv @ b[p]
+        red = max(rr[p] - b[p] @ shift[p], 0.0) / max(3 * counts[p] - 2, 1)
+        se[p] = np.sqrt(np.maximum(np.diag(inv) * red, 0.0))
+    return ShiftStep(shift, se)
+
+
+def shift_columns(grad: np.ndarray, photo: np.ndarray, photos: np.ndarray) -> np.ndarray:
+    """(N, 3, 2 len(photos)) d prediction / d shift: each photo's two columns hold its samples'
+    gradient (the sign does not matter to a covariance), zero elsewhere."""
+    cols = np.zeros((len(photo), 3, 2 * len(photos)))
+    for k, p in enumerate(photos):
+        m = photo == p
+        cols[m, :, 2 * k:2 * k + 2] = grad[m]
+    return cols
+
+
+def shifted(samples, patches: Patches, base: np.ndarray, shift: np.ndarray):
+    """`samples` with each radiance moved by the photo read at pixel - shift[photo] minus at the
+    pixel (`base` (N, 3), patches.value at 0): whatever gather did to a pixel value is kept."""
+    d = -shift[samples.photo]
+    return replace(samples, radiance=samples.radiance + patches.value(d).astype(np.float64) - base)
+
+
+def resample(samples, shift: np.ndarray, load: Callable[[int], np.ndarray]):
+    """All of `samples` (with pixel) read again at pixel - shift[photo], bilinearly, one photo
+    at a time (the radiance moves by the difference of the two reads, as `shifted`)."""
+    import cv2
+
+    rad = samples.radiance.copy()
+    for p in np.unique(samples.photo):
+        if not np.any(shift[p]):
+            continue
+        m = np.flatnonzero(samples.photo == p)
+        img = np.ascontiguousarray(load(int(p)), dtype=np.float32)
+        px = samples.pixel[m].astype(np.float32)
+        at = lambda r, c: np.stack([cv2.remap(img[..., ch], c[:, None], r[:, None], cv2.INTER_LINEAR,  # noqa: E731
+                                              borderMode=cv2.BORDER_REPLICATE)[:, 0] for ch in range(3)], -1)
+        new = at(px[:, 0] - np.float32(shift[p, 0]), px[:, 1] - np.float32(shift[p, 1]))
+        old = at(px[:, 0], px[:, 1])
+        rad[m] += new.astype(np.float64) - old
+    return replace(samples, radiance=rad)
+
+
+def linear_loader(linear_dir: Path, names: list[str]) -> Callable[[int], np.ndarray]:
+    """load(p) -> the (H, W, 3) linear image of photo index p (linear/<name>.exr)."""
+    from stages.linearize import read_linear
+
+    return lambda p: read_linear(Path(linear_dir) / f"{names[p]}.exr").rgb

@@ -1,0 +1,99 @@
+"""pipeline.inverse.align: per-photo sub-pixel shifts recovered from residuals against a
+known image, the samples re-read at the shifted place, and the shifts' uncertainty carried
+into the BRDF's error bars (uncertainty.brdf_uncertainty's nuisance columns)."""
+
+import numpy as np
+import pytest
+
+from pipeline.inverse import align
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf
+from pipeline.inverse.forward import Environment, ForwardConf
+from pipeline.inverse.samples import SampleSet
+from pipeline.inverse.uncertainty import brdf_uncertainty
+
+
+def smooth_image(h: int = 80, w: int = 100, shift=(0.0, 0.0)) -> np.ndarray:
+    """(h, w, 3) a smooth photo of blobs moved by `shift` (row, col): it shows at pixel x what
+    the unmoved one shows at x - shift."""
+    r, c = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    r, c = r - shift[0], c - shift[1]
+    out = np.zeros((h, w, 3))
+    for k, (y, x, s) in enumerate(((30, 40, 6.0), (50, 60, 9.0), (20, 75, 4.0))):
+        blob = np.exp(-((r - y) ** 2 + (c - x) ** 2) / (2 * s * s))
+        out += blob[..., None] * np.array([1.0, 0.8, 0.6])[None, None] * (1 + 0.3 * k)
+    return 0.2 + out
+
+
+def test_shifts_recovered_from_residuals():
+    # Two photos whose registration puts each surface point d = (0.3, -0.2) and (-0.15, 0.25)
+    # px from where it shows (it shows at pixel - d: the photo is the model's image moved by
+    # -d); the model predicts the unshifted image exactly. Iterating shift_step on the
+    # re-read samples must find d.
+    rng = np.random.default_rng(0)
+    truth = np.array([[0.3, -0.2], [-0.15, 0.25]])
+    photos = [smooth_image(shift=tuple(-s)) for s in truth]
+    n = 3000
+    pixel = np.stack([rng.integers(8, 72, n), rng.integers(8, 92, n)], axis=1)
+    photo = rng.integers(0, 2, n)
+    patches = align.Patches.read(pixel, photo, lambda p: photos[p])
+    model = smooth_image()[pixel[:, 0], pixel[:, 1]]
+    base = patches.value(np.zeros((n, 2)))
+    data = base.astype(np.float64)
+    w = np.ones((n, 3))
+    shift = np.zeros((2, 2))
+    for _ in range(4):
+        step = align.shift_step(data - model, w, patches.gradient(-shift[photo]), photo, 2)
+        shift += step.shift
+        data = base + patches.value(-shift[photo]) - base
+    # Bilinear reads of a smooth image at 0.3 px: the interpolation error (second order,
+    # ~ d(1-d)/2 |I''|) is a few 0.001 px of shift; 0.01 px is 30x the residual shift
+    # error seen (0.0003 px) and 20x below the shifts themselves.
+    assert np.allclose(shift, truth, atol=0.01), shift
+    assert np.all(np.isfinite(step.se))
+
+
+def test_resample_matches_patch_reads():
+    # resample (cv2.remap over the whole photo) and Patches.value (the 7x7 patch) read the same values.
+    rng = np.random.default_rng(1)
+    img = smooth_image()
+    n = 500
+    pixel = np.stack([rng.integers(5, 75, n), rng.integers(5, 95, n)], axis=1)
+    photo = np.zeros(n, np.int64)
+    s = SampleSet(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([0.0, 0.0, 1.0], (n, 1)),
+                  img[pixel[:, 0], pixel[:, 1]].astype(np.float64), np.full((n, 3), 1e-4), np.ones(n), photo,
+                  np.full((n, 2), np.nan), None, pixel)
+    shift = np.array([[0.37, -0.61]])
+    patches = align.Patches.read(pixel, photo, lambda p: img)
+    base = patches.value(np.zeros((n, 2))).astype(np.float64)
+    a = align.shifted(s, patches, base, shift).radiance
+    b = align.resample(s, shift, lambda p: img).radiance
+    assert np.allclose(a, b, rtol=1e-5, atol=1e-6)  # float32 reads
+
+
+def test_shift_nuisance_widens_error_bars():
+    # A lambert+beckmann fit whose samples carry per-photo gradient columns: marginalizing
+    # shifts the data can trade against (the gradient here is the lobe's own shape, so the
+    # shift and the roughness compete) can only widen the BRDF's covariance, never narrow it.
+    from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
+    from pipeline.reflect.microfacet import Material
+
+    env_map = np.full((16, 32, 3), 0.2)
+    env_map[3:5, 10:12] = 40.0  # a small bright light: a sharp highlight
+    mat = Material(kd=(0.5, 0.4, 0.3), ks=(0.3, 0.3, 0.3), roughness=0.15, ior=1.5)
+    s, _ = synthetic_samples(env_map, mat, SyntheticScene(n_samples=1500, map_height=16, noise=0.01, seed=3))
+    env = Environment.from_latlong(env_map, ForwardConf())
+    problem = BrdfProblem(env, s, np.zeros(len(s), np.int64), 1, ForwardConf())
+    fit = fit_brdf(problem, "lambert+beckmann", BrdfFitConf())
+    spec = problem.specular(fit.roughness, fit.ior)
+    # Correlated with the lobe (its value times the normal's x and y), not in its span: an
+    # image gradient is never exactly a combination of the model's own columns (if it were,
+    # the information would be singular and no covariance meaningful).
+    grad = np.stack([spec * s.normal[:, :1], spec * s.normal[:, 1:2]], axis=-1)
+    cols = align.shift_columns(grad, s.photo, np.unique(s.photo))
+    plain = brdf_uncertainty(problem, fit)
+    marg = brdf_uncertainty(problem, fit, nuisance=cols)
+    assert marg.shared_cov.shape == plain.shared_cov.shape
+    # Marginalizing can only add variance (Schur complement); 1e-9 relative is rounding.
+    assert np.all(np.diag(marg.shared_cov) >= np.diag(plain.shared_cov) * (1 - 1e-9))
+    assert np.any(np.diag(marg.shared_cov) > 1.01 * np.diag(plain.shared_cov))
+    assert marg.condition == pytest.approx(plain.condition, rel=1e-9)
