@@ -4,6 +4,7 @@ and capture paths that escape DATA refused end to end in a real process."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import subprocess
@@ -252,3 +253,24 @@ def build_help_text() -> str:
     parser = build_parser(["run"])
     subparsers = parser._subparsers._group_actions[0].choices
     return parser.format_help() + "".join(p.format_help() for p in subparsers.values())
+
+
+def test_closed_output_pipe_is_not_an_internal_error(tmp_path, fake_stages, monkeypatch, capsys):
+    # `python -m pipeline ... | head -1`: the reader goes away and the next print raises
+    # BrokenPipeError; that is the shell's business, not a bug to report with a traceback.
+    class ClosedPipe(io.TextIOBase):
+        def __init__(self, fd):
+            self.fd = fd
+
+        def write(self, s):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):
+            return self.fd
+
+    sink = open(tmp_path / "sink", "w")
+    data, out = make_capture(tmp_path / "cap"), tmp_path / "out"
+    monkeypatch.setattr(sys, "stdout", ClosedPipe(sink.fileno()))
+    assert main(["run", str(data), "--out", str(out)]) == 0
+    sink.close()
+    assert "internal error" not in capsys.readouterr().err
