@@ -51,7 +51,7 @@ from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_br
 from pipeline.inverse.factorize import FactorizeConf, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
 from pipeline.inverse.samples import NoiseModel, load_samples, stratified_subset
-from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger
+from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
 from pipeline.reflect.latlong import load_envmap
 from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
 from pipeline.stage import StageResult, fingerprint, log, up_to_date, write_record
@@ -66,14 +66,17 @@ class Conf:
     align_photos: bool = True
     """Known lighting: after the fit, align each photo to it by a sub-pixel image shift
     (pipeline.inverse.align), read the samples again there and refit, the shifts'
-    uncertainty marginalized into the error bars. fixtures/default with COLMAP poses (rotation
-    0.056 deg median, 0.1-0.25 px on the object): ks 6.7 -> 3.2 % off, ior -1.5 -> -0.8 %,
-    roughness 0.39 -> 0.24 %, kd 0.20 %; with its truth poses ks 2.3 -> 1.2 %, ior -0.71 ->
-    -0.45 %, roughness 0.42 -> 0.32 %. The shifts found on the truth poses are -0.04 to -0.09
-    px in rows on 11 photos (a common offset of the rendered fixture or a shading misfit the
-    shift absorbs; not traced) and -0.31 px on v04; on COLMAP's poses they follow the poses'
-    own displacement on the object (e.g. v06 -0.18/-0.11 px against -0.12/-0.10 px). Costs one
-    read of the photos, 1-4 linear re-solves and one started refit (a few seconds)."""
+    uncertainty marginalized into the error bars; a photo is shifted only when its shift is
+    significant and predicts across the surface (align.shift_test). fixtures/default with
+    COLMAP poses (rotation 0.056 deg median, 0.1-0.25 px on the object), 8 of 12 photos
+    shifted: ks 6.7 -> 4.3 % off, ior -1.5 -> -0.96 %, roughness 0.39 -> 0.22 %, kd 0.20 %
+    (all targets met; ks was the miss); with its truth poses 2 photos shifted (v04 by -0.3 px
+    in rows, a consistent offset of that rendered photo or a misfit the test could not tell
+    apart; not traced): ks 2.3 -> 2.0 %, ior -0.71 -> -0.62 %. Truth poses elsewhere:
+    glossy_known, few_views, low_snr none shifted (identical results); bracket and textured
+    one photo each (bracket kd 0.14 -> 0.12 %, ior 0.29 -> 0.25 %; textured ks 4.41 -> 4.34 %,
+    kd texels 1.323 -> 1.332 %). Costs one read of the photos, 1-4 linear re-solves and one
+    started refit (a few seconds)."""
     align_iterations: int = 4
     """Shift-and-re-solve rounds at most (the image gradient's noise attenuates each step)."""
     align_min_t: float = 3.0
@@ -272,18 +275,27 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
     w = problem.w0 * fit.robust[:, None]
     shift = np.zeros((n_photos, 2))
     rounds = []
+    half = normal_groups(s.normal, 16) % 2
     try:
         for it in range(conf.align_iterations):
             cur = align.shifted(s, patches, base, shift)
             problem.samples = cur
             resid = cur.radiance - problem.predict(kd, ks, alpha, ior)
-            step = align.shift_step(resid, w, patches.gradient(-shift[s.photo]), cur.photo, n_photos)
-            ok = np.all(np.isfinite(step.se), axis=1)
-            t = np.where(ok[:, None], np.abs(step.shift) / np.where(ok[:, None], step.se, 1.0), 0.0)
-            rounds.append({"step_px": step.shift.tolist(), "se_px": np.where(ok[:, None], step.se, None).tolist()})
-            if it == 0 and not np.any(t > conf.align_min_t):
-                return None, {"applied": False, "reason": f"no photo's shift exceeds {conf.align_min_t:g} standard "
-                                                          "errors", "rounds": rounds}
+            grad = patches.gradient(-shift[s.photo])
+            if it == 0:
+                test = align.shift_test(resid, w, grad, s.photo, n_photos, half, conf.align_min_t)
+                tested = {"t": {names[p]: float(test.t[p]) for p in range(n_photos)},
+                          "cv_gain": {names[p]: float(test.cv_gain[p]) for p in range(n_photos)},
+                          "rule": f"a photo is shifted when its shift exceeds {conf.align_min_t:g} standard errors "
+                                  f"and the shift fitted on either half of the surface (alternate normal regions) "
+                                  f"lowers the other half's residuals (cv_gain > 0)"}
+                if not test.use.any():
+                    return None, {"applied": False, "reason": "no photo's shift is significant and predicts the "
+                                                              "other half of the surface", "test": tested}
+            step = align.shift_step(resid, w, grad, cur.photo, n_photos)
+            ok = test.use & np.all(np.isfinite(step.se), axis=1)
+            rounds.append({"step_px": step.shift.tolist(), "se_px": np.where(np.isfinite(step.se), step.se,
+                                                                             None).tolist()})
             shift[ok] += step.shift[ok]
             problem.samples = align.shifted(s, patches, base, shift)
             kd, ks, _, _ = problem.solve(alpha, ior, fit.robust)
@@ -299,7 +311,7 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
         shift[far] = 0.0
     aligned = align.shifted(s, patches, base, shift)
     cols = align.shift_columns(patches.gradient(-shift[s.photo]), s.photo, np.unique(s.photo))
-    record = {"applied": True, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
+    record = {"applied": True, "test": tested, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
               "left_unshifted": [names[p] for p in np.flatnonzero(far)], "rounds": rounds,
               "method": "per-photo image shift (row, col) fitted to the residuals by the photo's gradient, "
                         "samples re-read at pixel - shift, the linear parameters re-solved each round, then the "

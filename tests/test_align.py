@@ -97,3 +97,21 @@ def test_shift_nuisance_widens_error_bars():
     assert np.all(np.diag(marg.shared_cov) >= np.diag(plain.shared_cov) * (1 - 1e-9))
     assert np.any(np.diag(marg.shared_cov) > 1.01 * np.diag(plain.shared_cov))
     assert marg.condition == pytest.approx(plain.condition, rel=1e-9)
+
+
+def test_shift_test_tells_a_pose_error_from_a_local_misfit():
+    # Photo 0: residuals are one shift of the whole photo (a pose error) plus noise; photo 1:
+    # each half of the surface "wants" an opposite shift (a local misfit a shift only mimics).
+    # Both are highly significant on all samples; only photo 0's shift predicts across halves.
+    rng = np.random.default_rng(4)
+    n = 4000
+    photo = np.repeat([0, 1], n // 2)
+    half = rng.integers(0, 2, n)
+    grad = rng.normal(size=(n, 3, 2))
+    d0, d1 = np.array([0.2, -0.1]), np.array([0.3, 0.25])
+    resid = np.where((photo == 0)[:, None], grad @ d0, grad @ d1 * np.where(half == 0, 1.0, -0.4)[:, None])
+    resid = resid + rng.normal(scale=0.05, size=(n, 3))
+    test = align.shift_test(resid, np.ones((n, 3)), grad, photo, 2, half, min_t=3.0)
+    assert test.t[0] > 3 and test.t[1] > 3
+    assert test.use.tolist() == [True, False]
+    assert test.cv_gain[0] > 0 > test.cv_gain[1]

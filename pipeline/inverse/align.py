@@ -89,6 +89,14 @@ class ShiftStep:
     """(P, 2) the step (row, col) in pixels, per photo index."""
     se: np.ndarray
     """(P, 2) its standard error (reduced-chi^2 scaled)."""
+    a: np.ndarray
+    """(P, 2, 2) the normal equations' matrix sum w g g^T per photo."""
+    b: np.ndarray
+    """(P, 2) and right-hand side sum w g r: moving photo p by d changes its RSS by d.a.d - 2 b.d."""
+
+    def rss_change(self, d: np.ndarray) -> np.ndarray:
+        """(P,) the first-order change of each photo's weighted RSS when it is shifted by d (P, 2)."""
+        return np.einsum("pi,pij,pj->p", d, self.a, d) - 2.0 * np.sum(self.b * d, axis=1)
 
 
 def shift_step(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.ndarray, n_photos: int) -> ShiftStep:
@@ -115,7 +123,43 @@ def shift_step(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.nda
         shift[p] = inv @ b[p]
         red = max(rr[p] - b[p] @ shift[p], 0.0) / max(3 * counts[p] - 2, 1)
         se[p] = np.sqrt(np.maximum(np.diag(inv) * red, 0.0))
-    return ShiftStep(shift, se)
+    return ShiftStep(shift, se, a, b)
+
+
+@dataclass
+class ShiftTest:
+    use: np.ndarray
+    """(P,) bool: photos whose shift is significant and predicts the other half of the surface."""
+    t: np.ndarray
+    """(P,) the largest |shift| / SE of each photo's two coordinates (all samples)."""
+    cv_gain: np.ndarray
+    """(P,) the relative fall of the weighted RSS on each half of the surface when shifted by
+    the other half's shift, summed over both ways (> 0: the shift predicts; 0 without both halves)."""
+
+
+def shift_test(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.ndarray, n_photos: int,
+               half: np.ndarray, min_t: float) -> ShiftTest:
+    """Which photos a shift explains, by two-fold cross-validation over the surface: the shift
+    fitted on one half of the surface (`half` (N,) 0/1, e.g. alternate normal-direction regions)
+    must lower the residuals of the other half, both ways (first-order RSS change, `rss_change`),
+    and the shift on all samples must exceed `min_t` standard errors. A pose error moves the
+    whole photo, so either half's shift predicts the other's; a shift that stands in for a
+    local misfit of the model (a texture's detail finer than its texels) does not carry over.
+    A prediction test, not a chi^2 of the halves' difference: the shifts' standard errors
+    assume independent pixels, and the demosaic makes neighbours' noise correlated (1.7x
+    narrow, bench calibration), which a chi^2 test would read as disagreement. Measured on
+    fixtures/textured (truth poses, every true shift 0): untested, its photos took shifts of
+    0.03-0.09 px (t > 3) that moved ks from 4.4 to 5.1 % and roughness from 0.6 to 1.0 % off."""
+    full = shift_step(resid, w, grad, photo, n_photos)
+    ha = shift_step(resid, w * (half == 0)[:, None], grad, photo, n_photos)
+    hb = shift_step(resid, w * (half == 1)[:, None], grad, photo, n_photos)
+    ok = np.all(np.isfinite(full.se), axis=1)
+    t = np.where(ok, np.max(np.abs(full.shift) / np.where(ok[:, None], full.se, 1.0), axis=1), 0.0)
+    both = np.all(np.isfinite(ha.se) & np.isfinite(hb.se), axis=1)
+    rss = np.bincount(photo, np.sum(w * resid ** 2, axis=1), n_photos)
+    gain = -(hb.rss_change(ha.shift) + ha.rss_change(hb.shift)) / np.maximum(rss, 1e-300)
+    gain = np.where(both, gain, 0.0)
+    return ShiftTest(ok & (t > min_t) & (gain > 0), t, gain)
 
 
 def shift_columns(grad: np.ndarray, photo: np.ndarray, photos: np.ndarray) -> np.ndarray:
