@@ -442,7 +442,27 @@ def registration_section(out_dir: Path) -> str:
         parts.append("<h3>cameras.json</h3>" + _table(("photo", "registered", "model", "size", "centre (world)"), rows))
     else:
         parts.append(_missing("cameras", cams_path))
+    parts.append(alignment_table(_read(out_dir / "estimate" / "estimate.json")))
     return "".join(parts)
+
+
+def alignment_table(estimate: Any) -> str:
+    """The estimate's photometric alignment (estimate.json photo_alignment): per photo the
+    shift's significance, its cross-validation gain and the shift applied; '' without one."""
+    align = estimate.get("photo_alignment") if isinstance(estimate, dict) else None
+    if not isinstance(align, dict) or not isinstance(align.get("test"), dict):
+        return ""
+    test, shifts = align["test"], align.get("shift_px") or {}
+    rows = [(name, t, test.get("cv_gain", {}).get(name),
+             "yes" if name in shifts and any(shifts[name]) else "no",
+             [round(v, 3) for v in shifts[name]] if name in shifts else "-")
+            for name, t in test.get("t", {}).items()]
+    head = ("<h3>Photometric alignment (estimate)</h3><p>Each photo's sub-pixel shift against the fitted "
+            "model: applied when over the significance bar and when either half of the surface's shift "
+            f"lowers the other half's residuals. {esc(test.get('rule', ''))}</p>")
+    if not align.get("applied"):
+        head += f"<p>Not applied: {esc(align.get('reason', ''))}.</p>"
+    return head + _table(("photo", "|shift| / SE", "cross-validation gain", "shifted", "shift (row, col) px"), rows)
 
 
 def stages_section(run: Mapping[str, Any] | None) -> str:

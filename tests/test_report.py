@@ -246,3 +246,17 @@ def test_report_in_headless_chromium(tmp_path):
     rgb = img[..., ::-1].astype(int)
     green = np.linalg.norm(rgb - np.array([0, 255, 0]), axis=-1) < TOL["green_px"]
     assert green.sum() > 20, "the inline photo was not drawn"
+
+
+def test_report_shows_the_photometric_alignment(tmp_path):
+    run = make_run(tmp_path / "run", names=("v",))
+    path = run / "estimate" / "estimate.json"
+    record = json.loads(path.read_text()) if path.exists() else {}
+    record["photo_alignment"] = {"applied": True, "shift_px": {"v": [-0.123456, 0.05]},
+                                 "test": {"t": {"v": 5.2}, "cv_gain": {"v": 0.004}, "rule": "the rule"}}
+    write_json(path, record)
+    text = build_report(run)
+    assert "Photometric alignment" in text and "-0.123" in text and "the rule" in text
+    record["photo_alignment"] = {"applied": False, "reason": "nothing to shift", "test": {"t": {"v": 1.0}}}
+    write_json(path, record)
+    assert "Not applied: nothing to shift" in build_report(run)
