@@ -391,26 +391,6 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     return rec, timings
 
 
-def _best_pair(db: Path, need_inliers: int, tri_angle_deg: float) -> str:
-    """What the mapper's initialization had to work with: the photo pair with the most
-    geometrically verified matches in COLMAP's database, as a sentence."""
-    import sqlite3
-
-    con = sqlite3.connect(str(db))
-    try:
-        names = dict(con.execute("SELECT image_id, name FROM images"))
-        rows = con.execute("SELECT pair_id, rows FROM two_view_geometries ORDER BY rows DESC LIMIT 1").fetchall()
-    finally:
-        con.close()
-    if not rows or not rows[0][1]:
-        return "no pair of photos has geometrically verified matches"
-    pair_id, n = rows[0]
-    # COLMAP's pair id: image_id1 * 2147483647 + image_id2, with image_id1 < image_id2.
-    a, b = names.get(pair_id // 2147483647, "?"), names.get(pair_id % 2147483647, "?")
-    return (f"the best pair, {a} and {b}, has {n} verified matches; the mapper needs {need_inliers} at first whose "
-            f"median triangulation angle is {tri_angle_deg:g} degrees or more")
-
-
 def tracks_in_three_photos(matches: dict[tuple[int, int], np.ndarray]) -> tuple[dict, dict]:
     """Feature tracks of the verified matches, counted where they join three or more photos.
 

@@ -161,22 +161,3 @@ def test_tone_map_is_global_and_monotone():
     order = np.argsort(a.ravel())
     assert np.all(np.diff(ga.ravel()[order].astype(int)) >= 0)
     assert np.all(gb.astype(int) >= ga.astype(int))
-
-
-def test_no_initial_pair_names_the_best_pair(tmp_path):
-    # A COLMAP database's two tables as COLMAP writes them: pair id = id1 * 2147483647 + id2.
-    import sqlite3
-
-    from stages.pose import _best_pair
-
-    db = tmp_path / "database.db"
-    con = sqlite3.connect(db)
-    con.execute("CREATE TABLE images (image_id INTEGER, name TEXT)")
-    con.execute("CREATE TABLE two_view_geometries (pair_id INTEGER, rows INTEGER)")
-    con.executemany("INSERT INTO images VALUES (?, ?)", [(1, "a.png"), (2, "b.png"), (3, "c.png")])
-    con.executemany("INSERT INTO two_view_geometries VALUES (?, ?)",
-                    [(1 * 2147483647 + 2, 12), (2 * 2147483647 + 3, 48), (1 * 2147483647 + 3, 0)])
-    con.commit()
-    con.close()
-    text = _best_pair(db, 30, 16.0)
-    assert "b.png and c.png, has 48 verified matches" in text and "needs 30" in text
