@@ -266,7 +266,11 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
     photo's first shift is significant. Leaves `problem` as it found it."""
     s = problem.samples
     load = align.linear_loader(out_dir / "linear", names)
-    patches = align.Patches.read(s.pixel, s.photo, load)
+    try:
+        patches = align.Patches.read(s.pixel, s.photo, load)
+    except CaptureError as exc:
+        warnings.append(f"alignment skipped: {exc}")
+        return None, {"applied": False, "reason": f"a linearized photo could not be read: {exc}"}
     base = patches.value(np.zeros((len(s), 2))).astype(np.float64)
     n_photos = len(names)
     lobe = fit.model != "lambert"
@@ -799,7 +803,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                 fit = fit_brdf(problem, fit.model, conf.fit, start=None if fit.model == "lambert"
                                else (fit.roughness, fit.ior))
                 unc = brdf_uncertainty(problem, fit, nuisance=cols)
-                samples_all = align.resample(samples_all, shift, align.linear_loader(out_dir / "linear", photo_names))
+                if key[1]:  # only the texture pass reads the other samples
+                    samples_all = align.resample(samples_all, shift, align.linear_loader(out_dir / "linear",
+                                                                                         photo_names))
             timings["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         systematic = quadrature_systematic(conf, problem, fit)

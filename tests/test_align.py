@@ -115,3 +115,70 @@ def test_shift_test_tells_a_pose_error_from_a_local_misfit():
     assert test.t[0] > 3 and test.t[1] > 3
     assert test.use.tolist() == [True, False]
     assert test.cv_gain[0] > 0 > test.cv_gain[1]
+
+
+def test_stage_aligns_misregistered_photos(tmp_path):
+    """End to end on fixtures/default (about a minute): its truth cameras each turned about
+    their own centre by ~0.05-0.09 deg (0.3-0.5 px on the object, twice COLMAP's typical error
+    there), then linearize, gather and estimate (`python -m pipeline run`). The estimate's
+    alignment must find the photos' displacement and bring ks, the parameter the misregistration
+    moves most (COLMAP poses, unaligned: +6.7 %), within issue 7's 5 %."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pipeline import score as scoring
+    from pipeline.camera import load_cameras
+
+    root = Path(__file__).resolve().parents[1]
+    src = root / "fixtures" / "captures" / "default"
+    if not (src / "capture.toml").is_file():
+        pytest.skip("fixture capture default is not generated (make fixtures)")
+    truth_path = root / "fixtures" / "truth" / "default.json"
+    truth = json.loads(truth_path.read_text())
+    cap = tmp_path / "cap"
+    shutil.copytree(src, cap)
+    rng = np.random.default_rng(5)
+    cams = []
+    for c in truth["cameras"]:
+        ax = rng.normal(size=2)
+        ax = np.array([*(ax / np.linalg.norm(ax)), 0.0]) * np.radians(rng.uniform(0.05, 0.09))
+        k = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+        turn = np.eye(3) + k + k @ k / 2  # exp(k) to second order: a rotation to 1e-7
+        cams.append({**c, "R": (turn @ np.asarray(c["R"])).tolist(), "t": (turn @ np.asarray(c["t"])).tolist()})
+    (cap / "cameras.json").write_text(json.dumps(cams))
+    with open(cap / "capture.toml", "a") as f:
+        f.write('\n[poses]\npath = "cameras.json"\n')
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out)],
+                          cwd=root, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    record = json.loads((out / "estimate" / "estimate.json").read_text())["photo_alignment"]
+    assert record["applied"]
+    # The displacement each turn causes on the object: where the turned camera sees the
+    # object's centre minus where the true one does, (row, col).
+    tf = tmp_path / "truth_cameras.json"
+    tf.write_text(json.dumps(truth["cameras"]))
+    turned, true = load_cameras(cap / "cameras.json"), load_cameras(tf)
+    errors, moved, shifted = [], [], 0
+    for a, b in zip(turned, true):
+        name = Path(a.photo).stem
+        expect = (a.world_to_pixel(np.zeros(3))[0] - b.world_to_pixel(np.zeros(3))[0])[::-1]
+        got = np.asarray(record["shift_px"][name])
+        if np.any(got):
+            shifted += 1
+            errors.append(np.linalg.norm(got - expect))
+            moved.append(np.linalg.norm(expect))
+    # Most photos pass the shift test (measured 11 of 12; with COLMAP's poses 8 of 12), and
+    # the shifted ones land closer to their displacement than doing nothing would (measured:
+    # median error 0.14 px against median displacements of 0.3-0.5 px). The floor is the
+    # shading misfit a shift partly stands in for: on the true poses the fitted shifts are
+    # -0.04 to -0.09 px in rows (v04 -0.3 px). 0.2 px and half the displacement leave room for
+    # it and still fail an alignment that does not track the turns.
+    assert shifted >= 6, record["test"]
+    assert np.median(errors) < min(0.2, 0.5 * np.median(moved)), (errors, moved)
+    scores = scoring.score(out, truth_path)
+    targets = {k: v for k, v in scoring.targets_for(scores).items() if k.endswith("_rel_pct")}
+    assert scoring.failures(scores, targets) == [], (errors, scores)
