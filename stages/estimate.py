@@ -801,7 +801,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                 sub, shift, cols, _ = aligned
                 problem.samples = sub
                 fit = fit_brdf(problem, fit.model, conf.fit, start=None if fit.model == "lambert"
-                               else (fit.roughness, fit.ior))
+                               else (fit.roughness, fit.ior), start_halfwidth=0.0)
                 unc = brdf_uncertainty(problem, fit, nuisance=cols)
                 if key[1]:  # only the texture pass reads the other samples
                     samples_all = align.resample(samples_all, shift, align.linear_loader(out_dir / "linear",

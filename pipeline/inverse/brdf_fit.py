@@ -275,11 +275,14 @@ def best_ior(problem: BrdfProblem, alpha: float, robust: np.ndarray, conf: BrdfF
 
 
 def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf(),
-             start: tuple[float, float] | None = None) -> BrdfFit:
+             start: tuple[float, float] | None = None, start_halfwidth: float = 0.4) -> BrdfFit:
     """Fit `model` ("lambert" or "lambert+beckmann") by variable projection with IRLS.
 
-    `start` (roughness, ior) restricts the first search to around that point (used by
-    the factorization's later rounds); a started fit keeps the problem's current weights (w0).
+    `start` (roughness, ior) restricts the first search to within `start_halfwidth` (in log
+    roughness) of that point (used by the factorization's later rounds; 0: no first search,
+    only the last reweighting pass's +-0.05, as after the photos' alignment, whose sub-pixel
+    shifts move the roughness by under 1 %); a started fit keeps the problem's current
+    weights (w0).
     """
     n = len(problem.samples)
     robust = np.ones(n)
@@ -354,8 +357,8 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
     else:
         log_alpha = math.log(start[0])
         determined = lobe_determined(log_alpha)
-        if determined:
-            log_alpha = refine(log_alpha, 0.4)
+        if determined and start_halfwidth > 0:
+            log_alpha = refine(log_alpha, start_halfwidth)
     for it in range(conf.irls_iterations):
         alpha = math.exp(log_alpha)
         mu, _ = best_ior(problem, alpha, robust, conf)
