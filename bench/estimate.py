@@ -138,8 +138,8 @@ def forward_rows(quick: bool) -> list[dict]:
 def fixture_rows(quick: bool) -> list[dict]:
     """fixtures/default from its true cameras: linearize + gather once, then the fit per lobe setting."""
     import json
-    import shutil
 
+    from fixtures.posed import posed_copy
     from pipeline.capture import load_capture
     from pipeline.inverse.samples import NoiseModel, load_samples
     from stages import estimate, gather, linearize, pose, register
@@ -149,11 +149,7 @@ def fixture_rows(quick: bool) -> list[dict]:
     mat = truth["material"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        cap, out = Path(tmp) / "cap", Path(tmp) / "out"
-        shutil.copytree(root / "captures" / "default", cap)
-        (cap / "cameras.json").write_text(json.dumps(truth["cameras"]))
-        with open(cap / "capture.toml", "a") as f:
-            f.write('\n[poses]\npath = "cameras.json"\n')
+        cap, out = posed_copy(root / "captures" / "default", Path(tmp) / "cap", truth["cameras"]), Path(tmp) / "out"
         capture = load_capture(cap)
         for stage in (linearize, pose, register, gather):
             stage.run(stage.Conf(), capture, out)

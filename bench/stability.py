@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fixtures.cases import CASES, Case
+from fixtures.posed import give_poses
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import read_json, write_json
 from pipeline.run import Options, run_pipeline
@@ -59,10 +60,7 @@ def synthetic_capture(case: Case, root: Path, given_poses: bool = True) -> tuple
         return cap, truth_path
     generate.write_case(case, captures, truth_dir, root / "cache", VARIANT)
     if given_poses:
-        truth = read_json(truth_path)
-        write_json(cap / "cameras.json", truth["cameras"])
-        toml = (cap / "capture.toml").read_text()
-        (cap / "capture.toml").write_text(toml + '\n[poses]\npath = "cameras.json"\n')
+        give_poses(cap, read_json(truth_path)["cameras"])
     write_json(stamp_path, stamp)
     return cap, truth_path
 
@@ -79,10 +77,11 @@ def subset_capture(src: Path, dst: Path, count: int | None, cameras: list[dict],
     for p in photos:
         shutil.copy2(p, dst / "photos" / p.name)
     names = {f"photos/{p.name}" for p in photos}
-    write_json(dst / "cameras.json", [c for c in cameras if c["photo"] in names])
-    toml = (dst / "capture.toml").read_text()
-    if given_poses and "[poses]" not in toml:
-        (dst / "capture.toml").write_text(toml + '\n[poses]\npath = "cameras.json"\n')
+    kept = [c for c in cameras if c["photo"] in names]
+    if given_poses:
+        give_poses(dst, kept)
+    else:
+        write_json(dst / "cameras.json", kept)
     return dst
 
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -67,6 +66,7 @@ def _score(tmp: Path, kd_image: np.ndarray, truth: np.ndarray) -> float:
 def run(quick: bool = False) -> list[dict]:
     import cv2
 
+    from fixtures.posed import posed_copy
     from pipeline.capture import load_capture
     from pipeline.files import read_exr
     from pipeline.inverse import forward, texture
@@ -81,11 +81,7 @@ def run(quick: bool = False) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        cap, out = tmp / "cap", tmp / "out"
-        shutil.copytree(root / "captures" / "textured", cap)
-        (cap / "cameras.json").write_text(json.dumps(truth["cameras"]))
-        with open(cap / "capture.toml", "a") as f:
-            f.write('\n[poses]\npath = "cameras.json"\n')
+        cap, out = posed_copy(root / "captures" / "textured", tmp / "cap", truth["cameras"]), tmp / "out"
         capture = load_capture(cap)
         for stage in (linearize, pose, register, gather):
             stage.run(stage.Conf(), capture, out)

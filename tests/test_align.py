@@ -124,11 +124,11 @@ def test_stage_aligns_misregistered_photos(tmp_path):
     alignment must find the photos' displacement and bring ks, the parameter the misregistration
     moves most (COLMAP poses, unaligned: +6.7 %), within issue 7's 5 %."""
     import json
-    import shutil
     import subprocess
     import sys
     from pathlib import Path
 
+    from fixtures.posed import posed_copy
     from pipeline import score as scoring
     from pipeline.camera import load_cameras
 
@@ -138,8 +138,6 @@ def test_stage_aligns_misregistered_photos(tmp_path):
         pytest.skip("fixture capture default is not generated (make fixtures)")
     truth_path = root / "fixtures" / "truth" / "default.json"
     truth = json.loads(truth_path.read_text())
-    cap = tmp_path / "cap"
-    shutil.copytree(src, cap)
     rng = np.random.default_rng(5)
     cams = []
     for c in truth["cameras"]:
@@ -148,9 +146,7 @@ def test_stage_aligns_misregistered_photos(tmp_path):
         k = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
         turn = np.eye(3) + k + k @ k / 2  # exp(k) to second order: a rotation to 1e-7
         cams.append({**c, "R": (turn @ np.asarray(c["R"])).tolist(), "t": (turn @ np.asarray(c["t"])).tolist()})
-    (cap / "cameras.json").write_text(json.dumps(cams))
-    with open(cap / "capture.toml", "a") as f:
-        f.write('\n[poses]\npath = "cameras.json"\n')
+    cap = posed_copy(src, tmp_path / "cap", cams)
     out = tmp_path / "out"
     done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out)],
                           cwd=root, capture_output=True, text=True)

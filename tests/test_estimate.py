@@ -3,7 +3,6 @@ integrator (pipeline.reflect.brute) under a real map, known and unknown lighting
 
 import json
 import math
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -144,12 +143,9 @@ def test_fixture_few_views_from_truth_poses_meets_targets(tmp_path):
     its ACCURACY_TARGETS (measured: kd 0.03 %, ks 1.1 %, roughness 0.4 %, ior 0.5 %)."""
     from pipeline import score as scoring
 
-    cap = tmp_path / "cap"
-    shutil.copytree(FIXTURES / "captures" / "few_views", cap)
-    truth = json.loads((FIXTURES / "truth" / "few_views.json").read_text())
-    (cap / "cameras.json").write_text(json.dumps(truth["cameras"]))
-    with open(cap / "capture.toml", "a") as f:
-        f.write('\n[poses]\npath = "cameras.json"\n')
+    from fixtures.posed import posed_copy
+
+    cap = posed_copy(FIXTURES / "captures" / "few_views", tmp_path / "cap", truth=FIXTURES / "truth" / "few_views.json")
     out = tmp_path / "out"
     # `run` with [poses] path: pose is skipped, register takes the given cameras.
     done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out)],
