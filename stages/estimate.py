@@ -69,14 +69,15 @@ class Conf:
     uncertainty marginalized into the error bars; a photo is shifted only when its shift is
     significant and predicts across the surface (align.shift_test). fixtures/default with
     COLMAP poses (rotation 0.056 deg median, 0.1-0.25 px on the object), 8 of 12 photos
-    shifted: ks 6.7 -> 4.3 % off, ior -1.5 -> -0.96 %, roughness 0.39 -> 0.22 %, kd 0.20 %
-    (all targets met; ks was the miss); with its truth poses 2 photos shifted (v04 by -0.3 px
+    shifted: ks 6.7 -> 4.5 % off, ior -1.5 -> -0.97 %, roughness 0.39 -> 0.43 %, kd 0.20 %
+    (all targets met; ks was the miss). Truth poses: default 3 photos shifted (v04 by -0.3 px
     in rows, a consistent offset of that rendered photo or a misfit the test could not tell
-    apart; not traced): ks 2.3 -> 2.0 %, ior -0.71 -> -0.62 %. Truth poses elsewhere:
-    glossy_known, few_views, low_snr none shifted (identical results); bracket and textured
-    one photo each (bracket kd 0.14 -> 0.12 %, ior 0.29 -> 0.25 %; textured ks 4.41 -> 4.34 %,
-    kd texels 1.323 -> 1.332 %). Costs one read of the photos, 1-4 linear re-solves and one
-    started refit (a few seconds)."""
+    apart; not traced): ks 2.3 -> 2.0 %, ior -0.71 -> -0.62 %, roughness 0.42 -> 0.34 %;
+    textured 1 photo: ks 4.4 -> 4.0 %, roughness 0.62 -> 0.33 %, kd texels 1.32 -> 1.33 %;
+    bracket 1 photo: ks 1.15 -> 0.94 %, roughness 1.91 -> 0.88 %, ior 0.29 -> 0.21 %;
+    glossy_known, few_views, low_snr none (identical results). Costs one read of the
+    photos, 1-4 linear re-solves, a started refit and the error bars again (3-4 s on
+    fixtures/default beside a 7 s fit, 2 loaded cores)."""
     align_iterations: int = 4
     """Shift-and-re-solve rounds at most (the image gradient's noise attenuates each step)."""
     align_min_t: float = 3.0
