@@ -16,6 +16,14 @@ order-2 lighting to the truth's (least squares), scores the lighting as s_c L_c,
 material as kd_c / s_c and ks_c / s_c (radiance is material x lighting, so the same
 scale moves between them).
 
+Estimated lighting lives in the run's frame, which a symmetric object and context may
+leave turned against the truth's (register picks one of the equally good registrations and
+says so: with unknown lighting nothing in the photos fixes the turn, a gauge freedom). So
+before the scale, the run's order-2 lighting is turned into the truth's frame by the
+rotation that best maps the run's cameras onto the truth's (`frame_rotation`, the chordal
+mean of R_run^T R_truth); for a registration within its targets that turn is a fraction of
+a degree. The cameras are still scored as they are.
+
 `failures(scores, targets)` lists the targets a score misses, counting only parameters
 the truth marks identifiable; ACCURACY_TARGETS holds the estimate issue's targets.
 """
@@ -113,6 +121,37 @@ def rotation_error_deg(r_est: np.ndarray, r_true: np.ndarray) -> float:
     sin = 0.5 * np.linalg.norm([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]])
     cos = 0.5 * (np.trace(q) - 1.0)
     return float(np.degrees(np.arctan2(sin, cos)))
+
+
+def frame_rotation(run_cameras: Sequence[Mapping], truth_cameras: Sequence[Mapping]) -> np.ndarray | None:
+    """(3, 3) M with X_run = M X_truth for the world frames of two camera lists (matched by
+    photo, registered ones): the chordal mean of R_run_i^T R_truth_i (x_cam = R X + t in
+    both, so R_run = R_truth M^T). None with no photo in common."""
+    truth_by = {_photo_key(c["photo"]): c for c in truth_cameras}
+    acc = np.zeros((3, 3))
+    for cam in run_cameras:
+        if not isinstance(cam, Mapping) or not cam.get("registered", True) or "R" not in cam:
+            continue
+        truth = truth_by.get(_photo_key(str(cam.get("photo", ""))))
+        if truth is None:
+            continue
+        acc += np.asarray(cam["R"], dtype=np.float64).T @ np.asarray(truth["R"], dtype=np.float64)
+    if not np.any(acc):
+        return None
+    u, _, vt = np.linalg.svd(acc)
+    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+
+
+def rotate_sh(coeffs: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(K, C) SH coefficients (K = (l+1)^2) of L'(d) = L(rotation d). A rotation keeps every
+    band to itself, so L' has the same orders and a least-squares fit to its values at 4K
+    well-spread directions recovers it exactly (to rounding)."""
+    from .reflect.sh import fibonacci_sphere, sh_eval, sh_order_of
+
+    order = sh_order_of(len(coeffs))
+    dirs = fibonacci_sphere(4 * len(coeffs) + 16)
+    values = sh_eval(dirs @ np.asarray(rotation).T, order) @ coeffs
+    return np.linalg.lstsq(sh_eval(dirs, order), values, rcond=None)[0]
 
 
 def _texture_lookup(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -236,6 +275,12 @@ def score(run_dir: str | Path, truth_path: str | Path) -> dict:
         lighting = _table(read_json(path), str(path))
         est_sh = _sh(_require(lighting, "sh", str(path)), f"{path} sh", n_coeffs)[:n_coeffs]
         estimated = bool(lighting.get("estimated", estimated))
+        turn = None
+        if estimated and "cameras.json" in present:
+            cams = read_json(present["cameras.json"])
+            turn = frame_rotation(cams, truth["cameras"]) if isinstance(cams, list) else None
+            if turn is not None:
+                est_sh = rotate_sh(est_sh, turn)
         if estimated:
             scale = best_channel_scale(est_sh, true_sh)
             bad = ~np.isfinite(scale) | (scale <= 0)
@@ -250,7 +295,9 @@ def score(run_dir: str | Path, truth_path: str | Path) -> dict:
             band = slice(l * l, (l + 1) ** 2)
             per_band.append(relative_pct(scaled[band], true_sh[band]) / 100.0)
         out["lighting"] = {"rel_l2": relative_pct(scaled, true_sh) / 100.0, "per_band_rel_l2": per_band,
-                           "estimated": estimated}
+                           "estimated": estimated,
+                           "frame_turn_deg": None if turn is None else float(np.degrees(np.arccos(
+                               np.clip((np.trace(turn) - 1) / 2, -1, 1))))}
     out["scale"] = scale.tolist()
     out["scale_applied"] = bool(estimated)
 
@@ -332,6 +379,10 @@ def summary_lines(scores: Mapping) -> list[str]:
     lines = [f"capture {scores.get('capture')}: run {scores['run']}"]
     if scores.get("scale_applied"):
         lines.append("per-channel scale (lighting estimated): " + ", ".join(f"{s:.4g}" for s in scores["scale"]))
+        turn = scores.get("lighting", {}).get("frame_turn_deg")
+        if turn is not None and turn > 1.0:
+            lines.append(f"lighting scored in the truth's frame: the run's frame is turned by {turn:.1f} deg "
+                         f"(a symmetric registration, see register's warning)")
     m = scores.get("material")
     if m:
         ident = scores["identifiable"]

@@ -223,3 +223,24 @@ def test_texture_scored_per_texel_over_measured_texels(tmp_path):
     est[:2, :, 3] = 1.0   # the same, claimed measured: scored
     write_exr(run / "kd.exr", est)
     assert score(run, path)["material"]["kd_rel_pct"] > 5
+
+
+def test_estimated_lighting_scored_in_the_truths_frame(tmp_path):
+    # A symmetric scene registered turned by 180 deg about z (the gauge register warns of
+    # under unknown lighting): the run's cameras and lighting are both in the turned frame.
+    # Scored in the truth's frame the lighting is exact; the cameras still show the turn.
+    from pipeline.score import frame_rotation, rotate_sh
+
+    path, truth = _truth(tmp_path, known=False)
+    turn = Rotation.from_rotvec([0.0, 0.0, np.pi * 0.999]).as_matrix()  # X_run = turn X_truth
+    cams = [dict(c, R=(np.asarray(c["R"]) @ turn.T).tolist()) for c in truth["cameras"]]
+    assert np.allclose(frame_rotation(cams, truth["cameras"]), turn, atol=1e-9)
+    true_sh = np.asarray(truth["lighting"]["sh"])[:9]
+    run_sh = rotate_sh(true_sh, turn.T)  # L_run(d) = L_truth(turn^T d)
+    assert np.allclose(rotate_sh(run_sh, turn), true_sh, atol=1e-9)  # exact: a least-squares fit within the band
+    assert np.linalg.norm(run_sh - true_sh) > 0.5 * np.linalg.norm(true_sh[1:])  # the turn matters
+    s = score(_run(tmp_path, truth, sh=run_sh, cameras=cams, estimated=True), path)
+    assert s["lighting"]["rel_l2"] < 1e-5
+    assert s["lighting"]["frame_turn_deg"] == pytest.approx(179.82, abs=0.01)
+    assert s["material"]["kd_rel_pct"] < 1e-3
+    assert s["cameras"]["rotation_deg_max"] > 179
