@@ -458,8 +458,7 @@ def alignment_table(estimate: Any) -> str:
              [round(v, 3) for v in shifts[name]] if name in shifts else "-")
             for name, t in test.get("t", {}).items()]
     head = ("<h3>Photometric alignment (estimate)</h3><p>Each photo's sub-pixel shift against the fitted "
-            "model: applied when over the significance bar and when either half of the surface's shift "
-            f"lowers the other half's residuals. {esc(test.get('rule', ''))}</p>")
+            f"model. {esc(test.get('rule', ''))}</p>")
     if not align.get("applied"):
         head += f"<p>Not applied: {esc(align.get('reason', ''))}.</p>"
     return head + _table(("photo", "|shift| / SE", "cross-validation gain", "shifted", "shift (row, col) px"), rows)

@@ -66,18 +66,18 @@ class Conf:
     align_photos: bool = True
     """Known lighting: after the fit, align each photo to it by a sub-pixel image shift
     (pipeline.inverse.align), read the samples again there and refit, the shifts'
-    uncertainty marginalized into the error bars; a photo is shifted only when its shift is
-    significant and predicts across the surface (align.shift_test). fixtures/default with
-    COLMAP poses (rotation 0.056 deg median, 0.1-0.25 px on the object), 8 of 12 photos
-    shifted: ks 6.7 -> 4.5 % off, ior -1.5 -> -0.97 %, roughness 0.39 -> 0.43 %, kd 0.20 %
-    (all targets met; ks was the miss). Truth poses: default 3 photos shifted (v04 by -0.3 px
-    in rows, a consistent offset of that rendered photo or a misfit the test could not tell
-    apart; not traced): ks 2.3 -> 2.0 %, ior -0.71 -> -0.62 %, roughness 0.42 -> 0.34 %;
-    textured 1 photo: ks 4.4 -> 4.0 %, roughness 0.62 -> 0.33 %, kd texels 1.32 -> 1.33 %;
-    bracket 1 photo: ks 1.15 -> 0.94 %, roughness 1.91 -> 0.88 %, ior 0.29 -> 0.21 %;
-    glossy_known, few_views, low_snr none (identical results). Costs one read of the
-    photos, 1-4 linear re-solves, a started refit and the error bars again (3-4 s on
-    fixtures/default beside a 7 s fit, 2 loaded cores)."""
+    uncertainty marginalized into the error bars; applied when the shifts predict across
+    the surface, to the photos whose shift is significant (align.shift_test). fixtures/default
+    with COLMAP poses (rotation 0.056 deg median, 0.1-0.25 px on the object), 9 of 12 photos
+    shifted: ks 6.7 -> 4.3 % off, ior -1.5 -> -0.97 %, roughness 0.39 -> 0.19 %, kd 0.20 %
+    (all targets met; ks was the miss); on poses 1e-5 rad apart (another register run) ks 4.6 %.
+    Truth poses: default 3 photos shifted (v04 by -0.3 px in rows, a consistent offset of that
+    rendered photo or a misfit the test could not tell apart; not traced): ks 2.3 -> 2.0 %,
+    ior -0.71 -> -0.62 %, roughness 0.42 -> 0.34 %; textured and bracket not aligned (their
+    shifts do not predict across the surface: summed gains -0.089, -0.006), glossy_known,
+    few_views, low_snr no significant shift: all five identical to no alignment. Costs one
+    read of the photos, 1-4 linear re-solves, a started refit and the error bars again (3-4 s
+    on fixtures/default beside a 7 s fit, 2 loaded cores)."""
     align_iterations: int = 4
     """Shift-and-re-solve rounds at most (the image gradient's noise attenuates each step)."""
     align_min_t: float = 3.0
@@ -291,12 +291,16 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
                 test = align.shift_test(resid, w, grad, s.photo, n_photos, half, conf.align_min_t)
                 tested = {"t": {names[p]: float(test.t[p]) for p in range(n_photos)},
                           "cv_gain": {names[p]: float(test.cv_gain[p]) for p in range(n_photos)},
-                          "rule": f"a photo is shifted when its shift exceeds {conf.align_min_t:g} standard errors "
-                                  f"and the shift fitted on either half of the surface (alternate normal regions) "
-                                  f"lowers the other half's residuals (cv_gain > 0)"}
+                          "predicts": test.predicts,
+                          "rule": f"the capture is aligned when the photos' shifts fitted on either half of the "
+                                  f"surface (alternate normal regions) lower the other half's residuals, summed "
+                                  f"over the photos (cv_gain); then every photo whose shift exceeds "
+                                  f"{conf.align_min_t:g} standard errors is shifted"}
                 if not test.use.any():
-                    return None, {"applied": False, "reason": "no photo's shift is significant and predicts the "
-                                                              "other half of the surface", "test": tested}
+                    why = ("no photo's shift exceeds the significance bar" if test.predicts else
+                           "the shifts do not predict across the surface (summed cross-validation gain "
+                           f"{float(np.sum(test.cv_gain)):.3g} <= 0): they would stand in for a misfit")
+                    return None, {"applied": False, "reason": why, "test": tested}
             step = align.shift_step(resid, w, grad, cur.photo, n_photos)
             ok = test.use & np.all(np.isfinite(step.se), axis=1)
             rounds.append({"step_px": step.shift.tolist(), "se_px": np.where(np.isfinite(step.se), step.se,

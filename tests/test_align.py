@@ -99,22 +99,26 @@ def test_shift_nuisance_widens_error_bars():
     assert marg.condition == pytest.approx(plain.condition, rel=1e-9)
 
 
-def test_shift_test_tells_a_pose_error_from_a_local_misfit():
-    # Photo 0: residuals are one shift of the whole photo (a pose error) plus noise; photo 1:
-    # each half of the surface "wants" an opposite shift (a local misfit a shift only mimics).
-    # Both are highly significant on all samples; only photo 0's shift predicts across halves.
+def test_shift_test_tells_pose_errors_from_local_misfits():
+    # Capture A: each photo's residuals are one shift of the whole photo (a pose error) plus
+    # noise. Capture B: in every photo each half of the surface "wants" an opposite shift (a
+    # local misfit a shift only mimics). All shifts are highly significant on all samples;
+    # only capture A's shifts predict across the halves, so only A is aligned.
     rng = np.random.default_rng(4)
     n = 4000
     photo = np.repeat([0, 1], n // 2)
     half = rng.integers(0, 2, n)
     grad = rng.normal(size=(n, 3, 2))
-    d0, d1 = np.array([0.2, -0.1]), np.array([0.3, 0.25])
-    resid = np.where((photo == 0)[:, None], grad @ d0, grad @ d1 * np.where(half == 0, 1.0, -0.4)[:, None])
-    resid = resid + rng.normal(scale=0.05, size=(n, 3))
-    test = align.shift_test(resid, np.ones((n, 3)), grad, photo, 2, half, min_t=3.0)
-    assert test.t[0] > 3 and test.t[1] > 3
-    assert test.use.tolist() == [True, False]
-    assert test.cv_gain[0] > 0 > test.cv_gain[1]
+    shifts = np.array([[0.2, -0.1], [0.3, 0.25]])
+    d = shifts[photo]
+    pose = np.einsum("nci,ni->nc", grad, d) + rng.normal(scale=0.05, size=(n, 3))
+    misfit = np.einsum("nci,ni->nc", grad, d) * np.where(half == 0, 1.0, -0.4)[:, None] \
+        + rng.normal(scale=0.05, size=(n, 3))
+    a = align.shift_test(pose, np.ones((n, 3)), grad, photo, 2, half, min_t=3.0)
+    b = align.shift_test(misfit, np.ones((n, 3)), grad, photo, 2, half, min_t=3.0)
+    assert np.all(a.t > 3) and np.all(b.t > 3)
+    assert a.predicts and a.use.tolist() == [True, True] and np.all(a.cv_gain > 0)
+    assert not b.predicts and not b.use.any() and np.all(b.cv_gain < 0)
 
 
 def test_stage_aligns_misregistered_photos(tmp_path):

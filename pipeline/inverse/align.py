@@ -129,27 +129,33 @@ def shift_step(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.nda
 @dataclass
 class ShiftTest:
     use: np.ndarray
-    """(P,) bool: photos whose shift is significant and predicts the other half of the surface."""
+    """(P,) bool: the photos to shift (significant, in a capture whose shifts predict)."""
     t: np.ndarray
     """(P,) the largest |shift| / SE of each photo's two coordinates (all samples)."""
     cv_gain: np.ndarray
-    """(P,) the relative fall of the weighted RSS on each half of the surface when shifted by
-    the other half's shift, summed over both ways (> 0: the shift predicts; 0 without both halves)."""
+    """(P,) the relative fall of each photo's weighted RSS on each half of the surface when
+    shifted by the other half's shift, summed over both ways (> 0: the shift predicts; 0
+    without both halves)."""
+    predicts: bool
+    """Whether the shifts predict across the surface over the capture (cv_gain summed > 0)."""
 
 
 def shift_test(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.ndarray, n_photos: int,
                half: np.ndarray, min_t: float) -> ShiftTest:
-    """Which photos a shift explains, by two-fold cross-validation over the surface: the shift
-    fitted on one half of the surface (`half` (N,) 0/1, e.g. alternate normal-direction regions)
-    must lower the residuals of the other half, both ways (first-order RSS change, `rss_change`),
-    and the shift on all samples must exceed `min_t` standard errors. A pose error moves the
-    whole photo, so either half's shift predicts the other's; a shift that stands in for a
-    local misfit of the model (a texture's detail finer than its texels) does not carry over.
-    A prediction test, not a chi^2 of the halves' difference: the shifts' standard errors
-    assume independent pixels, and the demosaic makes neighbours' noise correlated (1.7x
-    narrow, bench calibration), which a chi^2 test would read as disagreement. Measured on
-    fixtures/textured (truth poses, every true shift 0): untested, its photos took shifts of
-    0.03-0.09 px (t > 3) that moved ks from 4.4 to 5.1 % and roughness from 0.6 to 1.0 % off."""
+    """Which photos to shift. Whether the capture needs alignment at all is a model choice,
+    made by two-fold cross-validation over the surface: each photo's shift is fitted on one
+    half of the surface (`half` (N,) 0/1, e.g. alternate normal-direction regions) and scored
+    on the other (first-order RSS change, `rss_change`), both ways; summed over the photos, the
+    gain must be positive. A pose error moves the whole photo, so either half's shift predicts
+    the other's; a shift that stands in for a local misfit of the model (a texture's detail
+    finer than its texels) does not carry over. Then every photo whose shift exceeds `min_t`
+    standard errors is shifted. Measured on fixtures/textured (truth poses, every true shift
+    0): shifting every significant photo moved ks from 4.4 to 5.1 % and roughness from 0.6
+    to 1.0 % off; its summed gain is negative (-0.09), so it is left alone. Two per-photo
+    rules were rejected: a chi^2 of the halves' shifts refused real pose errors (the shifts'
+    SEs are narrow from the demosaic's pixel correlation; fixtures/default with COLMAP poses
+    kept ks at 5.8 %), and a per-photo gain > 0 flipped on poses 1e-5 apart (v11's gain
+    +0.007 or -0.003: ks 4.5 or 6.0 %); the summed gain and the t's are stable there."""
     full = shift_step(resid, w, grad, photo, n_photos)
     ha = shift_step(resid, w * (half == 0)[:, None], grad, photo, n_photos)
     hb = shift_step(resid, w * (half == 1)[:, None], grad, photo, n_photos)
@@ -159,7 +165,8 @@ def shift_test(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.nda
     rss = np.bincount(photo, np.sum(w * resid ** 2, axis=1), n_photos)
     gain = -(hb.rss_change(ha.shift) + ha.rss_change(hb.shift)) / np.maximum(rss, 1e-300)
     gain = np.where(both, gain, 0.0)
-    return ShiftTest(ok & (t > min_t) & (gain > 0), t, gain)
+    predicts = bool(np.sum(gain) > 0)
+    return ShiftTest(ok & (t > min_t) & predicts, t, gain, predicts)
 
 
 def shift_columns(grad: np.ndarray, photo: np.ndarray, photos: np.ndarray) -> np.ndarray:
