@@ -69,8 +69,8 @@ class Conf:
     uncertainty marginalized into the error bars; applied when the shifts predict across
     the surface, to the photos whose shift is significant (align.shift_test). fixtures/default
     with COLMAP poses (rotation 0.056 deg median, 0.1-0.25 px on the object), 9 of 12 photos
-    shifted: ks 6.7 -> 4.3 % off, ior -1.5 -> -0.97 %, roughness 0.39 -> 0.19 %, kd 0.20 %
-    (all targets met; ks was the miss); on poses 1e-5 rad apart (another register run) ks 4.6 %.
+    shifted: ks 6.7 -> 4.2 % off, ior -1.5 -> -0.96 %, roughness 0.39 -> 0.17 %, kd 0.20 %
+    (all targets met; ks was the miss); on poses 1e-5 rad apart (another register run) ks 4.5 %.
     Truth poses: default 3 photos shifted (v04 by -0.3 px in rows, a consistent offset of that
     rendered photo or a misfit the test could not tell apart; not traced): ks 2.3 -> 2.0 %,
     ior -0.71 -> -0.62 %, roughness 0.42 -> 0.34 %; textured and bracket not aligned (their
@@ -266,7 +266,7 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
     (aligned samples, shifts (P, 2), their nuisance columns, record), or (None, record) when no
     photo's first shift is significant. Leaves `problem` as it found it."""
     s = problem.samples
-    load = align.linear_loader(out_dir / "linear", names)
+    load = align.linear_loader(out_dir / "linear", names, out_dir / "gather" / "maps")
     try:
         patches = align.Patches.read(s.pixel, s.photo, load)
     except CaptureError as exc:
@@ -277,7 +277,7 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
     lobe = fit.model != "lambert"
     alpha, ior = (fit.roughness, fit.ior) if lobe else (None, None)
     kd, ks = fit.kd, fit.ks
-    w = problem.w0 * fit.robust[:, None]
+    w = problem.w0 * fit.robust[:, None] * patches.ok[:, None]  # only alignable samples place the shifts
     shift = np.zeros((n_photos, 2))
     rounds = []
     half = normal_groups(s.normal, 16) % 2
@@ -319,7 +319,8 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
                         f"(> {conf.align_max_px:g}); left unshifted: check their registration")
         shift[far] = 0.0
     aligned = align.shifted(s, patches, base, shift)
-    cols = align.shift_columns(patches.gradient(-shift[s.photo]), s.photo, np.unique(s.photo))
+    cols = align.shift_columns(patches.gradient(-shift[s.photo]) * patches.ok[:, None, None], s.photo,
+                               np.unique(s.photo))
     record = {"applied": True, "test": tested, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
               "left_unshifted": [names[p] for p in np.flatnonzero(far)], "rounds": rounds,
               "method": "per-photo image shift (row, col) fitted to the residuals by the photo's gradient, "
@@ -809,8 +810,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                                else (fit.roughness, fit.ior), start_halfwidth=0.0)
                 unc = brdf_uncertainty(problem, fit, nuisance=cols)
                 if key[1]:  # only the texture pass reads the other samples
-                    samples_all = align.resample(samples_all, shift, align.linear_loader(out_dir / "linear",
-                                                                                         photo_names))
+                    samples_all = align.resample(samples_all, shift, align.linear_loader(
+                        out_dir / "linear", photo_names, out_dir / "gather" / "maps"))
             timings["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         systematic = quadrature_systematic(conf, problem, fit)

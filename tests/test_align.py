@@ -35,7 +35,7 @@ def test_shifts_recovered_from_residuals():
     n = 3000
     pixel = np.stack([rng.integers(8, 72, n), rng.integers(8, 92, n)], axis=1)
     photo = rng.integers(0, 2, n)
-    patches = align.Patches.read(pixel, photo, lambda p: photos[p])
+    patches = align.Patches.read(pixel, photo, lambda p: (photos[p], np.ones(photos[p].shape[:2], bool)))
     model = smooth_image()[pixel[:, 0], pixel[:, 1]]
     base = patches.value(np.zeros((n, 2)))
     data = base.astype(np.float64)
@@ -63,11 +63,16 @@ def test_resample_matches_patch_reads():
                   img[pixel[:, 0], pixel[:, 1]].astype(np.float64), np.full((n, 3), 1e-4), np.ones(n), photo,
                   np.full((n, 2), np.nan), None, pixel)
     shift = np.array([[0.37, -0.61]])
-    patches = align.Patches.read(pixel, photo, lambda p: img)
+    usable = np.ones(img.shape[:2], bool)
+    usable[40, 50] = False  # a clipped pixel: samples beside it keep their radiance
+    patches = align.Patches.read(pixel, photo, lambda p: (img, usable))
+    near = np.max(np.abs(pixel - [40, 50]), axis=1) <= 1
+    assert near.any() and np.array_equal(~patches.ok, near)
     base = patches.value(np.zeros((n, 2))).astype(np.float64)
     a = align.shifted(s, patches, base, shift).radiance
-    b = align.resample(s, shift, lambda p: img).radiance
+    b = align.resample(s, shift, lambda p: (img, usable)).radiance
     assert np.allclose(a, b, rtol=1e-5, atol=1e-6)  # float32 reads
+    assert np.array_equal(a[near], s.radiance[near]) and not np.allclose(a[~near], s.radiance[~near])
 
 
 def test_shift_nuisance_widens_error_bars():

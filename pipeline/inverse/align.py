@@ -37,27 +37,48 @@ PATCH = 3
 at shifts up to 1 px needs 1 + 1 + 1 pixels each side."""
 
 
+def alignable(usable: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels whose 3 x 3 neighbourhood is all `usable` (on the object, not
+    clipped, valid in the linear photo): what a bilinear read touches at shifts under 1 px,
+    so that a sample beside a clipped highlight does not read the clipped value, which the
+    model does not predict (the background is already 2 px away: gather leaves out pixels
+    whose 3 x 3 crosses the silhouette). Measured on fixtures/default (COLMAP poses): the
+    5 x 5 neighbourhood of the Sobel gradient as well left out the samples that place the
+    shifts best, ks 4.3 -> 4.9 % (and 4.6 -> 5.4 % on a second register run)."""
+    import cv2
+
+    return cv2.erode(usable.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+
+
 @dataclass
 class Patches:
     """(N, 7, 7, 3) float32 neighbourhoods of the samples in their linear photos (edge pixels
-    replicated past the image), centred on each sample's pixel."""
+    replicated past the image), centred on each sample's pixel, and which samples may move."""
 
     values: np.ndarray
+    ok: np.ndarray
+    """(N,) bool: the sample's neighbourhood is alignable (`alignable`); the others keep
+    their radiance and take no part in the shifts' fit."""
 
     @classmethod
-    def read(cls, pixel: np.ndarray, photo: np.ndarray, load: Callable[[int], np.ndarray]) -> "Patches":
-        """pixel (N, 2) int (row, col), photo (N,) int; load(p) -> (H, W, 3) linear image of photo p."""
+    def read(cls, pixel: np.ndarray, photo: np.ndarray,
+             load: Callable[[int], tuple[np.ndarray, np.ndarray]]) -> "Patches":
+        """pixel (N, 2) int (row, col), photo (N,) int; load(p) -> ((H, W, 3) linear image of
+        photo p, (H, W) bool usable pixels)."""
         k = 2 * PATCH + 1
         out = np.zeros((len(pixel), k, k, 3), np.float32)
+        ok = np.zeros(len(pixel), bool)
         off = np.arange(-PATCH, PATCH + 1)
         for p in np.unique(photo):
             m = np.flatnonzero(photo == p)
-            img = np.asarray(load(int(p)), dtype=np.float32)
+            img, usable = load(int(p))
+            img = np.asarray(img, dtype=np.float32)
             h, w = img.shape[:2]
             rows = np.clip(pixel[m, 0, None] + off[None], 0, h - 1)
             cols = np.clip(pixel[m, 1, None] + off[None], 0, w - 1)
             out[m] = img[rows[:, :, None], cols[:, None, :]]
-        return cls(out)
+            ok[m] = alignable(usable)[pixel[m, 0], pixel[m, 1]]
+        return cls(out, ok)
 
     def _bilinear(self, grid: np.ndarray, d: np.ndarray, centre: int) -> np.ndarray:
         """(N, 3) bilinear lookup of grid (N, k, k, 3) at offset d (N, 2) (row, col) from `centre`."""
@@ -182,21 +203,24 @@ def shift_columns(grad: np.ndarray, photo: np.ndarray, photos: np.ndarray) -> np
 def shifted(samples, patches: Patches, base: np.ndarray, shift: np.ndarray):
     """`samples` with each radiance moved by the photo read at pixel - shift[photo] minus at the
     pixel (`base` (N, 3), patches.value at 0): whatever gather did to a pixel value is kept."""
-    d = -shift[samples.photo]
-    return replace(samples, radiance=samples.radiance + patches.value(d).astype(np.float64) - base)
+    d = -shift[samples.photo] * patches.ok[:, None]
+    return replace(samples, radiance=samples.radiance + (patches.value(d).astype(np.float64) - base))
 
 
-def resample(samples, shift: np.ndarray, load: Callable[[int], np.ndarray]):
+def resample(samples, shift: np.ndarray, load: Callable[[int], tuple[np.ndarray, np.ndarray]]):
     """All of `samples` (with pixel) read again at pixel - shift[photo], bilinearly, one photo
-    at a time (the radiance moves by the difference of the two reads, as `shifted`)."""
+    at a time (the radiance moves by the difference of the two reads, as `shifted`); samples
+    whose neighbourhood is not `alignable` keep their radiance."""
     import cv2
 
     rad = samples.radiance.copy()
     for p in np.unique(samples.photo):
         if not np.any(shift[p]):
             continue
+        img, usable = load(int(p))
+        img = np.ascontiguousarray(img, dtype=np.float32)
         m = np.flatnonzero(samples.photo == p)
-        img = np.ascontiguousarray(load(int(p)), dtype=np.float32)
+        m = m[alignable(usable)[samples.pixel[m, 0], samples.pixel[m, 1]]]
         px = samples.pixel[m].astype(np.float32)
         at = lambda r, c: np.stack([cv2.remap(img[..., ch], c[:, None], r[:, None], cv2.INTER_LINEAR,  # noqa: E731
                                               borderMode=cv2.BORDER_REPLICATE)[:, 0] for ch in range(3)], -1)
@@ -206,8 +230,22 @@ def resample(samples, shift: np.ndarray, load: Callable[[int], np.ndarray]):
     return replace(samples, radiance=rad)
 
 
-def linear_loader(linear_dir: Path, names: list[str]) -> Callable[[int], np.ndarray]:
-    """load(p) -> the (H, W, 3) linear image of photo index p (linear/<name>.exr)."""
+def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = None):
+    """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
+    usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
+    (same size), on the object and not clipped)."""
     from stages.linearize import read_linear
 
-    return lambda p: read_linear(Path(linear_dir) / f"{names[p]}.exr").rgb
+    def load(p: int):
+        image = read_linear(Path(linear_dir) / f"{names[p]}.exr")
+        usable = np.asarray(image.mask, bool).copy()
+        path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
+        if path is not None and path.is_file():
+            with np.load(path) as m:
+                if "object" in m.files and m["object"].shape == usable.shape:
+                    usable &= np.asarray(m["object"], bool)
+                if "clipped" in m.files and m["clipped"].shape == usable.shape:
+                    usable &= ~np.asarray(m["clipped"], bool)
+        return image.rgb, usable
+
+    return load
