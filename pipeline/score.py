@@ -21,8 +21,8 @@ leave turned against the truth's (register picks one of the equally good registr
 says so: with unknown lighting nothing in the photos fixes the turn, a gauge freedom). So
 before the scale, the run's order-2 lighting is turned into the truth's frame by the
 rotation that best maps the run's cameras onto the truth's (`frame_rotation`, the chordal
-mean of R_run^T R_truth); for a registration within its targets that turn is a fraction of
-a degree. The cameras are still scored as they are.
+mean of R_run^T R_truth; reflect.sh.sh_rotation turns the coefficients); for a
+registration within its targets that turn is a fraction of a degree. The cameras are still scored as they are.
 
 `failures(scores, targets)` lists the targets a score misses, counting only parameters
 the truth marks identifiable; ACCURACY_TARGETS holds the estimate issue's targets.
@@ -39,6 +39,7 @@ import numpy as np
 
 from .errors import CaptureError
 from .files import read_exr, read_json
+from .reflect.sh import sh_rotation
 
 LIGHTING_ORDER = 2
 """Lighting is scored up to this SH order: what a Lambertian reflection determines (RH2001)."""
@@ -140,18 +141,6 @@ def frame_rotation(run_cameras: Sequence[Mapping], truth_cameras: Sequence[Mappi
         return None
     u, _, vt = np.linalg.svd(acc)
     return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-
-
-def rotate_sh(coeffs: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(K, C) SH coefficients (K = (l+1)^2) of L'(d) = L(rotation d). A rotation keeps every
-    band to itself, so L' has the same orders and a least-squares fit to its values at 4K
-    well-spread directions recovers it exactly (to rounding)."""
-    from .reflect.sh import fibonacci_sphere, sh_eval, sh_order_of
-
-    order = sh_order_of(len(coeffs))
-    dirs = fibonacci_sphere(4 * len(coeffs) + 16)
-    values = sh_eval(dirs @ np.asarray(rotation).T, order) @ coeffs
-    return np.linalg.lstsq(sh_eval(dirs, order), values, rcond=None)[0]
 
 
 def _texture_lookup(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -280,7 +269,8 @@ def score(run_dir: str | Path, truth_path: str | Path) -> dict:
             cams = read_json(present["cameras.json"])
             turn = frame_rotation(cams, truth["cameras"]) if isinstance(cams, list) else None
             if turn is not None:
-                est_sh = rotate_sh(est_sh, turn)
+                # L_truth(d) = L_run(turn d): sh_rotation(R) turns coefficients of f(w) into f(R^T w).
+                est_sh = sh_rotation(turn.T, LIGHTING_ORDER) @ est_sh
         if estimated:
             scale = best_channel_scale(est_sh, true_sh)
             bad = ~np.isfinite(scale) | (scale <= 0)

@@ -229,15 +229,16 @@ def test_estimated_lighting_scored_in_the_truths_frame(tmp_path):
     # A symmetric scene registered turned by 180 deg about z (the gauge register warns of
     # under unknown lighting): the run's cameras and lighting are both in the turned frame.
     # Scored in the truth's frame the lighting is exact; the cameras still show the turn.
-    from pipeline.score import frame_rotation, rotate_sh
+    from pipeline.reflect.sh import sh_rotation
+    from pipeline.score import frame_rotation
 
     path, truth = _truth(tmp_path, known=False)
     turn = Rotation.from_rotvec([0.0, 0.0, np.pi * 0.999]).as_matrix()  # X_run = turn X_truth
     cams = [dict(c, R=(np.asarray(c["R"]) @ turn.T).tolist()) for c in truth["cameras"]]
     assert np.allclose(frame_rotation(cams, truth["cameras"]), turn, atol=1e-9)
     true_sh = np.asarray(truth["lighting"]["sh"])[:9]
-    run_sh = rotate_sh(true_sh, turn.T)  # L_run(d) = L_truth(turn^T d)
-    assert np.allclose(rotate_sh(run_sh, turn), true_sh, atol=1e-9)  # exact: a least-squares fit within the band
+    run_sh = sh_rotation(turn, 2) @ true_sh  # L_run(d) = L_truth(turn^T d)
+    assert np.allclose(sh_rotation(turn.T, 2) @ run_sh, true_sh, atol=1e-9)  # exact: a least-squares fit within the band
     assert np.linalg.norm(run_sh - true_sh) > 0.5 * np.linalg.norm(true_sh[1:])  # the turn matters
     s = score(_run(tmp_path, truth, sh=run_sh, cameras=cams, estimated=True), path)
     assert s["lighting"]["rel_l2"] < 1e-5
