@@ -403,24 +403,23 @@ def tracks_in_three_photos(matches: dict[tuple[int, int], np.ndarray]) -> tuple[
     tracks (IncrementalTriangulator ignore_two_view_tracks) and a pair with fewer than
     abs_pose_min_num_inliers points left is a bad initial pair; a photo added later needs as
     many points of the model seen in it."""
-    parent: dict[tuple[int, int], tuple[int, int]] = {}
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
-    def find(x):
-        root = x
-        while parent.setdefault(root, root) != root:
-            root = parent[root]
-        while parent[x] != root:
-            parent[x], x = root, parent[x]
-        return root
-
-    for (i, j), m in matches.items():
-        for fi, fj in np.asarray(m, dtype=np.int64).reshape(-1, 2):
-            ra, rb = find((i, int(fi))), find((j, int(fj)))
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
-    photos: dict[tuple[int, int], set[int]] = {}
-    for node in list(parent):
-        photos.setdefault(find(node), set()).add(node[0])
+    ends = [np.asarray(m, dtype=np.int64).reshape(-1, 2) for m in matches.values()]
+    if not ends or not sum(len(e) for e in ends):
+        return {}, {}
+    # Nodes are (photo, feature); a verified match is an edge between two of them.
+    a = np.concatenate([np.stack([np.full(len(e), i), e[:, 0]], 1) for (i, _), e in zip(matches, ends)])
+    b = np.concatenate([np.stack([np.full(len(e), j), e[:, 1]], 1) for (_, j), e in zip(matches, ends)])
+    nodes, index = np.unique(np.concatenate([a, b]), axis=0, return_inverse=True)
+    index = index.ravel()
+    n = len(nodes)
+    graph = coo_matrix((np.ones(len(a)), (index[:len(a)], index[len(a):])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    photos: dict[int, set[int]] = {}
+    for lab, photo in np.unique(np.stack([label, nodes[:, 0]], 1), axis=0):
+        photos.setdefault(int(lab), set()).add(int(photo))
     pairs: dict[tuple[int, int], int] = {}
     triples: dict[tuple[int, int, int], int] = {}
     for ids in photos.values():
