@@ -261,34 +261,33 @@ def _noise_model(conf: Conf, samples) -> NoiseModel | None:
     return NoiseModel.fit(samples) if conf.model_variance and rel > conf.model_variance_min_rel else None
 
 
-def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProblem, fit, warnings: list[str]):
-    """Sub-pixel shifts of the photos to the fit (Conf.align_*, pipeline.inverse.align): returns
-    (aligned samples, shifts (P, 2), their nuisance columns, record), or (None, record) when no
-    photo's first shift is significant. Leaves `problem` as it found it."""
+def _align_photos(conf: Conf, load, names: list[str], problem: BrdfProblem, fit, warnings: list[str]):
+    """Sub-pixel shifts of the photos to the fit (Conf.align_*, pipeline.inverse.align), the
+    photos read by `load` (align.linear_loader): returns (record, alignment), alignment None
+    when the photos are not shifted, else (aligned samples, shifts (P, 2), their nuisance
+    columns). Leaves `problem` as it found it."""
     s = problem.samples
-    load = align.linear_loader(out_dir / "linear", names, out_dir / "gather" / "maps")
     try:
         patches = align.Patches.read(s.pixel, s.photo, load)
     except CaptureError as exc:
         warnings.append(f"alignment skipped: {exc}")
-        return None, {"applied": False, "reason": f"a linearized photo could not be read: {exc}"}
+        return {"applied": False, "reason": f"a linearized photo could not be read: {exc}"}, None
     base = patches.value(np.zeros((len(s), 2))).astype(np.float64)
     n_photos = len(names)
-    lobe = fit.model != "lambert"
-    alpha, ior = (fit.roughness, fit.ior) if lobe else (None, None)
+    alpha, ior = (fit.roughness, fit.ior) if fit.model != "lambert" else (None, None)
     kd, ks = fit.kd, fit.ks
     w = problem.w0 * fit.robust[:, None] * patches.ok[:, None]  # only alignable samples place the shifts
     shift = np.zeros((n_photos, 2))
     rounds = []
-    half = normal_groups(s.normal, 16) % 2
+    cur = s
     try:
         for it in range(conf.align_iterations):
-            cur = align.shifted(s, patches, base, shift)
             problem.samples = cur
             resid = cur.radiance - problem.predict(kd, ks, alpha, ior)
             grad = patches.gradient(-shift[s.photo])
             if it == 0:
-                test = align.shift_test(resid, w, grad, s.photo, n_photos, half, conf.align_min_t)
+                test = align.shift_test(resid, w, grad, s.photo, n_photos, normal_groups(s.normal, 16) % 2,
+                                        conf.align_min_t)
                 tested = {"t": {names[p]: float(test.t[p]) for p in range(n_photos)},
                           "cv_gain": {names[p]: float(test.cv_gain[p]) for p in range(n_photos)},
                           "predicts": test.predicts,
@@ -300,13 +299,16 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
                     why = ("no photo's shift exceeds the significance bar" if test.predicts else
                            "the shifts do not predict across the surface (summed cross-validation gain "
                            f"{float(np.sum(test.cv_gain)):.3g} <= 0): they would stand in for a misfit")
-                    return None, {"applied": False, "reason": why, "test": tested}
-            step = align.shift_step(resid, w, grad, cur.photo, n_photos)
+                    return {"applied": False, "reason": why, "test": tested}, None
+                step = test.step
+            else:
+                step = align.shift_step(resid, w, grad, s.photo, n_photos)
             ok = test.use & np.all(np.isfinite(step.se), axis=1)
             rounds.append({"step_px": step.shift.tolist(), "se_px": np.where(np.isfinite(step.se), step.se,
                                                                              None).tolist()})
             shift[ok] += step.shift[ok]
-            problem.samples = align.shifted(s, patches, base, shift)
+            cur = align.shifted(s, patches, base, shift)
+            problem.samples = cur
             kd, ks, _, _ = problem.solve(alpha, ior, fit.robust)
             if not np.any(np.abs(step.shift[ok]) > conf.align_tol_px):
                 break
@@ -318,7 +320,7 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
                         f"{', '.join(f'{np.linalg.norm(shift[p]):.2f}' for p in np.flatnonzero(far))} px "
                         f"(> {conf.align_max_px:g}); left unshifted: check their registration")
         shift[far] = 0.0
-    aligned = align.shifted(s, patches, base, shift)
+        cur = align.shifted(s, patches, base, shift)
     cols = align.shift_columns(patches.gradient(-shift[s.photo]) * patches.ok[:, None, None], s.photo,
                                np.unique(s.photo))
     record = {"applied": True, "test": tested, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
@@ -326,7 +328,7 @@ def _align_photos(conf: Conf, out_dir: Path, names: list[str], problem: BrdfProb
               "method": "per-photo image shift (row, col) fitted to the residuals by the photo's gradient, "
                         "samples re-read at pixel - shift, the linear parameters re-solved each round, then the "
                         "fit redone from its roughness and ior; the shifts marginalized in the error bars"}
-    return aligned, shift, cols, record
+    return record, (cur, shift, cols)
 
 
 def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, samples, warnings: list[str]):
@@ -801,17 +803,16 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         timings["fit"] = time.perf_counter() - t0
         if conf.align_photos and sub.pixel is not None and (out_dir / "linear").is_dir():
             t0 = time.perf_counter()
-            aligned = _align_photos(conf, out_dir, photo_names, problem, fit, warnings)
-            info["photo_alignment"] = aligned[-1]
-            if aligned[0] is not None:
-                sub, shift, cols, _ = aligned
+            load = align.linear_loader(out_dir / "linear", photo_names, out_dir / "gather" / "maps")
+            info["photo_alignment"], aligned = _align_photos(conf, load, photo_names, problem, fit, warnings)
+            if aligned is not None:
+                sub, shift, cols = aligned
                 problem.samples = sub
                 fit = fit_brdf(problem, fit.model, conf.fit, start=None if fit.model == "lambert"
                                else (fit.roughness, fit.ior), start_halfwidth=0.0)
                 unc = brdf_uncertainty(problem, fit, nuisance=cols)
                 if key[1]:  # only the texture pass reads the other samples
-                    samples_all = align.resample(samples_all, shift, align.linear_loader(
-                        out_dir / "linear", photo_names, out_dir / "gather" / "maps"))
+                    samples_all = align.resample(samples_all, shift, load)
             timings["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         systematic = quadrature_systematic(conf, problem, fit)

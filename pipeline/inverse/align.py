@@ -127,7 +127,6 @@ def shift_step(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.nda
     too little gradient information (a singular 2 x 2 system) get 0 with an infinite SE."""
     a = np.zeros((n_photos, 2, 2))
     b = np.zeros((n_photos, 2))
-    rr = np.zeros(n_photos)
     for i in range(2):
         b[:, i] = np.bincount(photo, np.sum(w * grad[:, :, i] * resid, axis=1), n_photos)
         for j in range(2):
@@ -159,6 +158,8 @@ class ShiftTest:
     without both halves)."""
     predicts: bool
     """Whether the shifts predict across the surface over the capture (cv_gain summed > 0)."""
+    step: ShiftStep
+    """The shifts fitted on all samples (the first step of the alignment)."""
 
 
 def shift_test(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.ndarray, n_photos: int,
@@ -187,7 +188,7 @@ def shift_test(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.nda
     gain = -(hb.rss_change(ha.shift) + ha.rss_change(hb.shift)) / np.maximum(rss, 1e-300)
     gain = np.where(both, gain, 0.0)
     predicts = bool(np.sum(gain) > 0)
-    return ShiftTest(ok & (t > min_t) & predicts, t, gain, predicts)
+    return ShiftTest(ok & (t > min_t) & predicts, t, gain, predicts, full)
 
 
 def shift_columns(grad: np.ndarray, photo: np.ndarray, photos: np.ndarray) -> np.ndarray:
@@ -221,12 +222,12 @@ def resample(samples, shift: np.ndarray, load: Callable[[int], tuple[np.ndarray,
         img = np.ascontiguousarray(img, dtype=np.float32)
         m = np.flatnonzero(samples.photo == p)
         m = m[alignable(usable)[samples.pixel[m, 0], samples.pixel[m, 1]]]
-        px = samples.pixel[m].astype(np.float32)
-        at = lambda r, c: np.stack([cv2.remap(img[..., ch], c[:, None], r[:, None], cv2.INTER_LINEAR,  # noqa: E731
-                                              borderMode=cv2.BORDER_REPLICATE)[:, 0] for ch in range(3)], -1)
-        new = at(px[:, 0] - np.float32(shift[p, 0]), px[:, 1] - np.float32(shift[p, 1]))
-        old = at(px[:, 0], px[:, 1])
-        rad[m] += new.astype(np.float64) - old
+        rows, cols = samples.pixel[m, 0], samples.pixel[m, 1]
+        r = (rows - shift[p, 0]).astype(np.float32)[:, None]
+        c = (cols - shift[p, 1]).astype(np.float32)[:, None]
+        new = np.stack([cv2.remap(img[..., ch], c, r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+                        for ch in range(3)], -1)
+        rad[m] += new.astype(np.float64) - img[rows, cols]
     return replace(samples, radiance=rad)
 
 
