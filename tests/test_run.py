@@ -474,6 +474,8 @@ def _subset_capture(root: Path) -> Path:
     the test exercises every stage's files without COLMAP's cost."""
     import shutil
 
+    from fixtures.posed import give_poses
+
     root.mkdir(parents=True)
     for name in ("object.ply", "context", "lighting"):
         src = FIXTURE / name
@@ -483,9 +485,8 @@ def _subset_capture(root: Path) -> Path:
         shutil.copy(FIXTURE / "photos" / f"{v}.dng", root / "photos" / f"{v}.dng")
     truth = json.loads(TRUTH.read_text())
     cams = [c for c in truth["cameras"] if Path(c["photo"]).stem in E2E_VIEWS]
-    (root / "cameras.json").write_text(json.dumps(cams))
-    (root / "capture.toml").write_text((FIXTURE / "capture.toml").read_text() + '\n[poses]\npath = "cameras.json"\n')
-    return root
+    (root / "capture.toml").write_text((FIXTURE / "capture.toml").read_text())
+    return give_poses(root, cams)
 
 
 @pytest.mark.slow
