@@ -63,6 +63,16 @@ class Conf:
     grid_rotations: int = 2000
     """Rotations tried per scale factor by the exhaustive global search (random, about
     19 degrees apart for 2000)."""
+    grid_steps: int = 4
+    """Least-squares similarity steps (scale, turn and shift) of each start of the
+    exhaustive search towards the nearest surface, before it is scored. With steps of
+    scale and shift alone, a start within reach of the truth needed to be within a few
+    degrees of it: on fixtures/captures/default with pose's sift_peak_threshold 0.00098
+    no start of 2000 (19 degrees apart) reached it, and only open3d's FPFH RANSAC, which
+    differs between runs, found the registration (10000 starts did, in 2.6 times the
+    time). With the turn in the step, 2000 starts find it."""
+    grid_max_turn_deg: float = 10.0
+    """The largest turn of one such step."""
     grid_points: int = 150
     """Sparse points (a fixed random subset) scored per rotation in the exhaustive search."""
     grid_keep: int = 8
@@ -138,6 +148,12 @@ class Conf:
     """Noise of a feature position in the joint adjustment (pixels): COLMAP's tracks on
     these small photos are biased at the half-pixel level, so weighting them more
     (0.2-0.5 px) makes the poses worse (bench/pose.py)."""
+    edge_restart_deg: float = 0.3
+    """After each camera's edge refinement, refine again from its pose turned by this
+    much both ways about the image's two axes and keep the pose of least edge cost
+    (`refine_camera_multistart`); 0: a single start."""
+    edge_restart_radius_px: float = 3.0
+    """Initial search radius of those restarts (pixels): they start near the pose."""
     edge_fine_px: float = 1.0
     """Tukey constant of the fine edge iterations (pixels): offsets beyond it are ignored."""
     min_contour_agreement: float = 0.5
@@ -471,6 +487,7 @@ def fit_residuals(points: np.ndarray, surfaces: Surfaces, sim: Similarity, inlie
     n_region = int(region.sum())
     return {
         "distances": dist,
+        "front": front,
         "inlier": inlier,
         "inlier_fraction": float(inlier.mean()) if len(dist) else 0.0,
         "rms": float(np.sqrt(np.mean(dist[inlier] ** 2))) if inlier.any() else float("inf"),
@@ -600,8 +617,8 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf,
                     views: np.ndarray | None = None) -> list[Similarity]:
     """Initial similarities from an exhaustive search: uniformly random rotations (a fixed
     seed; `grid_rotations` of them) at each scale factor,
-    translations from the robust centres, then four least-squares steps of scale and
-    shift per rotation towards the nearest surface, scored by the truncated mean squared distance in SfM units (so that
+    translations from the robust centres, then `grid_steps` least-squares similarity
+    steps (scale, turn and shift) per start towards the nearest surface, scored by the truncated mean squared distance in SfM units (so that
     shrinking the cloud is not rewarded), looked up on a `DistanceGrid`. The `grid_keep`
     best, at least 20 degrees apart at a given scale, are returned for ICP. Unlike FPFH
     it needs no local geometry around each point, so it works on the sparse, noisy
@@ -626,30 +643,44 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf,
         cap = cap_src * s0
         x = s0 * np.einsum("rij,mj->rmi", rots, unit) + tgt_centre      # (K, M, 3)
         gain = np.ones(len(rots))
-        for _ in range(4):
-            # One weighted least-squares step of scale and shift per rotation, towards the
-            # nearest surface: y ~ a (x - x_mean) + y_mean (Umeyama 1991 with R fixed).
+        turned = rots.copy()
+        for _ in range(conf.grid_steps):
+            # One weighted least-squares similarity step per start, towards the nearest
+            # surface: y ~ a Q (x - x_mean) + y_mean (Umeyama 1991), the turn Q bounded to
+            # grid_max_turn_deg a step and the scale change to [0.8, 1.25].
             d, off, _ = grid.lookup(x, 4 * cap)
             w = (d < 4 * cap)[..., None].astype(np.float64)
             wsum = np.maximum(w.sum(axis=1, keepdims=True), 1)
             xm = np.sum(w * x, axis=1, keepdims=True) / wsum
             y = x + off
             ym = np.sum(w * y, axis=1, keepdims=True) / wsum
-            num = np.sum(w * (y - ym) * (x - xm), axis=(1, 2))
-            den = np.maximum(np.sum(w * (x - xm) ** 2, axis=(1, 2)), 1e-30)
-            a = np.clip(num / den, 0.8, 1.25)
+            xc, yc = x - xm, y - ym
+            H = np.einsum("kmi,kmj->kij", w * yc, xc)
+            U, S, Vt = np.linalg.svd(H)
+            D = np.ones((len(rots), 3))
+            D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+            Q = np.einsum("kij,kj,kjl->kil", U, D, Vt)
+            angle = np.arccos(np.clip((np.trace(Q, axis1=1, axis2=2) - 1) / 2, -1, 1))
+            limit = np.radians(conf.grid_max_turn_deg)
+            big = angle > limit
+            if big.any():
+                Q[big] = Rotation.from_rotvec(Rotation.from_matrix(Q[big]).as_rotvec()
+                                              * (limit / angle[big])[:, None]).as_matrix()
+            den = np.maximum(np.sum(w * xc ** 2, axis=(1, 2)), 1e-30)
+            a = np.clip(np.einsum("kmi,kmi->k", w * yc, np.einsum("kij,kmj->kmi", Q, xc)) / den, 0.8, 1.25)
             gain *= a
-            x = ym + a[:, None, None] * (x - xm)
+            turned = np.einsum("kij,kjl->kil", Q, turned)
+            x = ym + a[:, None, None] * np.einsum("kij,kmj->kmi", Q, xc)
         scale = s0 * gain
         d, _, normal = grid.lookup(x, cap)
         if views is not None:
-            towards = np.einsum("rij,mj->rmi", rots, views[pick])
+            towards = np.einsum("rij,mj->rmi", turned, views[pick])
             d = np.where(np.einsum("rmi,rmi->rm", normal, towards) < 0, cap, d)
         cost = np.mean((np.minimum(d, cap) / scale[:, None]) ** 2, axis=1)
         # x = scale R unit + t
-        t = x.mean(axis=1) - scale[:, None] * np.einsum("rij,j->ri", rots, unit.mean(axis=0))
+        t = x.mean(axis=1) - scale[:, None] * np.einsum("rij,j->ri", turned, unit.mean(axis=0))
         for k in np.argsort(cost)[: 4 * conf.grid_keep]:
-            scored.append((cost[k], scale[k], rots[k], t[k]))
+            scored.append((cost[k], scale[k], turned[k], t[k]))
     scored.sort(key=lambda c: c[0])
     chosen: list[tuple] = []
     for cost, s0, R, t in scored:
@@ -679,7 +710,28 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
     rng = np.random.default_rng(conf.seed)
     pick = rng.choice(len(pts), size=min(len(pts), conf.icp_points), replace=False)
     sub, sub_views = pts[pick], (vws[pick] if vws is not None else None)
-    best, best_fit, tried = None, None, []
+    # Hypotheses are ranked by inliers and RMS in SfM units (the gate tau at the scale
+    # of the radius ratio): in mesh units a shrunken cloud fits anywhere on a large
+    # flat card. On fixtures/captures/default (a planar ring of cards, no point on the
+    # object) ICP from a symmetric turn once shrank the cloud to a third of its true
+    # scale, where every point lay within tau of the card plane: inlier fraction 1.0
+    # against the true registration's 0.95, and the registration was refused as
+    # 16-fold ambiguous.
+    # The scale hypotheses span scale_factors times the radius ratio s_ref, and one ICP
+    # may change a scale by 1.5 times: a registration outside that range came from ICP
+    # runs chained through symmetric turns, and a flat cloud that fits inside one card
+    # at any smaller scale is no evidence of one (the collapse above).
+    s_ref = robust_radius(surfaces.samples)[1] / max(radius, 1e-30)
+    s_lo, s_hi = s_ref * min(conf.scale_factors) / 1.5, s_ref * max(conf.scale_factors) * 1.5
+
+    def rank(sim: Similarity, fit: dict) -> tuple[float, float]:
+        if not s_lo <= sim.scale <= s_hi:
+            return -1.0, -np.inf
+        fair = (fit["distances"] * (s_ref / sim.scale) < tau) & fit["front"]
+        d = fit["distances"][fair] / sim.scale
+        return round(float(fair.mean()) if len(fair) else 0.0, 3), -(float(np.sqrt(np.mean(d * d))) if len(d) else np.inf)
+
+    best, best_fit, best_rank, tried = None, None, None, []
     hypotheses = grid_hypotheses(pts, surfaces, conf, vws)
     if conf.fpfh:
         hypotheses += global_hypotheses(pts, surfaces, conf)
@@ -688,28 +740,32 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
         fit = fit_residuals(sub, surfaces, sim, tau, margin, sub_views)
         tried.append({"initial_scale": hyp.scale, "scale": sim.scale, "inlier_fraction": fit["inlier_fraction"],
                       "rms": fit["rms"], "icp_iterations": info["iterations"]})
-        key = (round(fit["inlier_fraction"], 3), -fit["rms"])
-        if best is None or key > (round(best_fit["inlier_fraction"], 3), -best_fit["rms"]):
-            best, best_fit = sim, fit
+        key = rank(sim, fit)
+        if best is None or key > best_rank:
+            best, best_fit, best_rank = sim, fit, key
     if best is None:
         raise StageError(f"registration: no hypothesis from {len(points)} sparse points; too few points to align")
     alternatives = symmetric_alternatives(sub, surfaces, best, best_fit, conf, sub_views)
     for _ in range(3):
-        better = [a for a in alternatives if a["inlier_fraction"] > best_fit["inlier_fraction"] + 1e-9]
+        ranked = [(rank(a["similarity"], fit_residuals(sub, surfaces, a["similarity"], tau, margin, sub_views)), i)
+                  for i, a in enumerate(alternatives)]
+        better = [(key, i) for key, i in ranked if key[0] > best_rank[0]]
         if not better:
             break
         # The search missed a turn that fits better: take it and look around it instead.
-        best, _ = similarity_icp(sub, surfaces, max(better, key=lambda a: a["inlier_fraction"])["similarity"],
-                                 conf.icp_iterations, tau, 0.1 * size, views=sub_views)
-        best_fit = fit_residuals(sub, surfaces, best, tau, margin, sub_views)
+        start = alternatives[max(better)[1]]["similarity"]
+        cand, _ = similarity_icp(sub, surfaces, start, conf.icp_iterations, tau, 0.1 * size, views=sub_views)
+        cand_fit = fit_residuals(sub, surfaces, cand, tau, margin, sub_views)
+        if rank(cand, cand_fit) <= best_rank:
+            break
+        best, best_fit, best_rank = cand, cand_fit, rank(cand, cand_fit)
         alternatives = symmetric_alternatives(sub, surfaces, best, best_fit, conf, sub_views)
     refined, _ = similarity_icp(pts, surfaces, best, conf.icp_iterations, tau, 0.1 * size, views=vws)
     best_fit = fit_residuals(points, surfaces, best, tau, margin, views)
     refined_fit = fit_residuals(points, surfaces, refined, tau, margin, views)
     # The refinement on all points starts where the subset converged; it must not end
     # worse (it once left the scale range and returned a state with no inliers at all).
-    if (round(refined_fit["inlier_fraction"], 3), -refined_fit["rms"]) >= \
-            (round(best_fit["inlier_fraction"], 3), -best_fit["rms"]):
+    if rank(refined, refined_fit) >= rank(best, best_fit):
         best, best_fit = refined, refined_fit
     best_fit["hypotheses"] = tried
     best_fit["alternatives"] = alternatives
@@ -1071,6 +1127,78 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
     return out, info
 
 
+def edge_cost(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Surfaces,
+              fine_px: float = 1.0) -> float:
+    """The robust edge cost of one pose, comparable between poses of one camera: the mean
+    over every visible edge sample of Tukey's rho (c = fine_px) of its offset to the
+    nearest intensity step within +-2 px, weak steps (under a quarter of the median)
+    and misses counting the full rho, c^2 / 6. The per-camera refinement's own RMS is
+    over the samples it keeps, so two poses that keep different samples cannot be
+    ranked by it."""
+    pts, direction, _, _ = edge_samples(edges, camera, surfaces, spacing_px=1.5, margin_px=4.0)
+    if len(pts) < 30:
+        return float("inf")
+    uv, _ = camera.world_to_pixel(pts)
+    uv2, _ = camera.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - camera.centre, axis=-1, keepdims=True) * direction)
+    tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+    offset, strength = edge_offsets(image, uv, normal, 2.0, nearest=True)
+    c = fine_px
+    rho = np.where(np.abs(offset) < c, c * c / 6 * (1 - (1 - (offset / c) ** 2) ** 3), c * c / 6)
+    rho = np.where(strength > 0.25 * np.median(strength), rho, c * c / 6)
+    return float(np.mean(rho))
+
+
+def orbit(camera: Camera, centre: np.ndarray, rotvec: np.ndarray) -> Camera:
+    """`camera` turned by `rotvec` (camera axes, radians) about the world point `centre`,
+    which stays where it is in the camera's frame: the near-degenerate pair of one view
+    (a turn and the translation that keeps the scene in place in the image)."""
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_rotvec(rotvec).as_matrix()
+    c_cam = camera.rotation @ centre + camera.translation
+    R = rot @ camera.rotation
+    t = c_cam - R @ centre
+    return Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist(),
+                  camera.registered)
+
+
+def refine_camera_multistart(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Surfaces,
+                             conf: "Conf") -> tuple[Camera, dict]:
+    """`refine_camera_to_edges`, then again from the result turned by +-conf.edge_restart_deg
+    about the image's two axes (`orbit` about the object's centre), keeping the pose of
+    least `edge_cost`. One view's edges fix the turn about an axis across the view only
+    weakly (the translation that keeps the scene in place nearly compensates it), and
+    the coarse-to-fine search can settle in a wrong basin there with as low an RMS:
+    fixtures/captures/default with pose's sift_peak_threshold 0.00102 (register at
+    ed490fa) left v02 0.354 deg off at RMS 0.244 px, where a start at the truth
+    converges 0.060 deg off at 0.225 px, and the joint adjustment did not pull it out
+    (0.252 deg; the project's CI failed on such a case). Every start is a full
+    refinement (search radius conf.edge_restart_radius_px)."""
+    new, info = refine_camera_to_edges(camera, image, edges, surfaces, conf.edge_iterations, conf.edge_radius_px,
+                                       conf.edge_fine_px)
+    if "failed" in info or conf.edge_restart_deg <= 0:
+        return new, info
+    centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
+    best_cost = edge_cost(new, image, edges, surfaces, conf.edge_fine_px)
+    costs = [best_cost]
+    d = np.radians(conf.edge_restart_deg)
+    for rotvec in ((d, 0, 0), (-d, 0, 0), (0, d, 0), (0, -d, 0)):
+        start = orbit(new, centre, np.array(rotvec, np.float64))
+        cand, cand_info = refine_camera_to_edges(start, image, edges, surfaces, conf.edge_iterations,
+                                                 conf.edge_restart_radius_px, conf.edge_fine_px)
+        if "failed" in cand_info:
+            continue
+        cost = edge_cost(cand, image, edges, surfaces, conf.edge_fine_px)
+        costs.append(cost)
+        if cost < best_cost:
+            best_cost, new = cost, cand
+            info = {**cand_info, "rms_px_before": info["rms_px_before"], "samples_before": info["samples_before"]}
+    info["restart_costs"] = costs
+    info["restarted"] = bool(best_cost < costs[0])
+    return new, info
+
+
 PRINCIPAL_POINT = {"SIMPLE_PINHOLE": (1, 2), "PINHOLE": (2, 3), "SIMPLE_RADIAL": (1, 2), "RADIAL": (1, 2),
                    "OPENCV": (2, 3)}
 """Indices of (cx, cy) in each camera model's parameters (COLMAP's order)."""
@@ -1281,6 +1409,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
 
     edges = mesh_edges([read_mesh(capture.mesh)] + [read_mesh(p) for p in capture.context])
     before, after, moved_deg, warnings, refined, agreement = [], [], [], [], [], []
+    restarted = 0
     for img in recon.images.values():
         if not img.has_pose:
             continue
@@ -1298,8 +1427,8 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
         pose = img.cam_from_world()
         camera = Camera(img.name, cam.model.name, cam.width, cam.height, list(cam.params),
                         pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
-        new, info = refine_camera_to_edges(camera, image, edges, surfaces, conf.edge_iterations, conf.edge_radius_px,
-                                           conf.edge_fine_px)
+        new, info = refine_camera_multistart(camera, image, edges, surfaces, conf)
+        restarted += bool(info.get("restarted"))
         if "contour_agreement" in info:
             agreement.append(info["contour_agreement"])
         if "failed" in info or info["rms_px_after"] > conf.max_edge_rms_px:
@@ -1338,7 +1467,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     for img, camera, new, _ in refined:
         moved_deg.append(rotation_angle_deg(new.rotation, camera.rotation))
         img.frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(new.rotation), new.translation)
-    metrics = {"edge_refined": len(refined),
+    metrics = {"edge_refined": len(refined), "edge_restarts_kept": restarted,
                "contour_agreement": float(np.median(agreement)) if agreement else float("nan"),
                "edge_rms_px_before": float(np.median(before)) if before else float("nan"),
                "edge_rms_px_after": float(np.median(after)) if after else float("nan"),

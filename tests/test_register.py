@@ -2,6 +2,8 @@
 with no initial guess, its failure modes (symmetric layouts, wrong meshes) and the
 kernels it is built from, each against an independent reference named in the test."""
 
+import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -204,6 +206,35 @@ def test_register_points_without_initial_guess(tmp_path):
     assert np.linalg.norm(sim.t - truth.t) / size < TOL["translation_frac"]
     assert fit["alternatives"] == []  # unequal cards: no symmetric alternative
     assert verify_fit(fit, size, Conf(), "test") == []
+
+
+@pytest.mark.parametrize("seed", [20, 21, pytest.param(22, marks=pytest.mark.xfail(strict=True, reason=(
+    "the exhaustive search's starts all settle near 0.6 of the radius ratio, where the ring of points still "
+    "lies on the cards (measured: every kept hypothesis at scale 0.14 against the truth's 0.37, ratio 0.244); "
+    "ICP from there reaches an inlier fraction of 0.60, which verify_fit refuses: not a silent wrong pose")))])
+def test_register_points_from_the_cards_alone(tmp_path, seed):
+    # The default fixture's case: six equal cards around the sphere and every sparse point
+    # on the cards, none on the object, so the cloud is one flat ring and only the
+    # exhaustive search (no FPFH, whose RANSAC runs on open3d's threads and differs from
+    # run to run) gives the hypotheses. A shrunken ring fits on the flat cards within a
+    # gate in mesh units; ranked so, clouds that ICP had shrunk through chained
+    # symmetric turns won: at ed490fa these seeds registered at scales 0.007 and 0.021
+    # against 0.37 (inlier fractions 0.95 against the truth's 0.91), and on
+    # fixtures/captures/default a cloud at a third of its scale was refused as 16-fold
+    # ambiguous. The truth's scale must come out, turned by a multiple of 60 degrees
+    # about the ring's axis at most.
+    obj, ctx = scene(tmp_path, sizes=(0.95,) * 6)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    pts, views = sfm_points(surfaces, np.random.default_rng(seed), n=400, object_share=0.0)
+    truth = random_similarity(seed + 100)
+    sfm, sfm_views = to_sfm(pts, views, truth)
+    sim, _ = register_points(sfm, surfaces, Conf(fpfh=False), sfm_views)
+    assert abs(sim.scale / truth.scale - 1) < TOL["scale_rel"]
+    turn = Rotation.from_matrix(sim.R @ truth.R.T)
+    angle = np.degrees(turn.magnitude())
+    assert abs(angle - 60.0 * round(angle / 60.0)) < TOL["rotation_deg"]
+    if round(angle / 60.0):
+        assert abs(abs(turn.as_rotvec() / np.radians(angle)) @ [0, 0, 1] - 1) < 1e-3
 
 
 def test_symmetric_layout_is_reported(tmp_path):
@@ -464,3 +495,47 @@ def test_joint_adjustment_refines_a_self_calibrated_principal_point(tmp_path):
     assert np.abs(np.array(info["intrinsics_after"]) - true_params).max() < 0.5, info["intrinsics_after"]
     assert errors(refined) < 0.1, errors(refined)
     assert all(c.params == info["intrinsics_after"] for c in refined)
+
+
+def test_edge_restarts_leave_a_wrong_basin():
+    # One view's mesh edges fix a turn across the view only weakly: fixtures/captures/
+    # default's photo v02, refined from its truth pose orbited by 0.6 deg about the
+    # object's centre (this draw; 2 of 12 such random draws do so), settles 0.46 deg
+    # off at an RMS offset of 0.243 px, where the other starts converge within
+    # 0.06-0.08 deg at 0.224-0.227 px. That is the case that failed the project's CI
+    # (v02 0.35 deg off after the single start, 0.25 after the joint adjustment).
+    # The restarts (+-edge_restart_deg about the image axes, least edge_cost kept) must
+    # find the truth's basin. The 0.1 deg bound is the issue's rotation target; the
+    # single start must miss it, else the case is not exercised.
+    import cv2
+
+    from stages import linearize
+    from stages.pose import read_linear_view
+
+    root = Path(__file__).resolve().parents[1] / "fixtures"
+    data = root / "captures" / "default"
+    if not (data / "capture.toml").is_file():
+        pytest.skip("fixture capture default is not generated (make fixtures)")
+    capture = load_capture(data)
+    truth = json.loads((root / "truth" / "default.json").read_text())
+    t = next(c for c in truth["cameras"] if Path(c["photo"]).stem == "v02")
+    conf = Conf()
+    with tempfile.TemporaryDirectory() as tmp:
+        linearize.run(linearize.Conf(), capture, Path(tmp))
+        lum, _, _ = read_linear_view(Path(tmp) / "linear" / "v02.exr")
+    image = cv2.GaussianBlur(np.nan_to_num(lum).astype(np.float32), (0, 0), 1.0)
+    surfaces = load_surfaces(capture.mesh, capture.context, conf.target_samples, conf.seed)
+    edges = mesh_edges([register.read_mesh(capture.mesh)] + [register.read_mesh(p) for p in capture.context])
+    cam = Camera("v02", t["model"], t["width"], t["height"], t["params"], t["R"], t["t"], True)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        rv = rng.normal(size=3)
+    rv[2] *= 0.3
+    rv *= np.radians(0.6) / np.linalg.norm(rv)
+    start = register.orbit(cam, 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1]), rv)
+    single, _ = register.refine_camera_to_edges(start, image, edges, surfaces, conf.edge_iterations,
+                                                conf.edge_radius_px, conf.edge_fine_px)
+    assert rotation_angle_deg(single.rotation, cam.rotation) > 0.2
+    best, info = register.refine_camera_multistart(start, image, edges, surfaces, conf)
+    assert info["restarted"]
+    assert rotation_angle_deg(best.rotation, cam.rotation) < 0.1
