@@ -202,14 +202,17 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     # Start each channel's ridge at the diffuse-only GCV choice; every alpha then updates it.
     lam_prev = [_gcv_ridge(g_dd[c], r_d[c], btb[c], n, conf.lighting.lambdas)[1] for c in range(3)]
 
+    sqrt_w = np.sqrt(w)
+    dd_w = [dd_s * sqrt_w[:, c:c + 1] for c in range(3)]
+
     def at_alpha(log_alpha: float) -> float:
         alpha = math.exp(log_alpha)
         ss = _specular_design(samples, alpha, ior, fconf, h, conf.env_height).toarray() / scale
         total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
         for c in range(3):
-            sw = ss * w[:, c:c + 1]
-            g_ds = dd_s.T @ sw
-            g_ss = ss.T @ sw
+            ss_w = ss * sqrt_w[:, c:c + 1]
+            g_ds = dd_w[c].T @ ss_w
+            g_ss = ss_w.T @ ss_w      # one operand transposed: numpy's symmetric rank-k product
             r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
 
             lam_c = lam_prev[c]
@@ -235,10 +238,26 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
 
     lo, hi = math.log(bconf.roughness_min), math.log(bconf.roughness_max)
     grid = np.linspace(lo, hi, bconf.roughness_grid)
-    vals = [at_alpha(x) for x in grid]
+    seen: dict[float, float] = {}
+
+    def cached(log_alpha: float) -> float:
+        if log_alpha not in seen:
+            seen[log_alpha] = at_alpha(log_alpha)
+        return seen[log_alpha]
+
+    vals = [cached(float(x)) for x in grid]
     i = int(np.argmin(vals))
-    res = minimize_scalar(at_alpha, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
-                          method="bounded", options={"xatol": 0.02})
+    if 0 < i < len(grid) - 1:
+        # Brent's method from the grid's own bracket (its three values are cached): the
+        # first steps are parabolic through points already known, where the bounded
+        # search on the bracket's interval started over with golden-section points
+        # (10 evaluations after the grid's 7 on glossy_unknown; each is one design and
+        # three Gram blocks). The same tolerance, 0.02 in log roughness (2 %).
+        res = minimize_scalar(cached, bracket=(float(grid[i - 1]), float(grid[i]), float(grid[i + 1])),
+                              method="brent", options={"xtol": 0.02 / max(abs(float(grid[i])), 1.0)})
+    else:
+        res = minimize_scalar(cached, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
+                              method="bounded", options={"xatol": 0.02})
     best = min(profile, key=lambda p: p.gcv)
     # The lighting shape at the best roughness, with non-negativity, in the lighting fit's terms.
     kd_unit = np.ones((n, 3))
