@@ -1455,11 +1455,26 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             cams = np.array([index[e.image_id] for e in els])
             uv = np.array([recon.image(e.image_id).points2D[e.point2D_idx].xy for e in els])
             tracks.append((np.asarray(p.xyz), cams, uv))
+        # Only tracks whose point lies on a mesh (within the registration's inlier distance)
+        # tie the cameras: a glossy object's reflections and a homography-guided match
+        # off every card triangulate where no surface is, and their tracks pull the poses.
+        # Measured on fixtures/captures/default (85 of 500 tracks off the surfaces): the
+        # joint adjustment started at the truth drifted to 0.133 deg (worst photo) over
+        # 25 rounds with them and to 0.090 without; from the per-camera fits, at 8
+        # rounds, worst 0.104 -> 0.093 deg, mean 0.061 -> 0.054.
+        off_surface = 0
+        if tracks:
+            xyz = np.array([t[0] for t in tracks])
+            q, _, _ = surfaces.closest(xyz)
+            near = np.linalg.norm(xyz - q, axis=-1) < conf.inlier_fraction_of_size * surfaces.object_size
+            off_surface = int(np.sum(~near))
+            tracks = [t for t, k in zip(tracks, near) if k]
         adjusted, joint = joint_edge_adjustment([r[2] for r in refined], [r[3] for r in refined], edges, surfaces,
                                                 tracks, rounds=conf.joint_rounds,
                                                 edge_sigma_px=conf.joint_edge_sigma_px,
                                                 feature_sigma_px=conf.joint_feature_sigma_px,
                                                 refine_intrinsics=refine_intrinsics and conf.joint_intrinsics)
+        joint["tracks_off_surface"] = off_surface
         refined = [(img, camera, new, image) for (img, camera, _, image), new in zip(refined, adjusted)]
         if "intrinsics_after" in joint:
             for cam_id in {img.camera_id for img, _, _, _ in refined}:

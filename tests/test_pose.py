@@ -24,9 +24,11 @@ TOL = {
     # Camera centres: the target, 0.5% of the object size, for every photo
     # (measured on default: max 0.29%, mean 0.19%).
     "centre_frac_max": 0.005,
-    # Rotations: the target is 0.1 deg per photo; measured on default the mean
-    # is 0.079 deg but the worst photo 0.109 deg (the fit to outlines and silhouette
-    # plateaus there: a glossy rim that mirrors its background biases the silhouette),
+    # Rotations: the target is 0.1 deg per photo. Measured on default over 11
+    # small perturbations of the pose stage (SIFT threshold 0.00097-0.00103, tone map's
+    # high percentile 98.8-99.2), which stand in for another machine's floating point:
+    # mean 0.054-0.056 deg, worst photo 0.088-0.095 deg. The project's CI once got
+    # 0.274 deg on one photo (a wrong basin of its edge fit, since mended by restarts),
     # so the mean is held to the target and the worst photo to 0.15 deg.
     "rotation_deg_mean": 0.1,
     "rotation_deg_max": 0.15,
