@@ -14,6 +14,13 @@ Then (not with --quick) the photo-spacing series: every 2nd and 3rd photo of the
 capture (default: 60 and 90 degrees apart instead of 30), exhaustive matching and the
 default refinement. A pose refusal is a row with its reason, the points seen in three
 photos (what COLMAP's mapper needs 15 of); `--every K` runs one spacing alone.
+
+`--perturb`: the robustness series instead. Another machine's floating point (SIFT's
+SIMD paths, BLAS kernels) changes the features slightly, and with them every later
+step; small changes of pose's SIFT threshold and tone map stand in for that. One row
+per perturbation (exhaustive matching, the default refinement): a registration must
+come out each time, within the issue's 0.1 deg per photo. The project's CI once got
+0.274 deg on one photo of default from such a difference.
 """
 
 from __future__ import annotations
@@ -59,6 +66,14 @@ def pose_errors(cameras_json: Path, truth: dict) -> dict:
             "centre_mean_pct": float(np.mean(centre)), "centre_max_pct": float(np.max(centre))}
 
 
+PERTURBATIONS = (
+    {}, {"sift_peak_threshold": 0.00097}, {"sift_peak_threshold": 0.00098}, {"sift_peak_threshold": 0.00099},
+    {"sift_peak_threshold": 0.00101}, {"sift_peak_threshold": 0.00102}, {"sift_peak_threshold": 0.00103},
+    {"tone_high_percentile": 98.8}, {"tone_high_percentile": 98.9}, {"tone_high_percentile": 99.1},
+    {"tone_high_percentile": 99.2},
+)
+"""pose.Conf changes of the robustness series (--perturb); {} is the default."""
+
 SPACINGS = (2, 3)
 """Photo subsets of the spacing series: every k-th photo of the capture."""
 
@@ -72,6 +87,36 @@ def run(quick: bool = False, capture_name: str = "default", every: int | None = 
     if not quick:
         for k in SPACINGS:
             rows += _rows(capture_name, k, MATCHERS[:1], {"edges+joint": REFINEMENTS["edges+joint"]})
+    return rows
+
+
+def perturbed(capture_name: str = "default", perturbations: Sequence[dict] = PERTURBATIONS) -> list[dict]:
+    """The robustness series: pose (with each change of `perturbations`) and register."""
+    data = FIXTURES / "captures" / capture_name
+    truth = read_json(FIXTURES / "truth" / f"{capture_name}.json")
+    capture = load_capture(data)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-pose-") as tmp:
+        base = Path(tmp) / "base"
+        linearize.run(linearize.Conf(), capture, base)
+        for k, change in enumerate(perturbations):
+            out = Path(tmp) / f"p{k}"
+            shutil.copytree(base / "linear", out / "linear")
+            label = ", ".join(f"{key}={value}" for key, value in change.items()) or "(default)"
+            row = {"capture": capture_name, "pose change": label}
+            t0 = time.perf_counter()
+            try:
+                pres = pose.run(dataclasses.replace(pose.Conf(), **change), capture, out)
+                rres = register.run(register.Conf(), capture, out)
+            except StageError as exc:
+                row.update(seconds=time.perf_counter() - t0, error=str(exc)[:120])
+                rows.append(row)
+                continue
+            row.update(registered=f"{rres.counts['registered']} of {pres.counts['photos']}",
+                       seconds=time.perf_counter() - t0, restarts_kept=rres.metrics.get("edge_restarts_kept"),
+                       **pose_errors(out / "cameras.json", truth))
+            rows.append(row)
+            shutil.rmtree(out)
     return rows
 
 
@@ -128,9 +173,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--capture", default="default", help="fixture capture name (fixtures/captures/<name>)")
     parser.add_argument("--quick", action="store_true", help="one matcher and one refinement")
     parser.add_argument("--every", type=int, default=None, help="only every K-th photo (one row)")
+    parser.add_argument("--perturb", action="store_true", help="the robustness series (see the module docstring)")
     args = parser.parse_args(argv)
     from bench.__main__ import print_table
 
+    if args.perturb:
+        print_table(f"pose robustness ({args.capture})", perturbed(args.capture))
+        return 0
     print_table(f"pose ({args.capture})", run(args.quick, args.capture, args.every))
     return 0
 
