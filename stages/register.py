@@ -952,6 +952,16 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
     return pts[visible], direction[visible], group[visible], outward[visible]
 
 
+def edge_pixels(camera: Camera, pts: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge samples (M, 3) with their edges' world directions (M, 3) -> their pixels
+    (M, 2), the unit image tangents of their edges (M, 2, by projecting a step along the
+    edge) and the unit image normals (M, 2), the direction of the step search."""
+    uv, _ = camera.world_to_pixel(pts)
+    uv2, _ = camera.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - camera.centre, axis=-1, keepdims=True) * direction)
+    tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
+    return uv, tangent, np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+
+
 def contour_sign(camera: Camera, pts: np.ndarray, outward: np.ndarray, uv: np.ndarray,
                  normal: np.ndarray) -> np.ndarray:
     """For contour samples (outward != 0): the cosine between the image normal of the
@@ -1074,11 +1084,7 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         if len(pts) < 30:
             info["failed"] = f"only {len(pts)} visible edge samples"
             break
-        uv, _ = cam.world_to_pixel(pts)
-        uv2, _ = cam.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - cam.centre, axis=-1, keepdims=True) * direction)
-        tangent = uv2 - uv
-        tangent /= np.maximum(np.linalg.norm(tangent, axis=-1, keepdims=True), 1e-12)
-        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+        uv, tangent, normal = edge_pixels(cam, pts, direction)
         # Coarse to fine: the first half pulls in from radius_px, the second half searches
         # +-2 px and trusts only offsets within fine_px, so that texture edges next to an
         # outline (a marker card's blobs) stop pulling once the outline is found.
@@ -1138,10 +1144,7 @@ def edge_cost(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Sur
     pts, direction, _, _ = edge_samples(edges, camera, surfaces, spacing_px=1.5, margin_px=4.0)
     if len(pts) < 30:
         return float("inf")
-    uv, _ = camera.world_to_pixel(pts)
-    uv2, _ = camera.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - camera.centre, axis=-1, keepdims=True) * direction)
-    tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+    uv, _, normal = edge_pixels(camera, pts, direction)
     offset, strength = edge_offsets(image, uv, normal, 2.0, nearest=True)
     c = fine_px
     rho = np.where(np.abs(offset) < c, c * c / 6 * (1 - (1 - (offset / c) ** 2) ** 3), c * c / 6)
@@ -1315,10 +1318,7 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
             pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=4.0)
             if len(pts) == 0:
                 continue
-            uv, _ = cam.world_to_pixel(pts)
-            uv2, _ = cam.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - cam.centre, axis=-1, keepdims=True) * direction)
-            tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
-            normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+            uv, tangent, normal = edge_pixels(cam, pts, direction)
             offset, strength = edge_offsets(images[k], uv, normal, 2.0, nearest=True)
             offset, w = edge_weights(offset, strength, group if not settled else np.full_like(group, -1),
                                      np.einsum("ij,ij->i", uv, tangent), fine_px)
@@ -1709,12 +1709,8 @@ def silhouette_scores(candidates: list[Similarity], recon, surfaces: Surfaces, o
             pts, direction, _, _ = edge_samples(edges, camera, surfaces, spacing_px=2.0, margin_px=radius_px + 2)
             if len(pts) == 0:
                 continue
-            uv, _ = camera.world_to_pixel(pts)
-            uv2, _ = camera.world_to_pixel(pts + 1e-3 * np.linalg.norm(pts - camera.centre, axis=-1,
-                                                                        keepdims=True) * direction)
-            tangent = (uv2 - uv) / np.maximum(np.linalg.norm(uv2 - uv, axis=-1, keepdims=True), 1e-12)
-            offset, strength = edge_offsets(photos[img.name], uv, np.stack([-tangent[:, 1], tangent[:, 0]], -1),
-                                            radius_px + 1)
+            uv, _, normal = edge_pixels(camera, pts, direction)
+            offset, strength = edge_offsets(photos[img.name], uv, normal, radius_px + 1)
             ok = (np.abs(offset) <= radius_px) & (strength > 0.25 * np.median(strength))
             found += int(ok.sum())
             total += len(ok)
