@@ -1362,8 +1362,19 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         if n_par:
             sparsity[:, n_fixed:] = 1
         r_start = residuals(x)
+        # With the intrinsics refined, the trust-region steps are solved to 1e-12 (LSMR's
+        # tolerances; scipy's default is loose): the principal point and the cameras'
+        # common turn form a long, flat valley, which inexact steps crawl along. On
+        # glossy_unknown through COLMAP every round used its 30 evaluations and left cy
+        # 1.9 px off (119.9 against 118.1) with every camera pitched 0.3 deg; solved
+        # tightly the rounds converge, to cx, cy = 157.8, 118.0 (truth 157.5, 118.1).
+        # With the intrinsics held (fixtures/captures/default) the tight solve converges
+        # too, to a lower cost but worse poses (worst photo 0.093 -> 0.137 deg): the
+        # edge and track terms' own bias of about 0.1 deg, which the loose steps do not
+        # reach; they are kept there until that bias is traced.
+        tight = {"atol": 1e-12, "btol": 1e-12, "maxiter": 20000} if n_par else {}
         sol = least_squares(residuals, x, jac_sparsity=sparsity, method="trf", loss="huber", f_scale=2.0,
-                            x_scale="jac", max_nfev=30)
+                            x_scale="jac", max_nfev=30, tr_options=tight)
         R_new, t_new = poses(sol.x)
         moved = project(model, intrinsics(sol.x), np.einsum("nij,nj->ni", R_new[e_cam], e_pts) + t_new[e_cam]) - \
             project(model, intrinsics(x), np.einsum("nij,nj->ni", R[e_cam], e_pts) + t[e_cam])
