@@ -163,3 +163,40 @@ def test_tone_map_is_global_and_monotone():
     order = np.argsort(a.ravel())
     assert np.all(np.diff(ga.ravel()[order].astype(int)) >= 0)
     assert np.all(gb.astype(int) >= ga.astype(int))
+
+
+def test_self_calibrated_principal_point(tmp_path):
+    # glossy_unknown gives no intrinsics: pose self-calibrates (COLMAP holds the principal
+    # point at the frame's centre, 160 x 120), and register's joint adjustment refines
+    # it against the mesh. The principal point and a common pitch of every camera are a
+    # long, flat valley: with loose trust-region steps it crawled and stopped 1.9 px off
+    # in y (119.9 against the truth's 118.05), every camera turned 0.3 deg. Measured
+    # with tight steps over the default run and five perturbed ones (pose's SIFT
+    # threshold, tone map; bench.pose's series): the principal point within 0.3 px per
+    # axis, and after the layout's turn (under unknown lighting the six equal cards'
+    # turns cannot be told apart; register declares one, 180 deg in 3 of 6 runs) the
+    # rotations 0.10-0.17 deg mean, 0.14-0.26 worst. Bounds: the principal point within
+    # 1 px per axis (half the crawl's error), the worst rotation within 0.35 deg. Not
+    # the issue's 0.1 deg: this capture misses it.
+    from pipeline.score import frame_rotation
+
+    data = ROOT / "captures" / "glossy_unknown"
+    truth_file = ROOT / "truth" / "glossy_unknown.json"
+    if not (data / "capture.toml").is_file():
+        pytest.skip("fixture capture glossy_unknown is not generated (make fixtures)")
+    capture = load_capture(data)
+    truth = json.loads(truth_file.read_text())
+    linearize.run(linearize.Conf(), capture, tmp_path)
+    pose.run(pose.Conf(), capture, tmp_path)
+    result = register.run(register.Conf(), capture, tmp_path)
+    assert result.counts["registered"] == len(capture.views)
+    _, cx, cy, _ = result.metrics["joint_intrinsics_after"]
+    _, _, cx_true, cy_true = truth["cameras"][0]["params"]
+    assert abs(cx - cx_true) < 1.0 and abs(cy - cy_true) < 1.0, (cx, cy)
+    cams = json.loads((tmp_path / "cameras.json").read_text())
+    M = frame_rotation(cams, truth["cameras"])
+    turn = rotation_deg(M, np.eye(3))
+    assert min(abs(turn - 60 * k) for k in range(4)) < 1.0, turn
+    by_photo = {Path(c["photo"]).stem: c for c in truth["cameras"]}
+    errors = [rotation_deg(np.asarray(c["R"]) @ M, np.asarray(by_photo[Path(c["photo"]).stem]["R"])) for c in cams]
+    assert max(errors) < 0.35, errors
