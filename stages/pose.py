@@ -88,9 +88,15 @@ class Conf:
     """Fewer registered photos than this is a StageError (no trustworthy model)."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (deterministic runs)."""
-    threads: int = -1
-    """Threads COLMAP's feature extraction may use (-1: all cores). Extraction is per photo
-    and gives the same features on any number of threads."""
+    threads: int = 1
+    """Threads of COLMAP's feature extraction (-1: all cores). Each photo's features are the
+    same on any number of threads, but the database numbers the photos in the order their
+    extraction finishes, and matching and mapping follow those numbers: on two threads
+    fixtures/captures/glossy_unknown got 3 different models in 8 runs (photos numbered
+    v01, v00, v03, ... or v00, ..., v08, v07, ...), and in 1 of 12 test runs the self-
+    calibrated principal point 2.3 px off instead of 0.25. On one thread the numbering
+    follows the names; extraction takes about twice as long (1.3 -> 2.4 s on that
+    capture). The "fast" preset keeps all cores."""
     match_threads: int = 1
     """Threads of COLMAP's matching and two-view verification. On more than one, the
     verification's RANSAC draws depend on the threads' scheduling: fixtures/captures/default
@@ -104,7 +110,7 @@ PRESETS: dict[str, Conf] = {
     "default": Conf(),
     "exhaustive": Conf(matcher="exhaustive"),
     "sequential": Conf(matcher="sequential"),
-    "fast": Conf(max_features=2048, match_threads=-1),
+    "fast": Conf(max_features=2048, threads=-1, match_threads=-1),
 }
 
 
