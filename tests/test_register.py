@@ -500,13 +500,12 @@ def test_joint_adjustment_refines_a_self_calibrated_principal_point(tmp_path):
 def test_edge_restarts_leave_a_wrong_basin():
     # One view's mesh edges fix a turn across the view only weakly: fixtures/captures/
     # default's photo v02, refined from its truth pose orbited by 0.6 deg about the
-    # object's centre (this draw; 2 of 12 such random draws do so), settles 0.46 deg
+    # object's centre (2 of 12 such random draws do so), settles 0.46 deg
     # off at an RMS offset of 0.243 px, where the other starts converge within
     # 0.06-0.08 deg at 0.224-0.227 px. That is the case that failed the project's CI
     # (v02 0.35 deg off after the single start, 0.25 after the joint adjustment).
     # The restarts (+-edge_restart_deg about the image axes, least edge_cost kept) must
-    # find the truth's basin. The 0.1 deg bound is the rotation target; the
-    # single start must miss it, else the case is not exercised.
+    # find the truth's basin. The 0.1 deg bound is the rotation target.
     import cv2
 
     from stages import linearize
@@ -527,15 +526,21 @@ def test_edge_restarts_leave_a_wrong_basin():
     surfaces = load_surfaces(capture.mesh, capture.context, conf.target_samples, conf.seed)
     edges = mesh_edges([register.read_mesh(capture.mesh)] + [register.read_mesh(p) for p in capture.context])
     cam = Camera("v02", t["model"], t["width"], t["height"], t["params"], t["R"], t["t"], True)
+    # The first of the draws whose single start lands in a wrong basin (the 3rd here):
+    # another machine's floating point may move which draw that is, not that some do.
     rng = np.random.default_rng(1)
-    for _ in range(3):
+    centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
+    for _ in range(12):
         rv = rng.normal(size=3)
-    rv[2] *= 0.3
-    rv *= np.radians(0.6) / np.linalg.norm(rv)
-    start = register.orbit(cam, 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1]), rv)
-    single, _ = register.refine_camera_to_edges(start, image, edges, surfaces, conf.edge_iterations,
-                                                conf.edge_radius_px, conf.edge_fine_px)
-    assert rotation_angle_deg(single.rotation, cam.rotation) > 0.2
+        rv[2] *= 0.3
+        rv *= np.radians(0.6) / np.linalg.norm(rv)
+        start = register.orbit(cam, centre, rv)
+        single, _ = register.refine_camera_to_edges(start, image, edges, surfaces, conf.edge_iterations,
+                                                    conf.edge_radius_px, conf.edge_fine_px)
+        if rotation_angle_deg(single.rotation, cam.rotation) > 0.2:
+            break
+    else:
+        pytest.fail("no start of 12 settled in a wrong basin: the case is not exercised")
     best, info = register.refine_camera_multistart(start, image, edges, surfaces, conf)
     assert info["restarted"]
     assert rotation_angle_deg(best.rotation, cam.rotation) < 0.1
