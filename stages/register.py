@@ -747,8 +747,7 @@ def register_points(points: np.ndarray, surfaces: Surfaces, conf: Conf,
         raise StageError(f"registration: no hypothesis from {len(points)} sparse points; too few points to align")
     alternatives = symmetric_alternatives(sub, surfaces, best, best_fit, conf, sub_views)
     for _ in range(3):
-        ranked = [(rank(a["similarity"], fit_residuals(sub, surfaces, a["similarity"], tau, margin, sub_views)), i)
-                  for i, a in enumerate(alternatives)]
+        ranked = [(rank(a["similarity"], a["fit"]), i) for i, a in enumerate(alternatives)]
         better = [(key, i) for key, i in ranked if key[0] > best_rank[0]]
         if not better:
             break
@@ -823,7 +822,8 @@ def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similar
             if fit["inlier_fraction"] >= need and away > 5.0 and \
                     all(rotation_angle_deg(sim.R, f["similarity"].R) > 5.0 for f in found):
                 found.append({"axis": axis.tolist(), "turn_deg": angle, "rotation_from_best_deg": away,
-                              "inlier_fraction": fit["inlier_fraction"], "rms": fit["rms"], "similarity": sim})
+                              "inlier_fraction": fit["inlier_fraction"], "rms": fit["rms"], "similarity": sim,
+                              "fit": fit})
     return found
 
 
@@ -1892,7 +1892,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         warnings=warnings,
     )
     log.info("registered to %s: %s", capture.mesh.name, fit_numbers(fit, size, tau))
-    alternatives = [{k: v for k, v in a.items() if k != "similarity"} for a in fit["alternatives"]]
+    alternatives = [{k: v for k, v in a.items() if k not in ("similarity", "fit")} for a in fit["alternatives"]]
     write_record(record, fp, result, similarity=sim.to_json(), hypotheses=fit["hypotheses"],
                  alternatives=alternatives, ambiguity=ambiguity, conf=dataclasses.asdict(conf))
     return result
