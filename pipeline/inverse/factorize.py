@@ -202,17 +202,14 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     # Start each channel's ridge at the diffuse-only GCV choice; every alpha then updates it.
     lam_prev = [_gcv_ridge(g_dd[c], r_d[c], btb[c], n, conf.lighting.lambdas)[1] for c in range(3)]
 
-    sqrt_w = np.sqrt(w)
-    dd_w = [dd_s * sqrt_w[:, c:c + 1] for c in range(3)]
-
     def at_alpha(log_alpha: float) -> float:
         alpha = math.exp(log_alpha)
         ss = _specular_design(samples, alpha, ior, fconf, h, conf.env_height).toarray() / scale
         total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
         for c in range(3):
-            ss_w = ss * sqrt_w[:, c:c + 1]
-            g_ds = dd_w[c].T @ ss_w
-            g_ss = ss_w.T @ ss_w      # one operand transposed: numpy's symmetric rank-k product
+            sw = ss * w[:, c:c + 1]
+            g_ds = dd_s.T @ sw
+            g_ss = ss.T @ sw
             r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
 
             lam_c = lam_prev[c]
