@@ -2,6 +2,7 @@
 with no initial guess, its failure modes (symmetric layouts, wrong meshes) and the
 kernels it is built from, each against an independent reference named in the test."""
 
+import dataclasses
 import json
 import tempfile
 from pathlib import Path
@@ -520,7 +521,9 @@ def test_edge_restarts_leave_a_wrong_basin():
     t = next(c for c in truth["cameras"] if Path(c["photo"]).stem == "v02")
     conf = Conf()
     with tempfile.TemporaryDirectory() as tmp:
-        linearize.run(linearize.Conf(), capture, Path(tmp))
+        # Only the one photo the test needs.
+        one = dataclasses.replace(capture, views=[v for v in capture.views if v.name == "v02"])
+        linearize.run(linearize.Conf(), one, Path(tmp))
         lum, _, _ = read_linear_view(Path(tmp) / "linear" / "v02.exr")
     image = cv2.GaussianBlur(np.nan_to_num(lum).astype(np.float32), (0, 0), 1.0)
     surfaces = load_surfaces(capture.mesh, capture.context, conf.target_samples, conf.seed)
