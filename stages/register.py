@@ -20,7 +20,7 @@ they are validated and copied to OUT/cameras.json.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import dataclasses
 import logging
@@ -115,6 +115,10 @@ class Conf:
     from light, gave 0.55 against 0.39 for a wrong turn)."""
     min_photometric_r2: float = 0.7
     """... and explain at least this much of it (R^2) at all."""
+    max_view_sign_p: float = 0.02
+    """The view-dependent test decides when its best candidate fits better than the next
+    in so many photos that a one-sided sign test gives at most this p: 9 of 10 photos,
+    10 of 12, 6 of 6 (textured fixture: 10 of 10 for the true turn; default: 12 of 12)."""
     ambiguity_margin: float = 0.1
     """A symmetric alternative within this relative margin of the best inlier fraction
     makes the registration ambiguous (StageError), as the geometry cannot tell them apart."""
@@ -1524,19 +1528,31 @@ def shading_fit(observed: np.ndarray, predictors: np.ndarray) -> float:
     return float(1.0 - residual ** 2 / syy)
 
 
-def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path],
-                  stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit face normals (N, 3) of the object, in the reconstruction's (mesh) frame, at
-    every `stride`-th pixel of the registered views where the first hit is the object,
-    the unit ray directions from the camera (N, 3) and the linear luminance (N,)
-    observed there. `images` maps COLMAP image names to
-    linear/<view>.exr paths; invalid (masked) pixels are left out."""
+class ObjectPixels(NamedTuple):
+    """The object's pixels in the registered photos, every `stride`-th one, in the
+    reconstruction's (mesh) frame: unit face normals (N, 3) facing the camera, unit ray
+    directions from the camera (N, 3), the surface points hit (N, 3), the linear
+    luminance observed (N,), the photo index (N,) and the surface spacing between
+    neighbouring samples (N,: depth x stride / focal length)."""
+
+    normals: np.ndarray
+    rays: np.ndarray
+    points: np.ndarray
+    luminance: np.ndarray
+    photo: np.ndarray
+    spacing: np.ndarray
+
+
+def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: int) -> ObjectPixels:
+    """`ObjectPixels` of every registered view where the first hit is the object.
+    `images` maps COLMAP image names to linear/<view>.exr paths; invalid (masked)
+    pixels are left out."""
     import open3d as o3d
 
     from stages.pose import read_linear_view
 
-    normals, views, lums = [], [], []
-    for img in recon.images.values():
+    parts = []
+    for index, img in enumerate(recon.images.values()):
         if not img.has_pose or img.name not in images:
             continue
         cam = recon.cameras[img.camera_id]
@@ -1551,16 +1567,21 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path],
         origin, dirs = camera.pixel_rays(np.stack([cols + 0.5, rows + 0.5], axis=-1).reshape(-1, 2))
         rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1).astype(np.float32)
         hit = surfaces.scene.cast_rays(o3d.core.Tensor(rays))
-        on_object = np.isin(hit["geometry_ids"].numpy(), surfaces.object_ids) & np.isfinite(hit["t_hit"].numpy())
+        t = hit["t_hit"].numpy().astype(np.float64)
+        on_object = np.isin(hit["geometry_ids"].numpy(), surfaces.object_ids) & np.isfinite(t)
         n = hit["primitive_normals"].numpy().astype(np.float64)
         r, c = rows.ravel(), cols.ravel()
         keep = on_object & mask[r, c]
         # Faces seen from behind (inward normals in the scan) would flip the shading.
         n = n * np.sign(-np.einsum("ij,ij->i", n, dirs))[:, None]
-        normals.append(n[keep])
-        views.append(dirs[keep])
-        lums.append(lum[r, c][keep])
-    return np.concatenate(normals), np.concatenate(views), np.concatenate(lums)
+        focal = float(np.mean(np.diag(intrinsic_matrix(camera.model, camera.params))[:2]))
+        t = t[keep]
+        parts.append((n[keep], dirs[keep], origin + t[:, None] * dirs[keep], lum[r, c][keep],
+                      np.full(len(t), index), t * stride / focal))
+    if not parts:
+        empty = np.zeros((0, 3))
+        return ObjectPixels(empty, empty, empty, np.zeros(0), np.zeros(0, dtype=int), np.zeros(0))
+    return ObjectPixels(*(np.concatenate(column) for column in zip(*parts)))
 
 
 def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, images: dict[str, Path],
@@ -1572,7 +1593,8 @@ def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, 
     and the radiance seen in the mirror direction through an SH low-pass of the map to
     `specular_order` (a glossy lobe about 180/6 = 30 degrees wide), both in Rec.709
     luminance. A glossy object can show mostly the bright ground it mirrors, which E
-    alone would get backwards.
+    alone would get backwards. It assumes one albedo over the object: an unknown texture
+    is read as light (see `view_dependent_choice`).
 
     `recon` is in the frame of candidates[0]; candidate k turns the world by
     G_k = R_k R_0^T, so its normals and mirror directions are G_k n and G_k r. Symmetric
@@ -1581,19 +1603,110 @@ def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, 
     from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
     from stages.pose import LUMA_709
 
-    normals, dirs, lum = object_pixels(recon, surfaces, images, stride)
-    if len(lum) < 100:
+    px = object_pixels(recon, surfaces, images, stride)
+    if len(px.luminance) < 100:
         return [0.0] * len(candidates)
     order = max(diffuse_order, specular_order)
     coeffs = (sh_project_latlong(envmap.astype(np.float64), order) @ LUMA_709)[:, None]
-    mirror = dirs - 2 * np.einsum("ij,ij->i", dirs, normals)[:, None] * normals
+    mirror = px.rays - 2 * np.einsum("ij,ij->i", px.rays, px.normals)[:, None] * px.normals
     scores = []
     for cand in candidates:
         G = cand.R @ candidates[0].R.T
-        diffuse = irradiance(coeffs[: (diffuse_order + 1) ** 2], normals @ G.T)[:, 0]
+        diffuse = irradiance(coeffs[: (diffuse_order + 1) ** 2], px.normals @ G.T)[:, 0]
         specular = sh_evaluate(coeffs[: (specular_order + 1) ** 2], mirror @ G.T)[:, 0]
-        scores.append(shading_fit(lum, np.stack([diffuse, specular], axis=-1)))
+        scores.append(shading_fit(px.luminance, np.stack([diffuse, specular], axis=-1)))
     return scores
+
+
+class ViewDependence(NamedTuple):
+    """`view_dependent_choice`'s evidence: per candidate, the R^2 of the view-dependent
+    light (`r2`) and the squared residual in each photo (`photo_rss`, candidates x
+    photos); the SH order of the specular low-pass that explained most; the surface cells
+    and photos used."""
+
+    r2: list[float]
+    photo_rss: np.ndarray
+    specular_order: int
+    cells: int
+    photos: int
+
+
+def view_dependent_choice(candidates: list[Similarity], recon, surfaces: Surfaces, images: dict[str, Path],
+                          envmap: np.ndarray, specular_orders: tuple[int, ...] = (3, 6, 10), stride: int = 2,
+                          cell_spacings: float = 1.5, trim_quantile: float = 0.7) -> ViewDependence:
+    """How well the known lighting explains how each surface point's luminance changes
+    from photo to photo, for each candidate registration. Whatever the albedo at a point,
+    textured or not, it is the same in every photo, and so is the diffuse light on it
+    (B = kd/pi E(n) + S(n, wo)): only the specular term changes with the view. The
+    object's pixels are pooled into surface cells (cubes `cell_spacings` times the
+    median sample spacing wide), averaged per cell and photo, and each cell's mean over
+    photos is taken out; what is left is fitted by one non-negative weight times the
+    same deviation of the radiance seen in the mirror direction (an SH low-pass of the
+    map to each of `specular_orders`, lobes about 180/l degrees wide; the order that
+    explains most is kept for all candidates).
+
+    Cells whose variation over photos is in the top 1 - trim_quantile are left out:
+    there a pose error of a pixel or two moves a texture edge or the silhouette, which
+    changes the luminance far more than the light does (textured fixture, the true turn:
+    R^2 0.15 with them, 0.20 without; default: 0.18 and 0.37). The trim depends on the
+    photos alone, so it is the same for every candidate. Frames as in
+    `photometric_choice`."""
+    from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
+    from stages.pose import LUMA_709
+
+    px = object_pixels(recon, surfaces, images, stride)
+    n_photos = int(px.photo.max()) + 1 if len(px.photo) else 0
+    if len(px.luminance) < 100:
+        return ViewDependence([0.0] * len(candidates), np.zeros((len(candidates), n_photos)), 0, 0, 0)
+    width = cell_spacings * float(np.median(px.spacing))
+    _, cell = np.unique(np.floor(px.points / width).astype(np.int64), axis=0, return_inverse=True)
+    # One value per (cell, photo): the mean of that photo's samples in the cell.
+    _, pair = np.unique(cell.ravel() * n_photos + px.photo, return_inverse=True)
+    pair = pair.ravel()
+    per_pair = np.bincount(pair)
+    pair_cell = np.zeros(len(per_pair), dtype=np.int64)
+    pair_cell[pair] = cell.ravel()
+    pair_photo = np.zeros(len(per_pair), dtype=np.int64)
+    pair_photo[pair] = px.photo
+    photos_per_cell = np.bincount(pair_cell)
+
+    def deviation(values: np.ndarray) -> np.ndarray:
+        """Per (cell, photo) mean of `values`, less its cell's mean over photos."""
+        mean = np.bincount(pair, values) / per_pair
+        return mean - (np.bincount(pair_cell, mean) / photos_per_cell)[pair_cell]
+
+    y = deviation(px.luminance)
+    spread = np.bincount(pair_cell, y * y) / np.maximum(photos_per_cell - 1, 1)
+    multi = photos_per_cell >= 2
+    if multi.sum() < 10:
+        return ViewDependence([0.0] * len(candidates), np.zeros((len(candidates), n_photos)), 0, 0, 0)
+    used_cells = multi & (spread <= np.quantile(spread[multi], trim_quantile))
+    use = used_cells[pair_cell]
+    y = y[use]
+    syy = float(y @ y)
+    mirror = px.rays - 2 * np.einsum("ij,ij->i", px.rays, px.normals)[:, None] * px.normals
+    best = None
+    for order in specular_orders:
+        coeffs = (sh_project_latlong(envmap.astype(np.float64), order) @ LUMA_709)[:, None]
+        r2, rss = [], []
+        for cand in candidates:
+            G = cand.R @ candidates[0].R.T
+            x = deviation(sh_evaluate(coeffs, mirror @ G.T)[:, 0])[use]
+            w = max(float(x @ y) / max(float(x @ x), 1e-300), 0.0)
+            residual = y - w * x
+            r2.append(1.0 - float(residual @ residual) / syy if syy > 0 else 0.0)
+            rss.append(np.bincount(pair_photo[use], residual * residual, minlength=n_photos))
+        if best is None or max(r2) > max(best.r2):
+            best = ViewDependence(r2, np.array(rss), order, int(used_cells.sum()),
+                                  int(len(np.unique(pair_photo[use]))))
+    return best
+
+
+def sign_test_p(wins: int, trials: int) -> float:
+    """One-sided sign test: the chance of at least `wins` of `trials` fair coin flips."""
+    from scipy.stats import binom
+
+    return float(binom.sf(wins - 1, trials, 0.5)) if trials else 1.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -1729,13 +1842,64 @@ def silhouette_scores(candidates: list[Similarity], recon, surfaces: Surfaces, o
     return scores
 
 
+def photometric_decision(candidates: list[Similarity], keep: list[int], recon, surfaces: Surfaces,
+                         images: dict[str, Path], envmap: np.ndarray, capture: Capture,
+                         conf: Conf) -> tuple[int | None, dict]:
+    """Which of the candidates `keep` (indices) the known lighting picks, by two tests.
+    The shading test (`photometric_choice`) compares the light across the object; it
+    assumes one albedo, so a declared texture ([material] textured = "true") skips it.
+    The view test (`view_dependent_choice`) compares how each surface point changes from
+    photo to photo, which no albedo pattern can imitate; it needs a glossy object.
+    Each test alone is decisive or not:
+    - shading: the best R^2 >= conf.min_photometric_r2 and ahead by conf.min_photometric_margin;
+    - view: the best candidate leaves less residual than the next in so many photos that
+      a one-sided sign test gives p <= conf.max_view_sign_p.
+    Returns the chosen index (None when neither test decides, or when both decide and
+    disagree) and the evidence for register.json, with a sentence `why`."""
+    evidence: dict = {}
+    picks, reasons = [], []
+    if capture.conf.material.textured != "true":
+        scores = photometric_choice(candidates, recon, surfaces, images, envmap)
+        order = sorted(keep, key=lambda k: -scores[k])
+        margin = scores[order[0]] - scores[order[1]]
+        evidence.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
+        decisive = margin >= conf.min_photometric_margin and scores[order[0]] >= conf.min_photometric_r2
+        if decisive:
+            picks.append(order[0])
+        reasons.append(f"shading R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f}"
+                       + ("" if decisive else f"; needs a margin of {conf.min_photometric_margin} and "
+                                              f"R^2 >= {conf.min_photometric_r2}"))
+    else:
+        reasons.append("the shading test is skipped for a declared texture")
+    dep = view_dependent_choice(candidates, recon, surfaces, images, envmap)
+    order = sorted(keep, key=lambda k: -dep.r2[k])
+    first, second = dep.photo_rss[order[0]], dep.photo_rss[order[1]]
+    seen = (first + second) > 0
+    wins, trials = int((first < second)[seen].sum()), int(seen.sum())
+    p = sign_test_p(wins, trials)
+    evidence.update(view_dependent_r2=[float(x) for x in dep.r2], view_wins=wins, view_photos=trials,
+                    view_sign_p=p, view_specular_order=dep.specular_order, view_cells=dep.cells)
+    decisive = p <= conf.max_view_sign_p and dep.r2[order[0]] > 0
+    if decisive:
+        picks.append(order[0])
+    reasons.append(f"view-dependent R^2 {np.round(dep.r2, 4).tolist()}, the best ahead in {wins} of {trials} "
+                   f"photos, sign test p {p:.3g}" + ("" if decisive else f" > {conf.max_view_sign_p}"))
+    why = "; ".join(reasons)
+    evidence["why"] = why
+    if not picks or len(set(picks)) > 1:
+        if len(set(picks)) > 1:
+            evidence["why"] = why + "; the two tests pick different turns"
+        return None, evidence
+    return picks[0], evidence
+
+
 def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose: dict, capture: Capture,
                      out_dir: Path, conf: Conf, points: np.ndarray,
                      views: np.ndarray) -> tuple[Similarity, dict, dict, list[str]]:
     """When symmetric alternatives fit the sparse points as well as `sim`, pick one: first
     by the object's silhouette in the photos (`silhouette_scores`: those within
     conf.silhouette_margin of the best stay), then by the known lighting
-    (`photometric_choice`); without known lighting (or linear photos), keep one and warn
+    (`photometric_decision`); without known lighting (or linear photos), keep one and warn
     that the turn about the symmetry axis is not determined. Returns the chosen
     similarity, its fit, the ambiguity record and warnings; StageError when the lighting
     cannot separate the candidates either (or conf.on_ambiguity is "error")."""
@@ -1787,21 +1951,17 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     else:
         view = pycolmap.Reconstruction(recon)
         view.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-        scores = photometric_choice(candidates, view, surfaces, images, envmap)
-        order = sorted(keep, key=lambda k: -scores[k])
-        margin = scores[order[0]] - scores[order[1]]
-        record.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
-        if margin < conf.min_photometric_margin or scores[order[0]] < conf.min_photometric_r2:
+        chosen_k, evidence = photometric_decision(candidates, keep, view, surfaces, images, envmap, capture, conf)
+        record.update(evidence)
+        if chosen_k is None:
             raise StageError(
-                f"registration is ambiguous: {what}, and the known lighting does not separate them either (shading "
-                f"R^2 {np.round(scores, 4).tolist()}, best margin {margin:.4f}; need a margin of "
-                f"{conf.min_photometric_margin} and R^2 >= {conf.min_photometric_r2}). "
-                f"Add context geometry that breaks the symmetry, or give the poses in capture.toml [poses]")
-        chosen_k = order[0]
+                f"registration is ambiguous: {what}, and the known lighting does not separate them either "
+                f"({evidence['why']}). Add context geometry that breaks the symmetry, or give the poses in "
+                f"capture.toml [poses]")
         record.update(resolved=True, chosen=int(chosen_k))
         warnings = []
-        log.info("registration: %s; the known lighting picks the turn of %.1f deg (shading R^2 %.4f, next %.4f)",
-                 what, turns[chosen_k], scores[order[0]], scores[order[1]])
+        log.info("registration: %s; the known lighting picks the turn of %.1f deg (%s)", what, turns[chosen_k],
+                 evidence["why"])
     chosen = candidates[chosen_k]
     size = surfaces.object_size
     new_fit = fit_residuals(points, surfaces, chosen, conf.inlier_fraction_of_size * size,
@@ -1880,6 +2040,13 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                                             bool(pose.get("camera", {}).get("refine", False)))
         metrics.update(edge_info)
         warnings += more
+    if pose.get("camera", {}).get("source") == "self-calibrated":
+        warnings.append(
+            "the camera was self-calibrated (no calib/charuco and no [camera] intrinsics): its principal "
+            "point trades off against a common pitch and yaw of every camera, which only the photos' perspective "
+            "tells apart. Measured on two fixtures, it was left 0.3 and 1.8 px off, and the worst camera turned "
+            "0.19 and 0.47 deg, against 0.09 deg with known intrinsics; calibrate the camera (calib/charuco) for "
+            "better poses")
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)
     registered = sum(c.registered for c in cameras)

@@ -37,22 +37,22 @@ TOL = {
 
 CAPTURES = ("default", "textured")
 
-KNOWN_FAILURES = {
-    # The six equal marker cards around a sphere are 6-fold symmetric, the UV texture is
-    # to be estimated (not given), and the studio lighting's shading does not separate
-    # the turns through the unknown texture: register refuses the registration as
-    # ambiguous (StageError), rather than give poses turned by 60-180 degrees. Passing
-    # needs an asymmetric marker layout in the fixture, and more: re-rendered with
-    # irregular card azimuths (fixtures/generate.py CARD_RING's docstring) it registers
-    # 10/10, but (measured 2026-12-18, register at c97664f) at 0.145 deg median / 0.32
-    # max, centre 0.80 % of the size, for azimuths (0, 40, 110, 165, 250, 300), and
-    # 0.32 / 0.58 deg, centre 2.0 %, for (0, 52, 98, 163, 221, 290) with unequal sizes:
-    # the joint adjustment leaves the self-calibrated principal point 0.5-2.3 px off (truth
-    # 156.0, 117.0 px; COLMAP holds it at the centre, 160, 120), and on the second ring the
-    # focal length 3 px (0.9 %) short, which the centres absorb. The default case on those
-    # rings: 0.077 / 0.157 and 0.082 / 0.150 deg.
-    "textured": "ambiguous registration: symmetric marker ring, texture unknown",
+IMPRECISE = {
+    # The six equal marker cards around a sphere are 6-fold symmetric and the texture is
+    # unknown; the known lighting's view-dependent (specular) light picks the turn (10 of
+    # 10 photos). The camera is self-calibrated (no [camera], no calib/), and the
+    # principal point and every camera's pitch form a valley that only the photos'
+    # second-order perspective terms see: started at the truth, the joint adjustment
+    # leaves cy 1.8 px off (118.9 against 117.0) and the focal length 0.6 % short, with
+    # or without the feature tracks; so every camera is pitched about 0.3 deg and its
+    # centre moved 1 % of the size (measured 2026-12-18: rotation 0.33 / 0.47 deg median /
+    # max, centre 1.1 / 1.3 %). Passing needs known intrinsics (calib/charuco or [camera]).
+    "textured": "self-calibrated principal point 1.8 px off: cameras pitched 0.3-0.5 deg",
 }
+
+TURN_DEG = 5.0
+"""A registration turned by a wrong multiple of a symmetry angle is 60 deg or more off;
+this bound tells the right turn from a wrong one, whatever the precision."""
 
 
 def rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -84,10 +84,6 @@ def run(request, tmp_path_factory):
         linearize.run(linearize.Conf(), capture, out)
         pose_result = pose.run(pose.Conf(), capture, out)
         register_result = register.run(register.Conf(), capture, out)
-    except StageError as exc:
-        if name in KNOWN_FAILURES and "ambiguous" in str(exc):
-            pytest.xfail(f"{KNOWN_FAILURES[name]}: {exc}")
-        raise
     finally:
         logging.getLogger("pipeline").removeHandler(handler)
     return {"name": name, "capture": capture, "out": out, "truth": json.loads(truth_file.read_text()),
@@ -103,7 +99,8 @@ def test_every_photo_registered(run):
     assert all(c.registered for c in cams)
 
 
-def test_poses_match_the_truth(run):
+def pose_errors(run) -> tuple[list[float], list[float]]:
+    """Per photo: rotation error (deg) and camera-centre error (fraction of the object size)."""
     truth = {c["photo"]: c for c in run["truth"]["cameras"]}
     size = run["truth"]["object_size"]
     rot, centre = [], []
@@ -113,6 +110,23 @@ def test_poses_match_the_truth(run):
         rot.append(rotation_deg(cam.rotation, R))
         centre.append(np.linalg.norm(cam.centre - (-R.T @ tvec)) / size)
         assert (cam.width, cam.height) == (t["width"], t["height"])
+    return rot, centre
+
+
+def test_the_symmetric_turn_is_the_true_one(run):
+    rot, _ = pose_errors(run)
+    assert np.max(rot) < TURN_DEG, rot
+    record = json.loads((run["out"] / "register" / "register.json").read_text())
+    if "ambiguity" in record:
+        assert record["ambiguity"]["resolved"]
+
+
+def test_poses_match_the_truth(run):
+    rot, centre = pose_errors(run)
+    if run["name"] in IMPRECISE and not (np.max(rot) < TOL["rotation_deg_max"]
+                                         and np.max(centre) < TOL["centre_frac_max"]):
+        pytest.xfail(f"{IMPRECISE[run['name']]}: rotation max {np.max(rot):.3f} deg, "
+                     f"centre max {100 * np.max(centre):.2f} %")
     assert np.mean(rot) < TOL["rotation_deg_mean"], rot
     assert np.max(rot) < TOL["rotation_deg_max"], rot
     assert np.max(centre) < TOL["centre_frac_max"], centre
@@ -206,3 +220,48 @@ def test_self_calibrated_principal_point(tmp_path):
     by_photo = {Path(c["photo"]).stem: c for c in truth["cameras"]}
     errors = [rotation_deg(np.asarray(c["R"]) @ M, np.asarray(by_photo[Path(c["photo"]).stem]["R"])) for c in cams]
     assert max(errors) < 0.35, errors
+
+
+def _symmetric_candidates(run):
+    """The COLMAP model in the mesh frame under register's similarity, and the
+    similarity with each symmetric turn register considered (register.json)."""
+    import pycolmap
+
+    record = json.loads((run["out"] / "register" / "register.json").read_text())
+    amb = record.get("ambiguity")
+    if amb is None:
+        pytest.skip(f"{run['name']}: no symmetric alternatives")
+    sim = record["similarity"]
+    best = register.Similarity(sim["scale"], np.array(sim["R"]), np.array(sim["t"]))
+    recon = pycolmap.Reconstruction(str(run["out"] / "pose" / "sparse"))
+    recon.transform(pycolmap.Sim3d(best.scale, pycolmap.Rotation3d(best.R), best.t))
+    from scipy.spatial.transform import Rotation
+
+    candidates = [best]
+    for axis, turn in zip(amb["axes"][1:], amb["turns_deg"][1:]):
+        G = Rotation.from_rotvec(np.radians(turn) * np.array(axis)).as_matrix()
+        candidates.append(register.Similarity(best.scale, G @ best.R, best.t))
+    images = {v["image"]: run["out"] / "linear" / f"{v['view']}.exr"
+              for v in json.loads((run["out"] / "pose" / "pose.json").read_text())["views"]}
+    return recon, candidates, images
+
+
+def test_view_dependence_needs_light_that_varies(run):
+    # Under a uniform map the mirror radiance is the same in every direction: the view
+    # test must find nothing to choose by (R^2 0, no decision), and so must the shading
+    # test, rather than pick a turn from noise.
+    recon, candidates, images = _symmetric_candidates(run)
+    surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
+    uniform = np.ones((32, 64, 3))
+    dep = register.view_dependent_choice(candidates, recon, surfaces, images, uniform)
+    assert max(dep.r2) < 1e-6, dep.r2
+    chosen, evidence = register.photometric_decision(candidates, list(range(len(candidates))), recon, surfaces,
+                                                     images, uniform, run["capture"], register.Conf())
+    assert chosen is None, evidence
+
+
+def test_sign_test():
+    assert register.sign_test_p(10, 10) == pytest.approx(2 ** -10)
+    assert register.sign_test_p(0, 10) == pytest.approx(1.0)
+    assert register.sign_test_p(9, 10) == pytest.approx(11 / 1024)
+    assert register.sign_test_p(0, 0) == 1.0
