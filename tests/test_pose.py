@@ -46,7 +46,13 @@ IMPRECISE = {
     # leaves cy 1.8 px off (118.9 against 117.0) and the focal length 0.6 % short, with
     # or without the feature tracks; so every camera is pitched about 0.3 deg and its
     # centre moved 1 % of the size (measured 2026-12-18: rotation 0.33 / 0.47 deg median /
-    # max, centre 1.1 / 1.3 %). Passing needs known intrinsics (calib/charuco or [camera]).
+    # max, centre 1.1 / 1.3 %). Known intrinsics are not enough either: with the truth's
+    # in [camera] it is 0.125 / 0.41 deg, centre 0.5 / 1.2 %. There the per-camera edge fits
+    # are biased by the texture beside the contour and by the cards seen nearly edge-on
+    # (started at the truth, they move 0.07-0.42 deg), and the joint adjustment keeps
+    # what it is given: from the truth it stays within 0.06 deg (cost 3110), from the
+    # per-camera fits it stops at 0.41 deg (cost 3141), and 20 tightly solved rounds
+    # reach cost 3108 with the worst camera still 0.32 deg off.
     "textured": "self-calibrated principal point 1.8 px off: cameras pitched 0.3-0.5 deg",
 }
 
