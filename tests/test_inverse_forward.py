@@ -141,3 +141,22 @@ def test_specular_term_and_its_roughness_derivative_match_brute_force(name):
         d_err[pixels] = np.sqrt(np.mean((np.log(got[1] / got[0]) - d_ref) ** 2) / np.mean(d_ref ** 2))
     assert d_err[2.0] < TOL["dlog_specular"], d_err
     assert d_err[None] > TOL["prefilter_gain"] * d_err[2.0], d_err
+
+
+@pytest.mark.parametrize("two_levels", [False, True])
+def test_tap_matrix_applies_the_lookups(two_levels):
+    # T @ flat must equal the weighted sum of the pyramid's own lookups, with taps of one
+    # pixel repeated within a row (the CSR is built unsorted, with duplicates).
+    rng = np.random.default_rng(4)
+    env = rng.random((16, 32, 3))
+    pyr = forward.MapPyramid.build(env)
+    dirs = rng.normal(size=(50, 6, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    dirs[:, 1] = dirs[:, 0]  # the same pixels twice in every row
+    weight = rng.random((50, 6))
+    level = rng.uniform(0, len(pyr.heights) - 1, size=(50, 6)) if two_levels else None
+    T = pyr.tap_matrix(dirs, level, weight)
+    direct = np.einsum("nkc,nk->nc", pyr.lookup(dirs, level), weight)
+    # The pyramid and the tap weights are float32 (1e-7 relative), summed in two orders.
+    np.testing.assert_allclose(T @ pyr.flat, direct, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(T.toarray() @ pyr.flat, direct, rtol=1e-5, atol=1e-6)

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf
-from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, profile_factorize
+from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, pole_merge, profile_factorize
 from pipeline.inverse.forward import ForwardConf
 from pipeline.inverse.lighting_fit import LightingFitConf, fit_lighting
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
@@ -170,3 +170,23 @@ def test_gauge_standard_errors_match_monte_carlo():
     se_inf = se.copy()
     se_inf[3, 1] = np.inf
     assert np.isinf(gauge_sh_se(sh, cov, se_inf)[3, 1])
+
+
+@pytest.mark.parametrize("height", [8, 16, 32])
+def test_pole_merge_keeps_pixels_about_square(height):
+    # Every lat-long pixel goes to exactly one merged pixel, whole rows stay whole, and a
+    # merged pixel spans about as many radians east-west as its row does north-south
+    # (between half and twice: merging doubles the width in steps).
+    M = pole_merge(height).toarray()
+    width = 2 * height
+    assert M.shape[0] == height * width
+    np.testing.assert_array_equal(M.sum(axis=1), 1.0)
+    for r in range(height):
+        block = M[r * width:(r + 1) * width]
+        used = np.flatnonzero(block.sum(axis=0))
+        assert np.all(M[:, used].sum(axis=0) == block[:, used].sum(axis=0))  # no pixel of another row
+        k = width // len(used)
+        east_west = k * (2 * np.pi / width) * np.sin(np.pi * (r + 0.5) / height)
+        north_south = np.pi / height
+        assert 0.5 <= east_west / north_south <= 2.0, (r, k)
+    assert pole_merge(16).shape[1] == 392

@@ -39,6 +39,17 @@ class FactorizeConf:
     """Rows of the map the BRDF step renders the current lighting at (nearest upsampling of the basis)."""
     lighting: LightingFitConf = field(default_factory=LightingFitConf)
     """The lighting step's options."""
+    profile_pole_merge: bool = True
+    """The roughness profile's lighting basis merges lat-long pixels along the rows near
+    the poles (`pole_merge`), so that each spans about as many radians east-west as
+    north-south: 392 unknowns per channel instead of 512 at 16 rows, the same angular
+    resolution. Measured on glossy_unknown from its true cameras: the profile 19.4 -> 15.3
+    s (Gram blocks, eigendecompositions and Cholesky factors all shrink), roughness error
+    1.11 -> 0.90 %, kd 0.41 -> 0.42 %, lower GCV at every roughness (fewer unknowns, the
+    same fit). On synthetic samples (3000, roughness 0.3, sunset and studio at 32 rows,
+    seeds 2-7) the roughness errors move within their spread over seeds (sunset -9.5 to
+    +5.4 % without, -9.5 to +6.9 % with; studio -17.4 to -11.3 %, -18.1 to -9.5 %) at 0.7x
+    the time. (Both are the basis's blockiness, see the stage's min_lobe_over_basis.)"""
 
 
 @dataclass
@@ -168,6 +179,31 @@ def fit_at_roughness(problem: BrdfProblem, roughness: float, bconf: BrdfFitConf)
     return BrdfFit("lambert+beckmann", kd, ks, roughness, mu, rss, robust, bconf.irls_iterations + 1, [])
 
 
+def pole_merge(height: int):
+    """Sparse (2 h^2, P) 0/1 map from a lat-long basis of `height` rows (2 h columns) to
+    one whose pixels near the poles are merged along their row: k neighbours into one,
+    k the largest power of two (dividing 2 h) not above 1 / sin(theta) at the row's
+    centre, so that every merged pixel spans about as many radians east-west as its row
+    does north-south. At 16 rows: 8, 4 and 2 merged in the first three rows from each
+    pole, 392 pixels in all instead of 512."""
+    from scipy.sparse import csr_matrix
+
+    width = 2 * height
+    rows, cols = [], []
+    first = 0
+    for r in range(height):
+        sin_theta = math.sin(math.pi * (r + 0.5) / height)
+        k = 1
+        while 2 * k * sin_theta <= 1.0 and width % (2 * k) == 0:
+            k *= 2
+        c = np.arange(width)
+        rows.append(r * width + c)
+        cols.append(first + c // k)
+        first += width // k
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    return csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(height * width, first))
+
+
 def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bconf: BrdfFitConf = BrdfFitConf(),
                       conf: FactorizeConf = FactorizeConf(), ior: float = 1.5) -> tuple[Factorization, list]:
     """lambert+beckmann under unknown lighting by profiling the roughness.
@@ -193,8 +229,13 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     n = len(samples)
     w = samples.fit_weights()
     dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(n)) / math.pi
+    merge = pole_merge(h) if conf.profile_pole_merge else None
+    if merge is not None:
+        dd = np.asarray(dd @ merge)
+        pom = np.asarray(merge.T @ pom).ravel()
     scale = np.sqrt(pom)
     dd_s = dd / scale
+    dd32, w32 = dd_s.astype(np.float32), w.astype(np.float32)
     g_dd = [dd_s.T @ (dd_s * w[:, c:c + 1]) for c in range(3)]
     r_d = [dd_s.T @ (w[:, c] * samples.radiance[:, c]) for c in range(3)]
     btb = [float(np.sum(w[:, c] * samples.radiance[:, c] ** 2)) for c in range(3)]
@@ -204,12 +245,18 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
 
     def at_alpha(log_alpha: float) -> float:
         alpha = math.exp(log_alpha)
-        ss = _specular_design(samples, alpha, ior, fconf, h, conf.env_height).toarray() / scale
+        ss = _specular_design(samples, alpha, ior, fconf, h, conf.env_height)
+        if merge is not None:
+            ss = ss @ merge
+        ss = ss.toarray() / scale
         total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
+        # The Gram blocks in float32 (BLAS twice as fast; 1e-7 relative, far below the ridge):
+        # glossy_unknown's profile unchanged to 5 digits of GCV, 1.6 s of 15 saved.
+        ss32 = ss.astype(np.float32)
         for c in range(3):
-            sw = ss * w[:, c:c + 1]
-            g_ds = dd_s.T @ sw
-            g_ss = ss.T @ sw
+            sw = ss32 * w32[:, c:c + 1]
+            g_ds = (dd32.T @ sw).astype(np.float64)
+            g_ss = (ss32.T @ sw).astype(np.float64)
             r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
 
             lam_c = lam_prev[c]
