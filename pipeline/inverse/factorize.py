@@ -152,10 +152,21 @@ class ProfilePoint:
     """(3,) ks / kd per channel."""
     gcv: float
     lam: np.ndarray
+    rss: float = float("nan")
+    """Weighted residual sum of squares of the ridge fits at their GCV lambdas, summed over channels."""
+    dof: float = float("nan")
+    """Their effective degrees of freedom, summed over channels."""
 
 
 def _gcv_ridge(g: np.ndarray, r: np.ndarray, btb: float, n: int, lambdas: int) -> tuple[float, float]:
     """min over lambda of the GCV score of ridge regression with Gram g, moment r, b^T W b; (score, lambda)."""
+    return _gcv_ridge_full(g, r, btb, n, lambdas)[:2]
+
+
+def _gcv_ridge_full(g: np.ndarray, r: np.ndarray, btb: float, n: int,
+                    lambdas: int) -> tuple[float, float, float, float]:
+    """`_gcv_ridge`, and at its lambda the weighted residual sum of squares and the
+    effective degrees of freedom (trace of the hat matrix): (score, lambda, rss, dof)."""
     ev, vec = np.linalg.eigh(g)
     ev = np.maximum(ev, 0.0)
     z2 = (vec.T @ r) ** 2
@@ -164,7 +175,7 @@ def _gcv_ridge(g: np.ndarray, r: np.ndarray, btb: float, n: int, lambdas: int) -
     dof = np.sum(ev / (ev + lams), axis=1)
     score = np.maximum(rss, 0.0) / (n - dof) ** 2
     i = int(np.argmin(score))
-    return float(score[i]), float(lams[i, 0])
+    return float(score[i]), float(lams[i, 0]), float(max(rss[i], 0.0)), float(dof[i])
 
 
 def fit_at_roughness(problem: BrdfProblem, roughness: float, bconf: BrdfFitConf) -> BrdfFit:
@@ -250,6 +261,7 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
             ss = ss @ merge
         ss = ss.toarray() / scale
         total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
+        rss_total = dof_total = 0.0
         # The Gram blocks in float32 (BLAS twice as fast; 1e-7 relative, far below the ridge):
         # glossy_unknown's profile unchanged to 5 digits of GCV, 1.6 s of 15 saved.
         ss32 = ss.astype(np.float32)
@@ -273,11 +285,13 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
             res = minimize_scalar(penalized, bounds=(-6.0, 1.0), method="bounded", options={"xatol": 0.1})
             rho = math.exp(res.x)
             g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
-            gcv, lam = _gcv_ridge(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)
+            gcv, lam, rss_c, dof_c = _gcv_ridge_full(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)
             ratios[c], lams[c] = rho, lam
+            rss_total += rss_c
+            dof_total += dof_c
             lam_prev[c] = lam
             total += gcv * btb[c]  # GCV is per channel scale; weight channels by their energy
-        profile.append(ProfilePoint(alpha, ratios, total, lams))
+        profile.append(ProfilePoint(alpha, ratios, total, lams, rss_total, dof_total))
         return total
 
     lo, hi = math.log(bconf.roughness_min), math.log(bconf.roughness_max)
@@ -315,5 +329,6 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     # trade lobe width against the basis's blockiness (measured: +28 % on a 12-row basis).
     fit = fit_at_roughness(problem, best.roughness, bconf)
     _to_gauge(light, radiance, conf.lighting.sh_order)
-    history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist()} for p in profile]
+    history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist(), "rss": p.rss, "dof": p.dof}
+               for p in profile]
     return Factorization(fit, light, env, problem, len(profile), history, bool(res.success)), history
