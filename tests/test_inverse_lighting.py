@@ -116,9 +116,11 @@ def test_factorization_recovers_up_to_channel_scale(sunset_factorization):
 
 @pytest.mark.xfail(strict=True, reason=(
     "the roughness profile misses issue 7's 5 % on synthetic samples: -7.1 % here; over seeds 2-7 on "
-    "this sunset -9.5 to +6.9 %, and -18 to -10 % under studio (measured 2026-12-18). Not traced; likely the "
-    "seed's lobe-lighting trade-off, which a smoothed (regularized) lighting tips towards narrower lobes. "
-    "glossy_unknown (Mitsuba) gives 0.9 %. Earlier versions met 5 % at this seed (-4.4 %) by chance of where the search stopped"))
+    "this sunset -9.5 to +6.9 %, and -18 to -10 % under studio (measured 2026-12-18). Under studio the 16-row "
+    "basis cannot hold the area lights (reduced chi^2 4.6 at the best roughness); here it fits (1.03) and "
+    "the profile's RSS is flat within 7 chi^2 units over roughness 0.27-0.29, with the truth 7.6 above the "
+    "minimum: not traced further. A bilinear basis did no better (studio -21 to -15 %). glossy_unknown "
+    "(Mitsuba) gives 0.9 %. Earlier versions met 5 % at this seed (-4.4 %) by chance of where the search stopped"))
 def test_factorization_roughness_within_target(sunset_factorization):
     mat, fac, _, _, _ = sunset_factorization
     assert abs(fac.brdf.roughness / mat.roughness - 1) < TOL["roughness_unknown"]
