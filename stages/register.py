@@ -892,6 +892,19 @@ class MeshEdges:
     """(E, 3) normal of the second adjacent face; NaN for a boundary edge."""
 
 
+EDGE_CLEARANCE_PX = 3.0
+"""Edge samples need this much room (pixels) from a parallel edge beside them
+(`crowded_edges`). Two steps closer than a few blur widths (sigma about 1.1 px: the 1 px
+blur and the renderer's pixel filter) merge, and the steepest point of each moves away
+from the other. Measured at the truth cameras, offsets towards the bright side (px): on
+textured's card outlines (cards seen nearly edge-on) -0.35 mean / -0.48 median with
+another edge within 2 px, -0.04 to -0.05 at 2-6 px, -0.03 beyond; on default -0.03 at
+0-2 px and +0.03 beyond. Leaving them out, textured with its true intrinsics given
+registers at 0.052 / 0.116 deg (median / max; 0.125 / 0.41 with them), self-calibrated
+at 0.26 / 0.41 (0.33 / 0.47); default has no such pairs (cameras.json unchanged), and
+glossy_unknown through COLMAP stays at 0.16 / 0.20."""
+
+
 def mesh_edges(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshEdges:
     """Boundary and interior edges of triangle meshes (vertices (V, 3), faces (F, 3)),
     with their adjacent face normals; an edge shared by more than two faces keeps two."""
@@ -916,14 +929,16 @@ def mesh_edges(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshEdges:
 
 
 def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_px: float,
-                 margin_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 margin_px: float, clearance_px: float = EDGE_CLEARANCE_PX
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """3-D points (M, 3) along the edges that show in `camera`'s photo, at about
     `spacing_px` apart in the image, visible (the first hit of the ray to the point is
     the point) and at least `margin_px` inside the frame, the unit direction (M, 3) of
     their edge in the world, and their group (M,): the index of their boundary edge (a
     straight outline, one line in the image), or -1 on the object's contour, and on the
     contour the sum of the two faces' normals (M, 3), pointing out of the silhouette
-    (zero on outlines)."""
+    (zero on outlines). Samples with another edge within clearance_px in the image are
+    left out (`crowded_edges`)."""
     import open3d as o3d
 
     c = camera.centre
@@ -953,7 +968,34 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
     t_hit = surfaces.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     # A contour point grazes its own faces: accept hits within half a percent of its depth.
     visible = t_hit >= dist * (1 - 5e-3)
-    return pts[visible], direction[visible], group[visible], outward[visible]
+    pts, direction, group, outward = pts[visible], direction[visible], group[visible], outward[visible]
+    if clearance_px > 0 and len(pts):
+        clear = ~crowded_edges(*edge_pixels(camera, pts, direction), clearance_px)
+        pts, direction, group, outward = pts[clear], direction[clear], group[clear], outward[clear]
+    return pts, direction, group, outward
+
+
+def crowded_edges(uv: np.ndarray, tangent: np.ndarray, normal: np.ndarray, clearance_px: float) -> np.ndarray:
+    """Which edge samples (pixels uv (M, 2), unit image tangents and normals (M, 2)) have
+    a parallel edge beside them: another sample within clearance_px, turned by less than
+    30 degrees and more than a quarter pixel off the sample's own line. Two parallel
+    steps that close (a card seen nearly edge-on, a thin strip) merge in the blurred photo,
+    and the steepest point of each is pushed away from the other. The collinear
+    continuation of an outline, the next samples of a smooth contour and a crossing edge
+    at a corner do not count: leaving out corners too cost default's worst camera 0.089
+    -> 0.104 deg and changed nothing on textured."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(uv).query_pairs(clearance_px, output_type="ndarray")
+    crowded = np.zeros(len(uv), dtype=bool)
+    if len(pairs) == 0:
+        return crowded
+    i, j = pairs[:, 0], pairs[:, 1]
+    apart = uv[j] - uv[i]
+    parallel = np.abs(np.einsum("ij,ij->i", tangent[i], tangent[j])) > np.cos(np.radians(30.0))
+    crowded[i[parallel & (np.abs(np.einsum("ij,ij->i", apart, normal[i])) > 0.25)]] = True
+    crowded[j[parallel & (np.abs(np.einsum("ij,ij->i", apart, normal[j])) > 0.25)]] = True
+    return crowded
 
 
 def edge_pixels(camera: Camera, pts: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -2044,8 +2086,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         warnings.append(
             "the camera was self-calibrated (no calib/charuco and no [camera] intrinsics): its principal "
             "point trades off against a common pitch and yaw of every camera, which only the photos' perspective "
-            "tells apart. Measured on two fixtures, it was left 0.3 and 1.8 px off, and the worst camera turned "
-            "0.19 and 0.47 deg, against 0.09 deg with known intrinsics; calibrate the camera (calib/charuco) for "
+            "tells apart. Measured on two fixtures, it was left 0.3 and 1.5 px off, and the worst camera turned "
+            "0.20 and 0.41 deg, against 0.09-0.12 deg with known intrinsics; calibrate the camera (calib/charuco) for "
             "better poses")
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)

@@ -42,18 +42,15 @@ IMPRECISE = {
     # unknown; the known lighting's view-dependent (specular) light picks the turn (10 of
     # 10 photos). The camera is self-calibrated (no [camera], no calib/), and the
     # principal point and every camera's pitch form a valley that only the photos'
-    # second-order perspective terms see: started at the truth, the joint adjustment
-    # leaves cy 1.8 px off (118.9 against 117.0) and the focal length 0.6 % short, with
-    # or without the feature tracks; so every camera is pitched about 0.3 deg and its
-    # centre moved 1 % of the size (measured 2026-12-18: rotation 0.33 / 0.47 deg median /
-    # max, centre 1.1 / 1.3 %). Known intrinsics are not enough either: with the truth's
-    # in [camera] it is 0.125 / 0.41 deg, centre 0.5 / 1.2 %. There the per-camera edge fits
-    # are biased by the texture beside the contour and by the cards seen nearly edge-on
-    # (started at the truth, they move 0.07-0.42 deg), and the joint adjustment keeps
-    # what it is given: from the truth it stays within 0.06 deg (cost 3110), from the
-    # per-camera fits it stops at 0.41 deg (cost 3141), and 20 tightly solved rounds
-    # reach cost 3108 with the worst camera still 0.32 deg off.
-    "textured": "self-calibrated principal point 1.8 px off: cameras pitched 0.3-0.5 deg",
+    # second-order perspective terms see: the joint adjustment leaves cy 1.5 px off
+    # (118.5 against 117.0; started at the truth, 118.5-118.9 with or without the feature
+    # tracks) and the focal length 0.6 % short; so the cameras are pitched 0.2-0.4 deg and their
+    # centres moved 1 % of the size (measured 2026-12-18: rotation 0.26 / 0.41 deg median /
+    # max, centre 1.0 / 1.1 %). With the truth's intrinsics in [camera] it registers at
+    # 0.052 / 0.116 deg, centre 0.20 / 0.29 %: the worst camera, v04, is left pitched
+    # about the sphere's centre (an orbit the sphere's contour cannot see) by what remains
+    # of the cards' edge biases, and the joint adjustment keeps the basin it is given.
+    "textured": "self-calibrated principal point 1.5 px off: cameras pitched 0.2-0.4 deg",
 }
 
 TURN_DEG = 5.0

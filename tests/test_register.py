@@ -547,3 +547,27 @@ def test_edge_restarts_leave_a_wrong_basin():
     best, info = register.refine_camera_multistart(start, image, edges, surfaces, conf)
     assert info["restarted"]
     assert rotation_angle_deg(best.rotation, cam.rotation) < 0.1
+
+
+def test_crowded_edges_are_parallel_steps_side_by_side():
+    # A horizontal outline at y = 50 with a parallel one 1.5 px below it (a card seen nearly
+    # edge-on), a third 6 px below (clear), and a vertical outline meeting the first at a
+    # corner: only the two close parallel lines are crowded, and only where they overlap.
+    x = np.arange(10.0, 40.0, 1.5)
+    lines = [np.stack([x, np.full_like(x, 50.0)], 1), np.stack([x[x > 25], np.full(np.sum(x > 25), 51.5)], 1),
+             np.stack([x, np.full_like(x, 57.5)], 1)]
+    horizontal = np.concatenate(lines)
+    y = np.arange(50.0, 30.0, -1.5)
+    vertical = np.stack([np.full_like(y, 10.0), y], 1)
+    uv = np.concatenate([horizontal, vertical])
+    tangent = np.concatenate([np.tile([1.0, 0.0], (len(horizontal), 1)), np.tile([0.0, 1.0], (len(vertical), 1))])
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+    crowded = register.crowded_edges(uv, tangent, normal, register.EDGE_CLEARANCE_PX)
+    first = np.arange(len(x))
+    second = len(x) + np.arange(np.sum(x > 25))
+    third = len(x) + len(second) + np.arange(len(x))
+    assert np.all(crowded[second])
+    # The first line is crowded over the second's span (within 3 px of it), clear elsewhere.
+    assert np.all(crowded[first[x > 25 + 3]]) and not np.any(crowded[first[x < 25 - 3]])
+    assert not np.any(crowded[third])
+    assert not np.any(crowded[len(horizontal):])  # the corner's crossing edge does not count
