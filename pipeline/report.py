@@ -429,6 +429,8 @@ def registration_section(out_dir: Path) -> str:
         rows = [(k, v) for k, v in {**result.get("counts", {}), **result.get("metrics", {})}.items()
                 if not isinstance(v, (dict, list))]
         parts.append(f"<h3>{esc(stage)}</h3>" + _table(("quantity", "value"), rows))
+        if stage == "register":
+            parts.append(symmetry_table(rec.get("ambiguity")))
     cams_path = out_dir / "cameras.json"
     cams = _read(cams_path)
     if isinstance(cams, list):
@@ -444,6 +446,30 @@ def registration_section(out_dir: Path) -> str:
         parts.append(_missing("cameras", cams_path))
     parts.append(alignment_table(_read(out_dir / "estimate" / "estimate.json")))
     return "".join(parts)
+
+
+def symmetry_table(ambiguity: Any) -> str:
+    """register.json's ambiguity record: per symmetric candidate registration its turn
+    from the first, inlier fraction, silhouette agreement and the known lighting's two
+    scores (shading R^2, view-dependent R^2), the chosen one marked, then why; '' without
+    one."""
+    if not isinstance(ambiguity, dict) or not isinstance(ambiguity.get("turns_deg"), list):
+        return ""
+
+    def column(key: str, k: int) -> Any:
+        values = ambiguity.get(key)
+        return round(values[k], 4) if isinstance(values, list) and k < len(values) else "-"
+
+    chosen = ambiguity.get("chosen")
+    rows = [("chosen" if k == chosen else "", round(turn, 1), column("inlier_fractions", k),
+             column("silhouette_agreement", k), column("photometric_r2", k), column("view_dependent_r2", k))
+            for k, turn in enumerate(ambiguity["turns_deg"])]
+    status = "resolved" if ambiguity.get("resolved") else "not resolved: one was kept (see the warnings)"
+    why = f" {esc(ambiguity['why'])}." if ambiguity.get("why") else ""
+    return ("<h3>Symmetric alternatives (register)</h3><p>The object and context are symmetric: these "
+            f"registrations fit the sparse points alike. The turn is {esc(status)}.{why}</p>"
+            + _table(("", "turn (deg)", "inlier fraction", "silhouette agreement", "shading R^2",
+                      "view-dependent R^2"), rows))
 
 
 def alignment_table(estimate: Any) -> str:

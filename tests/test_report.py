@@ -260,3 +260,20 @@ def test_report_shows_the_photometric_alignment(tmp_path):
     record["photo_alignment"] = {"applied": False, "reason": "nothing to shift", "test": {"t": {"v": 1.0}}}
     write_json(path, record)
     assert "Not applied: nothing to shift" in build_report(run)
+
+
+def test_report_shows_the_symmetric_alternatives(tmp_path):
+    run = make_run(tmp_path / "run", names=("v",))
+    path = run / "register" / "register.json"
+    record = json.loads(path.read_text()) if path.exists() else {}
+    record["ambiguity"] = {"candidates": 2, "turns_deg": [0.0, 60.02], "inlier_fractions": [0.99, 0.99],
+                           "silhouette_agreement": [0.93, 0.92], "view_dependent_r2": [0.2297, 0.0114],
+                           "resolved": True, "chosen": 1, "why": "the best ahead in 10 of <10> photos"}
+    write_json(path, record)
+    text = build_report(run)
+    assert "Symmetric alternatives" in text and "0.2297" in text
+    assert "10 of &lt;10&gt; photos" in text  # escaped
+    assert "<td>chosen</td><td>60</td>" in text  # the second row, turned by 60 deg, is marked
+    del record["ambiguity"]
+    write_json(path, record)
+    assert "Symmetric alternatives" not in build_report(run)
