@@ -268,3 +268,15 @@ def test_sign_test():
     assert register.sign_test_p(0, 10) == pytest.approx(1.0)
     assert register.sign_test_p(9, 10) == pytest.approx(11 / 1024)
     assert register.sign_test_p(0, 0) == 1.0
+
+
+def test_object_shape_checked_by_silhouette_when_no_points_lie_on_it(run):
+    # default's glossy sphere gives SIFT nothing (0 sparse points on it): the silhouette
+    # check of the edge refinement tests its shape instead, and no warning says otherwise.
+    record = json.loads((run["out"] / "register" / "register.json").read_text())
+    metrics = record["result"]["metrics"]
+    if metrics["object_region_points"] >= register.Conf().min_object_points:
+        pytest.skip(f"{run['name']}: its sparse points check the object's shape")
+    assert metrics["contour_agreement"] >= register.Conf().min_contour_agreement
+    assert not any("sparse points on or outside the object" in w for w in run["register"].warnings)
+    assert any("checked by its silhouette" in line for line in run["log"])
