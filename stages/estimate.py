@@ -182,6 +182,9 @@ class Conf:
     smallest making it fit), each value held over its s x s block in the full-size EXR: the
     report shows views at most 360 px wide, and a 6 MP view rendered pixel by pixel took
     longer than its fit (bench stages --full)."""
+    render_threads: int = 2
+    """Views re-rendered at a time (threads: numpy releases the GIL in its loops). On 2 cores,
+    glossy_unknown's 10 views took 4.6 s on one and 3.0 s on two, the pixels identical."""
     forward: forward.ForwardConf = field(default_factory=forward.ForwardConf)
     """Resolution of the forward model used by the fit."""
     fit: BrdfFitConf = field(default_factory=BrdfFitConf)
@@ -716,7 +719,7 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
     ks = np.asarray(material["ks"])
     unoccluded = []
     tables: dict[bytes, forward.Visibility] = {}  # the nearest-direction table, per set of vis_dirs
-    for path in sorted(maps_dir.glob("*.npz")):
+    def render_one(path: Path) -> tuple[str, str]:
         m = np.load(path)
         normal = np.asarray(m["normal"], dtype=np.float64)
         h, w = normal.shape[:2]
@@ -748,7 +751,13 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
             img = np.repeat(np.repeat(img[::stride, ::stride], stride, 0), stride, 1)[:h, :w] * mask[..., None]
         out = out_dir / "estimate" / "render" / f"{path.stem}.exr"
         write_exr(out, np.ascontiguousarray(img, dtype=np.float32))
-        outputs[f"render/{path.stem}"] = str(out.relative_to(out_dir))
+        return f"render/{path.stem}", str(out.relative_to(out_dir))
+
+    # The views are independent and mostly numpy, which releases the GIL in its loops.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, conf.render_threads)) as pool:
+        outputs.update(pool.map(render_one, sorted(maps_dir.glob("*.npz"))))
     if unoccluded:
         warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(unoccluded)} "
                         f"(gather map_visibility_stride = 0, or an older gather); those re-renders ignore occlusion")
