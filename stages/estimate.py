@@ -756,8 +756,12 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
     # The views are independent and mostly numpy, which releases the GIL in its loops.
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(max(1, conf.render_threads)) as pool:
-        outputs.update(pool.map(render_one, sorted(maps_dir.glob("*.npz"))))
+    paths = sorted(maps_dir.glob("*.npz"))
+    if conf.render_threads <= 1:
+        outputs.update(map(render_one, paths))
+    else:
+        with ThreadPoolExecutor(conf.render_threads) as pool:
+            outputs.update(pool.map(render_one, paths))
     if unoccluded:
         warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(unoccluded)} "
                         f"(gather map_visibility_stride = 0, or an older gather); those re-renders ignore occlusion")

@@ -312,8 +312,10 @@ class Environment:
         dirs = basis.latlong_directions(rem.shape[0], rem.shape[1]).reshape(-1, 3)
         power = (rem * basis.latlong_solid_angles(rem.shape[0], rem.shape[1])[..., None]).reshape(-1, 3)
         keep = power.max(axis=1) > 0
-        return dataclasses.replace(self, occ_dirs=dirs[keep], occ_power=power[keep],
-                                   occ_cell=vis.nearest(dirs[keep]))
+        cell = vis.nearest(dirs[keep])
+        order = np.argsort(cell, kind="stable")  # grouped by cell, for `irradiance`
+        return dataclasses.replace(self, occ_dirs=dirs[keep][order], occ_power=power[keep][order],
+                                   occ_cell=cell[order])
 
     def irradiance(self, normals: np.ndarray, vis: Visibility | None = None,
                    rows: np.ndarray | None = None) -> np.ndarray:
@@ -329,10 +331,15 @@ class Environment:
         any_occ = occ.any(axis=1)
         if any_occ.any():
             idx = np.nonzero(any_occ)[0]
-            for s in range(0, len(idx), 2048):
-                sub = idx[s:s + 2048]
-                cos = np.maximum(normals[sub] @ self.occ_dirs.T, 0.0) * occ[sub][:, self.occ_cell]
-                e[sub] -= cos @ self.occ_power
+            # Cell by cell (occ_dirs are grouped by cell): each occluded sample loses the light
+            # of the directions in its occluded cells only, with no (samples x directions) mask.
+            cells, first = np.unique(self.occ_cell, return_index=True)
+            last = np.append(first[1:], len(self.occ_cell))
+            for c, a, b in zip(cells, first, last):
+                hit = idx[occ[idx, c] > 0]
+                for s in range(0, len(hit), 65536):
+                    sub = hit[s:s + 65536]
+                    e[sub] -= np.maximum(normals[sub] @ self.occ_dirs[a:b].T, 0.0) @ self.occ_power[a:b]
             if len(self.light_dirs):
                 li = vis.nearest(self.light_dirs)
                 occ_l = 1 - vis.visible(rows[idx][:, None], li[None, :], normals[idx][:, None, :])
