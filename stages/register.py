@@ -119,6 +119,10 @@ class Conf:
     """The view-dependent test decides when its best candidate fits better than the next
     in so many photos that a one-sided sign test gives at most this p: 9 of 10 photos,
     10 of 12, 6 of 6 (textured fixture: 10 of 10 for the true turn; default: 12 of 12)."""
+    min_view_r2: float = 0.05
+    """... and explains at least this much of the view-dependent variation (textured 0.23,
+    default 0.37): a matte object's photos vary with the view only by noise, exposure
+    and registration errors, which a candidate could match consistently by chance."""
     ambiguity_margin: float = 0.1
     """A symmetric alternative within this relative margin of the best inlier fraction
     makes the registration ambiguous (StageError), as the geometry cannot tell them apart."""
@@ -1901,7 +1905,8 @@ def photometric_decision(candidates: list[Similarity], keep: list[int], recon, s
     Each test alone is decisive or not:
     - shading: the best R^2 >= conf.min_photometric_r2 and ahead by conf.min_photometric_margin;
     - view: the best candidate leaves less residual than the next in so many photos that
-      a one-sided sign test gives p <= conf.max_view_sign_p.
+      a one-sided sign test gives p <= conf.max_view_sign_p, and explains at least
+      conf.min_view_r2 of the variation.
     Returns the chosen index (None when neither test decides, or when both decide and
     disagree) and the evidence for register.json, with a sentence `why`."""
     evidence: dict = {}
@@ -1927,11 +1932,12 @@ def photometric_decision(candidates: list[Similarity], keep: list[int], recon, s
     p = sign_test_p(wins, trials)
     evidence.update(view_dependent_r2=[float(x) for x in dep.r2], view_wins=wins, view_photos=trials,
                     view_sign_p=p, view_specular_order=dep.specular_order, view_cells=dep.cells)
-    decisive = p <= conf.max_view_sign_p and dep.r2[order[0]] > 0
+    decisive = p <= conf.max_view_sign_p and dep.r2[order[0]] >= conf.min_view_r2
     if decisive:
         picks.append(order[0])
     reasons.append(f"view-dependent R^2 {np.round(dep.r2, 4).tolist()}, the best ahead in {wins} of {trials} "
-                   f"photos, sign test p {p:.3g}" + ("" if decisive else f" > {conf.max_view_sign_p}"))
+                   f"photos, sign test p {p:.3g}" + ("" if decisive else f"; needs p <= {conf.max_view_sign_p} "
+                                                                        f"and R^2 >= {conf.min_view_r2}"))
     why = "; ".join(reasons)
     evidence["why"] = why
     if not picks or len(set(picks)) > 1:

@@ -571,3 +571,25 @@ def test_crowded_edges_are_parallel_steps_side_by_side():
     assert np.all(crowded[first[x > 25 + 3]]) and not np.any(crowded[first[x < 25 - 3]])
     assert not np.any(crowded[third])
     assert not np.any(crowded[len(horizontal):])  # the corner's crossing edge does not count
+
+
+@pytest.mark.parametrize("r2, wins, shading, expected", [
+    ([0.23, 0.06], 10, None, 0),         # textured: the view test alone decides
+    ([0.23, 0.06], 7, None, None),       # 7 of 10 photos: p 0.17, undecided
+    ([0.02, 0.001], 10, None, None),     # consistent but explaining almost nothing: undecided
+    ([0.37, 0.01], 12, [0.93, 0.19], 0),  # both tests, agreeing
+    ([0.37, 0.01], 12, [0.19, 0.93], None),  # both decisive, disagreeing: refused
+])
+def test_photometric_decision_rules(monkeypatch, r2, wins, shading, expected):
+    from types import SimpleNamespace
+
+    n = 12 if shading is not None else 10
+    rss = np.array([[1.0] * n, [2.0] * wins + [0.5] * (n - wins)])
+    monkeypatch.setattr(register, "view_dependent_choice",
+                        lambda *a, **k: register.ViewDependence(r2, rss, 6, 1000, n))
+    monkeypatch.setattr(register, "photometric_choice", lambda *a, **k: shading)
+    textured = "true" if shading is None else "auto"
+    capture = SimpleNamespace(conf=SimpleNamespace(material=SimpleNamespace(textured=textured)))
+    chosen, evidence = register.photometric_decision([None, None], [0, 1], None, None, {}, None, capture, Conf())
+    assert chosen == expected, evidence
+    assert evidence["view_wins"] == wins and evidence["view_photos"] == n
