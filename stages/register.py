@@ -1693,8 +1693,9 @@ def view_dependent_choice(candidates: list[Similarity], recon, surfaces: Surface
 
     Cells whose variation over photos is in the top 1 - trim_quantile are left out:
     there a pose error of a pixel or two moves a texture edge or the silhouette, which
-    changes the luminance far more than the light does (textured fixture, the true turn:
-    R^2 0.15 with them, 0.20 without; default: 0.18 and 0.37). The trim depends on the
+    changes the luminance far more than the light does (measured with cells of 1/80 of
+    the object's size, the true turn's best R^2: textured 0.15 with them, 0.20 without;
+    default 0.18 and 0.37; the wrong turns' stayed under 0.07). The trim depends on the
     photos alone, so it is the same for every candidate. Frames as in
     `photometric_choice`."""
     from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
