@@ -1630,9 +1630,8 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: in
     return ObjectPixels(*(np.concatenate(column) for column in zip(*parts)))
 
 
-def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, images: dict[str, Path],
-                       envmap: np.ndarray, diffuse_order: int = 4, specular_order: int = 6,
-                       stride: int = 2) -> list[float]:
+def photometric_choice(candidates: list[Similarity], px: ObjectPixels, envmap: np.ndarray,
+                       diffuse_order: int = 4, specular_order: int = 6) -> list[float]:
     """How well the known lighting explains the object's observed luminance, for each
     candidate registration: the R^2 of `shading_fit` with two shading terms, the
     irradiance E(n) (E_lm = A_l L_lm to `diffuse_order`, Ramamoorthi and Hanrahan 2001)
@@ -1642,14 +1641,13 @@ def photometric_choice(candidates: list[Similarity], recon, surfaces: Surfaces, 
     alone would get backwards. It assumes one albedo over the object: an unknown texture
     is read as light (see `view_dependent_choice`).
 
-    `recon` is in the frame of candidates[0]; candidate k turns the world by
+    The object's pixels `px` are in the frame of candidates[0]; candidate k turns the world by
     G_k = R_k R_0^T, so its normals and mirror directions are G_k n and G_k r. Symmetric
     geometry gives every candidate the same pixels; only the light falls differently."""
     from pipeline.reflect.irradiance import irradiance
     from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
     from stages.pose import LUMA_709
 
-    px = object_pixels(recon, surfaces, images, stride)
     if len(px.luminance) < 100:
         return [0.0] * len(candidates)
     order = max(diffuse_order, specular_order)
@@ -1677,9 +1675,9 @@ class ViewDependence(NamedTuple):
     photos: int
 
 
-def view_dependent_choice(candidates: list[Similarity], recon, surfaces: Surfaces, images: dict[str, Path],
-                          envmap: np.ndarray, specular_orders: tuple[int, ...] = (3, 6, 10), stride: int = 2,
-                          cell_spacings: float = 1.5, trim_quantile: float = 0.7) -> ViewDependence:
+def view_dependent_choice(candidates: list[Similarity], px: ObjectPixels, envmap: np.ndarray,
+                          specular_orders: tuple[int, ...] = (3, 6, 10), cell_spacings: float = 1.5,
+                          trim_quantile: float = 0.7) -> ViewDependence:
     """How well the known lighting explains how each surface point's luminance changes
     from photo to photo, for each candidate registration. Whatever the albedo at a point,
     textured or not, it is the same in every photo, and so is the diffuse light on it
@@ -1701,7 +1699,6 @@ def view_dependent_choice(candidates: list[Similarity], recon, surfaces: Surface
     from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
     from stages.pose import LUMA_709
 
-    px = object_pixels(recon, surfaces, images, stride)
     n_photos = int(px.photo.max()) + 1 if len(px.photo) else 0
     if len(px.luminance) < 100:
         return ViewDependence([0.0] * len(candidates), np.zeros((len(candidates), n_photos)), 0, 0, 0)
@@ -1895,9 +1892,8 @@ def silhouette_scores(candidates: list[Similarity], recon, surfaces: Surfaces, o
     return scores
 
 
-def photometric_decision(candidates: list[Similarity], keep: list[int], recon, surfaces: Surfaces,
-                         images: dict[str, Path], envmap: np.ndarray, capture: Capture,
-                         conf: Conf) -> tuple[int | None, dict]:
+def photometric_decision(candidates: list[Similarity], keep: list[int], px: ObjectPixels, envmap: np.ndarray,
+                         capture: Capture, conf: Conf) -> tuple[int | None, dict]:
     """Which of the candidates `keep` (indices) the known lighting picks, by two tests.
     The shading test (`photometric_choice`) compares the light across the object; it
     assumes one albedo, so a declared texture ([material] textured = "true") skips it.
@@ -1913,7 +1909,7 @@ def photometric_decision(candidates: list[Similarity], keep: list[int], recon, s
     evidence: dict = {}
     picks, reasons = [], []
     if capture.conf.material.textured != "true":
-        scores = photometric_choice(candidates, recon, surfaces, images, envmap)
+        scores = photometric_choice(candidates, px, envmap)
         order = sorted(keep, key=lambda k: -scores[k])
         margin = scores[order[0]] - scores[order[1]]
         evidence.update(photometric_r2=[float(x) for x in scores], margin=float(margin))
@@ -1925,7 +1921,7 @@ def photometric_decision(candidates: list[Similarity], keep: list[int], recon, s
                                               f"R^2 >= {conf.min_photometric_r2}"))
     else:
         reasons.append("the shading test is skipped for a declared texture")
-    dep = view_dependent_choice(candidates, recon, surfaces, images, envmap)
+    dep = view_dependent_choice(candidates, px, envmap)
     order = sorted(keep, key=lambda k: -dep.r2[k])
     first, second = dep.photo_rss[order[0]], dep.photo_rss[order[1]]
     seen = (first + second) > 0
@@ -2006,7 +2002,9 @@ def resolve_symmetry(sim: Similarity, fit: dict, recon, surfaces: Surfaces, pose
     else:
         view = pycolmap.Reconstruction(recon)
         view.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-        chosen_k, evidence = photometric_decision(candidates, keep, view, surfaces, images, envmap, capture, conf)
+        # Both tests read the same pixels: every photo read and ray-cast once.
+        px = object_pixels(view, surfaces, images, stride=2)
+        chosen_k, evidence = photometric_decision(candidates, keep, px, envmap, capture, conf)
         record.update(evidence)
         if chosen_k is None:
             raise StageError(

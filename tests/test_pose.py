@@ -256,10 +256,11 @@ def test_view_dependence_needs_light_that_varies(run):
     recon, candidates, images = _symmetric_candidates(run)
     surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
     uniform = np.ones((32, 64, 3))
-    dep = register.view_dependent_choice(candidates, recon, surfaces, images, uniform)
+    px = register.object_pixels(recon, surfaces, images, 2)
+    dep = register.view_dependent_choice(candidates, px, uniform)
     assert max(dep.r2) < 1e-6, dep.r2
-    chosen, evidence = register.photometric_decision(candidates, list(range(len(candidates))), recon, surfaces,
-                                                     images, uniform, run["capture"], register.Conf())
+    chosen, evidence = register.photometric_decision(candidates, list(range(len(candidates))), px, uniform,
+                                                     run["capture"], register.Conf())
     assert chosen is None, evidence
 
 

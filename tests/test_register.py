@@ -590,6 +590,6 @@ def test_photometric_decision_rules(monkeypatch, r2, wins, shading, expected):
     monkeypatch.setattr(register, "photometric_choice", lambda *a, **k: shading)
     textured = "true" if shading is None else "auto"
     capture = SimpleNamespace(conf=SimpleNamespace(material=SimpleNamespace(textured=textured)))
-    chosen, evidence = register.photometric_decision([None, None], [0, 1], None, None, {}, None, capture, Conf())
+    chosen, evidence = register.photometric_decision([None, None], [0, 1], None, None, capture, Conf())
     assert chosen == expected, evidence
     assert evidence["view_wins"] == wins and evidence["view_photos"] == n
