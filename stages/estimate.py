@@ -763,7 +763,8 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
         with ThreadPoolExecutor(conf.render_threads) as pool:
             outputs.update(pool.map(render_one, paths))
     if unoccluded:
-        warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(unoccluded)} "
+        # Sorted: the views finish in any order on the threads.
+        warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(sorted(unoccluded))} "
                         f"(gather map_visibility_stride = 0, or an older gather); those re-renders ignore occlusion")
     return outputs
 

@@ -1802,17 +1802,12 @@ def fit_numbers(fit: dict, size: float, tau: float) -> str:
     return f"{inliers}, {region}"
 
 
-def few_object_points(fit: dict) -> str:
-    """verify_fit's warning when too few sparse points lie on or around the object to
-    test its mesh (a glossy or plain object gives SIFT nothing to hold)."""
-    return (f"only {fit['object_region_points']} sparse points on or outside the object: the sparse points did "
-            f"not check its shape, only the context's, and no silhouette check ran either")
-
-
 def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:
     """Refuse a registration that does not fit (StageError with the numbers): too few
     inliers, too large an RMS, or an object region whose points do not lie on the object
-    mesh (a wrong mesh). Returns warnings for what could not be checked."""
+    mesh (a wrong mesh). Returns warnings for what could not be checked; too few points
+    around the object to check it is the stage's to say (`run`: the silhouette check of
+    the edge refinement may check it instead)."""
     numbers = fit_numbers(fit, size, conf.inlier_fraction_of_size * size)
     if fit["inlier_fraction"] < conf.min_inlier_fraction or fit["rms"] / size > conf.max_rms_fraction:
         raise StageError(
@@ -1825,8 +1820,6 @@ def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:
             f"{where}: the sparse points around the object do not lie on the object mesh: {numbers} (need "
             f"object-region inliers >= {conf.min_object_inlier_fraction}). Is it the mesh of the object photographed?")
     warnings = []
-    if fit["object_region_points"] < conf.min_object_points:
-        warnings.append(few_object_points(fit))
     if fit["inside_object_points"] >= conf.min_object_points and fit["inside_object_points"] > fit["object_points"]:
         warnings.append(f"{fit['inside_object_points']} sparse points lie inside the object mesh (and "
                         f"{fit['object_points']} on it): reflections on a glossy surface, or a mesh larger than the "
@@ -2064,7 +2057,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                                            f"{len(points)} of {len(recon.points3D)} sparse points seen in >= "
                                            f"{conf.min_track_length} photos within {conf.max_point_error_px} px) "
                                            f"to {capture.mesh.name}")
-    unchecked_shape = few_object_points(fit)
+    object_points = fit["object_region_points"]
     ambiguity = None
     if fit["alternatives"]:
         sim, fit, ambiguity, more = resolve_symmetry(sim, fit, recon, surfaces, pose, capture, out_dir, conf,
@@ -2094,13 +2087,17 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                                             bool(pose.get("camera", {}).get("refine", False)))
         metrics.update(edge_info)
         warnings += more
-        if np.isfinite(edge_info.get("contour_agreement", float("nan"))) and unchecked_shape in warnings:
-            # The object's silhouette in the photos was checked instead (refine_with_edges refuses a
-            # median contour agreement under conf.min_contour_agreement).
-            warnings.remove(unchecked_shape)
+    if object_points < conf.min_object_points:
+        # Too few sparse points around the object to check its mesh (a glossy or plain object
+        # gives SIFT nothing to hold); the edge refinement's silhouette check, which refuses a
+        # median contour agreement under conf.min_contour_agreement, may have checked it.
+        agreement = metrics.get("contour_agreement", float("nan"))
+        if np.isfinite(agreement):
             log.info("registration: %d sparse points on the object; its shape was checked by its silhouette "
-                     "in the photos instead (median contour agreement %.2f)", fit["object_region_points"],
-                     edge_info["contour_agreement"])
+                     "in the photos instead (median contour agreement %.2f)", object_points, agreement)
+        else:
+            warnings.append(f"only {object_points} sparse points on or outside the object: the sparse points did "
+                            f"not check its shape, only the context's, and no silhouette check ran either")
     if pose.get("camera", {}).get("source") == "self-calibrated":
         warnings.append(
             "the camera was self-calibrated (no calib/charuco and no [camera] intrinsics): its principal "
