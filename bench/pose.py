@@ -92,16 +92,11 @@ def run(quick: bool = False, capture_name: str = "default", every: int | None = 
 
 def perturbed(capture_name: str = "default", perturbations: Sequence[dict] = PERTURBATIONS) -> list[dict]:
     """The robustness series: pose (with each change of `perturbations`) and register."""
-    data = FIXTURES / "captures" / capture_name
-    truth = read_json(FIXTURES / "truth" / f"{capture_name}.json")
-    capture = load_capture(data)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-pose-") as tmp:
-        base = Path(tmp) / "base"
-        linearize.run(linearize.Conf(), capture, base)
+        capture, truth, base, _ = _linearized(capture_name, 1, Path(tmp))
         for k, change in enumerate(perturbations):
-            out = Path(tmp) / f"p{k}"
-            shutil.copytree(base / "linear", out / "linear")
+            out = _with_linear(base, Path(tmp) / f"p{k}")
             label = ", ".join(f"{key}={value}" for key, value in change.items()) or "(default)"
             row = {"capture": capture_name, "pose change": label}
             t0 = time.perf_counter()
@@ -120,22 +115,32 @@ def perturbed(capture_name: str = "default", perturbations: Sequence[dict] = PER
     return rows
 
 
+def _linearized(capture_name: str, every: int, tmp: Path) -> tuple:
+    """The fixture capture (every `every`-th photo), its truth, its photos linearized once
+    into tmp/base, and the seconds that took."""
+    capture = load_capture(FIXTURES / "captures" / capture_name)
+    capture = dataclasses.replace(capture, views=capture.views[::every])
+    truth = read_json(FIXTURES / "truth" / f"{capture_name}.json")
+    base = tmp / "base"
+    t0 = time.perf_counter()
+    linearize.run(linearize.Conf(), capture, base)
+    return capture, truth, base, time.perf_counter() - t0
+
+
+def _with_linear(base: Path, out: Path) -> Path:
+    """A fresh run directory `out` holding a copy of base's linear photos."""
+    shutil.copytree(base / "linear", out / "linear")
+    return out
+
+
 def _rows(capture_name: str, every: int, matchers: Sequence[str], refinements: dict) -> list[dict]:
     """Rows of one photo subset (every `every`-th photo) for each matcher and refinement."""
-    data = FIXTURES / "captures" / capture_name
-    truth = read_json(FIXTURES / "truth" / f"{capture_name}.json")
-    capture = load_capture(data)
-    capture = dataclasses.replace(capture, views=capture.views[::every])
-    n = len(capture.views)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-pose-") as tmp:
-        base = Path(tmp) / "base"
-        t0 = time.perf_counter()
-        linearize.run(linearize.Conf(), capture, base)
-        t_linear = time.perf_counter() - t0
+        capture, truth, base, t_linear = _linearized(capture_name, every, Path(tmp))
+        n = len(capture.views)
         for matcher in matchers:
-            out = Path(tmp) / matcher
-            shutil.copytree(base / "linear", out / "linear")
+            out = _with_linear(base, Path(tmp) / matcher)
             t0 = time.perf_counter()
             try:
                 pres = pose.run(dataclasses.replace(pose.Conf(), matcher=matcher), capture, out)
