@@ -714,7 +714,9 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
     if not maps_dir.is_dir():
         warnings.append(f"{maps_dir}: missing, no re-renders written (run gather)")
         return outputs
-    rconf = dataclasses.replace(conf.forward, lobe_radial=conf.render_lobe[0], lobe_azimuth=conf.render_lobe[1])
+    # The views render side by side (render_threads), each in one thread.
+    rconf = dataclasses.replace(conf.forward, lobe_radial=conf.render_lobe[0], lobe_azimuth=conf.render_lobe[1],
+                                threads=1 if conf.render_threads > 1 else conf.forward.threads)
     kd = np.asarray(material["kd"])
     ks = np.asarray(material["ks"])
     unoccluded = []

@@ -29,14 +29,6 @@ def smith_g1_beckmann(cos_v: np.ndarray, alpha: float) -> np.ndarray:
     return smith_g1(cos_v, None, alpha)
 
 
-def latlong_cell(dirs: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Integer (row, col) of the lat-long pixel containing each direction (..., 3)."""
-    row, col = direction_to_latlong(dirs, height, width)
-    r = np.clip(np.floor(row + 0.5).astype(np.int64), 0, height - 1)
-    c = np.mod(np.floor(col + 0.5).astype(np.int64), width)
-    return r, c
-
-
 def tangent_frames(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit tangents (t, b), each (..., 3), with (t, b, n) right-handed orthonormal,
     branch-free (Duff et al. 2017, "Building an orthonormal basis, revisited", JCGT 6(1))."""

@@ -73,6 +73,19 @@ class ForwardConf:
     """Rows of the normal grid on which E(n) is tabulated."""
     irradiance_source_height: int = 64
     """Rows of the remainder map summed (directly, per pixel) into the irradiance table."""
+    threads: int = 2
+    """Threads over which specular_terms spreads its samples (numpy releases the GIL in its
+    loops; this machine has 2 cores); 1: the calling thread alone."""
+
+
+def latlong_fractions(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (theta / pi in [0, 1], phi / 2 pi in (-1/2, 1/2]), each (...,), of unit
+    directions (..., 3): the lat-long position that MapPyramid and Visibility look up.
+    float32 angles are good to 1e-7 rad, far below any level's pixel, at half the time of float64."""
+    d32 = np.asarray(dirs, dtype=np.float32)
+    theta = np.arccos(np.clip(d32[..., 2], -1.0, 1.0)) * np.float32(1.0 / math.pi)
+    phi = np.arctan2(d32[..., 1], d32[..., 0]) * np.float32(1.0 / (2 * math.pi))
+    return theta, phi
 
 
 @dataclass(frozen=True)
@@ -99,9 +112,13 @@ class Visibility:
     def subset(self, index: np.ndarray) -> "Visibility":
         return Visibility(self.dirs, self.bits[index], self.table)
 
-    def nearest(self, dirs: np.ndarray) -> np.ndarray:
-        """(...,) index of the visibility direction nearest each of `dirs` (..., 3) (table resolution)."""
-        r, c = basis.latlong_cell(dirs, *self.table.shape)
+    def nearest(self, dirs: np.ndarray, fractions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """(...,) index of the visibility direction nearest each of `dirs` (..., 3) (table
+        resolution); `fractions`: their `latlong_fractions`, if already computed."""
+        h, w = self.table.shape
+        theta, phi = latlong_fractions(dirs) if fractions is None else fractions
+        r = np.minimum((theta * np.float32(h)).astype(np.int64), h - 1)
+        c = np.mod(np.floor(phi * np.float32(w)).astype(np.int64), w)
         return self.table[r, c]
 
     def visible(self, rows: np.ndarray, dir_index: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
@@ -161,19 +178,27 @@ class MapPyramid:
         lev = 0.5 * np.log2(np.maximum(solid_angle / (pixels * pix0), 1e-30))
         return np.clip(lev, 0.0, len(self.heights) - 1.0)
 
-    def lookup(self, dirs: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+    def lookup(self, dirs: np.ndarray, level: np.ndarray | None = None,
+               fractions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Bilinear lookups (..., C) at directions (..., 3), blended linearly between the two
-        levels around the continuous `level` (...,); None looks up level 0 only."""
-        idx, wts = self._taps(dirs, level)
-        # One gather of every tap, then the weighted sum (fewer temporaries than tap by tap).
-        return np.einsum("t...c,t...->...c", self.flat[idx], wts)
+        levels around the continuous `level` (...,); None looks up level 0 only. `fractions`:
+        the directions' `latlong_fractions`, if already computed."""
+        idx, wts = self._taps(latlong_fractions(dirs) if fractions is None else fractions, level)
+        # Channel by channel, a 1-D take of every tap and the weighted sum: 5x faster than
+        # gathering the (T, ..., C) rows of `flat` at once.
+        return np.stack([(np.take(ch, idx) * wts).sum(axis=0) for ch in self._channels], axis=-1)
+
+    @functools.cached_property
+    def _channels(self) -> np.ndarray:
+        """(C, len(flat)) float32: `flat` channel-major, for `lookup`'s gathers."""
+        return np.ascontiguousarray(self.flat.T)
 
     def tap_matrix(self, dirs: np.ndarray, level: np.ndarray | None, weight: np.ndarray):
         """Sparse (N, len(flat)) matrix T with sum_k weight[n, k] lookup(dirs[n, k]) = T[n] @ flat,
         for dirs (N, K, 3): the same taps as `lookup`."""
         from scipy.sparse import csr_matrix
 
-        idx, wts = self._taps(dirs, level)
+        idx, wts = self._taps(latlong_fractions(dirs), level)
         n = dirs.shape[0]
         # Every row holds the same number of taps: build the CSR arrays directly (taps of one
         # pixel repeated, unsorted, which sparse products and toarray sum), 4x faster than
@@ -202,12 +227,10 @@ class MapPyramid:
         return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                           shape=(len(self.flat), len(r)))
 
-    def _taps(self, dirs: np.ndarray, level: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def _taps(self, fractions: tuple[np.ndarray, np.ndarray],
+              level: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Indices into `flat` and weights, (T, ...) each: 4 bilinear taps on one level, or 8 on two."""
-        # float32 angles: 1e-7 rad, far below any level's pixel, and half the time of float64.
-        d32 = dirs.astype(np.float32)
-        theta = np.arccos(np.clip(d32[..., 2], -1.0, 1.0)) * np.float32(1.0 / math.pi)
-        phi = np.arctan2(d32[..., 1], d32[..., 0]) * np.float32(1.0 / (2 * math.pi))
+        theta, phi = fractions
         if level is None:
             return self._bilinear(theta, phi, np.zeros(theta.shape, np.int64))
         lo = np.minimum(level.astype(np.int64), len(self.heights) - 1)
@@ -452,15 +475,17 @@ def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: For
                     footprint: bool = False) -> tuple[np.ndarray, ...]:
     """Lobe-node incident directions and weights without Fresnel.
 
-    Returns wi (N, K, 3), cos_dh = wo.h (N, K), weight (N, K) = w_k G1(n.wi) G1(n.wo) (wo.h)/(n.wo n.h),
-    zero where wi is below the horizon; with `footprint`, also the solid angle (N, K) of
-    incident directions each node's cell covers (module docstring).
+    Returns wi (N, K, 3) float32 (it only feeds lookups, see `latlong_fractions`), cos_dh =
+    wo.h (N, K), weight (N, K) = w_k G1(n.wi) G1(n.wo) (wo.h)/(n.wo n.h), zero where wi is
+    below the horizon; with `footprint`, also the solid angle (N, K) of incident directions
+    each node's cell covers (module docstring).
     """
     tq, phi, w = lobe_nodes(conf)
     t, b = basis.tangent_frames(normals)
     cos_o = np.sum(normals * wo, axis=-1)
     # wo in the tangent frame, projected on each node's azimuth: a = wo.(cos phi t + sin phi b).
-    a = np.einsum("nc,nc->n", wo, t)[:, None] * np.cos(phi)[None] + np.einsum("nc,nc->n", wo, b)[:, None] * np.sin(phi)[None]
+    cphi, sphi = np.cos(phi)[None], np.sin(phi)[None]
+    a = np.einsum("nc,nc->n", wo, t)[:, None] * cphi + np.einsum("nc,nc->n", wo, b)[:, None] * sphi
     c = np.maximum(cos_o, 1e-6)[:, None]
     # n.wi = 2 (wo.h)(n.h) - n.wo > 0  <=>  tan(theta_h) < (a + sqrt(a^2 + c^2)) / c (which also
     # keeps wo.h > 0): the visible part of the lobe along each azimuth, integrated exactly in
@@ -472,11 +497,16 @@ def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: For
     tan_h = alpha * np.sqrt(u)
     cos_h = 1.0 / np.sqrt(1.0 + tan_h * tan_h)
     sin_h = tan_h * cos_h
-    h = ((sin_h * np.cos(phi)[None])[..., None] * t[:, None, :] + (sin_h * np.sin(phi)[None])[..., None] * b[:, None, :]
-         + cos_h[..., None] * normals[:, None, :])
-    cos_dh = np.einsum("nkc,nc->nk", h, wo)
-    wi = 2.0 * cos_dh[..., None] * h - wo[:, None, :]
-    cos_i = np.einsum("nkc,nc->nk", wi, normals)
+    # In the frame (t, b, n): h = (sin_h cos phi, sin_h sin phi, cos_h), so wo.h = sin_h a + cos_h n.wo,
+    # and wi = 2 (wo.h) h - wo has n.wi = 2 (wo.h) cos_h - n.wo.
+    cos_dh = sin_h * a + cos_h * cos_o[:, None]
+    two = 2.0 * cos_dh
+    cos_i = two * cos_h - cos_o[:, None]
+    ht, hb = (two * sin_h * cphi).astype(np.float32), (two * sin_h * sphi).astype(np.float32)
+    hn = (two * cos_h).astype(np.float32)
+    f32 = [x.astype(np.float32) for x in (t, b, normals, wo)]
+    wi = np.stack([ht * f32[0][:, None, i] + hb * f32[1][:, None, i] + hn * f32[2][:, None, i] - f32[3][:, None, i]
+                   for i in range(3)], axis=-1)
     g = basis.smith_g1_beckmann(cos_i, alpha) * basis.smith_g1_beckmann(cos_o, alpha)[:, None]
     wk = w[None, :] * xi_max
     weight = np.where((cos_i > 0) & (cos_dh > 0) & (cos_o[:, None] > 0), wk * g * cos_dh / (c * cos_h), 0.0)
@@ -490,40 +520,64 @@ def lobe_directions(normals: np.ndarray, wo: np.ndarray, alpha: float, conf: For
 def specular_terms(env: Environment, normals: np.ndarray, wo: np.ndarray, alpha: float,
                    conf: ForwardConf = ForwardConf(), vis: Visibility | None = None,
                    rows: np.ndarray | None = None, chunk: int = 16384) -> SpecularTerms:
-    """SpecularTerms for samples (normals, wo: (N, 3)) under `env`, in chunks of `chunk` samples."""
+    """SpecularTerms for samples (normals, wo: (N, 3)) under `env`, in chunks of at most
+    `chunk` samples, spread over `conf.threads` threads."""
     normals = np.asarray(normals, dtype=np.float64)
     wo = np.asarray(wo, dtype=np.float64)
     n = len(normals)
     rows = np.arange(n) if rows is None else rows
     parts = np.empty((fresnel_basis().phi.shape[0], n, 3))
-    pixels = conf.lobe_footprint_pixels
-    for s in range(0, n, chunk):
-        sl = slice(s, min(n, s + chunk))
-        nn, vv, rr = normals[sl], wo[sl], rows[sl]
-        wi, cos_dh, weight, cell = lobe_directions(nn, vv, alpha, conf, footprint=True)
-        if vis is not None:
-            weight = weight * vis.visible(rr[:, None], vis.nearest(wi), nn[:, None, :])
-        level = None if pixels is None else env.pyramid.level_for(cell, pixels)
-        radiance = env.pyramid.lookup(wi, level)
-        acc = _accumulate(cos_dh, weight, radiance)
-        if len(env.light_dirs):
-            lw = env.light_dirs
-            cos_i = nn @ lw.T  # (n, P)
-            h = lw[None, :, :] + vv[:, None, :]
-            h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
-            cos_h = np.einsum("npc,nc->np", h, nn)
-            cos_dhl = np.einsum("npc,pc->np", h, lw)
-            cos_o = np.sum(nn * vv, axis=-1)
-            # f_s cos_i without Fresnel: D G / (4 n.wo), times the light's power below.
-            wl = (basis.beckmann_d(cos_h, alpha) * basis.smith_g1_beckmann(cos_i, alpha)
-                  * basis.smith_g1_beckmann(cos_o, alpha)[:, None] / (4.0 * np.maximum(cos_o, 1e-6)[:, None]))
-            wl = np.where((cos_i > 0) & (cos_o[:, None] > 0), wl, 0.0)
-            if vis is not None:
-                wl = wl * vis.visible(rr[:, None], vis.nearest(lw)[None, :], nn[:, None, :])
-            phi = fresnel_basis().phi_at(cos_dhl) * wl[None]
-            acc += phi @ env.light_power
-        parts[:, sl] = acc
+
+    def one(sl: slice) -> None:
+        parts[:, sl] = _specular_chunk(env, normals[sl], wo[sl], rows[sl], alpha, conf, vis)
+
+    threads = max(1, conf.threads)
+    size = min(chunk, max(_MIN_THREAD_CHUNK, -(-n // threads)))
+    slices = [slice(s, min(n, s + size)) for s in range(0, n, size)]
+    if threads > 1 and len(slices) > 1:
+        # numpy releases the GIL in its loops: the chunks run side by side on the cores.
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(threads, len(slices))) as pool:
+            list(pool.map(one, slices))
+    else:
+        for sl in slices:
+            one(sl)
     return SpecularTerms(alpha, parts)
+
+
+_MIN_THREAD_CHUNK = 1024
+"""Samples below which a chunk is not split further across threads (thread overhead)."""
+
+
+def _specular_chunk(env: Environment, nn: np.ndarray, vv: np.ndarray, rr: np.ndarray, alpha: float,
+                    conf: ForwardConf, vis: Visibility | None) -> np.ndarray:
+    """(R, n, 3) SpecularTerms.parts of one chunk of samples (normals nn, views vv, sample rows rr)."""
+    wi, cos_dh, weight, cell = lobe_directions(nn, vv, alpha, conf, footprint=True)
+    frac = latlong_fractions(wi)
+    if vis is not None:
+        weight = weight * vis.visible(rr[:, None], vis.nearest(wi, frac), nn[:, None, :])
+    pixels = conf.lobe_footprint_pixels
+    level = None if pixels is None else env.pyramid.level_for(cell, pixels)
+    radiance = env.pyramid.lookup(wi, level, frac)
+    acc = _accumulate(cos_dh, weight, radiance)
+    if len(env.light_dirs):
+        lw = env.light_dirs
+        cos_i = nn @ lw.T  # (n, P)
+        h = lw[None, :, :] + vv[:, None, :]
+        h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+        cos_h = np.einsum("npc,nc->np", h, nn)
+        cos_dhl = np.einsum("npc,pc->np", h, lw)
+        cos_o = np.sum(nn * vv, axis=-1)
+        # f_s cos_i without Fresnel: D G / (4 n.wo), times the light's power below.
+        wl = (basis.beckmann_d(cos_h, alpha) * basis.smith_g1_beckmann(cos_i, alpha)
+              * basis.smith_g1_beckmann(cos_o, alpha)[:, None] / (4.0 * np.maximum(cos_o, 1e-6)[:, None]))
+        wl = np.where((cos_i > 0) & (cos_o[:, None] > 0), wl, 0.0)
+        if vis is not None:
+            wl = wl * vis.visible(rr[:, None], vis.nearest(lw)[None, :], nn[:, None, :])
+        phi = fresnel_basis().phi_at(cos_dhl) * wl[None]
+        acc += phi @ env.light_power
+    return acc
 
 
 def render(env: Environment, normals: np.ndarray, wo: np.ndarray, kd: np.ndarray, ks: np.ndarray,
