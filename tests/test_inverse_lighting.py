@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf
-from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, pole_merge, profile_factorize
+from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, pole_merge, profile_factorize, tikhonov_ratio
 from pipeline.inverse.forward import ForwardConf
 from pipeline.inverse.lighting_fit import LightingFitConf, fit_lighting
 from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
@@ -114,16 +114,54 @@ def test_factorization_recovers_up_to_channel_scale(sunset_factorization):
     assert min(p["roughness"] for p in profile) < best["roughness"] < max(p["roughness"] for p in profile)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the roughness profile misses issue 7's 5 % on synthetic samples: -7.1 % here; over seeds 2-7 on "
-    "this sunset -9.5 to +6.9 %, and -18 to -10 % under studio (measured 2026-12-18). Under studio the 16-row "
-    "basis cannot hold the area lights (reduced chi^2 4.6 at the best roughness); here it fits (1.03) and "
-    "the profile's RSS is flat within 7 chi^2 units over roughness 0.27-0.29, with the truth 7.6 above the "
-    "minimum: not traced further. A bilinear basis did no better (studio -21 to -15 %). glossy_unknown "
-    "(Mitsuba) gives 0.9 %. Earlier versions met 5 % at this seed (-4.4 %) by chance of where the search stopped"))
 def test_factorization_roughness_within_target(sunset_factorization):
+    # Measured +2.5 % at this seed. Over seeds 2-13 of this scene the profile's roughness
+    # errors have mean -1.1 % (standard error 1.3 %: no bias seen) and SD 4.6 %, the noise
+    # of 3000 samples at 1 % (2026-12-18, after the profile became a smooth function of
+    # roughness; before, its jitter gave -9.5 to +6.9 % over seeds 2-7 and -7.1 % here).
+    # Under studio, whose area lights the 16-row basis cannot hold (reduced chi^2 4.6), it
+    # is -18 to -10 % over seeds 2-7: there the stage reports the lobe as below 1.5 basis
+    # pixels, i.e. roughness not determined.
     mat, fac, _, _, _ = sunset_factorization
     assert abs(fac.brdf.roughness / mat.roughness - 1) < TOL["roughness_unknown"]
+
+
+def test_tikhonov_ratio_finds_the_scanned_minimum():
+    # Newton in log rho from a coarse grid, and from a far start, against a dense scan of
+    # the ridge objective with explicit solves.
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(300, 20))
+    sp = rng.normal(size=(300, 20)) * 0.5 + 0.3 * d
+    b = d @ rng.random(20) + 0.6 * (sp @ rng.random(20)) + rng.normal(0, 0.05, 300)
+    a, s, c = d.T @ d, d.T @ sp + sp.T @ d, sp.T @ sp
+    r_a, r_c, btb, lam = d.T @ b, sp.T @ b, float(b @ b), 1e-2
+
+    def f(u):
+        rho = np.exp(u)
+        r = r_a + rho * r_c
+        return btb - r @ np.linalg.solve(a + rho * s + rho * rho * c + lam * np.eye(20), r)
+
+    scan = np.linspace(-6.0, 1.0, 1401)
+    best = scan[np.argmin([f(u) for u in scan])]
+    for start in (None, -5.5, 0.9):
+        u = tikhonov_ratio(a, s, c, r_a, r_c, btb, lam, start)
+        assert abs(u - best) <= 0.005 and f(u) <= f(best) + 1e-9 * btb, (start, u, best)
+
+
+def test_profile_is_smooth_in_roughness():
+    """The profile's GCV must be a smooth function of roughness: its ratios ks/kd are
+    solved to 1e-6 (GCV moves to first order in their error) at a ridge that does not
+    depend on the order of evaluation, and its ridge is located continuously. With the
+    ratios to 10 % at the previous roughness's ridge, and the ridge on a 2.4x grid, its
+    second differences on this grid reached 2.7e-3 of the score (measured), which over
+    these +-7 % of roughness is as much as the profile rises (the minimum jittered by
+    several per cent); now up to 5e-4 (measured; what is left is the lobe's bilinear lookups)."""
+    m = downsample_latlong(load_envmap(str(LIGHTING / "sunset.exr")), 32, 64)
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.3, ior=1.6)
+    s, _ = synthetic_samples(m, mat, SyntheticScene(n_samples=1500, map_height=32, noise=0.01, seed=5))
+    _, profile = profile_factorize(s, bconf=BrdfFitConf(roughness_min=0.28, roughness_max=0.32, roughness_grid=9))
+    gcv = np.array([p["gcv"] for p in profile[:9]])
+    assert np.max(np.abs(np.diff(gcv, 2))) < 1e-3 * gcv.mean(), np.diff(gcv, 2) / gcv.mean()
 
 
 def test_diffuse_fit_with_higher_even_orders_is_unbiased_under_a_sun():

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from .basis import latlong_directions, latlong_solid_angles, sh_eval
 from .brdf_fit import BrdfFit, BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
@@ -170,12 +171,70 @@ def _gcv_ridge_full(g: np.ndarray, r: np.ndarray, btb: float, n: int,
     ev, vec = np.linalg.eigh(g)
     ev = np.maximum(ev, 0.0)
     z2 = (vec.T @ r) ** 2
-    lams = max(ev[-1], 1e-300) * np.logspace(-9, 0, lambdas)[:, None]
-    rss = btb - 2 * np.sum(z2 / (ev + lams), axis=1) + np.sum(ev * z2 / (ev + lams) ** 2, axis=1)
-    dof = np.sum(ev / (ev + lams), axis=1)
-    score = np.maximum(rss, 0.0) / (n - dof) ** 2
+    top = max(ev[-1], 1e-300)
+
+    def at(log_lams: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lams = top * np.power(10.0, log_lams)[:, None]
+        rss = btb - 2 * np.sum(z2 / (ev + lams), axis=1) + np.sum(ev * z2 / (ev + lams) ** 2, axis=1)
+        dof = np.sum(ev / (ev + lams), axis=1)
+        return np.maximum(rss, 0.0) / (n - dof) ** 2, np.maximum(rss, 0.0), dof
+
+    grid = np.linspace(-9.0, 0.0, lambdas)
+    score, _, _ = at(grid)
     i = int(np.argmin(score))
-    return float(score[i]), float(lams[i, 0]), float(max(rss[i], 0.0)), float(dof[i])
+    # The grid's best lambda, then the minimum between its neighbours (golden section on
+    # log lambda, every step O(P) on the spectrum): the score is then a smooth function of
+    # the Gram matrix, where the grid's step (2.4x) made it jump as the roughness moved.
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    x = minimize_scalar(lambda v: float(at(np.array([v]))[0][0]), bounds=(a, b), method="bounded",
+                        options={"xatol": 1e-4}).x
+    sc, rs, df = at(np.array([x, grid[i]]))
+    j = 0 if sc[0] <= sc[1] else 1
+    return float(sc[j]), float(top * 10.0 ** (x if j == 0 else grid[i])), float(rs[j]), float(df[j])
+
+
+def tikhonov_ratio(a: np.ndarray, s: np.ndarray, c: np.ndarray, r_a: np.ndarray, r_c: np.ndarray, btb: float,
+                   lam: float, u0: float | None, bounds: tuple[float, float] = (-6.0, 1.0),
+                   tol: float = 1e-6, max_iter: int = 40) -> float:
+    """u = log rho in `bounds` minimizing the ridge objective f(rho) = b^T W b - r^T M^-1 r with
+    M = a + rho s + rho^2 c + lam I and r = r_a + rho r_c (the profile's design [D, rho S]
+    collapsed to D + rho S: a = D^T W D, s = D^T W S + S^T W D, c = S^T W S).
+
+    Newton steps in u with exact derivatives, one Cholesky factor each: with x = M^-1 r and
+    q = r_c - M' x, M' = s + 2 rho c, f' = x^T M' x - 2 r_c^T x and f'' = 2 x^T c x - 2 q^T M^-1 q
+    (in rho). Started at u0, or (None) at the best of a coarse grid; a step where f is not
+    convex goes half a unit downhill instead; converged when a step is below `tol`."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    eye = lam * np.eye(len(a))
+
+    def state(u: float):
+        rho = math.exp(u)
+        m = a + rho * s + rho * rho * c + eye
+        r = r_a + rho * r_c
+        factor = cho_factor(m, lower=True, check_finite=False)
+        x = cho_solve(factor, r, check_finite=False)
+        return rho, factor, x, btb - float(r @ x)
+
+    lo, hi = bounds
+    if u0 is None:
+        grid = np.linspace(lo, hi, 8)
+        u0 = float(grid[int(np.argmin([state(float(u))[3] for u in grid]))])
+    u = float(np.clip(u0, lo, hi))
+    for _ in range(max_iter):
+        rho, factor, x, _ = state(u)
+        mp_x = s @ x + 2 * rho * (c @ x)
+        q = r_c - mp_x
+        d1 = float(x @ mp_x - 2 * r_c @ x)
+        d2 = float(2 * x @ (c @ x) - 2 * q @ cho_solve(factor, q, check_finite=False))
+        g_u, h_u = rho * d1, rho * rho * d2 + rho * d1  # d/du and d2/du2 of f(e^u)
+        step = -g_u / h_u if h_u > 0 else -0.5 * math.copysign(1.0, g_u)
+        step = float(np.clip(step, -1.0, 1.0))
+        new = float(np.clip(u + step, lo, hi))
+        if abs(new - u) < tol:
+            return new
+        u = new
+    return u
 
 
 def fit_at_roughness(problem: BrdfProblem, roughness: float, bconf: BrdfFitConf) -> BrdfFit:
@@ -229,9 +288,6 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     BRDF fit under that map refines kd, ks, alpha and ior. Returns the factorization
     and the profile (roughness, GCV) for the record.
     """
-    from scipy.linalg import cho_factor, cho_solve
-    from scipy.optimize import minimize_scalar
-
     from .lighting_fit import _diffuse_design, _specular_design
 
     h = conf.lighting.height
@@ -251,8 +307,10 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     r_d = [dd_s.T @ (w[:, c] * samples.radiance[:, c]) for c in range(3)]
     btb = [float(np.sum(w[:, c] * samples.radiance[:, c] ** 2)) for c in range(3)]
     profile: list[ProfilePoint] = []
-    # Start each channel's ridge at the diffuse-only GCV choice; every alpha then updates it.
-    lam_prev = [_gcv_ridge(g_dd[c], r_d[c], btb[c], n, conf.lighting.lambdas)[1] for c in range(3)]
+    # Every alpha's ratios are solved at each channel's diffuse-only GCV ridge (the same for all
+    # alphas, so the profile is a function of alpha alone), each from the last alpha's ratio.
+    lam_d = [_gcv_ridge(g_dd[c], r_d[c], btb[c], n, conf.lighting.lambdas)[1] for c in range(3)]
+    u_prev = [None, None, None]
 
     def at_alpha(log_alpha: float) -> float:
         alpha = math.exp(log_alpha)
@@ -271,25 +329,15 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
             g_ss = (ss32.T @ sw).astype(np.float64)
             r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
 
-            lam_c = lam_prev[c]
-
-            def penalized(log_rho: float) -> float:
-                # Tikhonov objective at the current ridge: b^T W b - r^T (G + lam I)^-1 r.
-                rho = math.exp(log_rho)
-                g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
-                r = r_d[c] + rho * r_s
-                factor = cho_factor(g + lam_c * np.eye(len(g)), lower=True, check_finite=False)
-                return btb[c] - float(r @ cho_solve(factor, r, check_finite=False))
-
-            # rho only orders the roughness profile; the final BRDF fit refines ks, so 10 % will do.
-            res = minimize_scalar(penalized, bounds=(-6.0, 1.0), method="bounded", options={"xatol": 0.1})
-            rho = math.exp(res.x)
+            # rho at the diffuse-only ridge, solved to 1e-6 (GCV at rho moves to first order in
+            # rho's error: at 1 % it jittered the profile by as much as +-2 % of roughness moves it).
+            u_prev[c] = tikhonov_ratio(g_dd[c], g_ds + g_ds.T, g_ss, r_d[c], r_s, btb[c], lam_d[c], u_prev[c])
+            rho = math.exp(u_prev[c])
             g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
             gcv, lam, rss_c, dof_c = _gcv_ridge_full(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)
             ratios[c], lams[c] = rho, lam
             rss_total += rss_c
             dof_total += dof_c
-            lam_prev[c] = lam
             total += gcv * btb[c]  # GCV is per channel scale; weight channels by their energy
         profile.append(ProfilePoint(alpha, ratios, total, lams, rss_total, dof_total))
         return total
