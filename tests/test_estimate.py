@@ -138,24 +138,34 @@ def test_missing_samples_is_a_capture_error(tmp_path):
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
-def test_fixture_few_views_from_truth_poses_meets_targets(tmp_path):
-    """Regression on a committed fixture (3 photos, about 20 s): the whole run from the truth poses, scored by pipeline.score against fixtures/truth/few_views.json with
-    its ACCURACY_TARGETS (measured: kd 0.03 %, ks 1.1 %, roughness 0.4 %, ior 0.5 %)."""
+@pytest.mark.parametrize("name", ["few_views", "glossy_unknown"])
+def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
+    """Regression on committed Mitsuba fixtures, the whole run from the truth poses (about
+    20 s each), scored by pipeline.score against fixtures/truth/NAME.json with its
+    ACCURACY_TARGETS. few_views: 3 photos, known lighting (measured: kd 0.03 %, ks 1.1 %,
+    roughness 0.4 %, ior 0.5 %). glossy_unknown: unknown lighting, scored after the best
+    per-channel scale (measured: kd 0.29 %, roughness 0.84 %, order <= 2 lighting 0.38 %;
+    its roughness is flagged, the lobe being under 1.5 lighting-basis pixels)."""
     from pipeline import score as scoring
 
     from fixtures.posed import posed_copy
 
-    cap = posed_copy(FIXTURES / "captures" / "few_views", tmp_path / "cap", truth=FIXTURES / "truth" / "few_views.json")
+    truth = FIXTURES / "truth" / f"{name}.json"
+    cap = posed_copy(FIXTURES / "captures" / name, tmp_path / "cap", truth=truth)
     out = tmp_path / "out"
     # `run` with [poses] path: pose is skipped, register takes the given cameras.
     done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out)],
                           cwd=FIXTURES.parent, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
-    scores = scoring.score(out, FIXTURES / "truth" / "few_views.json")
-    targets = {k: v for k, v in scoring.targets_for(scores).items() if k.endswith("_rel_pct")}
+    scores = scoring.score(out, truth)
+    targets = {k: v for k, v in scoring.targets_for(scores).items() if k.endswith("_rel_pct") or "lighting" in k}
     assert scoring.failures(scores, targets) == []
     m = json.loads((out / "material.json").read_text())
-    assert all(np.isfinite(m["kd"])) and m["identifiable"]["kd"] and m["identifiable"]["roughness"]
+    assert all(np.isfinite(m["kd"])) and m["identifiable"]["kd"]
+    if name == "few_views":
+        assert m["identifiable"]["roughness"] and m["scale_known"]
+    else:
+        assert not m["scale_known"] and "lighting_rel_l2" in targets, targets
 
 
 def test_texture_under_unknown_lighting_is_flagged(tmp_path):
