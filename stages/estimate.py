@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipeline.capture import Capture, load_capture
 from pipeline.errors import CaptureError
@@ -789,6 +790,14 @@ def _map_visibility(path: Path, m, idx: np.ndarray, env, tables: dict) -> tuple:
 
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
     """Estimate material and lighting from OUT/gather/samples.npz into OUT (see module docstring)."""
+    # The stage's parallelism is its own threads (the lobe's sample chunks, the profile's
+    # channels, the views): OpenBLAS threading on its few-hundred-wide matrices as well
+    # oversubscribes the two cores (glossy_unknown's stage 11.6 -> 8.7 s without it).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run(conf, capture, out_dir, force)
+
+
+def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResult:
     out_dir = Path(out_dir)
     samples_path = out_dir / "gather" / "samples.npz"
     image, light_path = _known_lighting(capture, out_dir)

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize_scalar
+from threadpoolctl import threadpool_limits
 
 from .basis import latlong_directions, latlong_solid_angles, sh_eval
 from .brdf_fit import BrdfFit, BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
@@ -249,6 +251,24 @@ def fit_at_roughness(problem: BrdfProblem, roughness: float, bconf: BrdfFitConf)
     return BrdfFit("lambert+beckmann", kd, ks, roughness, mu, rss, robust, bconf.irls_iterations + 1, [])
 
 
+def _profile_minimum(cached, grid: np.ndarray):
+    """The profile's minimum over log roughness: the grid, then Brent from its bracket."""
+    vals = [cached(float(x)) for x in grid]
+    i = int(np.argmin(vals))
+    if 0 < i < len(grid) - 1:
+        # Brent's method from the grid's own bracket (its three values are cached): the
+        # first steps are parabolic through points already known, where the bounded
+        # search on the bracket's interval started over with golden-section points
+        # (10 evaluations after the grid's 7 on glossy_unknown; each is one design and
+        # three Gram blocks). The same tolerance, 0.02 in log roughness (2 %).
+        res = minimize_scalar(cached, bracket=(float(grid[i - 1]), float(grid[i]), float(grid[i + 1])),
+                              method="brent", options={"xtol": 0.02 / max(abs(float(grid[i])), 1.0)})
+    else:
+        res = minimize_scalar(cached, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
+                              method="bounded", options={"xatol": 0.02})
+    return res
+
+
 def pole_merge(height: int):
     """Sparse (2 h^2, P) 0/1 map from a lat-long basis of `height` rows (2 h columns) to
     one whose pixels near the poles are merged along their row: k neighbours into one,
@@ -318,27 +338,30 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
         if merge is not None:
             ss = ss @ merge
         ss = ss.toarray() / scale
-        total, ratios, lams = 0.0, np.zeros(3), np.zeros(3)
-        rss_total = dof_total = 0.0
         # The Gram blocks in float32 (BLAS twice as fast; 1e-7 relative, far below the ridge):
         # glossy_unknown's profile unchanged to 5 digits of GCV, 1.6 s of 15 saved.
         ss32 = ss.astype(np.float32)
-        for c in range(3):
+
+        def channel(c: int) -> tuple[float, float, float, float, float]:
             sw = ss32 * w32[:, c:c + 1]
             g_ds = (dd32.T @ sw).astype(np.float64)
             g_ss = (ss32.T @ sw).astype(np.float64)
             r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
-
             # rho at the diffuse-only ridge, solved to 1e-6 (GCV at rho moves to first order in
             # rho's error: at 1 % it jittered the profile by as much as +-2 % of roughness moves it).
             u_prev[c] = tikhonov_ratio(g_dd[c], g_ds + g_ds.T, g_ss, r_d[c], r_s, btb[c], lam_d[c], u_prev[c])
             rho = math.exp(u_prev[c])
             g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
-            gcv, lam, rss_c, dof_c = _gcv_ridge_full(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)
-            ratios[c], lams[c] = rho, lam
-            rss_total += rss_c
-            dof_total += dof_c
-            total += gcv * btb[c]  # GCV is per channel scale; weight channels by their energy
+            return (rho,) + _gcv_ridge_full(g, r_d[c] + rho * r_s, btb[c], n, conf.lighting.lambdas)
+
+        # The channels are independent, and BLAS and LAPACK release the GIL: two at a time.
+        with ThreadPoolExecutor(max(1, fconf.threads)) as pool:
+            per = list(pool.map(channel, range(3)))
+        ratios = np.array([p[0] for p in per])
+        lams = np.array([p[2] for p in per])
+        rss_total = sum(p[3] for p in per)
+        dof_total = sum(p[4] for p in per)
+        total = sum(p[1] * btb[c] for c, p in enumerate(per))  # GCV is per channel scale; weight by energy
         profile.append(ProfilePoint(alpha, ratios, total, lams, rss_total, dof_total))
         return total
 
@@ -351,19 +374,11 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
             seen[log_alpha] = at_alpha(log_alpha)
         return seen[log_alpha]
 
-    vals = [cached(float(x)) for x in grid]
-    i = int(np.argmin(vals))
-    if 0 < i < len(grid) - 1:
-        # Brent's method from the grid's own bracket (its three values are cached): the
-        # first steps are parabolic through points already known, where the bounded
-        # search on the bracket's interval started over with golden-section points
-        # (10 evaluations after the grid's 7 on glossy_unknown; each is one design and
-        # three Gram blocks). The same tolerance, 0.02 in log roughness (2 %).
-        res = minimize_scalar(cached, bracket=(float(grid[i - 1]), float(grid[i]), float(grid[i + 1])),
-                              method="brent", options={"xtol": 0.02 / max(abs(float(grid[i])), 1.0)})
-    else:
-        res = minimize_scalar(cached, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
-                              method="bounded", options={"xatol": 0.02})
+    # The profile's parallelism is its channel threads: OpenBLAS's own threads on these
+    # 392-wide matrices oversubscribe the cores (glossy_unknown's profile: 9.6 s with them,
+    # 7.4 s without, 6.5 s with the channels two at a time).
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = _profile_minimum(cached, grid)
     best = min(profile, key=lambda p: p.gcv)
     # The lighting shape at the best roughness, with non-negativity, in the lighting fit's terms.
     kd_unit = np.ones((n, 3))
