@@ -58,11 +58,12 @@ def _pareto(rows: list[dict]) -> None:
                               and (o["seconds"] < r["seconds"] or o["worst_%"] < r["worst_%"]) for o in rows)
 
 
-def stage_timing(n: int, glossy: bool) -> dict:
-    """Wall time of stages.estimate.run on n synthetic samples under known lighting, model
-    lambert+beckmann: a glossy sphere (MAT, rendered by the forward model: timing only), or
-    a diffuse one, the worst case of the roughness search (ks -> 0 leaves it flat); with Gaussian
-    noise of the variances it declares."""
+def stage_timing(n: int, glossy: bool, known: bool = True) -> dict:
+    """Wall time of stages.estimate.run on n synthetic samples under known lighting (or,
+    `known` False, unknown: the roughness profile), model lambert+beckmann: a glossy sphere
+    (MAT, rendered by the forward model: timing only), or a diffuse one, the worst case of
+    the roughness search (ks -> 0 leaves it flat); with Gaussian noise of the variances it
+    declares."""
     from pipeline.capture import load_capture
     from pipeline.files import write_exr
     from stages import estimate
@@ -84,8 +85,8 @@ def stage_timing(n: int, glossy: bool) -> dict:
         (data / "object.ply").write_text("ply\n")
         (data / "photos" / "a.dng").write_bytes(b"raw")
         write_exr(data / "env.exr", np.ascontiguousarray(env_map, dtype=np.float32))
-        (data / "capture.toml").write_text('[lighting]\nenvmap = "env.exr"\n[material]\nmodel = "lambert+beckmann"\n'
-                                           'textured = "false"\n')
+        (data / "capture.toml").write_text(('[lighting]\nenvmap = "env.exr"\n' if known else '')
+                                           + '[material]\nmodel = "lambert+beckmann"\ntextured = "false"\n')
         (out / "gather").mkdir(parents=True)
         # Noise as the variances say (shot noise, a few % at these levels): noise-free radiance would
         # make every lobe misfit significant and no search resolved.
@@ -98,7 +99,8 @@ def stage_timing(n: int, glossy: bool) -> dict:
         t0, c0 = time.perf_counter(), time.process_time()
         estimate.run(estimate.Conf(render=False), load_capture(data), out, force=True)
         # The machine is shared: CPU time (this process, all threads) beside the wall time.
-        return {"config": f"stage, {n} samples, {'glossy' if glossy else 'diffuse (worst case)'}",
+        return {"config": f"stage, {n} samples, {'glossy' if glossy else 'diffuse (worst case)'}, "
+                          f"{'known' if known else 'unknown'} lighting",
                 "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
@@ -203,6 +205,6 @@ def run(quick: bool = False) -> list[dict]:
                        and height == truth_h and pixels == default.lobe_footprint_pixels}
                 rows.append(row)
     _pareto(rows)
-    for glossy in (True, False):
-        rows.append(stage_timing(200_000 if quick else 2_000_000, glossy))
+    for glossy, known in ((True, True), (False, True), (True, False)):
+        rows.append(stage_timing(200_000 if quick else 2_000_000, glossy, known))
     return rows + forward_rows(quick) + fixture_rows(quick)
