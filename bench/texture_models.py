@@ -86,7 +86,7 @@ def run(quick: bool = False) -> list[dict]:
         for stage in (linearize, pose, register, gather):
             stage.run(stage.Conf(), capture, out)
         image, _ = estimate._known_lighting(capture, out)
-        samples, _ = load_samples(out / "gather" / "samples.npz")
+        samples, photo_names = load_samples(out / "gather" / "samples.npz")
         sub = samples.subset(stratified_subset(samples, conf.max_fit_samples, conf.seed))
         env = forward.Environment.from_latlong(estimate._fit_height(image, conf.map_height), conf.forward)
         if sub.vis is not None:
@@ -94,10 +94,13 @@ def run(quick: bool = False) -> list[dict]:
         key, problem, fit, unc, _ = estimate._known_lighting_fit(conf, capture, env, sub, [])
         if not key[1]:
             raise RuntimeError("fixtures/textured: the homogeneous model was chosen, no texture pass to measure")
-        tex = samples.subset(texture.per_texel_subset(texture.texel_index(samples.uv, conf.texture_size),
-                                                      conf.texture_samples_per_texel, conf.seed))
+        tex_idx = texture.per_texel_subset(texture.texel_index(samples.uv, conf.texture_size),
+                                           conf.texture_samples_per_texel, conf.seed)
+        tex = samples.subset(tex_idx)
         tex_problem = BrdfProblem(env, tex, np.zeros(len(tex), int), 1, conf.forward, problem.noise)
         lobe, _ = texture.specular_removed(tex_problem, fit)
+        jac_all = estimate.pixel_jacobians(out / "gather" / "maps", photo_names, samples)
+        jacobian = None if jac_all is None else jac_all[tex_idx]  # the pass's pixel footprints
         rng = np.random.default_rng(0)
         noise = rng.normal(size=tex.radiance.shape) * np.sqrt(tex.variance)
         cases = [("fixture", None)] + [(f"shift {du},{dv}", (du, dv)) for du, dv in (SHIFTS[1:2] if quick else SHIFTS)]
@@ -115,7 +118,8 @@ def run(quick: bool = False) -> list[dict]:
             for label, (models, sizes) in runs:
                 c = dataclasses.replace(conf, texture_models=models, texture_sizes=sizes)
                 t0 = time.perf_counter()
-                f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc)
+                f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc,
+                                                                       jacobian)
                 seconds = time.perf_counter() - t0
                 kd_image, filled = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se,
                                                          c.max_rel_se)

@@ -113,6 +113,12 @@ class Conf:
     fixtures/textured itself, whose patch edges all lie on texel borders, held-out photos keep
     the box (32 x 32 box 7.71e6 vs affine 7.83e6; 1.32 vs 1.89 %): the affine's slopes follow
     the blur across those borders, which the box's robust weights reject (bench texture_models)."""
+    texture_footprint: bool = True
+    """The texture pass averages each sample's texel regressors over its pixel's footprint on
+    the surface (texture.texel_matrix, d uv / d pixel from gather's uv maps), so that pixels
+    across a texel border see both albedos; False: at the pixel centre's uv alone. On
+    fixtures/textured (truth poses) the median per-texel kd error 1.33 -> 0.92 % (32 x 32 box
+    either way; held-out RSS 32 box 7.61e6, affine 8.56e6, 64 box 9.60e6)."""
     min_texel_samples: int = 3
     """Texels with fewer samples take the mean albedo."""
     texture_samples_per_texel: int = 64
@@ -448,7 +454,29 @@ def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float)
     return dkd, dks
 
 
-def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: BrdfProblem, fit, unc):
+def pixel_jacobians(maps_dir: Path, names: list[str], samples) -> np.ndarray | None:
+    """(N, 2, 2) d uv / d (column, row) at every sample's pixel, from its view's uv map in
+    gather's maps (texture.uv_jacobian); None without pixels or maps (the texels are then
+    looked up at the samples' uvs alone)."""
+    if samples.pixel is None:
+        return None
+    jac = np.zeros((len(samples), 2, 2))
+    for p, name in enumerate(names):
+        sel = np.flatnonzero(samples.photo == p)
+        path = Path(maps_dir) / f"{name}.npz"
+        if not len(sel):
+            continue
+        if not path.is_file():
+            return None
+        with np.load(path) as m:
+            uv = np.asarray(m["uv"], np.float64)
+            on = np.asarray(m["object"] if "object" in m.files else m["hit"], bool) & np.all(np.isfinite(uv), -1)
+        jac[sel] = texture.uv_jacobian(uv, on, samples.pixel[sel])
+    return jac
+
+
+def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: BrdfProblem, fit, unc,
+                  jacobian: np.ndarray | None = None):
     """The texels' albedos again from up to conf.texture_samples_per_texel of all samples each
     (per texel of the joint fit's grid), with the joint fit's specular parameters held
     (texture.texel_albedos). kd.exr's resolution is the one of conf.texture_sizes whose box
@@ -466,21 +494,20 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     texel_base = texture.texel_index(samples_all.uv, conf.texture_size)
     idx = texture.per_texel_subset(texel_base, conf.texture_samples_per_texel, conf.seed)
     tex_samples = samples_all.subset(idx)
+    jac = None if jacobian is None or not conf.texture_footprint else jacobian[idx]
     tex_problem = BrdfProblem(env, tex_samples, texel_base[idx], problem.n_texels, conf.forward, problem.noise)
     cov = unc.shared_cov if unc.jackknife_cov is None else combine_larger([unc.shared_cov, unc.jackknife_cov])
-    base = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k)
+    base = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, jacobian=jac)
     weights = base[3]
     ep = tex_problem.e / math.pi
     _, target = texture.specular_removed(tex_problem, fit)
     results, held_out = {(conf.texture_size, "box"): base}, {}
 
     def candidate(size: int, model: str) -> None:
-        texel = texture.texel_index(tex_samples.uv, size)
-        if (size, model) not in results:
-            results[size, model] = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, texel,
-                                                         size * size, model=model)
-        held_out[size, model] = texture.held_out_rss(ep, target, weights, texel, tex_samples.photo, size * size,
-                                                     texture.texel_design(tex_samples.uv, size, model))
+        if (size, model) in held_out:
+            return
+        held_out[size, model] = texture.held_out_rss(ep, target, weights, tex_samples.photo,
+                                                     texture.texel_matrix(tex_samples.uv, size, model, jac))
 
     choice = (conf.texture_size, "box")
     if len(np.unique(tex_samples.photo)) >= 3:
@@ -490,11 +517,14 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
         for model in conf.texture_models:
             candidate(size, model)
         choice = min((k for k in held_out if k[0] == size and k[1] in conf.texture_models), key=held_out.get)
+    if choice not in results:  # only the chosen candidate's albedos and standard errors
+        results[choice] = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, *choice, jac)
     kd, kd_se, counts, _ = results[choice]
     evidence = {"criterion": "held-out photos: each sample predicted by its texel's albedo fitted without "
                              "its photo (specular parameters held), weighted RSS with common weights; the "
                              "resolution by the box model's, then the in-texel model at it",
                 "chosen_size": choice[0], "chosen_model": choice[1],
+                "pixel_footprint": jac is not None,
                 "held_out_rss": {f"{k[0]} {k[1]}": v for k, v in held_out.items()},
                 "samples": len(tex_samples)}
     return dataclasses.replace(fit, kd=kd), dataclasses.replace(unc, kd_se=kd_se), counts, choice[0], evidence
@@ -514,9 +544,13 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
     kd_mean = (fit.kd * w[:, None]).sum(0)
-    # Texels without samples have no standard error (NaN) and no weight in the mean.
-    kd_se = (np.sqrt(np.where(w[:, None] > 0, unc.kd_se ** 2 * w[:, None] ** 2, 0.0).sum(0)) if tex
-             else unc.kd_combined_se()[0])
+    # Texels without samples, or not fitted (texture.MIN_COVERAGE), have no standard error (NaN,
+    # inf) and add none to the mean's.
+    if tex:
+        fitted = (w[:, None] > 0) & np.isfinite(unc.kd_se)
+        kd_se = np.sqrt(np.where(fitted, np.where(fitted, unc.kd_se, 0.0) ** 2 * w[:, None] ** 2, 0.0).sum(0))
+    else:
+        kd_se = unc.kd_combined_se()[0]
     sys_ = systematic or {}
     if "kd" in sys_:
         kd_se = np.hypot(kd_se, sys_["kd"])
@@ -846,7 +880,8 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
         if key[1]:
             t0 = time.perf_counter()
             fit, unc, texel_counts, tex_size, info["texture_resolution"] = _texture_pass(
-                conf, env, samples_all, problem, fit, unc)
+                conf, env, samples_all, problem, fit, unc,
+                pixel_jacobians(out_dir / "gather" / "maps", photo_names, samples_all))
             timings["texture_pass"] = time.perf_counter() - t0
         material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True,
                                   systematic=systematic, normal_step=pixel_normal_step(out_dir / "gather" / "maps"),

@@ -32,6 +32,10 @@ TOL = {
     # the test fails with the box estimator. z: the largest of 48 was 3.5-4.7 over those seeds
     # (the reduced chi^2 is shared by all texels); 5 allows that, not a missing error term.
     "affine_texel": {"rel": 0.003, "box_bias_min": 0.01, "z": 5.0},
+    # Pixel footprints on a 4 x 4 checker (0.3-texel footprints, 1 % noise, seeds 6-7): median
+    # error 0.14-0.16 %, largest of 48 1.3-1.6 % (the 4 x 4 grid's quadrature); at the centres'
+    # uv the median is 3.9-4.3 % (largest 26-27 %).
+    "footprint": {"median": 0.005, "max": 0.03, "centre_bias_min": 0.02},
     "held_out_exact": 1e-9,  # closed-form leave-one-photo-out vs explicit refits (round-off)
     # SE vs spread over 6 repeats: the sample std of 6 draws is within a factor ~1.7 of the
     # true sigma with ~95 % probability (chi^2 with 5 dof); allow 2.
@@ -203,7 +207,7 @@ def test_held_out_rss_is_exact_leave_one_photo_out():
                 a = np.sum(w[sel_fit, c] * ep[sel_fit, c] ** 2)
                 kd = max(np.sum(w[sel_fit, c] * ep[sel_fit, c] * y[sel_fit, c]) / a, 0.0) if a > 0 else mean
                 want += np.sum(w[sel_pred, c] * (y[sel_pred, c] - kd * ep[sel_pred, c]) ** 2)
-    assert texture.held_out_rss(ep, y, w, texel, photo, t) == pytest.approx(want, rel=1e-10)
+    assert texture.held_out_rss(ep, y, w, photo, texture.TexelMatrix.from_texels(texel, t)) == pytest.approx(want, rel=1e-10)
 
 
 def test_per_texel_subset_caps_every_texel():
@@ -231,7 +235,7 @@ def test_texture_resolution_chosen_by_held_out_photos(sunset):
     ep = problem.e / math.pi
     target = s.radiance - fit.ks * problem.specular(fit.roughness, fit.ior)
     _, _, _, weights = texture.texel_albedos(problem, fit, None, 2.385)
-    held = {size: texture.held_out_rss(ep, target, weights, texture.texel_index(s.uv, size), s.photo, size * size)
+    held = {size: texture.held_out_rss(ep, target, weights, s.photo, texture.texel_matrix(s.uv, size, "box"))
             for size in (2, 4, 8, 16)}
     assert min(held, key=held.get) == 4, held
     kd, kd_se, counts, _ = texture.texel_albedos(problem, fit, None, 2.385)
@@ -370,7 +374,84 @@ def test_affine_held_out_rss_is_exact_leave_one_photo_out():
                                   np.sqrt(texture.AFFINE_SLOPE_RIDGE * a00) * np.eye(3)[1:]])
                 beta = np.linalg.lstsq(rows, np.concatenate([sw * y[f, c], [0.0, 0.0]]), rcond=None)[0]
                 want += np.sum(w[h, c] * (y[h, c] - ep[h, c] * (x[h] @ beta)) ** 2)
-    got = texture.held_out_rss(ep, y, w, texel, photo, t, x)
+    got = texture.held_out_rss(ep, y, w, photo, texture.TexelMatrix.from_texels(texel, t, x))
     assert got == pytest.approx(want, rel=TOL["held_out_exact"])
     with pytest.raises(ValueError, match="box, affine"):
         texture.texel_design(uv, size, "bilinear")
+
+
+def _footprint_checker_samples(sunset, size, width, seed):
+    """Lambertian sphere samples of a size x size checker (its edges on the texel borders) seen
+    through pixel footprints: each pixel a parallelogram uv + J (x, y), x, y in [-1/2, 1/2], J
+    random in orientation and anisotropy, `width` texels across at most, and the radiance E/pi x
+    the checker's mean over it by brute force (16 x 16 points; the brute-force irradiance of
+    synthetic_samples). Returns the samples, their Jacobians and the texels' truth."""
+    a, b = np.array([0.7, 0.5, 0.3]), np.array([0.2, 0.3, 0.4])
+
+    def checker(uv):
+        on = ((np.floor(uv[:, 0] * size) + np.floor(uv[:, 1] * size)) % 2)[:, None]
+        return np.where(on > 0, a, b)
+
+    white = Material(kd=(1.0, 1.0, 1.0), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
+    s, irradiance = synthetic_samples(sunset, white, SyntheticScene(n_samples=6000, n_photos=8, map_height=MAP_H,
+                                                                    noise=0.0, seed=seed))
+    rng = np.random.default_rng(seed)
+    ang = rng.uniform(0, np.pi, len(s))
+    rot = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
+    jac = rot * (width / size * rng.uniform(0.5, 1.0, (len(s), 2)))[:, None, :]
+    o = (np.arange(16) + 0.5) / 16 - 0.5
+    albedo = np.zeros((len(s), 3))
+    for x in o:
+        for y in o:
+            at = s.uv + jac[:, :, 0] * x + jac[:, :, 1] * y
+            at[:, 0] = np.mod(at[:, 0], 1.0)
+            albedo += checker(np.clip(at, 0.0, 1.0 - 1e-9)) / 256
+    sigma = 0.01 * (irradiance * albedo).mean(0)
+    radiance = irradiance * albedo + rng.normal(size=albedo.shape) * sigma
+    s = SampleSet(s.normal, s.view, radiance, np.broadcast_to(sigma ** 2, radiance.shape).copy(), s.weight, s.photo,
+                  s.uv, None)
+    centres = np.stack(np.meshgrid((np.arange(size) + 0.5) / size, 1 - (np.arange(size) + 0.5) / size), -1)
+    return s, jac, checker(centres.reshape(-1, 2))
+
+
+@pytest.mark.parametrize("seed", [6, 7])
+def test_pixel_footprints_remove_the_texel_border_bias(sunset, seed):
+    # A pixel across a texel border sees both albedos. At its centre's uv alone, the texel takes
+    # the neighbour's share as its own (or the robust weights drop it): median error 3.9 %. Over
+    # the footprint (texel_matrix with the Jacobians) the shares are modelled; what is left is
+    # the 4 x 4 grid's quadrature error (0.3-texel footprints; with 16 x 16 points the median is
+    # 0.05 %) and 1 % noise over ~370 samples per texel. Tolerances in TOL["footprint"].
+    size = 4
+    s, jac, want = _footprint_checker_samples(sunset, size, 0.3, seed)
+    env = forward.Environment.from_latlong(sunset)
+    problem = BrdfProblem(env, s, texture.texel_index(s.uv, size), size * size)
+    fit = fit_brdf(problem, "lambert")
+    err = {}
+    for label, j in (("centre", None), ("footprint", jac)):
+        kd, _, counts, _ = texture.texel_albedos(problem, fit, None, 2.385, jacobian=j)
+        assert np.all(counts >= 50)
+        err[label] = np.abs(kd / want - 1)
+    assert texture.footprint_nodes(jac, size) == 4
+    assert np.median(err["centre"]) > TOL["footprint"]["centre_bias_min"], err
+    assert np.median(err["footprint"]) < TOL["footprint"]["median"], err
+    assert err["footprint"].max() < TOL["footprint"]["max"], err
+    # Zero footprints are the centre's lookup.
+    centre = texture.texel_matrix(s.uv, size, "affine")
+    zero = texture.texel_matrix(s.uv, size, "affine", np.zeros_like(jac), nodes=2)
+    assert abs(centre.matrix - zero.matrix).max() < 1e-12
+
+
+def test_uv_jacobian_of_an_affine_map_across_the_seam_and_outline():
+    # uv = (0.97 + 0.01 col + 0.002 row mod 1, 0.5 - 0.003 row + 0.001 col): the differences are
+    # exact for an affine map, across u's seam (col 3 -> 4 wraps 1.0 -> 0.0) and one-sided at
+    # the object's outline (pixel (4, 8) has no right neighbour on it, (0, 0) no upper one).
+    rows, cols = np.mgrid[0:6, 0:10].astype(float)
+    uv = np.stack([np.mod(0.97 + 0.01 * cols + 0.002 * rows, 1.0), 0.5 - 0.003 * rows + 0.001 * cols], -1)
+    on = np.ones((6, 10), bool)
+    on[3:, 9] = False
+    pixel = np.array([[0, 0], [2, 3], [2, 4], [2, 8], [4, 8], [5, 5]])
+    jac = texture.uv_jacobian(uv, on, pixel)
+    want = np.array([[0.01, 0.002], [0.001, -0.003]])
+    np.testing.assert_allclose(jac, np.broadcast_to(want, jac.shape), atol=1e-12)
+    off = texture.uv_jacobian(uv, np.zeros((6, 10), bool), pixel)
+    assert np.all(off == 0)

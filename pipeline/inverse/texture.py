@@ -8,8 +8,11 @@ written texture never holds NaN.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix, diags
+from scipy.sparse.linalg import splu
 
 
 def texel_index(uv: np.ndarray, size: int) -> np.ndarray:
@@ -85,74 +88,202 @@ def texel_design(uv: np.ndarray, size: int, model: str) -> np.ndarray:
     return np.concatenate([ones, du[:, None], dv[:, None]], axis=1)
 
 
-def _normal_sums(key: np.ndarray, n: int, w: np.ndarray, ep: np.ndarray, y: np.ndarray | None,
-                 x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Per group of `key` (N,) in [0, n) and channel: sum w ep^2 x x^T (n, 3, k, k) and, given
-    y, sum w ep x y (n, 3, k), for the regression y ~ ep (x . beta)."""
-    k = x.shape[1]
-    a = np.zeros((n, 3, k, k))
-    b = None if y is None else np.zeros((n, 3, k))
+FOOTPRINT_SPACING = 0.125
+"""Largest spacing, in texel widths, of the square grid of points that averages a sample's
+pixel footprint (`footprint_nodes`): a border crossing a footprint is then placed to within
+1/16 of a texel, so the albedos mix in about the right shares."""
+
+FOOTPRINT_MAX_NODES = 8
+"""At most this many points per side (64 per sample): footprints wider than a texel at the
+finest resolutions are rare (the texels are then finer than the photos can resolve)."""
+
+
+def footprint_nodes(jacobian: np.ndarray, size: int, quantile: float = 0.9) -> int:
+    """Points per side of the footprint grid on a size x size texture: the footprints' extent in
+    texel widths (the larger of |du/dcol| + |du/drow| and the same for v; `quantile` of the
+    samples) over FOOTPRINT_SPACING, rounded up to a power of 2 (so the grids of successive
+    resolutions nest), in [1, FOOTPRINT_MAX_NODES]."""
+    if not len(jacobian):
+        return 1
+    extent = np.abs(jacobian).sum(axis=2).max(axis=1) * size
+    q = float(np.quantile(extent, quantile)) / FOOTPRINT_SPACING
+    return int(min(2 ** math.ceil(math.log2(q)) if q > 1 else 1, FOOTPRINT_MAX_NODES))
+
+
+@dataclass(frozen=True)
+class TexelMatrix:
+    """Every sample's albedo as a linear function of the texels' parameters: albedo_n =
+    matrix[n] @ beta, beta (T k,) texel-major (the k = TEXEL_MODELS[model] parameters of
+    texel t at t k ... t k + k - 1, the intercept first)."""
+
+    matrix: csr_matrix
+    """(N, T k)."""
+    n_texels: int
+    k: int
+
+    @classmethod
+    def from_texels(cls, texel: np.ndarray, n_texels: int, x: np.ndarray | None = None) -> "TexelMatrix":
+        """Each sample in one texel (N,) in [0, n_texels), with its regressors x (N, k) (default 1)."""
+        x = np.ones((len(texel), 1)) if x is None else np.asarray(x, dtype=np.float64)
+        n, k = x.shape
+        cols = texel[:, None] * k + np.arange(k)[None]
+        return cls(csr_matrix((x.ravel(), cols.ravel(), np.arange(0, n * k + 1, k)), shape=(n, n_texels * k)),
+                   n_texels, k)
+
+
+def texel_matrix(uv: np.ndarray, size: int, model: str, jacobian: np.ndarray | None = None,
+                 nodes: int | None = None) -> TexelMatrix:
+    """The texels' parameters to each sample's albedo on a size x size grid, `model`'s regressors
+    (texel_design) evaluated where the sample looks.
+
+    Without `jacobian`, at the sample's uv (its pixel centre). With it ((N, 2, 2): d uv / d
+    (column, row) of the sample's pixel, `uv_jacobian`), averaged over the pixel: a photo's pixel
+    is the mean radiance over its square (a box pixel filter), so a pixel on a texel border mixes
+    the two albedos. Averaging over a nodes x nodes grid of the square (its cells' centres;
+    default `footprint_nodes`) makes such samples consistent with the texels instead of
+    outliers: on fixtures/textured (truth poses, all 135 k samples, 32 x 32 box) the median
+    per-texel error 1.19 % -> 0.83 % and the reduced chi^2 15 -> 6.1 (1 x 1: the centre only;
+    2 x 2 already 0.86 %, 4 x 4 0.83 %)."""
+    if jacobian is None:
+        return TexelMatrix.from_texels(np.maximum(texel_index(uv, size), 0), size * size,
+                                       texel_design(uv, size, model))
+    nodes = footprint_nodes(jacobian, size) if nodes is None else nodes
+    o = (np.arange(nodes) + 0.5) / nodes - 0.5
+    ox, oy = (a.ravel() for a in np.meshgrid(o, o))
+    k = TEXEL_MODELS[model] if model in TEXEL_MODELS else texel_design(uv[:1], size, model).shape[1]
+    n = len(uv)
+    vals = np.empty((n, len(ox), k))
+    cols = np.empty((n, len(ox), k), np.int64)
+    ok = np.all(np.isfinite(uv), axis=1)
+    for j, (x, y) in enumerate(zip(ox, oy)):
+        at = uv + jacobian[:, :, 0] * x + jacobian[:, :, 1] * y
+        at[:, 0] = np.mod(at[:, 0], 1.0)  # u wraps around the seam (the uv_jacobian convention)
+        at = np.where(ok[:, None], at, uv)
+        vals[:, j] = texel_design(at, size, model) / len(ox)
+        cols[:, j] = np.maximum(texel_index(at, size), 0)[:, None] * k + np.arange(k)[None]
+    per = len(ox) * k
+    m = csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, n * per + 1, per)), shape=(n, size * size * k))
+    m.sum_duplicates()
+    return TexelMatrix(m, size * size, k)
+
+
+def uv_jacobian(uv_map: np.ndarray, on_object: np.ndarray, pixel: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) d uv / d (column, row) at the pixels (N, 2) (row, column) of a view's uv map
+    (H, W, 2): central differences over the neighbours on the object (`on_object` (H, W)),
+    one-sided at its outline and the image's border, 0 where neither neighbour is on it; u's
+    differences wrapped into [-1/2, 1/2) (the seam)."""
+    h, w = on_object.shape
+    r, c = pixel[:, 0], pixel[:, 1]
+    out = np.zeros((len(pixel), 2, 2))
+    for axis, (dr, dc) in enumerate(((0, 1), (1, 0))):
+        r1, c1 = np.clip(r + dr, 0, h - 1), np.clip(c + dc, 0, w - 1)
+        r0, c0 = np.clip(r - dr, 0, h - 1), np.clip(c - dc, 0, w - 1)
+        ok1 = on_object[r1, c1] & (r + dr < h) & (c + dc < w)  # a neighbour off the image is not one
+        ok0 = on_object[r0, c0] & (r - dr >= 0) & (c - dc >= 0)
+        here = uv_map[r, c]
+        d = np.where(ok1[:, None], uv_map[r1, c1], here) - np.where(ok0[:, None], uv_map[r0, c0], here)
+        d[:, 0] = np.mod(d[:, 0] + 0.5, 1.0) - 0.5
+        steps = ok1.astype(np.float64) + ok0.astype(np.float64)
+        out[:, :, axis] = np.where(steps[:, None] > 0, d / np.maximum(steps, 1.0)[:, None], 0.0)
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def _normal_equations(x: TexelMatrix, w: np.ndarray, ep: np.ndarray, y: np.ndarray | None,
+                      rows: np.ndarray | None = None):
+    """Per channel c, the sparse X^T diag(w ep^2) X (P, P) and, given y, X^T (w ep y) (P,), over
+    `rows` (default all), for the regression y ~ ep (X beta)."""
+    m = x.matrix if rows is None else x.matrix[rows]
+    w = w if rows is None else w[rows]
+    ep = ep if rows is None else ep[rows]
+    out = []
     for c in range(3):
-        wee = w[:, c] * ep[:, c] ** 2
-        for i in range(k):
-            if b is not None:
-                b[:, c, i] = np.bincount(key, w[:, c] * ep[:, c] * x[:, i] * y[:, c], n)
-            for j in range(i, k):
-                a[:, c, i, j] = a[:, c, j, i] = np.bincount(key, wee * x[:, i] * x[:, j], n)
-    return a, b
+        xc = diags(np.sqrt(w[:, c]) * ep[:, c]) @ m
+        out.append(((xc.T @ xc).tocsc(), None if y is None else m.T @ (w[:, c] * ep[:, c] * (y if rows is None
+                                                                                               else y[rows])[:, c])))
+    return out
 
 
-def _regularized(a: np.ndarray) -> np.ndarray:
-    """a (..., k, k) with the slope ridge (AFFINE_SLOPE_RIDGE x a00) on its slope diagonal."""
-    k = a.shape[-1]
-    if k == 1:
+MIN_COVERAGE = 1.0
+"""Texels covered by less than this many samples' worth of footprint (the sum of their shares)
+are not fitted: they hold the fallback albedo. A texel touched only by the edges of its
+neighbours' pixels would otherwise take a value from slivers (in held-out photos, mostly
+noise: at 64 x 64 with 8 x 8-point footprints the held-out RSS doubled)."""
+
+
+def coverage(x: TexelMatrix, rows: np.ndarray | None = None) -> np.ndarray:
+    """(T,) each texel's footprint share summed over the samples (`rows`, default all): its
+    sample count at the pixel centres, the area it is seen over in pixels with footprints."""
+    m = x.matrix if rows is None else x.matrix[rows]
+    return np.asarray(m[:, ::x.k].sum(axis=0)).ravel()
+
+
+def _used(a, x: TexelMatrix, cover: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) texels with intercept information and MIN_COVERAGE (`cover`, `coverage`), and (P,) their parameters."""
+    a00 = a.diagonal()[::x.k]
+    seen = a00 > 1e-12 * max(float(a00.max()), 1e-300) if len(a00) else a00 > 0
+    seen &= cover >= MIN_COVERAGE - 1e-9
+    return seen, np.repeat(seen, x.k)
+
+
+def _regularized(a, x: TexelMatrix):
+    """a with the slope ridge (AFFINE_SLOPE_RIDGE x the texel's intercept information) on its slope diagonal."""
+    if x.k == 1:
         return a
-    ridge = np.zeros((k, k))
-    ridge[1:, 1:] = AFFINE_SLOPE_RIDGE * np.eye(k - 1)
-    return a + ridge * a[..., :1, :1]
+    a00 = a.diagonal()[::x.k]
+    ridge = np.zeros((x.n_texels, x.k))
+    ridge[:, 1:] = AFFINE_SLOPE_RIDGE * a00[:, None]
+    return (a + diags(ridge.ravel())).tocsc()
 
 
-def _solve(a: np.ndarray, b: np.ndarray, seen: np.ndarray, fallback: np.ndarray | float = 0.0) -> np.ndarray:
-    """beta (..., k) of the regularized normal equations where `seen`, else (fallback, 0...);
-    the intercept floored at 0 (an albedo)."""
-    beta = np.zeros(b.shape)
-    beta[..., 0] = fallback
-    if a.shape[-1] == 1:
-        beta[seen] = b[seen] / a[seen][..., 0]
-    else:
-        beta[seen] = np.linalg.solve(_regularized(a[seen]), b[seen][..., None])[..., 0]
-    beta[..., 0] = np.maximum(beta[..., 0], 0.0)
-    return beta
+def _solve(a, b: np.ndarray, x: TexelMatrix, cover: np.ndarray, fallback: float = 0.0):
+    """beta (T, k) of the regularized normal equations on the texels with information and
+    coverage (`_used`), the others held at (fallback, 0...) (their shares of the samples they
+    touch moved to the right-hand side); the intercept floored at 0 (an albedo). Also returns
+    the factor of the used block and the used parameters (for variances), None if none is used."""
+    seen, used = _used(a, x, cover)
+    beta = np.zeros(x.n_texels * x.k)
+    beta[::x.k] = fallback
+    lu = None
+    if used.any():
+        a = _regularized(a, x).tocsr()
+        rhs = b[used] - (a[used][:, ~used] @ beta[~used] if (~used).any() else 0.0)
+        lu = splu(a[used][:, used].tocsc())
+        beta[used] = lu.solve(rhs)
+    beta = beta.reshape(x.n_texels, x.k)
+    beta[:, 0] = np.maximum(beta[:, 0], 0.0)
+    return beta, lu, used
 
 
-def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, texel: np.ndarray, photo: np.ndarray,
-                 n_texels: int, design: np.ndarray | None = None) -> float:
-    """Weighted RSS of every sample predicted by the per-texel albedo fitted without its photo.
+def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, photo: np.ndarray, x: TexelMatrix) -> float:
+    """Weighted RSS of every sample predicted by the texels' parameters fitted without its photo.
 
-    ep, target, w: (N, 3) E/pi, radiance minus the specular term, weights; texel (N,) in [0, T);
-    photo (N,) int; design (N, k): the in-texel model's regressors (texel_design; default the
-    box model, 1). Exact leave-one-photo-out of the per-texel fits target ~ ep (design . beta)
-    (texel_albedos' solve), from per (texel, photo) sums; a texel seen only by the held-out photo
-    is predicted by the object's mean albedo without that photo (a texture finer than the views
-    cover pays for it)."""
-    n_photo = int(photo.max()) + 1 if len(photo) else 1
-    x = np.ones((len(ep), 1)) if design is None else design
-    key = texel * n_photo + photo
-    size = n_texels * n_photo
-    a, b = _normal_sums(key, size, w, ep, target, x)
-    k = x.shape[1]
-    a = a.reshape(n_texels, n_photo, 3, k, k)
-    b = b.reshape(n_texels, n_photo, 3, k)
-    s_yy = np.stack([np.bincount(key, w[:, c] * target[:, c] ** 2, size) for c in range(3)], axis=1)
-    s_yy = s_yy.reshape(n_texels, n_photo, 3)
-    a_out = a.sum(1, keepdims=True) - a
-    b_out = b.sum(1, keepdims=True) - b
-    s_ee, s_ey = a[..., 0, 0], b[..., 0]
-    mean_out = (s_ey.sum((0, 1)) - s_ey.sum(0)) / np.maximum(s_ee.sum((0, 1)) - s_ee.sum(0), 1e-300)
-    seen = a_out[..., 0, 0] > 1e-12 * max(float(s_ee.max()), 1e-300)
-    beta = _solve(a_out, b_out, seen, np.broadcast_to(mean_out[None], seen.shape))
-    return float(np.sum(s_yy - 2.0 * np.einsum("...k,...k->...", beta, b)
-                        + np.einsum("...i,...ij,...j->...", beta, a, beta)))
+    ep, target, w: (N, 3) E/pi, radiance minus the specular term, weights; photo (N,) int; x:
+    the samples' texel matrix (texel_matrix). Exact leave-one-photo-out of texel_albedos' solve
+    (the normal equations less the photo's own, solved again); a texel the other photos cover
+    less than MIN_COVERAGE (seen only by the held-out photo, or only at its neighbours' pixel
+    edges) is predicted by the object's mean albedo without that photo (a texture finer than
+    the views cover pays for it)."""
+    full = _normal_equations(x, w, ep, target)
+    full_cover = coverage(x)
+    total = 0.0
+    for q in np.unique(photo):
+        held = np.flatnonzero(photo == q)
+        own = _normal_equations(x, w, ep, target, held)
+        cover = full_cover - coverage(x, held)
+        out = photo != q
+        for c in range(3):
+            a = (full[c][0] - own[c][0]).tocsc()
+            b = full[c][1] - own[c][1]
+            beta, _, _ = _solve(a, b, x, cover, _mean_albedo(ep[out, c], target[out, c], w[out, c]))
+            pred = ep[held, c] * (x.matrix[held] @ beta.ravel())
+            total += float(np.sum(w[held, c] * (target[held, c] - pred) ** 2))
+    return total
+
+
+def _mean_albedo(ep: np.ndarray, target: np.ndarray, w: np.ndarray) -> float:
+    """The one albedo that best explains target ~ albedo x ep (weights w), all (N,): the fallback
+    of texels that are not fitted."""
+    return float(np.sum(w * ep * target) / max(np.sum(w * ep ** 2), 1e-300))
 
 
 def has_lobe(fit) -> bool:
@@ -167,33 +298,37 @@ def specular_removed(problem, fit) -> tuple[np.ndarray, np.ndarray]:
     return spec, problem.samples.radiance - fit.ks * spec
 
 
-def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, texel: np.ndarray | None = None,
-                  n_texels: int | None = None, step: float = 2e-3,
-                  model: str = "box") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, size: int | None = None,
+                  model: str = "box", jacobian: np.ndarray | None = None,
+                  step: float = 2e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-texel albedo (T, 3), its standard error (T, 3), sample counts (T,) and the final fit
     weights (N, 3) with the shared specular parameters held at `fit`'s, on the samples of
     `problem` (a brdf_fit.BrdfProblem, usually more per texel than the joint fit's subsample had),
-    over the problem's texels or the given `texel` (N,) in [0, n_texels) (another resolution;
-    a square grid, texel_index's).
+    on a size x size grid (default the problem's own texels, a square grid).
 
-    With ks, roughness and ior fixed, each texel's albedo is a weighted least squares of
-    B - ks S on (E/pi) x texel_design(`model`): box, kd = sum w (E/pi) (B - ks S) / sum w (E/pi)^2;
-    affine, the intercept of a plane in the offsets from the texel centre (its area average).
-    The intercept is floored at 0; two Cauchy reweightings as in the joint fit (noise-model
-    weights at the prediction where the problem has a noise model). Its variance is the texel's
-    own, reduced-chi^2 scaled, plus the shared parameters' covariance `shared_cov` (ks_r, ks_g,
-    ks_b, roughness, ior) carried through d kd / d theta = -u, with u the intercept of the texel's
-    regression of the lobe's derivative columns on its regressors (as in uncertainty.brdf_uncertainty).
+    With ks, roughness and ior fixed, the texels' parameters are the weighted least squares of
+    B - ks S on (E/pi) x the samples' texel matrix (`texel_matrix` of `model`, over each pixel's
+    footprint given the samples' `jacobian`, else at their uv): box, one albedo per texel;
+    affine, also slopes in the offsets from the texel centre (the intercept is the area
+    average). Without footprints every sample sees one texel and the texels separate (box: kd =
+    sum w (E/pi) (B - ks S) / sum w (E/pi)^2); with them the normal equations couple neighbours
+    across their borders, solved sparse. The intercept is floored at 0; two Cauchy reweightings
+    as in the joint fit (noise-model weights at the prediction where the problem has a noise
+    model). Its variance is the diagonal of the inverse normal equations, reduced-chi^2 scaled,
+    plus the shared parameters' covariance `shared_cov` (ks_r, ks_g, ks_b, roughness, ior)
+    carried through d kd / d theta = -u, u the same solve with the lobe's derivative columns
+    for targets (as in uncertainty.brdf_uncertainty).
     """
     from .brdf_fit import robust_weights
 
     s = problem.samples
-    texel, t = (problem.texel, problem.n_texels) if texel is None else (texel, n_texels)
-    size = int(round(math.sqrt(t)))
-    if size * size != t:
-        raise ValueError(f"texel_albedos: {t} texels is not a square grid")
-    x = texel_design(s.uv, size, model)
-    k = x.shape[1]
+    if size is None:
+        size = int(round(math.sqrt(problem.n_texels)))
+        if size * size != problem.n_texels:
+            raise ValueError(f"texel_albedos: {problem.n_texels} texels is not a square grid")
+    x = texel_matrix(s.uv, size, model, jacobian)
+    t, k = x.n_texels, x.k
+    cover = coverage(x)
     ep = problem.e / np.pi
     lobe = has_lobe(fit)
     spec, target = specular_removed(problem, fit)
@@ -201,19 +336,19 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
     problem.reweight(None)
     for it in range(3):
         w = problem.w0 * robust[:, None]
-        a, b = _normal_sums(texel, t, w, ep, target, x)
-        used = a[..., 0, 0] > 0
-        beta = _solve(a, b, used)
-        pred = np.einsum("nck,nk->nc", beta[texel], x) * ep + fit.ks * spec
+        sols = [_solve(a, b, x, cover, _mean_albedo(ep[:, c], target[:, c], w[:, c]))
+                for c, (a, b) in enumerate(_normal_equations(x, w, ep, target))]
+        beta = np.stack([sol[0] for sol in sols], axis=1)  # (T, 3, k)
+        pred = np.stack([x.matrix @ beta[:, c].ravel() for c in range(3)], axis=1) * ep + fit.ks * spec
         if it < 2:
             problem.reweight(pred)
             robust = robust_weights(s.radiance - pred, problem.w0, robust_k)
     kd = beta[..., 0]
-    counts = np.bincount(texel, minlength=t)
-    red = float(np.sum(w * (s.radiance - pred) ** 2)) / max(3 * len(s) - k * int(used.sum()) - 5 * lobe, 1)
-    inv = np.zeros_like(a)
-    inv[used] = np.linalg.inv(_regularized(a[used]))
-    var = np.where(used, red * inv[..., 0, 0], np.inf)
+    centre = texel_index(s.uv, size)
+    counts = np.bincount(centre[centre >= 0], minlength=t)
+    n_used = sum(int(sol[2].sum()) for sol in sols)
+    red = float(np.sum(w * (s.radiance - pred) ** 2)) / max(3 * len(s) - n_used - 5 * lobe, 1)
+    cols = None
     if lobe and shared_cov is not None and shared_cov.shape == (5, 5):
         terms = problem.terms(fit.roughness)
         plus = problem.specular(fit.roughness * (1 + step), fit.ior)
@@ -222,11 +357,23 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
             cols[:, c, c] = spec[:, c]
         cols[:, :, 3] = fit.ks * (plus - spec) / (fit.roughness * step)
         cols[:, :, 4] = fit.ks * terms.derivative_ior(fit.ior)
-        g = np.zeros((t, 3, k, 5))
-        for c in range(3):
-            for i in range(k):
-                for j in range(5):
-                    g[:, c, i, j] = np.bincount(texel, w[:, c] * ep[:, c] * x[:, i] * cols[:, c, j], t)
-        u = np.einsum("tck,tckj->tcj", inv[..., 0, :], g)
-        var = var + np.einsum("tcj,jk,tck->tc", u, shared_cov, u)
+    var = np.full((t, 3), np.inf)
+    for c, (_, lu, used) in enumerate(sols):
+        if lu is None:
+            continue
+        # Intercepts' places among the used parameters, and the diagonal of the inverse there.
+        where = np.flatnonzero(used)
+        icpt = np.flatnonzero(where % k == 0)
+        diag = np.empty(len(icpt))
+        for j in range(0, len(icpt), 512):
+            block = icpt[j:j + 512]
+            e = np.zeros((len(where), len(block)))
+            e[block, np.arange(len(block))] = 1.0
+            diag[j:j + 512] = lu.solve(e)[block, np.arange(len(block))]
+        tex = where[icpt] // k
+        var[tex, c] = red * diag
+        if cols is not None:
+            g = x.matrix.T @ (w[:, c, None] * ep[:, c, None] * cols[:, c, :])  # (P, 5)
+            u = lu.solve(g[used])[icpt]
+            var[tex, c] += np.einsum("tj,jk,tk->t", u, shared_cov, u)
     return kd, np.sqrt(np.maximum(var, 0.0)), counts, w
