@@ -418,20 +418,45 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     and the subsample's noise (conservative); it is returned per parameter and added in
     quadrature to the statistical standard errors; None for lambert, and for a lobe the
     fit found undetermined (BrdfFit.lobe_determined: its roughness is flagged, and the
-    check would only measure the noise it was fitted to)."""
+    check would only measure the noise it was fitted to). Textured: the subsample is whole
+    texels (`_whole_texels`) and the difference is against the same subsample's fit with the
+    fit's quadrature: every 8000 / 1200-th sample left ~1 per texel of fixtures/textured's
+    32 x 32, and the difference (kd 10 %, ks 4-19 %, roughness 4 %, while its errors were 0.9,
+    4.4 and 0.6 %) flagged everything."""
     if fit.model == "lambert" or conf.check_lobe is None or not fit.lobe_determined:
         return None
     fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])
-    idx = np.arange(0, len(problem.samples), max(1, len(problem.samples) // max(conf.check_samples, 1)))
-    alt_problem = BrdfProblem(problem.env, problem.samples.subset(idx), problem.texel[idx], problem.n_texels, fconf)
-    alt_problem.w0 = problem.w0[idx]  # the same (noise-model) weights: only the quadrature differs
-    alt = fit_brdf(alt_problem, fit.model, dataclasses.replace(conf.fit, irls_iterations=0),
-                   start=(fit.roughness, fit.ior))
-    counts = np.bincount(problem.texel, minlength=problem.n_texels)
+    textured = problem.n_texels > 1
+    if textured:
+        idx = _whole_texels(problem.texel, conf.check_samples, conf.seed)
+    else:
+        idx = np.arange(0, len(problem.samples), max(1, len(problem.samples) // max(conf.check_samples, 1)))
+    fit_conf = dataclasses.replace(conf.fit, irls_iterations=0)
+
+    def refit(fc):
+        p = BrdfProblem(problem.env, problem.samples.subset(idx), problem.texel[idx], problem.n_texels, fc)
+        p.w0 = problem.w0[idx]  # the same (noise-model) weights: only the quadrature differs
+        return fit_brdf(p, fit.model, fit_conf, start=(fit.roughness, fit.ior))
+
+    alt = refit(fconf)
+    # Textured: the subsample's own fit with the fit's quadrature is the reference (paired), since
+    # its texels' albedos are free and their noise would otherwise be the difference.
+    ref = refit(problem.fconf) if textured else fit
+    counts = np.bincount(problem.texel[idx] if textured else problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
-    return {"check_lobe": list(conf.check_lobe), "kd": np.abs((alt.kd - fit.kd) * w[:, None]).sum(0),
-            "ks": np.abs(alt.ks - fit.ks), "roughness": abs(alt.roughness - fit.roughness),
-            "ior": abs(alt.ior - fit.ior)}
+    return {"check_lobe": list(conf.check_lobe), "kd": np.abs((alt.kd - ref.kd) * w[:, None]).sum(0),
+            "ks": np.abs(alt.ks - ref.ks), "roughness": abs(alt.roughness - ref.roughness),
+            "ior": abs(alt.ior - ref.ior)}
+
+
+def _whole_texels(texel: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """Sorted indices of all the samples of texels drawn at random until they hold >= n samples
+    (or all): a subsample on which every drawn texel's albedo is as well determined as in the
+    whole, where every n-th sample would leave about one per texel and the albedos free."""
+    order = np.random.default_rng(seed).permutation(np.unique(texel))
+    counts = np.bincount(texel, minlength=int(texel.max()) + 1)[order]
+    keep = order[:int(np.searchsorted(np.cumsum(counts), n)) + 1]
+    return np.flatnonzero(np.isin(texel, keep))
 
 
 def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float) -> tuple[np.ndarray, np.ndarray]:

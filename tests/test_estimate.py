@@ -138,14 +138,17 @@ def test_missing_samples_is_a_capture_error(tmp_path):
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
-@pytest.mark.parametrize("name", ["few_views", "glossy_unknown"])
+@pytest.mark.parametrize("name", ["few_views", "glossy_unknown", "textured"])
 def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     """Regression on committed Mitsuba fixtures, the whole run from the truth poses (about
     20 s each), scored by pipeline.score against fixtures/truth/NAME.json with its
     ACCURACY_TARGETS. few_views: 3 photos, known lighting (measured: kd 0.03 %, ks 1.1 %,
     roughness 0.4 %, ior 0.5 %). glossy_unknown: unknown lighting, scored after the best
     per-channel scale (measured: kd 0.29 %, roughness 0.84 %, order <= 2 lighting 0.38 %;
-    its roughness is flagged, the lobe being under 1.5 lighting-basis pixels)."""
+    its roughness is flagged, the lobe being under 1.5 lighting-basis pixels). textured:
+    kd.exr's median per-texel error 0.92 %, ks 4.4 % (z 0.4-1.1 against its reported SEs),
+    roughness 0.64 % (z 0.7); the shared lobe must be reported as determined, with SEs that
+    cover its errors (3 sigma)."""
     from pipeline import score as scoring
 
     from fixtures.posed import posed_copy
@@ -164,6 +167,12 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     assert all(np.isfinite(m["kd"])) and m["identifiable"]["kd"]
     if name == "few_views":
         assert m["identifiable"]["roughness"] and m["scale_known"]
+    elif name == "textured":
+        assert m["kd_texture"] == "kd.exr" and m["identifiable"]["ks"] and m["identifiable"]["roughness"]
+        t = json.loads(truth.read_text())["material"]
+        z_ks = np.abs(np.asarray(m["ks"]) - t["ks"]) / np.asarray(m["uncertainty"]["ks"])
+        z_a = abs(m["roughness"] - t["roughness"]) / m["uncertainty"]["roughness"]
+        assert np.all(z_ks < 3) and z_a < 3, (z_ks, z_a)
     else:
         assert not m["scale_known"] and "lighting_rel_l2" in targets, targets
 
