@@ -125,8 +125,9 @@ class Conf:
     """After the joint fit (on max_fit_samples, ~8 per texel), each texel's albedo is solved again
     with the specular parameters held, from up to this many of all the gathered samples on it
     (texture.texel_albedos), at a cost bounded by the texels (<= 65 k samples at 32 x 32).
-    fixtures/textured (truth poses): median per-texel kd error 1.49 % without the pass, 1.32 % at
-    64, 1.22 % at 128, 1.18 % with all 135 k samples; the error falls as 1/sqrt(samples) per texel
+    fixtures/textured (truth poses, before texture_footprint): median per-texel kd error 1.49 %
+    without the pass, 1.32 % at 64, 1.22 % at 128, 1.18 % with all 135 k samples (0.92 % at 64
+    with footprints); the error falls as 1/sqrt(samples) per texel
     (3.2 % under 50 samples, 0.6 % over 200). The box fit's reduced chi^2 (~58) is the texture
     inside the texels, not photo noise: against the truth texture at the gathered uvs the
     residuals are the noise's (MAD 0.8-1.1 sigma) more than 2 texture pixels from a patch edge,
