@@ -505,7 +505,8 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
                   jacobian: np.ndarray | None = None):
     """The texels' albedos again from up to conf.texture_samples_per_texel of all samples each
     (per texel of the joint fit's grid), with the joint fit's specular parameters held
-    (texture.texel_albedos). kd.exr's resolution is the one of conf.texture_sizes whose box
+    (texture.texel_albedos), over each sample's pixel footprint given `jacobian` (N, 2, 2) for
+    samples_all (`pixel_jacobians`) and conf.texture_footprint. kd.exr's resolution is the one of conf.texture_sizes whose box
     albedos (what kd.exr holds: one value per texel) predict held-out photos best
     (texture.held_out_rss, common weights); at that resolution the in-texel model of
     conf.texture_models that predicts them best gives the texels' values (the affine model's
@@ -743,6 +744,14 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
         warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: the lobe is "
                         f"narrower than {conf.min_lobe_over_basis:g} x the lighting basis pixel ({pixel:.3g} rad), "
                         "whose blockiness trades against the lobe width")
+        if material["identifiable"].get("ior"):
+            # The ior shapes the lobe's strength over half-angles, measured against the same lobe and
+            # lighting: its SE is conditional on a width that is not determined (fixtures/glossy_unknown:
+            # ior 1.579 +- 0.005 for 1.6, 4 of those SEs off).
+            material["identifiable"]["ior"] = False
+            material["uncertainty"]["ior"] = None
+            warnings.append("ior is not determined either: the Fresnel factor is read off the same lobe, whose "
+                            "width the recovered lighting does not fix")
     lw = [scale_warn]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(f"lighting above SH order {light.identifiable_order} is not determined by these data "

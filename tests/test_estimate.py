@@ -175,6 +175,9 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
         assert np.all(z_ks < 3) and z_a < 3, (z_ks, z_a)
     else:
         assert not m["scale_known"] and "lighting_rel_l2" in targets, targets
+        # Its roughness is flagged (the lobe under 1.5 basis pixels), and with it the ior, whose
+        # conditional SE was 4x narrower than its error (1.579 +- 0.005 for 1.6).
+        assert not m["identifiable"]["roughness"] and not m["identifiable"]["ior"] and m["uncertainty"]["ior"] is None
 
 
 def test_texture_under_unknown_lighting_is_flagged(tmp_path):
