@@ -36,7 +36,10 @@ TOL = {
     # error 0.14-0.16 %, largest of 48 1.3-1.6 % (the 4 x 4 grid's quadrature); at the centres'
     # uv the median is 3.9-4.3 % (largest 26-27 %).
     "footprint": {"median": 0.005, "max": 0.03, "centre_bias_min": 0.02},
-    "held_out_exact": 1e-9,  # closed-form leave-one-photo-out vs explicit refits (round-off)
+    "held_out_exact": 1e-9,
+    # Probed texel variances vs the dense inverse (16 x 16 affine, 0.6-texel footprints): worst
+    # 3e-5 at distance 6 (0.4 % at 4, 19 % at 2, which this fails); 2 % on fixtures/textured's 64 x 64.
+    "probe_rel": 1e-3,  # closed-form leave-one-photo-out vs explicit refits (round-off)
     # SE vs spread over 6 repeats: the sample std of 6 draws is within a factor ~1.7 of the
     # true sigma with ~95 % probability (chi^2 with 5 dof); allow 2.
     "se_ratio": 2.0,
@@ -455,3 +458,24 @@ def test_uv_jacobian_of_an_affine_map_across_the_seam_and_outline():
     np.testing.assert_allclose(jac, np.broadcast_to(want, jac.shape), atol=1e-12)
     off = texture.uv_jacobian(uv, np.zeros((6, 10), bool), pixel)
     assert np.all(off == 0)
+
+
+def test_probed_texel_variances_match_the_exact_inverse(sunset):
+    # The texels' variances are probed with a distance-6 colouring (texture.INVERSE_PROBE_DISTANCE);
+    # against the dense inverse of the same normal equations (16 x 16 affine texels coupled by
+    # 0.6-texel footprints) every one agrees to TOL["probe_rel"].
+    size = 16
+    s, jac, _ = _footprint_checker_samples(sunset, size, 0.6, 8)
+    x = texture.texel_matrix(s.uv, size, "affine", jac)
+    ep = np.abs(s.normal[:, 2:3]) + 0.2 + np.zeros((1, 3))
+    w = np.ones_like(ep)
+    a, b = texture._normal_equations(x, w, ep, s.radiance)[0]
+    _, lu, used = texture._solve(a, b, x, texture.coverage(x))
+    colours = texture.texel_colours(x, texture.INVERSE_PROBE_DISTANCE)
+    assert colours.max() + 1 < x.n_texels  # probing, not one solve per texel
+    _, icpt, probed = texture.intercept_variances(lu, used, x.k, colours)
+    dense = texture._regularized(a, x).toarray()[np.ix_(used, used)]
+    exact = np.diag(np.linalg.inv(dense))[icpt]
+    np.testing.assert_allclose(probed, exact, rtol=TOL["probe_rel"])
+    # Without footprints nothing couples: one colour, and exact.
+    assert texture.texel_colours(texture.texel_matrix(s.uv, size, "affine"), 6).max() == 0

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix, diags
+from scipy.sparse import csr_matrix, diags, identity
 from scipy.sparse.linalg import splu
 
 
@@ -254,6 +254,48 @@ def _solve(a, b: np.ndarray, x: TexelMatrix, cover: np.ndarray, fallback: float 
     return beta, lu, used
 
 
+INVERSE_PROBE_DISTANCE = 6
+"""The texels' standard errors, the diagonal of the inverse normal equations at their
+intercepts, are probed: one solve per colour of a colouring whose texels of one colour are
+over this many couplings apart (`texel_colours`), with the sum of their unit vectors; each
+texel's entry then also holds its covariances with the same-coloured ones, which fall off
+with the distance. Against the exact diagonal on fixtures/textured's samples: SEs within 2 %
+at 64 x 64 affine (0.6-0.9 s a channel instead of 8.8 s: 234 colours for 4096 texels),
+0.03 % at 64 box, 1e-7 at 32 box (distance 4: 49 and 10 %; 2: 100 %). Without footprints no
+two texels couple, one colour holds them all, and the diagonal is exact."""
+
+
+def texel_colours(x: TexelMatrix, distance: int) -> np.ndarray:
+    """(T,) a greedy colouring of the texels in which two of one colour are more than
+    `distance` couplings apart: two texels couple when a sample's footprint covers both."""
+    xi = x.matrix[:, ::x.k].tocsc()
+    step = (xi.T @ xi + identity(x.n_texels)).tocsr()
+    step.data[:] = 1.0
+    reach = step
+    for _ in range(distance - 1):
+        reach = reach @ step
+        reach.data[:] = 1.0
+    colour = np.full(x.n_texels, -1)
+    for t in range(x.n_texels):
+        near = colour[reach.indices[reach.indptr[t]:reach.indptr[t + 1]]]
+        taken = np.zeros(len(near) + 1, bool)
+        taken[near[(near >= 0) & (near <= len(near))]] = True
+        colour[t] = int(np.argmin(taken))
+    return colour
+
+
+def intercept_variances(lu, used: np.ndarray, k: int, colours: np.ndarray):
+    """The diagonal of the inverse of `lu`'s matrix (the normal equations on the `used` (P,)
+    parameters, k a texel) at the intercepts, probed with `colours` (T,) (`texel_colours`).
+    Returns the intercepts' texels, their places among the used parameters, and the entries."""
+    where = np.flatnonzero(used)
+    icpt = np.flatnonzero(where % k == 0)
+    tex = where[icpt] // k
+    probes = np.zeros((len(where), int(colours[tex].max()) + 1 if len(tex) else 1))
+    probes[icpt, colours[tex]] = 1.0
+    return tex, icpt, lu.solve(probes)[icpt, colours[tex]]
+
+
 def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, photo: np.ndarray, x: TexelMatrix) -> float:
     """Weighted RSS of every sample predicted by the texels' parameters fitted without its photo.
 
@@ -314,9 +356,9 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
     sum w (E/pi) (B - ks S) / sum w (E/pi)^2); with them the normal equations couple neighbours
     across their borders, solved sparse. The intercept is floored at 0; two Cauchy reweightings
     as in the joint fit (noise-model weights at the prediction where the problem has a noise
-    model). Its variance is the diagonal of the inverse normal equations, reduced-chi^2 scaled,
-    plus the shared parameters' covariance `shared_cov` (ks_r, ks_g, ks_b, roughness, ior)
-    carried through d kd / d theta = -u, u the same solve with the lobe's derivative columns
+    model). Its variance is the diagonal of the inverse normal equations (probed,
+    INVERSE_PROBE_DISTANCE), reduced-chi^2 scaled, plus the shared parameters' covariance
+    `shared_cov` (ks_r, ks_g, ks_b, roughness, ior) carried through d kd / d theta = -u, u the same solve with the lobe's derivative columns
     for targets (as in uncertainty.brdf_uncertainty).
     """
     from .brdf_fit import robust_weights
@@ -358,19 +400,11 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
         cols[:, :, 3] = fit.ks * (plus - spec) / (fit.roughness * step)
         cols[:, :, 4] = fit.ks * terms.derivative_ior(fit.ior)
     var = np.full((t, 3), np.inf)
+    colours = texel_colours(x, INVERSE_PROBE_DISTANCE)
     for c, (_, lu, used) in enumerate(sols):
         if lu is None:
             continue
-        # Intercepts' places among the used parameters, and the diagonal of the inverse there.
-        where = np.flatnonzero(used)
-        icpt = np.flatnonzero(where % k == 0)
-        diag = np.empty(len(icpt))
-        for j in range(0, len(icpt), 512):
-            block = icpt[j:j + 512]
-            e = np.zeros((len(where), len(block)))
-            e[block, np.arange(len(block))] = 1.0
-            diag[j:j + 512] = lu.solve(e)[block, np.arange(len(block))]
-        tex = where[icpt] // k
+        tex, icpt, diag = intercept_variances(lu, used, k, colours)
         var[tex, c] = red * diag
         if cols is not None:
             g = x.matrix.T @ (w[:, c, None] * ep[:, c, None] * cols[:, c, :])  # (P, 5)
