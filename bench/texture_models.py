@@ -9,21 +9,30 @@ grid, median per-texel relative error over the measured texels), for
 - **fixture**: the gathered radiance;
 - **shift (du, dv)**: the same samples (uvs, irradiance, lobe, noise variances) with the
   radiance replaced by the truth texture shifted by (du, dv) texture pixels, blurred by a
-  Gaussian of `BLUR_PX` texture pixels, read bilinearly at the samples' uvs, times E/pi, plus
-  the fit's lobe and Gaussian noise of the samples' variances. `BLUR_PX` is the isotropic blur
-  that best fits the fixture's own residuals against its truth (mean squared standardized
-  residual, G 8.3 unblurred, 3.8 at 1.0 px, 4.4 at 1.4 px): pixel footprint, reconstruction
-  filter and demosaicing together. (0, 0) keeps the fixture's patch edges on texel borders
-  at 8-64 texels; the others put them inside texels, as a real texture has them.
+  Gaussian of `BLUR_PX` texture pixels, averaged over each sample's pixel footprint
+  (`footprint_mean`, the Jacobians of gather's uv maps; a box pixel), times E/pi, plus the
+  fit's lobe and Gaussian noise of the samples' variances. The footprint and `BLUR_PX` are
+  what best fits the fixture's own residuals against its truth (mean squared standardized
+  residual over the pass's 44 k samples: footprint and Gaussian 0 / 0.5 / 1.0 / 1.25 px
+  G 6.4 / 5.4 / 4.32 / 4.34; the Gaussian at the uv alone 11.1 / 8.7 / 6.0 / 5.7): the
+  reconstruction filter and demosaicing beyond the pixel. (0, 0) keeps the fixture's patch
+  edges on texel borders at 8-64 texels; the others put them inside texels, as a real
+  texture has them. (Before 2026-12-18 the shifted cases were read at the uv alone with
+  the Gaussian standing for the footprint too, which the footprint model then saw twice.)
 
-Each case runs the pass with conf.texture_models ("box",) (the pass before the affine model)
-and ("box", "affine") (now), and at a fixed 32 x 32 with each model alone (--quick: the first
-two, on the fixture and shift 5,3). Measured: fixture 1.32 % (32 box) either way, affine alone
-at 32 1.89 %; shift 5,3 and 11,6: 1.55 and 1.63 % (64 box) before, 1.14 and 0.99 % (64 affine)
-now, over more texels (shift 5,3: 2769 of 4096 measured against 2621: the slopes lower the
-reduced chi^2 that scales the SEs kd.exr's alpha tests); at 32 the box 3.5 and 2.8 %, the
-affine 1.4 and 1.3 %; the affine candidate adds under 1 s to the pass (8-12 s each here on a
-loaded 2-core machine, mostly the forward model).
+Each case runs the pass with conf.texture_models ("box",) and ("box", "affine") (the
+default: pixel footprints chosen against the pixel centres by held-out photos), and, not
+--quick, ("box", "affine") at the pixel centres only (texture_footprint False: the pass
+before footprints) and a fixed 32 x 32 with each model alone (--quick: the first two, on the
+fixture and shift 5,3). Measured (2026-12-18), median per-texel error, default against
+centres only: fixture 0.92 against 1.33 % (32 box), shift 0,0 0.74 against 1.20 % (32 box),
+shift 5,3 1.15 either way (64 affine; held-out chose the centres), shift 11,6 1.13 against
+0.95 % (64 affine; held-out chose the footprints, 1.093e7 against 1.104e7). Footprints
+resolve edges on texel borders but couple the texels, which costs variance at 64 x 64
+(~10 samples a texel): there the centres' affine is as good or better. The pass takes
+3-4 s at the centres, 5-7 s with footprints at 32 x 32 and 13-16 s when the 64 x 64 affine
+candidate is evaluated with footprints (30 sparse factorizations of 12 k unknowns for the
+held-out photos).
 `python -m bench texture_models [--quick]`; `run(quick)` returns the rows.
 """
 
@@ -52,6 +61,22 @@ def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
     return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
             + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
+
+
+def footprint_mean(image: np.ndarray, uv: np.ndarray, jacobian: np.ndarray | None, nodes: int = 4) -> np.ndarray:
+    """(N, C) `image` averaged over each sample's pixel footprint (uv + jacobian (N, 2, 2) (x, y),
+    x, y in [-1/2, 1/2]: a box pixel, nodes x nodes points, u wrapped), read bilinearly; at uv
+    alone without `jacobian`."""
+    if jacobian is None:
+        return bilinear(image, uv)
+    o = (np.arange(nodes) + 0.5) / nodes - 0.5
+    out = np.zeros((len(uv), image.shape[2]))
+    for x in o:
+        for y in o:
+            at = uv + jacobian[:, :, 0] * x + jacobian[:, :, 1] * y
+            at[:, 0] = np.mod(at[:, 0], 1.0)
+            out += bilinear(image, at) / nodes ** 2
+    return out
 
 
 def _score(tmp: Path, kd_image: np.ndarray, truth: np.ndarray) -> float:
@@ -104,28 +129,32 @@ def run(quick: bool = False) -> list[dict]:
         rng = np.random.default_rng(0)
         noise = rng.normal(size=tex.radiance.shape) * np.sqrt(tex.variance)
         cases = [("fixture", None)] + [(f"shift {du},{dv}", (du, dv)) for du, dv in (SHIFTS[1:2] if quick else SHIFTS)]
-        runs = [("box", (("box",), conf.texture_sizes)), ("box,affine", (("box", "affine"), conf.texture_sizes))]
+        runs = [("box", (("box",), conf.texture_sizes, True)),
+                ("box,affine", (("box", "affine"), conf.texture_sizes, True))]
         if not quick:
-            runs += [("box @32", (("box",), (32,))), ("affine @32", (("affine",), (32,)))]
+            runs += [("box,affine centre uv", (("box", "affine"), conf.texture_sizes, False)),
+                     ("box @32", (("box",), (32,), True)), ("affine @32", (("affine",), (32,), True))]
         for name, shift in cases:
             if shift is None:
                 case_samples, case_truth = tex, ref
             else:
                 case_truth = np.roll(ref, (shift[1], shift[0]), axis=(0, 1))
                 seen = cv2.GaussianBlur(case_truth.astype(np.float32), (0, 0), BLUR_PX).astype(np.float64)
-                radiance = bilinear(seen, tex.uv) * tex_problem.e / np.pi + fit.ks * lobe + noise
+                radiance = footprint_mean(seen, tex.uv, jacobian) * tex_problem.e / np.pi + fit.ks * lobe + noise
                 case_samples = dataclasses.replace(tex, radiance=radiance)
-            for label, (models, sizes) in runs:
-                c = dataclasses.replace(conf, texture_models=models, texture_sizes=sizes)
+            for label, (models, sizes, footprint) in runs:
+                c = dataclasses.replace(conf, texture_models=models, texture_sizes=sizes, texture_footprint=footprint)
                 t0 = time.perf_counter()
                 f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc,
                                                                        jacobian)
                 seconds = time.perf_counter() - t0
                 kd_image, filled = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se,
                                                          c.max_rel_se)
+                chosen = (size, evidence["chosen_model"], evidence["chosen_footprint"])
                 rows.append({"case": name, "models": label, "size": size, "model": evidence["chosen_model"],
+                             "footprint": evidence["chosen_footprint"],
                              "kd_texel_median_%": _score(tmp, kd_image, case_truth),
                              "measured_texels": size * size - filled,
-                             "held_out_rss": evidence["held_out_rss"][f"{size} {evidence['chosen_model']}"],
+                             "held_out_rss": evidence["held_out_rss"][estimate._candidate_name(chosen)],
                              "seconds": seconds})
     return rows

@@ -114,11 +114,16 @@ class Conf:
     the box (32 x 32 box 7.71e6 vs affine 7.83e6; 1.32 vs 1.89 %): the affine's slopes follow
     the blur across those borders, which the box's robust weights reject (bench texture_models)."""
     texture_footprint: bool = True
-    """The texture pass averages each sample's texel regressors over its pixel's footprint on
+    """The texture pass may average each sample's texel regressors over its pixel's footprint on
     the surface (texture.texel_matrix, d uv / d pixel from gather's uv maps), so that pixels
-    across a texel border see both albedos; False: at the pixel centre's uv alone. On
-    fixtures/textured (truth poses) the median per-texel kd error 1.33 -> 0.92 % (32 x 32 box
-    either way; held-out RSS 32 box 7.61e6, affine 8.56e6, 64 box 9.60e6)."""
+    across a texel border see both albedos: the resolution and the in-texel model are chosen
+    with footprints, then held-out photos choose between them and the pixel centres' uvs at
+    that model (False: centres only). Footprints resolve a texture's edges but couple the
+    texels, which costs variance when the texels are small (bench texture_models, the truth
+    texture blurred and averaged over the same footprints): median per-texel error, footprint
+    against centre, on fixtures/textured 0.92 against 1.33 % (32 box), the texture moved off
+    the texel grid by (5, 3) and (11, 6) texture pixels 1.18 / 1.13 against 1.15 / 0.95 %
+    (64 affine)."""
     min_texel_samples: int = 3
     """Texels with fewer samples take the mean albedo."""
     texture_samples_per_texel: int = 64
@@ -528,33 +533,44 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     weights = base[3]
     ep = tex_problem.e / math.pi
     _, target = texture.specular_removed(tex_problem, fit)
-    results, held_out = {(conf.texture_size, "box"): base}, {}
+    footprint = jac is not None
+    results, held_out = {(conf.texture_size, "box", footprint): base}, {}
 
-    def candidate(size: int, model: str) -> None:
-        if (size, model) in held_out:
+    def candidate(size: int, model: str, fp: bool) -> None:
+        if (size, model, fp) in held_out:
             return
-        held_out[size, model] = texture.held_out_rss(ep, target, weights, tex_samples.photo,
-                                                     texture.texel_matrix(tex_samples.uv, size, model, jac))
+        held_out[size, model, fp] = texture.held_out_rss(ep, target, weights, tex_samples.photo,
+                                                         texture.texel_matrix(tex_samples.uv, size, model,
+                                                                              jac if fp else None))
 
-    choice = (conf.texture_size, "box")
+    choice = (conf.texture_size, "box", footprint)
     if len(np.unique(tex_samples.photo)) >= 3:
         for size in sorted(set(conf.texture_sizes) | {conf.texture_size}):
-            candidate(size, "box")
+            candidate(size, "box", footprint)
         size = min((k for k in held_out if k[1] == "box"), key=held_out.get)[0]
         for model in conf.texture_models:
-            candidate(size, model)
+            candidate(size, model, footprint)
         choice = min((k for k in held_out if k[0] == size and k[1] in conf.texture_models), key=held_out.get)
+        if footprint:  # and the footprints against the pixel centres' uvs, for that model
+            candidate(choice[0], choice[1], False)
+            choice = min((choice, (choice[0], choice[1], False)), key=held_out.get)
     if choice not in results:  # only the chosen candidate's albedos and standard errors
-        results[choice] = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, *choice, jac)
+        results[choice] = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, choice[0], choice[1],
+                                                jac if choice[2] else None)
     kd, kd_se, counts, _ = results[choice]
     evidence = {"criterion": "held-out photos: each sample predicted by its texel's albedo fitted without "
                              "its photo (specular parameters held), weighted RSS with common weights; the "
-                             "resolution by the box model's, then the in-texel model at it",
-                "chosen_size": choice[0], "chosen_model": choice[1],
-                "pixel_footprint": jac is not None,
-                "held_out_rss": {f"{k[0]} {k[1]}": v for k, v in held_out.items()},
+                             "resolution by the box model's, then the in-texel model at it, then pixel "
+                             "footprints against the pixel centres' uvs",
+                "chosen_size": choice[0], "chosen_model": choice[1], "chosen_footprint": choice[2],
+                "held_out_rss": {_candidate_name(k): v for k, v in held_out.items()},
                 "samples": len(tex_samples)}
     return dataclasses.replace(fit, kd=kd), dataclasses.replace(unc, kd_se=kd_se), counts, choice[0], evidence
+
+
+def _candidate_name(key: tuple[int, str, bool]) -> str:
+    """The texture pass's name of a (size, model, footprint) candidate, e.g. "32 box footprint"."""
+    return f"{key[0]} {key[1]} {'footprint' if key[2] else 'centre'}"
 
 
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
