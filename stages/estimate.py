@@ -385,13 +385,17 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
         problem.w0 = common_w
         uncs[label] = brdf_uncertainty(problem, fit, cv_weights=common)
         cv[label] = uncs[label].cv_rss
-    if all(np.isfinite(v) for v in cv.values()) and len(np.unique(samples.photo)) >= 3:
+    many = len(np.unique(samples.photo)) >= 3
+    if all(np.isfinite(v) for v in cv.values()) and many:
         name = min(cv, key=cv.get)
         criterion = ("held-out photos: each photo predicted from the fit without it (one Gauss-Newton step), "
                      "weighted RSS with common robust weights; BIC recorded beside it")
     else:
         name = min(scores, key=scores.get)
-        criterion = "BIC (unknown noise scale), n = 3 x fit samples, common robust weights (fewer than 3 photos)"
+        # A textured lambert fit has no shared parameter to carry a held-out photo's prediction.
+        why = ("fewer than 3 photos" if not many else "no held-out prediction for "
+               + ", ".join(k for k, v in cv.items() if not np.isfinite(v)))
+        criterion = f"BIC (unknown noise scale), n = 3 x fit samples, common robust weights ({why})"
     key = next(k for k in fits if f"{k[0]}{' textured' if k[1] else ''}" == name)
     problem, fit, seconds = fits[key]
     unc = uncs[name]
@@ -989,7 +993,8 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
     result = StageResult(stage="estimate", outputs=outputs,
                          counts={"samples": len(samples_all), "fit_samples": len(sub)},
                          metrics={"residual": info.get("residual"), "condition_number": info.get("condition_number"),
-                                  "model": info["selection"]["chosen"], "seconds": timings["total"]},
+                                  "model": info["selection"]["chosen"], "selection": info["selection"],
+                                  "texture_resolution": info.get("texture_resolution"), "seconds": timings["total"]},
                          warnings=warnings)
     write_record(record, fp, result, **info)
     log.info("estimate: %s in %.1f s", info["selection"]["chosen"], timings["total"])

@@ -165,6 +165,11 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     assert scoring.failures(scores, targets) == []
     m = json.loads((out / "material.json").read_text())
     assert all(np.isfinite(m["kd"])) and m["identifiable"]["kd"]
+    # run.json records the model choice and its evidence (issue 7: "in run.json").
+    metrics = json.loads((out / "run.json").read_text())["stages"]["estimate"]["metrics"]
+    chosen = metrics["selection"]["chosen"]
+    assert chosen.split()[0] == m["model"] and metrics["selection"]["criterion"]
+    assert (metrics["texture_resolution"] is not None) == ("kd_texture" in m) == chosen.endswith("textured")
     if name == "few_views":
         assert m["identifiable"]["roughness"] and m["scale_known"]
     elif name == "textured":
