@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 import glob as globlib
+import json
+import math
 import tomllib
 import types
 import typing
@@ -83,6 +85,51 @@ class MaterialConf:
     """auto | lambert | lambert+beckmann."""
     textured: str = "auto"
     """auto | true | false."""
+    known: str | None = None
+    """Extension of CAPTURE.md: a material.json (its format; homogeneous) of this object,
+    measured elsewhere. The lighting is then estimated from it (known BRDF -> lighting), in
+    the material's units, so its scale is known; not with a given [lighting]."""
+
+
+KNOWN_MATERIAL_MODELS = ("lambert", "lambert+beckmann")
+
+
+def load_known_material(path: Path) -> dict:
+    """A given material (MaterialConf.known) as {"model", "kd" (3,), "ks" (3,), "roughness",
+    "ior"} (floats; roughness and ior None for lambert), validated; CaptureError naming the
+    file and the field otherwise."""
+    try:
+        raw = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise CaptureError(f"{path}: [material] known is not a readable material.json ({exc})") from None
+    if not isinstance(raw, dict):
+        raise CaptureError(f"{path}: [material] known must be a JSON object in material.json's format")
+    model = raw.get("model")
+    if model not in KNOWN_MATERIAL_MODELS:
+        raise CaptureError(f"{path}: model {model!r} is not one of {', '.join(KNOWN_MATERIAL_MODELS)}")
+    if raw.get("kd_texture"):
+        raise CaptureError(f"{path}: a textured material (kd_texture) cannot be given as known; give one "
+                           "albedo (kd), e.g. the texture's mean, or leave [material] known out")
+
+    def triple(key: str) -> list[float]:
+        v = raw.get(key)
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v)):
+            raise CaptureError(f"{path}: {key} must be 3 finite non-negative numbers (r, g, b), got {v!r}")
+        return [float(x) for x in v]
+
+    out = {"model": model, "kd": triple("kd"), "ks": [0.0, 0.0, 0.0], "roughness": None, "ior": None}
+    if model == "lambert+beckmann":
+        out["ks"] = triple("ks")
+        a, mu = raw.get("roughness"), raw.get("ior")
+        if not isinstance(a, (int, float)) or not 0.0 < a <= 1.0:
+            raise CaptureError(f"{path}: roughness must be a number in (0, 1], got {a!r}")
+        if not isinstance(mu, (int, float)) or not 1.0 < mu < 4.0:
+            raise CaptureError(f"{path}: ior must be a number in (1, 4), got {mu!r}")
+        out["roughness"], out["ior"] = float(a), float(mu)
+    if not any(out["kd"]) and not any(out["ks"]):
+        raise CaptureError(f"{path}: kd and ks are all 0: a black material reflects no light to measure it by")
+    return out
 
 
 @dataclass(frozen=True)
@@ -242,6 +289,9 @@ def load_capture_conf(data_dir: Path) -> CaptureConf:
         raise CaptureError(f"{path} [material] textured: {conf.material.textured!r} is not auto, true or false")
     if conf.lighting.envmap and conf.lighting.probe:
         raise CaptureError(f"{path} [lighting]: give envmap or probe, not both")
+    if conf.material.known and (conf.lighting.envmap or conf.lighting.probe):
+        raise CaptureError(f"{path}: [material] known and a known [lighting] together leave nothing to estimate; "
+                           "give the material to measure the lighting, or the lighting to measure the material")
     if (conf.camera.model is None) != (conf.camera.params is None):
         raise CaptureError(f"{path} [camera]: give both model and params, or neither")
     return conf
@@ -286,6 +336,8 @@ class Capture:
     charuco: Path | None
     colorchecker: Path | None
     flatfield: Path | None
+    known_material: Path | None = None
+    """[material] known, resolved (load_known_material reads it)."""
 
     @property
     def name(self) -> str:
@@ -349,6 +401,11 @@ def load_capture(data_dir: str | Path) -> Capture:
     probe = inside(root, conf.lighting.probe, "[lighting] probe") if conf.lighting.probe else None
     if probe is not None and not probe.is_dir():
         raise CaptureError(f"{probe}: the probe folder named in capture.toml is missing")
+    known = inside(root, conf.material.known, "[material] known") if conf.material.known else None
+    if known is not None and not known.is_file():
+        raise CaptureError(f"{known}: the known material named in capture.toml ([material] known) is missing")
+    if known is not None:
+        load_known_material(known)
     poses = inside(root, conf.poses.path, "[poses] path") if conf.poses.path else None
     if poses is not None and not poses.is_file():
         raise CaptureError(f"{poses}: the poses file named in capture.toml is missing")
@@ -359,7 +416,7 @@ def load_capture(data_dir: str | Path) -> Capture:
 
     return Capture(
         root=root.resolve(), conf=conf, mesh=mesh, context=context, views=views,
-        envmap=envmap, probe=probe, poses=poses,
+        envmap=envmap, probe=probe, poses=poses, known_material=known,
         charuco=optional_dir("calib/charuco"), colorchecker=optional_dir("calib/colorchecker"),
         flatfield=optional_dir("calib/flatfield"),
     )

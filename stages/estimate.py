@@ -14,6 +14,8 @@ Which inverse problem is solved follows from the capture:
   bars) when some shift is significant; a chosen texture's
   texels are then solved again from more of the gathered samples with the specular
   parameters held, at the kd.exr resolution held-out photos choose (`_texture_pass`);
+- known material ([material] known, an extension of CAPTURE.md), unknown lighting: the
+  lighting alone, in the angular basis with GCV (`_known_material`), in the material's units;
 - unknown lighting: the Lambertian fit of the albedo and the lighting (even orders to
   `diffuse_order`, orders <= 2 reported; pipeline.inverse.lighting_fit) against the
   factorization with a Beckmann lobe (pipeline.inverse.factorize: the roughness profile
@@ -43,14 +45,14 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline.capture import Capture, load_capture
+from pipeline.capture import Capture, load_capture, load_known_material
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr, write_json
 from pipeline.inverse import align, forward, select, texture
 from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf
-from pipeline.inverse.factorize import FactorizeConf, profile_factorize
-from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
+from pipeline.inverse.factorize import FactorizeConf, estimated_environment, profile_factorize
+from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting
 from pipeline.inverse.samples import NoiseModel, load_samples, stratified_subset
 from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
 from pipeline.reflect.latlong import load_envmap
@@ -886,11 +888,64 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         return _run(conf, capture, out_dir, force)
 
 
+def _known_material(conf: Conf, capture: Capture, sub, warnings: list[str]):
+    """Known BRDF -> lighting ([material] known, capture.load_known_material): the lighting in
+    the angular basis by Tikhonov-regularized non-negative least squares with GCV
+    (lighting_fit.fit_lighting, the factorization's lighting step), with two Cauchy
+    reweightings, and its SH orders reported where the data determine them (the BRDF is the
+    filter: a Lambertian material passes orders <= 2). In the material's units, so the scale
+    is known. Returns what _unknown_lighting does."""
+    given = load_known_material(capture.known_material)
+    kd = np.asarray(given["kd"])
+    ks = np.asarray(given["ks"])
+    alpha, ior = given["roughness"], given["ior"]
+    env_height = FactorizeConf().env_height
+    robust = np.ones(len(sub))
+    w0 = sub.fit_weights()
+    for it in range(3):
+        light = fit_lighting(sub, np.broadcast_to(kd, (len(sub), 3)), ks, alpha, ior, robust, conf.lighting,
+                             conf.forward, env_height)
+        env = estimated_environment(light.radiance, env_height, conf.forward, sub)
+        pred = BrdfProblem(env, sub, np.zeros(len(sub), np.int64), 1, conf.forward).predict(kd[None], ks, alpha, ior)
+        if it < 2:
+            robust = robust_weights(sub.radiance - pred, w0, conf.fit.robust_k)
+    order = light.identifiable_order
+    lw = []
+    if given["model"] == "lambert" and order > 2:
+        order = 2
+    if given["model"] == "lambert":
+        lw.append("lighting estimated from a diffuse object: orders above 2 cannot be determined (the clamped "
+                  "cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)")
+    elif order < conf.lighting.sh_order:
+        lw.append(f"lighting above SH order {order} is not determined by these data (the BRDF's filter or the "
+                  "sampled normals do not reach it)")
+    warnings.extend(lw)
+    rel = capture.known_material.relative_to(capture.root).as_posix()
+    none = {"kd": None, "ks": None, "roughness": None, "ior": None}
+    material = {**{k: given[k] for k in ("model", "kd", "ks", "roughness", "ior")}, "uncertainty": none,
+                "identifiable": {"kd": True, "ks": given["model"] != "lambert",
+                                 "roughness": given["model"] != "lambert", "ior": given["model"] != "lambert"},
+                "scale_known": True, "given": rel}
+    warnings.append(f"the material is given ([material] known = {rel}), not measured: only the lighting is "
+                    "estimated, in the material's units")
+    sh_se = np.where(np.isfinite(light.sh_se), light.sh_se, None).tolist()
+    lighting = {"sh_order": conf.lighting.sh_order, "sh": light.sh.tolist(), "sh_se": sh_se,
+                "identifiable_order": order, "envmap": "lighting.exr", "estimated": True, "warnings": lw}
+    f = max(1, 64 // light.radiance.shape[0])
+    image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
+    n_basis = light.radiance.shape[0] * light.radiance.shape[1]
+    red = float(np.sum(w0 * robust[:, None] * (sub.radiance - pred) ** 2)) / max(3 * len(sub) - 3 * n_basis, 1)
+    info = {"selection": {"chosen": given["model"], "criterion": f"given: [material] known = {rel}"},
+            "reduced_chi2": red, "regularization": light.lam.tolist()}
+    return material, lighting, image, env, pred, info
+
+
 def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResult:
     out_dir = Path(out_dir)
     samples_path = out_dir / "gather" / "samples.npz"
     image, light_path = _known_lighting(capture, out_dir)
-    inputs = [samples_path] + ([light_path] if light_path else []) + [out_dir / "gather" / "maps"]
+    inputs = ([samples_path] + ([light_path] if light_path else []) + [out_dir / "gather" / "maps"]
+              + ([capture.known_material] if capture.known_material else []))
     extra = {"material": dataclasses.asdict(capture.conf.material), "lighting": dataclasses.asdict(capture.conf.lighting)}
     fp = fingerprint(conf, inputs, extra)
     record = out_dir / "estimate" / "estimate.json"
@@ -969,7 +1024,8 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
                         covariance=_covariance_record(unc), evaluations=fit.evaluations)
     else:
         t0 = time.perf_counter()
-        material, lighting, image, env, pred, sel_info = _unknown_lighting(conf, capture, sub, warnings)
+        solve = _known_material if capture.known_material is not None else _unknown_lighting
+        material, lighting, image, env, pred, sel_info = solve(conf, capture, sub, warnings)
         timings["fit"] = time.perf_counter() - t0
         write_exr(out_dir / "lighting.exr", np.ascontiguousarray(image, dtype=np.float32))
         info.update(sel_info)

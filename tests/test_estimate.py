@@ -234,3 +234,52 @@ def test_undetermined_lobe_flags_its_shape(tmp_path):
     assert m["identifiable"]["ks"] is False
     assert m["identifiable"]["roughness"] is False and m["identifiable"]["ior"] is False
     assert m["uncertainty"]["roughness"] is None and np.all(np.isfinite(m["kd"]))
+
+
+@pytest.mark.parametrize("model", ["lambert+beckmann", "lambert"])
+def test_known_material_recovers_lighting(tmp_path, model):
+    """[material] known (an extension of CAPTURE.md): the material given, the lighting estimated
+    in its units, so without the per-channel scale. Brute-force samples under sunset; the order
+    <= 2 lighting within TOL["sh2_rel"] (measured 0.16-0.27 % glossy, 0.04-0.25 % lambert), and
+    only the orders the BRDF passes reported: <= 2 for a Lambertian material (measured 2), higher
+    through a glossy lobe (8)."""
+    glossy = model != "lambert"
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08) if glossy else (0.0, 0.0, 0.0), roughness=0.15,
+                   ior=1.6, model=model)
+    toml = '[material]\nknown = "known.json"\n'
+    data, out, env, truth, samples = make_run(tmp_path, mat, toml, SCENE)
+    given = {"model": model, "kd": list(mat.kd), "ks": list(mat.ks), "roughness": mat.roughness, "ior": mat.ior}
+    (data / "known.json").write_text(json.dumps(given))
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    lj = json.loads((out / "lighting.json").read_text())
+    assert m["scale_known"] is True and m["given"] == "known.json" and m["kd"] == list(mat.kd)
+    assert lj["estimated"] is True
+    assert (lj["identifiable_order"] > 2) if glossy else (lj["identifiable_order"] <= 2)
+    from pipeline.reflect.sh import sh_project_latlong
+    true_sh = sh_project_latlong(env, 2)
+    est_sh = np.asarray(lj["sh"])[:9]
+    rel = np.linalg.norm(est_sh - true_sh, axis=0) / np.linalg.norm(true_sh, axis=0)
+    assert np.all(rel < TOL["sh2_rel"]), rel
+    metrics = json.loads((out / "estimate" / "estimate.json").read_text())["selection"]
+    assert "given" in metrics["criterion"]
+
+
+def test_known_material_bad_inputs_are_capture_errors(tmp_path):
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.0, 0.0, 0.0), roughness=0.3, ior=1.5, model="lambert")
+    data, out, env, truth, samples = make_run(tmp_path, mat, '[material]\nknown = "known.json"\n', SCENE)
+    with pytest.raises(CaptureError, match="known.json.*missing"):
+        load_capture(data)
+    (data / "known.json").write_text(json.dumps({"model": "lambert", "kd": [0.5, 0.5], "ks": [0, 0, 0]}))
+    with pytest.raises(CaptureError, match="known.json: kd must be 3"):
+        load_capture(data)
+    (data / "known.json").write_text(json.dumps({"model": "lambert", "kd": [0.5] * 3, "kd_texture": "kd.exr"}))
+    with pytest.raises(CaptureError, match="textured material"):
+        load_capture(data)
+    (data / "known.json").write_text(json.dumps({"model": "lambert+beckmann", "kd": [0.5] * 3, "ks": [0.1] * 3,
+                                                 "roughness": 0.2, "ior": 0.9}))
+    with pytest.raises(CaptureError, match="ior must be"):
+        load_capture(data)
+    (data / "capture.toml").write_text('[material]\nknown = "known.json"\n[lighting]\nenvmap = "env.exr"\n')
+    with pytest.raises(CaptureError, match="nothing to estimate"):
+        load_capture(data)

@@ -80,7 +80,8 @@ def _no_lights(fconf: ForwardConf) -> ForwardConf:
     return dataclasses.replace(fconf, max_lights=0)
 
 
-def _environment(radiance: np.ndarray, env_height: int, fconf: ForwardConf, samples: SampleSet) -> Environment:
+def estimated_environment(radiance: np.ndarray, env_height: int, fconf: ForwardConf,
+                          samples: SampleSet) -> Environment:
     """The BRDF step's Environment of an estimated basis map: upsampled to env_height rows, no
     point lights (`_no_lights`), occluded by the samples' visibility when they carry it."""
     env = Environment.from_latlong(_upsample(radiance, env_height), _no_lights(fconf))
@@ -119,7 +120,7 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
     converged = False
     fit = light = env = problem = None
     for rnd in range(conf.max_rounds):
-        env = _environment(radiance, conf.env_height, fconf, samples)
+        env = estimated_environment(radiance, conf.env_height, fconf, samples)
         problem = BrdfProblem(env, samples, texel, 1, fconf)
         fit = fit_brdf(problem, model, bconf, start=start)
         history.append({"round": rnd, "rss": fit.rss, "roughness": fit.roughness, "ior": fit.ior,
@@ -140,7 +141,7 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
         raise RuntimeError("factorization ran no lighting step")
     if not converged:
         # The last lighting step came after the last BRDF step: refit the BRDF under it.
-        env = _environment(radiance, conf.env_height, fconf, samples)
+        env = estimated_environment(radiance, conf.env_height, fconf, samples)
         problem = BrdfProblem(env, samples, texel, 1, fconf)
         fit = fit_brdf(problem, model, bconf, start=start)
     # Gauge: the lighting used by the last BRDF step has mean radiance 1 per channel.
@@ -386,7 +387,7 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
                          conf.env_height)
     mean = mean_radiance(light.radiance)
     radiance = light.radiance / np.maximum(mean, 1e-300)
-    env = _environment(radiance, conf.env_height, fconf, samples)
+    env = estimated_environment(radiance, conf.env_height, fconf, samples)
     problem = BrdfProblem(env, samples, np.zeros(n, np.int64), 1, fconf)
     # The roughness stays the profile's: refitting it under the pixelized lighting would
     # trade lobe width against the basis's blockiness (measured: +28 % on a 12-row basis).
