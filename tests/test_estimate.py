@@ -261,6 +261,13 @@ def test_known_material_recovers_lighting(tmp_path, model):
     est_sh = np.asarray(lj["sh"])[:9]
     rel = np.linalg.norm(est_sh - true_sh, axis=0) / np.linalg.norm(true_sh, axis=0)
     assert np.all(rel < TOL["sh2_rel"]), rel
+    # Above order 2 (glossy) the reported SEs cover the errors: RMS z per order 0.7-1.5 measured.
+    full_sh = sh_project_latlong(env, lj["identifiable_order"])
+    se = np.asarray([[np.inf if v is None else v for v in row] for row in lj["sh_se"]])
+    for l in range(3, lj["identifiable_order"] + 1):
+        b = slice(l * l, (l + 1) ** 2)
+        z = np.sqrt(np.mean(((np.asarray(lj["sh"])[b] - full_sh[b]) / se[b]) ** 2, axis=0))
+        assert np.all(z < 3.0), (l, z)
     metrics = json.loads((out / "estimate" / "estimate.json").read_text())["selection"]
     assert "given" in metrics["criterion"]
 
