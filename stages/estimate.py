@@ -517,13 +517,14 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     """The texels' albedos again from up to conf.texture_samples_per_texel of all samples each
     (per texel of the joint fit's grid), with the joint fit's specular parameters held
     (texture.texel_albedos), over each sample's pixel footprint given `jacobian` (N, 2, 2) for
-    samples_all (`pixel_jacobians`) and conf.texture_footprint. kd.exr's resolution is the one of conf.texture_sizes whose box
-    albedos (what kd.exr holds: one value per texel) predict held-out photos best
-    (texture.held_out_rss, common weights); at that resolution the in-texel model of
-    conf.texture_models that predicts them best gives the texels' values (the affine model's
-    slopes are not written, only its intercept, the texel's area average). Returns the fit and
-    the uncertainty with its kd and kd_se, the texels' sample counts, the chosen size and the
-    evidence."""
+    samples_all (`pixel_jacobians`) and conf.texture_footprint. kd.exr's resolution is the one
+    of conf.texture_sizes whose box albedos (what kd.exr holds: one value per texel) predict
+    held-out photos best (texture.held_out_rss, common weights); at that resolution the
+    in-texel model of conf.texture_models that predicts them best gives the texels' values (the
+    affine model's slopes are not written, only its intercept, the texel's area average), and
+    then footprints or the pixel centres' uvs, whichever predicts them better. Returns the fit
+    and the uncertainty with its kd and kd_se, the texels' sample counts, the chosen size and
+    the evidence."""
     unknown = sorted(set(conf.texture_models) - set(texture.TEXEL_MODELS))
     if unknown or not conf.texture_models:
         raise CaptureError(f"[estimate] texture_models = {list(conf.texture_models)}: "

@@ -210,7 +210,8 @@ def test_held_out_rss_is_exact_leave_one_photo_out():
                 a = np.sum(w[sel_fit, c] * ep[sel_fit, c] ** 2)
                 kd = max(np.sum(w[sel_fit, c] * ep[sel_fit, c] * y[sel_fit, c]) / a, 0.0) if a > 0 else mean
                 want += np.sum(w[sel_pred, c] * (y[sel_pred, c] - kd * ep[sel_pred, c]) ** 2)
-    assert texture.held_out_rss(ep, y, w, photo, texture.TexelMatrix.from_texels(texel, t)) == pytest.approx(want, rel=1e-10)
+    got = texture.held_out_rss(ep, y, w, photo, texture.TexelMatrix.from_texels(texel, t))
+    assert got == pytest.approx(want, rel=1e-10)
 
 
 def test_per_texel_subset_caps_every_texel():

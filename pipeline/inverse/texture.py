@@ -358,8 +358,8 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
     as in the joint fit (noise-model weights at the prediction where the problem has a noise
     model). Its variance is the diagonal of the inverse normal equations (probed,
     INVERSE_PROBE_DISTANCE), reduced-chi^2 scaled, plus the shared parameters' covariance
-    `shared_cov` (ks_r, ks_g, ks_b, roughness, ior) carried through d kd / d theta = -u, u the same solve with the lobe's derivative columns
-    for targets (as in uncertainty.brdf_uncertainty).
+    `shared_cov` (ks_r, ks_g, ks_b, roughness, ior) carried through d kd / d theta = -u, u the
+    same solve with the lobe's derivative columns for targets (as in uncertainty.brdf_uncertainty).
     """
     from .brdf_fit import robust_weights
 
