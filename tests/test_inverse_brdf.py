@@ -480,3 +480,18 @@ def test_probed_texel_variances_match_the_exact_inverse(sunset):
     np.testing.assert_allclose(probed, exact, rtol=TOL["probe_rel"])
     # Without footprints nothing couples: one colour, and exact.
     assert texture.texel_colours(texture.texel_matrix(s.uv, size, "affine"), 6).max() == 0
+
+
+def test_held_out_rss_leaves_out_folds_of_photos_beyond_its_limit():
+    # 12 photos, folds of 4: photos {0, 4, 8}, {1, 5, 9}, ... held out together; the same as
+    # the leave-one-photo-out of the relabelled photos (one label per fold).
+    rng = np.random.default_rng(4)
+    n, t = 600, 6
+    ep = rng.uniform(0.2, 1.0, (n, 3))
+    y = rng.uniform(0.0, 0.5, (n, 3))
+    w = rng.uniform(0.5, 2.0, (n, 3))
+    x = texture.TexelMatrix.from_texels(rng.integers(0, t, n), t)
+    photo = rng.integers(0, 12, n)
+    folded = texture.held_out_rss(ep, y, w, photo, x, folds=4)
+    assert folded == pytest.approx(texture.held_out_rss(ep, y, w, photo % 4, x), rel=1e-12)
+    assert texture.held_out_rss(ep, y, w, photo, x, folds=12) != pytest.approx(folded, rel=1e-6)

@@ -296,23 +296,34 @@ def intercept_variances(lu, used: np.ndarray, k: int, colours: np.ndarray):
     return tex, icpt, lu.solve(probes)[icpt, colours[tex]]
 
 
-def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, photo: np.ndarray, x: TexelMatrix) -> float:
+HELD_OUT_FOLDS = 10
+"""With more photos than this, held_out_rss leaves out folds of photos (every HELD_OUT_FOLDS-th
+photo in capture order together, so each fold's views spread around the object) instead of
+single photos: its cost, one sparse solve per fold and channel (0.3 s at 64 x 64 affine with
+footprints), is then bounded whatever the photo count."""
+
+
+def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, photo: np.ndarray, x: TexelMatrix,
+                 folds: int = HELD_OUT_FOLDS) -> float:
     """Weighted RSS of every sample predicted by the texels' parameters fitted without its photo.
 
     ep, target, w: (N, 3) E/pi, radiance minus the specular term, weights; photo (N,) int; x:
     the samples' texel matrix (texel_matrix). Exact leave-one-photo-out of texel_albedos' solve
-    (the normal equations less the photo's own, solved again); a texel the other photos cover
-    less than MIN_COVERAGE (seen only by the held-out photo, or only at its neighbours' pixel
-    edges) is predicted by the object's mean albedo without that photo (a texture finer than
-    the views cover pays for it)."""
+    (the normal equations less the photo's own, solved again), leave-one-fold-out with more
+    than `folds` photos (HELD_OUT_FOLDS); a texel the other photos cover less than
+    MIN_COVERAGE (seen only by the held-out photo, or only at its neighbours' pixel edges) is
+    predicted by the object's mean albedo without that photo (a texture finer than the views
+    cover pays for it)."""
+    photos, rank = np.unique(photo, return_inverse=True)
+    group = rank % folds if len(photos) > folds else rank
     full = _normal_equations(x, w, ep, target)
     full_cover = coverage(x)
     total = 0.0
-    for q in np.unique(photo):
-        held = np.flatnonzero(photo == q)
+    for q in np.unique(group):
+        held = np.flatnonzero(group == q)
         own = _normal_equations(x, w, ep, target, held)
         cover = full_cover - coverage(x, held)
-        out = photo != q
+        out = group != q
         for c in range(3):
             a = (full[c][0] - own[c][0]).tocsc()
             b = full[c][1] - own[c][1]
