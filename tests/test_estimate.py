@@ -183,6 +183,19 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
         # Its roughness is flagged (the lobe under 1.5 basis pixels), and with it the ior, whose
         # conditional SE was 4x narrower than its error (1.579 +- 0.005 for 1.6).
         assert not m["identifiable"]["roughness"] and not m["identifiable"]["ior"] and m["uncertainty"]["ior"] is None
+        # The lobe carries the lighting above order 2; where the run says those orders are
+        # determined, its SEs (after the per-channel scale) cover the truth's: RMS z per order
+        # 0.5-1.6 measured over orders 3-8, each band 2-20 % off.
+        lj = json.loads((out / "lighting.json").read_text())
+        true_sh = np.asarray(json.loads(truth.read_text())["lighting"]["sh"])
+        est = np.asarray(lj["sh"])
+        se = np.asarray([[np.inf if v is None else v for v in row] for row in lj["sh_se"]])
+        scale = np.sum(est[:9] * true_sh[:9], 0) / np.sum(est[:9] ** 2, 0)
+        assert lj["identifiable_order"] >= 3
+        for band in range(3, min(lj["identifiable_order"], int(math.isqrt(len(true_sh))) - 1) + 1):
+            b = slice(band * band, (band + 1) ** 2)
+            z = np.sqrt(np.mean(((est[b] - true_sh[b] / scale) / se[b]) ** 2, axis=0))
+            assert np.all(z < 3.0), (band, z)
 
 
 def test_texture_under_unknown_lighting_is_flagged(tmp_path):
