@@ -289,6 +289,9 @@ def load_capture_conf(data_dir: Path) -> CaptureConf:
         raise CaptureError(f"{path} [material] textured: {conf.material.textured!r} is not auto, true or false")
     if conf.lighting.envmap and conf.lighting.probe:
         raise CaptureError(f"{path} [lighting]: give envmap or probe, not both")
+    if conf.material.known and conf.material.textured == "true":
+        raise CaptureError(f"{path} [material]: a known material is homogeneous (one kd), but textured = \"true\"; "
+                           "leave textured out (or \"false\") to measure the lighting with it")
     if conf.material.known and (conf.lighting.envmap or conf.lighting.probe):
         raise CaptureError(f"{path}: [material] known and a known [lighting] together leave nothing to estimate; "
                            "give the material to measure the lighting, or the lighting to measure the material")

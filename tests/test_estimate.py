@@ -303,3 +303,6 @@ def test_known_material_bad_inputs_are_capture_errors(tmp_path):
     (data / "capture.toml").write_text('[material]\nknown = "known.json"\n[lighting]\nenvmap = "env.exr"\n')
     with pytest.raises(CaptureError, match="nothing to estimate"):
         load_capture(data)
+    (data / "capture.toml").write_text('[material]\nknown = "known.json"\ntextured = "true"\n')
+    with pytest.raises(CaptureError, match="homogeneous"):
+        load_capture(data)
