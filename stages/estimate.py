@@ -774,7 +774,9 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
             material["identifiable"]["ior"] = False
             material["uncertainty"]["ior"] = None
             warnings.append("ior is not determined either: the Fresnel factor is read off the same lobe, whose "
-                            "width the recovered lighting does not fix")
+                            "width the recovered lighting does not fix; ks is then the value at the fitted ior "
+                            "(only ks x F0(ior) is measured: fixtures/glossy_unknown's ks was 5-7 % high where its "
+                            "F0 was 5 % low)")
     lw = [scale_warn]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(f"lighting above SH order {light.identifiable_order} is not determined by these data "
