@@ -188,6 +188,20 @@ class Conf:
     (see `quadrature_systematic`); None skips it."""
     min_lobe_over_basis: float = 1.5
     """Unknown lighting: roughness (radians of slope) below this many lighting-basis pixels is flagged."""
+    unknown_roughness_rel_se: float = 0.085
+    """Unknown lighting: a systematic floor on roughness's standard error, as a fraction of it,
+    added in quadrature to the profile's own SE (conditional on the recovered lighting, 0.4-2 %).
+    It is the RMS error of the profile's roughness over synthetic spheres (3000 brute-force
+    samples, 1 % noise, 32-row maps, the 16-row basis, seeds 2 and 3) under sunset, courtyard and
+    forest at roughness 0.3-0.7 (20 fits, errors -25 to +5 %: forest 0.3 -25 / -10 %, 0.45 -13 /
+    -1 %; sunset 0.45-0.7 -9 to -11 %; courtyard within 5 %), where the conditional SEs left
+    z up to 32. fixtures/glossy_unknown (Mitsuba, 8000 samples) was 0.84 % off."""
+    max_unknown_reduced_chi2: float = 2.0
+    """Unknown lighting: a factorization whose reduced chi^2 exceeds this leaves roughness (and
+    ior) not determined: the lighting basis does not hold the light, and the lobe width absorbs
+    the misfit. The synthetic spheres above under studio (sharp-edged area lights): reduced
+    chi^2 2.2-3.3, roughness -3 to -26 % at 0.35-0.7; under sunset, courtyard, forest 0.85-1.05;
+    fixtures/glossy_unknown (Mitsuba) 1.42."""
     check_samples: int = 1200
     """Samples (every k-th of the fit's) of the dense-quadrature check."""
     render_lobe: tuple[int, int] = (4, 6)
@@ -582,9 +596,12 @@ def _candidate_name(key: tuple[int, str, bool]) -> str:
 
 def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
                    systematic: dict | None = None, normal_step: float | None = None,
-                   counts: np.ndarray | None = None, level_rel_se: np.ndarray | None = None) -> dict:
-    """material.json's record; `counts` (T,): the texels' sample counts behind fit.kd (default:
-    the problem's own). `level_rel_se` (3,), under unknown lighting: the lighting level's
+                   counts: np.ndarray | None = None, level_rel_se: np.ndarray | None = None,
+                   roughness_floor: float = 0.0) -> dict:
+    """material.json's record; `roughness_floor`: a systematic relative SE of the roughness
+    added in quadrature before it is carried into kd and ks (roughness_profile_spread; under
+    unknown lighting, Conf.unknown_roughness_rel_se). `counts` (T,): the texels' sample counts
+    behind fit.kd (default: the problem's own). `level_rel_se` (3,), under unknown lighting: the lighting level's
     relative SE (factorize, before the gauge fixed L00), which the gauge moves into kd and ks,
     so each of their SEs is at least value x it. The fit's own SEs hold the lighting fixed (bench
     calibration, 8 fresh-noise repeats: kd's 1.55-1.9x narrower than the spread without it);
@@ -629,6 +646,7 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
         if normal_step is not None:
             widening = fit.roughness - math.sqrt(max(fit.roughness ** 2 - 2.0 * normal_step ** 2, 0.0))
             a_se = float(np.hypot(a_se, widening))
+        a_se = float(np.hypot(a_se, roughness_floor * fit.roughness))
         if scale_known:
             ks_se = np.hypot(ks_se, conf.radiometric_rel_se * fit.ks)
         if level_rel_se is not None:
@@ -753,20 +771,26 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
         return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
     fit, light = fac.brdf, fac.lighting
     unc = brdf_uncertainty(fac.problem, fit)
-    cond_warn = ("standard errors of roughness and ior are conditional on the recovered lighting, those of kd "
-                 "and ks include the lighting's overall level (the lighting's own uncertainty is in "
-                 "lighting.json sh_se)")
+    cond_warn = (f"standard errors of ior are conditional on the recovered lighting, roughness's include a "
+                 f"systematic floor of {100 * conf.unknown_roughness_rel_se:g} % for the lighting's trade with the "
+                 "lobe width (estimate.unknown_roughness_rel_se), those of kd and ks include the lighting's overall "
+                 "level (the lighting's own uncertainty is in lighting.json sh_se)")
     material = _material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
-                              scale_known=False, level_rel_se=light.l00_rel_se)
+                              scale_known=False, level_rel_se=light.l00_rel_se,
+                              roughness_floor=conf.unknown_roughness_rel_se)
     pixel = math.pi / conf.lighting.height
-    if material["identifiable"].get("roughness") and fit.roughness < conf.min_lobe_over_basis * pixel:
-        # The lobe is barely wider than the lighting basis's pixels, which then trade against its width
-        # (fixtures/glossy_unknown: roughness 0.22 for 0.25 on 11 deg pixels, 10 conditional SEs off).
+    why = None
+    if fit.roughness < conf.min_lobe_over_basis * pixel:
+        why = (f"the lobe is narrower than {conf.min_lobe_over_basis:g} x the lighting basis pixel ({pixel:.3g} "
+               "rad), whose blockiness trades against the lobe width")
+    elif unc.reduced_chi2 > conf.max_unknown_reduced_chi2:
+        why = (f"the recovered lighting does not explain the photos (reduced chi^2 {unc.reduced_chi2:.2f} > "
+               f"{conf.max_unknown_reduced_chi2:g}: light the basis cannot hold, e.g. sharp-edged area lights), and "
+               "the lobe width absorbs the misfit")
+    if material["identifiable"].get("roughness") and why is not None:
         material["identifiable"]["roughness"] = False
         material["uncertainty"]["roughness"] = None
-        warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: the lobe is "
-                        f"narrower than {conf.min_lobe_over_basis:g} x the lighting basis pixel ({pixel:.3g} rad), "
-                        "whose blockiness trades against the lobe width")
+        warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: {why}")
         if material["identifiable"].get("ior"):
             # The ior shapes the lobe's strength over half-angles, measured against the same lobe and
             # lighting: its SE is conditional on a width that is not determined (fixtures/glossy_unknown:
