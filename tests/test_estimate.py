@@ -306,3 +306,27 @@ def test_known_material_bad_inputs_are_capture_errors(tmp_path):
     (data / "capture.toml").write_text('[material]\nknown = "known.json"\ntextured = "true"\n')
     with pytest.raises(CaptureError, match="homogeneous"):
         load_capture(data)
+
+
+@pytest.mark.parametrize("light, roughness", [("sunset", 0.55), ("studio", 0.45)])
+def test_unknown_lighting_lobe_is_never_confidently_wrong(tmp_path, monkeypatch, light, roughness):
+    """Unknown lighting on brute-force samples where the profile's lobe is off (sunset 0.55:
+    roughness 0.47, ks 25 % low; studio 0.45: 0.40, its area lights beyond the basis, reduced
+    chi^2 ~2.6): each of ks and roughness is flagged, or within 3 of its reported SEs of the
+    truth after the best per-channel scale. Without estimate.unknown_roughness_rel_se and
+    max_unknown_reduced_chi2 both were reported as determined: sunset roughness 0.474 +- 0.011
+    (7 SEs off), ks 0.061 +- 0.003 (6); studio roughness 0.399 +- 0.003 (17)."""
+    monkeypatch.setattr(sys.modules[__name__], "LIGHT", str(LIGHTING / f"{light}.exr"))
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=roughness, ior=1.6)
+    data, out, env, truth, samples = make_run(tmp_path, mat, '[material]\nmodel = "lambert+beckmann"\n', SCENE)
+    estimate.run(estimate.PRESETS["default"], load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    assert m["model"] == "lambert+beckmann" and not m["scale_known"]
+    scale = np.asarray(mat.kd) / np.asarray(m["kd"])
+    if m["identifiable"]["ks"]:
+        z = (np.asarray(m["ks"]) * scale - mat.ks) / (np.asarray(m["uncertainty"]["ks"]) * scale)
+        assert np.all(np.abs(z) < 3), z
+    if m["identifiable"]["roughness"]:
+        assert abs(m["roughness"] - roughness) < 3 * m["uncertainty"]["roughness"]
+    if light == "studio":  # flagged (by ks's spread or, failing that, the misfit), whatever its SE
+        assert not m["identifiable"]["roughness"] and m["uncertainty"]["roughness"] is None
