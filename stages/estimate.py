@@ -327,15 +327,21 @@ def _align_photos(conf: Conf, load, names: list[str], problem: BrdfProblem, fit,
                                   f"surface (alternate normal regions) lower the other half's residuals, summed "
                                   f"over the photos (cv_gain); then every photo whose shift exceeds "
                                   f"{conf.align_min_t:g} standard errors is shifted"}
-                if not test.use.any():
+                use, probing = test.use, False
+                if not use.any():
                     why = ("no photo's shift exceeds the significance bar" if test.predicts else
                            "the shifts do not predict across the surface (summed cross-validation gain "
                            f"{float(np.sum(test.cv_gain)):.3g} <= 0): they would stand in for a misfit")
-                    return {"applied": False, "reason": why, "test": tested}, None
+                    use = np.isfinite(test.t) & (test.t > conf.align_min_t)
+                    if test.predicts or not use.any():
+                        return {"applied": False, "reason": why, "test": tested}, None
+                    # Significant shifts that do not predict: not applied, but the fit's sensitivity
+                    # to them is measured (registration_systematic).
+                    probing = True
                 step = test.step
             else:
                 step = align.shift_step(resid, w, grad, s.photo, n_photos)
-            ok = test.use & np.all(np.isfinite(step.se), axis=1)
+            ok = use & np.all(np.isfinite(step.se), axis=1)
             rounds.append({"step_px": step.shift.tolist(), "se_px": np.where(np.isfinite(step.se), step.se,
                                                                              None).tolist()})
             shift[ok] += step.shift[ok]
@@ -355,6 +361,10 @@ def _align_photos(conf: Conf, load, names: list[str], problem: BrdfProblem, fit,
         cur = align.shifted(s, patches, base, shift)
     cols = align.shift_columns(patches.gradient(-shift[s.photo]) * patches.ok[:, None, None], s.photo,
                                np.unique(s.photo))
+    if probing:
+        return ({"applied": False, "reason": why + "; the significant shifts were applied to a copy of the samples "
+                 "only, to measure the fit's sensitivity to them (registration_systematic)", "test": tested,
+                 "probe_shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)}}, (cur, shift, None))
     record = {"applied": True, "test": tested, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
               "left_unshifted": [names[p] for p in np.flatnonzero(far)], "rounds": rounds,
               "method": "per-photo image shift (row, col) fitted to the residuals by the photo's gradient, "
@@ -473,6 +483,29 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     return {"check_lobe": list(conf.check_lobe), "kd": np.abs((alt.kd - ref.kd) * w[:, None]).sum(0),
             "ks": np.abs(alt.ks - ref.ks), "roughness": abs(alt.roughness - ref.roughness),
             "ior": abs(alt.ior - ref.ior)}
+
+
+def registration_systematic(conf: Conf, problem: BrdfProblem, fit, shifted) -> dict:
+    """The fit's sensitivity to photo shifts that are significant but were not applied (they do
+    not predict across the surface, align.shift_test): the same fit on the samples re-read with
+    them (`shifted`, from _align_photos), started at the result; the absolute differences of kd
+    (mean), ks, roughness and ior, added in quadrature to the error bars like the quadrature
+    check. fixtures/textured through COLMAP (self-calibrated poses, 0.26 / 0.41 deg): ks moved
+    0.012-0.014 (its error 0.027-0.037, SE 0.011-0.012: z 2.3-3.2 without it, 1.5-2.2 with);
+    from its true cameras the difference is under 3e-4."""
+    saved = problem.samples, problem.w0
+    try:
+        problem.samples = shifted
+        start = None if fit.model == "lambert" else (fit.roughness, fit.ior)
+        alt = fit_brdf(problem, fit.model, conf.fit, start=start, start_halfwidth=0.0)
+    finally:
+        problem.samples, problem.w0 = saved
+    counts = np.bincount(problem.texel, minlength=problem.n_texels)
+    w = counts / max(counts.sum(), 1)
+    out = {"kd": np.abs((alt.kd - fit.kd) * w[:, None]).sum(0), "ks": np.abs(alt.ks - fit.ks)}
+    if fit.model != "lambert":
+        out.update(roughness=abs(alt.roughness - fit.roughness), ior=abs(alt.ior - fit.ior))
+    return out
 
 
 def _whole_texels(texel: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -997,10 +1030,15 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
         t0 = time.perf_counter()
         key, problem, fit, unc, evidence = _known_lighting_fit(conf, capture, env, sub, warnings)
         timings["fit"] = time.perf_counter() - t0
+        registration = None
         if conf.align_photos and sub.pixel is not None and (out_dir / "linear").is_dir():
             t0 = time.perf_counter()
             load = align.linear_loader(out_dir / "linear", photo_names, out_dir / "gather" / "maps")
             info["photo_alignment"], aligned = _align_photos(conf, load, photo_names, problem, fit, warnings)
+            if aligned is not None and not info["photo_alignment"]["applied"]:
+                registration = registration_systematic(conf, problem, fit, aligned[0])
+                info["registration_systematic"] = {k: np.asarray(v).tolist() for k, v in registration.items()}
+                aligned = None
             if aligned is not None:
                 sub, shift, cols = aligned
                 problem.samples = sub
@@ -1011,7 +1049,10 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
                     samples_all = align.resample(samples_all, shift, load)
             timings["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        systematic = quadrature_systematic(conf, problem, fit)
+        quad = systematic = quadrature_systematic(conf, problem, fit)
+        if registration is not None:
+            systematic = registration if quad is None else {
+                k: (np.hypot(v, registration[k]) if k in registration else v) for k, v in quad.items()}
         timings["quadrature_check"] = time.perf_counter() - t0
         texel_counts = None
         if key[1]:
@@ -1023,8 +1064,8 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
         material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True,
                                   systematic=systematic, normal_step=pixel_normal_step(out_dir / "gather" / "maps"),
                                   counts=texel_counts)
-        if systematic is not None:
-            info["quadrature_systematic"] = {k: np.asarray(v).tolist() for k, v in systematic.items()}
+        if quad is not None:
+            info["quadrature_systematic"] = {k: np.asarray(v).tolist() for k, v in quad.items()}
         if key[1]:
             counts = texel_counts
             kd_image, filled = texture.texture_image(fit.kd, counts, tex_size, conf.min_texel_samples,

@@ -330,3 +330,26 @@ def test_unknown_lighting_lobe_is_never_confidently_wrong(tmp_path, monkeypatch,
         assert abs(m["roughness"] - roughness) < 3 * m["uncertainty"]["roughness"]
     if light == "studio":  # flagged (by ks's spread or, failing that, the misfit), whatever its SE
         assert not m["identifiable"]["roughness"] and m["uncertainty"]["roughness"] is None
+
+
+def test_registration_systematic_is_the_refit_difference(tmp_path):
+    """estimate.registration_systematic: the fit again on re-read samples, differenced. On the
+    same samples it is 0 (to the search's tolerance); with one photo's radiance moved as a shift
+    would move it (here 3 % brighter on one side of the sphere) the lobe parameters move."""
+    from pipeline.inverse import forward
+    from pipeline.inverse.brdf_fit import BrdfProblem, fit_brdf
+    from pipeline.inverse.samples import SampleSet
+
+    env_map = downsample_latlong(load_envmap(LIGHT), MAP_H, 2 * MAP_H)
+    mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
+    s, _ = synthetic_samples(env_map, mat, SCENE)
+    conf = estimate.PRESETS["default"]
+    problem = BrdfProblem(forward.Environment.from_latlong(env_map), s, np.zeros(len(s), np.int64), 1)
+    fit = fit_brdf(problem, "lambert+beckmann", conf.fit)
+    same = estimate.registration_systematic(conf, problem, fit, s)
+    assert np.all(same["ks"] < 1e-3 * fit.ks) and same["roughness"] < 1e-3 * fit.roughness
+    moved = s.radiance * np.where((s.photo == 0)[:, None] & (s.normal[:, :1] > 0), 1.03, 1.0)
+    shifted = SampleSet(s.normal, s.view, moved, s.variance, s.weight, s.photo, s.uv, s.vis)
+    diff = estimate.registration_systematic(conf, problem, fit, shifted)
+    assert np.all(diff["ks"] > 10 * same["ks"]) and diff["roughness"] > 0
+    assert problem.samples is s  # left as found
