@@ -124,8 +124,7 @@ def run(quick: bool = False) -> list[dict]:
         tex = samples.subset(tex_idx)
         tex_problem = BrdfProblem(env, tex, np.zeros(len(tex), int), 1, conf.forward, problem.noise)
         lobe, _ = texture.specular_removed(tex_problem, fit)
-        jac_all = estimate.pixel_jacobians(out / "gather" / "maps", photo_names, samples)
-        jacobian = None if jac_all is None else jac_all[tex_idx]  # the pass's pixel footprints
+        jacobian = estimate.pixel_jacobians(out / "gather" / "maps", photo_names, tex)  # for footprint_mean
         rng = np.random.default_rng(0)
         noise = rng.normal(size=tex.radiance.shape) * np.sqrt(tex.variance)
         cases = [("fixture", None)] + [(f"shift {du},{dv}", (du, dv)) for du, dv in (SHIFTS[1:2] if quick else SHIFTS)]
@@ -146,7 +145,7 @@ def run(quick: bool = False) -> list[dict]:
                 c = dataclasses.replace(conf, texture_models=models, texture_sizes=sizes, texture_footprint=footprint)
                 t0 = time.perf_counter()
                 f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc,
-                                                                       jacobian)
+                                                                       out / "gather" / "maps", photo_names)
                 seconds = time.perf_counter() - t0
                 kd_image, filled = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se,
                                                          c.max_rel_se)

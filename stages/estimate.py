@@ -359,12 +359,12 @@ def _align_photos(conf: Conf, load, names: list[str], problem: BrdfProblem, fit,
                         f"(> {conf.align_max_px:g}); left unshifted: check their registration")
         shift[far] = 0.0
         cur = align.shifted(s, patches, base, shift)
-    cols = align.shift_columns(patches.gradient(-shift[s.photo]) * patches.ok[:, None, None], s.photo,
-                               np.unique(s.photo))
-    if probing:
+    if probing:  # the probe needs the shifted samples only, not the shifts' nuisance columns
         return ({"applied": False, "reason": why + "; the significant shifts were applied to a copy of the samples "
                  "only, to measure the fit's sensitivity to them (registration_systematic)", "test": tested,
                  "probe_shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)}}, (cur, shift, None))
+    cols = align.shift_columns(patches.gradient(-shift[s.photo]) * patches.ok[:, None, None], s.photo,
+                               np.unique(s.photo))
     record = {"applied": True, "test": tested, "shift_px": {names[p]: shift[p].tolist() for p in range(n_photos)},
               "left_unshifted": [names[p] for p in np.flatnonzero(far)], "rounds": rounds,
               "method": "per-photo image shift (row, col) fitted to the residuals by the photo's gradient, "
@@ -478,11 +478,27 @@ def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     # Textured: the subsample's own fit with the fit's quadrature is the reference (paired), since
     # its texels' albedos are free and their noise would otherwise be the difference.
     ref = refit(problem.fconf) if textured else fit
-    counts = np.bincount(problem.texel[idx] if textured else problem.texel, minlength=problem.n_texels)
+    return {"check_lobe": list(conf.check_lobe),
+            **_fit_difference(alt, ref, problem.texel[idx] if textured else problem.texel, problem.n_texels)}
+
+
+def _fit_difference(alt, ref, texel: np.ndarray, n_texels: int) -> dict:
+    """|alt - ref| of two BrdfFits: kd's sample-weighted mean over the texels (`texel`, (N,)), ks,
+    and, with a lobe, roughness and ior: a systematic error term (quadrature_systematic,
+    registration_systematic)."""
+    counts = np.bincount(texel, minlength=n_texels)
     w = counts / max(counts.sum(), 1)
-    return {"check_lobe": list(conf.check_lobe), "kd": np.abs((alt.kd - ref.kd) * w[:, None]).sum(0),
-            "ks": np.abs(alt.ks - ref.ks), "roughness": abs(alt.roughness - ref.roughness),
-            "ior": abs(alt.ior - ref.ior)}
+    out = {"kd": np.abs((alt.kd - ref.kd) * w[:, None]).sum(0), "ks": np.abs(alt.ks - ref.ks)}
+    if ref.model != "lambert":
+        out.update(roughness=abs(alt.roughness - ref.roughness), ior=abs(alt.ior - ref.ior))
+    return out
+
+
+def _with_systematic(systematic: dict | None, extra: dict | None) -> dict | None:
+    """Two systematic terms (kd, ks, roughness, ior) in quadrature; either may be None."""
+    if systematic is None or extra is None:
+        return systematic if extra is None else extra
+    return {k: (np.hypot(v, extra[k]) if k in extra else v) for k, v in systematic.items()}
 
 
 def registration_systematic(conf: Conf, problem: BrdfProblem, fit, shifted) -> dict:
@@ -500,12 +516,7 @@ def registration_systematic(conf: Conf, problem: BrdfProblem, fit, shifted) -> d
         alt = fit_brdf(problem, fit.model, conf.fit, start=start, start_halfwidth=0.0)
     finally:
         problem.samples, problem.w0 = saved
-    counts = np.bincount(problem.texel, minlength=problem.n_texels)
-    w = counts / max(counts.sum(), 1)
-    out = {"kd": np.abs((alt.kd - fit.kd) * w[:, None]).sum(0), "ks": np.abs(alt.ks - fit.ks)}
-    if fit.model != "lambert":
-        out.update(roughness=abs(alt.roughness - fit.roughness), ior=abs(alt.ior - fit.ior))
-    return out
+    return _fit_difference(alt, fit, problem.texel, problem.n_texels)
 
 
 def _whole_texels(texel: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -560,18 +571,19 @@ def pixel_jacobians(maps_dir: Path, names: list[str], samples) -> np.ndarray | N
 
 
 def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: BrdfProblem, fit, unc,
-                  jacobian: np.ndarray | None = None):
+                  maps_dir: Path | None = None, photo_names: list[str] | None = None):
     """The texels' albedos again from up to conf.texture_samples_per_texel of all samples each
     (per texel of the joint fit's grid), with the joint fit's specular parameters held
-    (texture.texel_albedos), over each sample's pixel footprint given `jacobian` (N, 2, 2) for
-    samples_all (`pixel_jacobians`) and conf.texture_footprint. kd.exr's resolution is the one
-    of conf.texture_sizes whose box albedos (what kd.exr holds: one value per texel) predict
-    held-out photos best (texture.held_out_rss, common weights); at that resolution the
-    in-texel model of conf.texture_models that predicts them best gives the texels' values (the
-    affine model's slopes are not written, only its intercept, the texel's area average), and
-    then footprints or the pixel centres' uvs, whichever predicts them better. Returns the fit
-    and the uncertainty with its kd and kd_se, the texels' sample counts, the chosen size and
-    the evidence."""
+    (texture.texel_albedos), over each sample's pixel footprint given gather's `maps_dir` (the
+    views' uv maps, `photo_names` in the samples' photo order: `pixel_jacobians` of the pass's
+    samples) and conf.texture_footprint. kd.exr's resolution is the one of conf.texture_sizes
+    whose box albedos (what kd.exr holds: one value per texel) predict held-out photos best
+    (texture.held_out_rss, common weights); at that resolution the in-texel model of
+    conf.texture_models that predicts them best gives the texels' values (the affine model's
+    slopes are not written, only its intercept, the texel's area average), and then
+    footprints or the pixel centres' uvs, whichever predicts them better; each candidate's
+    texel matrix is built once. Returns the fit and the uncertainty with its kd and kd_se, the
+    texels' sample counts, the chosen size and the evidence."""
     unknown = sorted(set(conf.texture_models) - set(texture.TEXEL_MODELS))
     if unknown or not conf.texture_models:
         raise CaptureError(f"[estimate] texture_models = {list(conf.texture_models)}: "
@@ -580,22 +592,29 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
     texel_base = texture.texel_index(samples_all.uv, conf.texture_size)
     idx = texture.per_texel_subset(texel_base, conf.texture_samples_per_texel, conf.seed)
     tex_samples = samples_all.subset(idx)
-    jac = None if jacobian is None or not conf.texture_footprint else jacobian[idx]
+    jac = (pixel_jacobians(maps_dir, photo_names, tex_samples)
+           if conf.texture_footprint and maps_dir is not None and photo_names is not None else None)
+    footprint = jac is not None
+    matrices: dict[tuple[int, str, bool], texture.TexelMatrix] = {}
+
+    def matrix(key: tuple[int, str, bool]) -> texture.TexelMatrix:
+        if key not in matrices:
+            matrices[key] = texture.texel_matrix(tex_samples.uv, key[0], key[1], jac if key[2] else None)
+        return matrices[key]
+
     tex_problem = BrdfProblem(env, tex_samples, texel_base[idx], problem.n_texels, conf.forward, problem.noise)
     cov = unc.shared_cov if unc.jackknife_cov is None else combine_larger([unc.shared_cov, unc.jackknife_cov])
-    base = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, jacobian=jac)
+    base_key = (conf.texture_size, "box", footprint)
+    base = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, matrix=matrix(base_key))
     weights = base[3]
     ep = tex_problem.e / math.pi
     _, target = texture.specular_removed(tex_problem, fit)
-    footprint = jac is not None
-    results, held_out = {(conf.texture_size, "box", footprint): base}, {}
+    results, held_out = {base_key: base}, {}
 
     def candidate(size: int, model: str, fp: bool) -> None:
-        if (size, model, fp) in held_out:
-            return
-        held_out[size, model, fp] = texture.held_out_rss(ep, target, weights, tex_samples.photo,
-                                                         texture.texel_matrix(tex_samples.uv, size, model,
-                                                                              jac if fp else None))
+        if (size, model, fp) not in held_out:
+            held_out[size, model, fp] = texture.held_out_rss(ep, target, weights, tex_samples.photo,
+                                                             matrix((size, model, fp)))
 
     choice = (conf.texture_size, "box", footprint)
     if len(np.unique(tex_samples.photo)) >= 3:
@@ -610,7 +629,7 @@ def _texture_pass(conf: Conf, env: forward.Environment, samples_all, problem: Br
             choice = min((choice, (choice[0], choice[1], False)), key=held_out.get)
     if choice not in results:  # only the chosen candidate's albedos and standard errors
         results[choice] = texture.texel_albedos(tex_problem, fit, cov, conf.fit.robust_k, choice[0], choice[1],
-                                                jac if choice[2] else None)
+                                                matrix=matrix(choice))
     kd, kd_se, counts, _ = results[choice]
     evidence = {"criterion": "held-out photos: each sample predicted by its texel's albedo fitted without "
                              "its photo (specular parameters held), weighted RSS with common weights; the "
@@ -648,7 +667,7 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     # inf) and add none to the mean's.
     if tex:
         fitted = (w[:, None] > 0) & np.isfinite(unc.kd_se)
-        kd_se = np.sqrt(np.where(fitted, np.where(fitted, unc.kd_se, 0.0) ** 2 * w[:, None] ** 2, 0.0).sum(0))
+        kd_se = np.sqrt((np.where(fitted, unc.kd_se, 0.0) ** 2 * w[:, None] ** 2).sum(0))
     else:
         kd_se = unc.kd_combined_se()[0]
     sys_ = systematic or {}
@@ -1049,17 +1068,14 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
                     samples_all = align.resample(samples_all, shift, load)
             timings["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        quad = systematic = quadrature_systematic(conf, problem, fit)
-        if registration is not None:
-            systematic = registration if quad is None else {
-                k: (np.hypot(v, registration[k]) if k in registration else v) for k, v in quad.items()}
+        quad = quadrature_systematic(conf, problem, fit)
+        systematic = _with_systematic(quad, registration)
         timings["quadrature_check"] = time.perf_counter() - t0
         texel_counts = None
         if key[1]:
             t0 = time.perf_counter()
             fit, unc, texel_counts, tex_size, info["texture_resolution"] = _texture_pass(
-                conf, env, samples_all, problem, fit, unc,
-                pixel_jacobians(out_dir / "gather" / "maps", photo_names, samples_all))
+                conf, env, samples_all, problem, fit, unc, out_dir / "gather" / "maps", photo_names)
             timings["texture_pass"] = time.perf_counter() - t0
         material = _material_json(conf, key, problem, fit, unc, sub, warnings, scale_known=True,
                                   systematic=systematic, normal_step=pixel_normal_step(out_dir / "gather" / "maps"),

@@ -352,8 +352,8 @@ def specular_removed(problem, fit) -> tuple[np.ndarray, np.ndarray]:
 
 
 def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, size: int | None = None,
-                  model: str = "box", jacobian: np.ndarray | None = None,
-                  step: float = 2e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                  model: str = "box", jacobian: np.ndarray | None = None, step: float = 2e-3,
+                  matrix: TexelMatrix | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-texel albedo (T, 3), its standard error (T, 3), sample counts (T,) and the final fit
     weights (N, 3) with the shared specular parameters held at `fit`'s, on the samples of
     `problem` (a brdf_fit.BrdfProblem, usually more per texel than the joint fit's subsample had),
@@ -371,6 +371,7 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
     INVERSE_PROBE_DISTANCE), reduced-chi^2 scaled, plus the shared parameters' covariance
     `shared_cov` (ks_r, ks_g, ks_b, roughness, ior) carried through d kd / d theta = -u, u the
     same solve with the lobe's derivative columns for targets (as in uncertainty.brdf_uncertainty).
+    `matrix`: that texel matrix when the caller has built it already.
     """
     from .brdf_fit import robust_weights
 
@@ -379,7 +380,7 @@ def texel_albedos(problem, fit, shared_cov: np.ndarray | None, robust_k: float, 
         size = int(round(math.sqrt(problem.n_texels)))
         if size * size != problem.n_texels:
             raise ValueError(f"texel_albedos: {problem.n_texels} texels is not a square grid")
-    x = texel_matrix(s.uv, size, model, jacobian)
+    x = texel_matrix(s.uv, size, model, jacobian) if matrix is None else matrix
     t, k = x.n_texels, x.k
     cover = coverage(x)
     ep = problem.e / np.pi
