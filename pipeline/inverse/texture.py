@@ -150,7 +150,7 @@ def texel_matrix(uv: np.ndarray, size: int, model: str, jacobian: np.ndarray | N
     nodes = footprint_nodes(jacobian, size) if nodes is None else nodes
     o = (np.arange(nodes) + 0.5) / nodes - 0.5
     ox, oy = (a.ravel() for a in np.meshgrid(o, o))
-    k = TEXEL_MODELS[model] if model in TEXEL_MODELS else texel_design(uv[:1], size, model).shape[1]
+    k = texel_design(uv[:1], size, model).shape[1]  # (and an unknown model's ValueError)
     n = len(uv)
     vals = np.empty((n, len(ox), k))
     cols = np.empty((n, len(ox), k), np.int64)
@@ -188,18 +188,18 @@ def uv_jacobian(uv_map: np.ndarray, on_object: np.ndarray, pixel: np.ndarray) ->
     return np.where(np.isfinite(out), out, 0.0)
 
 
-def _normal_equations(x: TexelMatrix, w: np.ndarray, ep: np.ndarray, y: np.ndarray | None,
+def _normal_equations(x: TexelMatrix, w: np.ndarray, ep: np.ndarray, y: np.ndarray,
                       rows: np.ndarray | None = None):
-    """Per channel c, the sparse X^T diag(w ep^2) X (P, P) and, given y, X^T (w ep y) (P,), over
-    `rows` (default all), for the regression y ~ ep (X beta)."""
-    m = x.matrix if rows is None else x.matrix[rows]
-    w = w if rows is None else w[rows]
-    ep = ep if rows is None else ep[rows]
+    """Per channel c, the sparse X^T diag(w ep^2) X (P, P) and X^T (w ep y) (P,), over `rows`
+    (default all), for the regression y ~ ep (X beta)."""
+    if rows is not None:
+        m, w, ep, y = x.matrix[rows], w[rows], ep[rows], y[rows]
+    else:
+        m = x.matrix
     out = []
     for c in range(3):
         xc = diags(np.sqrt(w[:, c]) * ep[:, c]) @ m
-        out.append(((xc.T @ xc).tocsc(), None if y is None else m.T @ (w[:, c] * ep[:, c] * (y if rows is None
-                                                                                               else y[rows])[:, c])))
+        out.append(((xc.T @ xc).tocsc(), m.T @ (w[:, c] * ep[:, c] * y[:, c])))
     return out
 
 
