@@ -340,7 +340,9 @@ class Capture:
     colorchecker: Path | None
     flatfield: Path | None
     known_material: Path | None = None
-    """[material] known, resolved (load_known_material reads it)."""
+    """[material] known, resolved."""
+    known_values: dict | None = None
+    """Its contents, read and checked once (load_known_material)."""
 
     @property
     def name(self) -> str:
@@ -407,8 +409,7 @@ def load_capture(data_dir: str | Path) -> Capture:
     known = inside(root, conf.material.known, "[material] known") if conf.material.known else None
     if known is not None and not known.is_file():
         raise CaptureError(f"{known}: the known material named in capture.toml ([material] known) is missing")
-    if known is not None:
-        load_known_material(known)
+    known_values = load_known_material(known) if known is not None else None
     poses = inside(root, conf.poses.path, "[poses] path") if conf.poses.path else None
     if poses is not None and not poses.is_file():
         raise CaptureError(f"{poses}: the poses file named in capture.toml is missing")
@@ -419,7 +420,7 @@ def load_capture(data_dir: str | Path) -> Capture:
 
     return Capture(
         root=root.resolve(), conf=conf, mesh=mesh, context=context, views=views,
-        envmap=envmap, probe=probe, poses=poses, known_material=known,
+        envmap=envmap, probe=probe, poses=poses, known_material=known, known_values=known_values,
         charuco=optional_dir("calib/charuco"), colorchecker=optional_dir("calib/colorchecker"),
         flatfield=optional_dir("calib/flatfield"),
     )

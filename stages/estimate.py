@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline.capture import Capture, load_capture, load_known_material
+from pipeline.capture import Capture, load_capture
 from pipeline.errors import CaptureError
 from pipeline.files import write_exr, write_json
 from pipeline.inverse import align, forward, select, texture
@@ -968,13 +968,13 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
 
 
 def _known_material(conf: Conf, capture: Capture, sub, warnings: list[str]):
-    """Known BRDF -> lighting ([material] known, capture.load_known_material): the lighting in
+    """Known BRDF -> lighting ([material] known, capture.known_values): the lighting in
     the angular basis by Tikhonov-regularized non-negative least squares with GCV
     (lighting_fit.fit_lighting, the factorization's lighting step), with two Cauchy
     reweightings, and its SH orders reported where the data determine them (the BRDF is the
     filter: a Lambertian material passes orders <= 2). In the material's units, so the scale
     is known. Returns what _unknown_lighting does."""
-    given = load_known_material(capture.known_material)
+    given = capture.known_values
     kd = np.asarray(given["kd"])
     ks = np.asarray(given["ks"])
     alpha, ior = given["roughness"], given["ior"]
