@@ -132,6 +132,17 @@ class Conf:
     fixed, "none" keeps COLMAP's poses under the similarity."""
     edge_iterations: int = 12
     """Gauss-Newton iterations of the edge refinement per camera."""
+    edge_blur_px: float = 0.6
+    """Gaussian blur (sigma, pixels) of the linear photos before the edge searches. A
+    wider blur merges each step with the texture and outlines beside it and moves its
+    steepest point. Measured per camera, fitting each one's edges from its true pose
+    (known intrinsics), mean / worst rotation error in deg, sigma 1.0 -> 0.6:
+    textured 0.074 / 0.115 -> 0.051 / 0.085, default 0.056 / 0.104 -> 0.044 / 0.092,
+    low_snr 0.079 / 0.141 -> 0.052 / 0.112, glossy_unknown 0.063 / 0.123 -> 0.047 /
+    0.109; no blur or 0.4 is as good on the clean photos and worse on low_snr, 0.8
+    already worse on textured. Through the stage: default 0.055 / 0.089 -> 0.046 /
+    0.088 deg, textured with its true intrinsics 0.069 / 0.116 -> 0.044 / 0.073,
+    self-calibrated 0.29 / 0.41 -> 0.20 / 0.27 (cy 118.5 -> 118.1 px, truth 117.0)."""
     edge_radius_px: float = 10.0
     """Initial search radius of the edge refinement, pixels of the linear photos."""
     joint_adjustment: bool = True
@@ -1458,8 +1469,8 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     """`refine_camera_to_edges` for every registered image of a reconstruction already in
     the mesh frame. `images` maps COLMAP image names to photos: linear/<view>.exr (linear
     luminance, where a pixel-integrated step has its steepest point on the edge itself)
-    or pose's 8-bit PNGs when linearize has not run; blurred by sigma = 1 px so the step
-    search sees a smooth profile. A camera whose refinement fails or ends above
+    or pose's 8-bit PNGs when linearize has not run; blurred by conf.edge_blur_px so the
+    step search sees a smooth profile. A camera whose refinement fails or ends above
     conf.max_edge_rms_px keeps its pose, with a warning. With `refine_intrinsics` (and
     conf.joint_intrinsics) the joint adjustment refines the shared camera too. Modifies
     `recon` in place."""
@@ -1483,7 +1494,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if grey is None:
                 raise CaptureError(f"{path}: missing; re-run the pose stage")
-        image = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), 1.0)
+        image = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), conf.edge_blur_px)
         cam = recon.cameras[img.camera_id]
         pose = img.cam_from_world()
         camera = Camera(img.name, cam.model.name, cam.width, cam.height, list(cam.params),
