@@ -2113,9 +2113,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         warnings.append(
             "the camera was self-calibrated (no calib/charuco and no [camera] intrinsics): its principal "
             "point trades off against a common pitch and yaw of every camera, which only the photos' perspective "
-            "tells apart. Measured on two fixtures, it was left 0.3 and 1.5 px off, and the worst camera turned "
-            "0.20 and 0.41 deg, against 0.09-0.12 deg with known intrinsics; calibrate the camera (calib/charuco) for "
-            "better poses")
+            "tells apart. Measured on two fixtures (ten 320 x 240 photos each), it was left 0.2 and 1.1 px off, "
+            "and the worst camera turned 0.19 and 0.27 deg, against 0.07-0.09 deg with known intrinsics; calibrate "
+            "the camera (calib/charuco) for better poses")
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)
     registered = sum(c.registered for c in cameras)
