@@ -143,6 +143,19 @@ class Conf:
     already worse on textured. Through the stage: default 0.055 / 0.089 -> 0.046 /
     0.088 deg, textured with its true intrinsics 0.069 / 0.116 -> 0.044 / 0.073,
     self-calibrated 0.29 / 0.41 -> 0.20 / 0.27 (cy 118.5 -> 118.1 px, truth 117.0)."""
+    max_feature_px_ratio: float = 3.0
+    """A camera whose median feature reprojection after the joint adjustment exceeds this
+    many times the cameras' median (and min_feature_outlier_px) is fitted again from
+    COLMAP's pose with a smoother coarse search, and left unregistered if it still does
+    (`feature_outliers`)."""
+    min_feature_outlier_px: float = 1.5
+    """... and exceeds this many pixels."""
+    edge_coarse_blur_px: float = 1.0
+    """The blur (sigma, pixels) of the photos for the coarse half of each camera's edge
+    fit, which pulls the edges in from edge_radius_px: on the sharper photo the nearest
+    texture step holds the search. With edge_blur_px for every iteration, default with
+    pose's sift_peak_threshold 0.00097 left v08 8.9 deg off at a fine RMS (0.21 px
+    median), unnoticed; coarse at 1.0 px it registers at 0.044 / 0.076 deg."""
     edge_radius_px: float = 10.0
     """Initial search radius of the edge refinement, pixels of the linear photos."""
     joint_adjustment: bool = True
@@ -1112,8 +1125,8 @@ def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_p
 
 
 def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Surfaces,
-                           iterations: int = 10, radius_px: float = 6.0,
-                           fine_px: float = 1.0) -> tuple[Camera, dict]:
+                           iterations: int = 10, radius_px: float = 6.0, fine_px: float = 1.0,
+                           coarse_image: np.ndarray | None = None) -> tuple[Camera, dict]:
     """One camera's pose refined so that the projected mesh edges (card outlines, the
     object's contour) fall on the strongest intensity steps of its photo: Gauss-Newton on
     the six pose parameters, x_cam' = Rot(omega) (R x + t) + dt, with the point-to-edge
@@ -1152,7 +1165,8 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         coarse = it < iterations // 2
         radius = radius_px * (1 - it / max(iterations, 1)) if coarse else 2.0
         c = radius if coarse else fine_px
-        offset, strength = edge_offsets(image, uv, normal, max(radius, 2.0), nearest=not coarse)
+        searched = coarse_image if coarse and coarse_image is not None else image
+        offset, strength = edge_offsets(searched, uv, normal, max(radius, 2.0), nearest=not coarse)
         r, w = edge_weights(offset, strength, group if (coarse or not settled) else np.full_like(group, -1),
                             np.einsum("ij,ij->i", uv, tangent), c)
         rim = contour_sign(cam, pts, outward, uv, normal)
@@ -1228,7 +1242,7 @@ def orbit(camera: Camera, centre: np.ndarray, rotvec: np.ndarray) -> Camera:
 
 
 def refine_camera_multistart(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Surfaces,
-                             conf: "Conf") -> tuple[Camera, dict]:
+                             conf: "Conf", coarse_image: np.ndarray | None = None) -> tuple[Camera, dict]:
     """`refine_camera_to_edges`, then again from the result turned by +-conf.edge_restart_deg
     about the image's two axes (`orbit` about the object's centre), keeping the pose of
     least `edge_cost`. One view's edges fix the turn about an axis across the view only
@@ -1240,7 +1254,7 @@ def refine_camera_multistart(camera: Camera, image: np.ndarray, edges: MeshEdges
     (0.252 deg; the project's CI failed on such a case). Every start is a full
     refinement (search radius conf.edge_restart_radius_px)."""
     new, info = refine_camera_to_edges(camera, image, edges, surfaces, conf.edge_iterations, conf.edge_radius_px,
-                                       conf.edge_fine_px)
+                                       conf.edge_fine_px, coarse_image)
     if "failed" in info or conf.edge_restart_deg <= 0:
         return new, info
     centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
@@ -1250,7 +1264,7 @@ def refine_camera_multistart(camera: Camera, image: np.ndarray, edges: MeshEdges
     for rotvec in ((d, 0, 0), (-d, 0, 0), (0, d, 0), (0, -d, 0)):
         start = orbit(new, centre, np.array(rotvec, np.float64))
         cand, cand_info = refine_camera_to_edges(start, image, edges, surfaces, conf.edge_iterations,
-                                                 conf.edge_restart_radius_px, conf.edge_fine_px)
+                                                 conf.edge_restart_radius_px, conf.edge_fine_px, coarse_image)
         if "failed" in cand_info:
             continue
         cost = edge_cost(cand, image, edges, surfaces, conf.edge_fine_px)
@@ -1459,9 +1473,27 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
     params = intrinsics(x).tolist()
     if n_par:
         info["intrinsics_before"], info["intrinsics_after"] = params0.tolist(), params
+    if n_o:
+        err = np.linalg.norm(sol.fun[n_e: n_e + 2 * n_o].reshape(-1, 2), axis=-1) * feature_sigma_px
+        info["feature_px_median_per_camera"] = [float(np.median(err[obs_cam == k])) if np.any(obs_cam == k)
+                                                else float("nan") for k in range(n_cam)]
     out = [Camera(c.photo, c.model, c.width, c.height, params, R[k].tolist(), t[k].tolist(), c.registered)
            for k, c in enumerate(cameras)]
     return out, info
+
+
+def feature_outliers(joint: dict, conf: Conf) -> list[int]:
+    """Cameras of a joint adjustment (indices) whose own feature tracks disagree with their
+    poses: median reprojection above conf.max_feature_px_ratio times the median over
+    the cameras and above conf.min_feature_outlier_px. Measured: default with pose's
+    sift_peak_threshold 0.00097 and a sharp coarse search left one camera 8.9 deg off,
+    its median 2.75 px against 0.39-0.80 px for the others; the fixtures' cameras lie
+    within 0.31-0.57 px (self-calibrated included)."""
+    per_camera = np.asarray(joint.get("feature_px_median_per_camera", []), np.float64)
+    if len(per_camera) < 3 or not np.any(np.isfinite(per_camera)):
+        return []
+    limit = max(conf.max_feature_px_ratio * float(np.nanmedian(per_camera)), conf.min_feature_outlier_px)
+    return [int(k) for k in np.flatnonzero(np.nan_to_num(per_camera, nan=0.0) > limit)]
 
 
 def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[str, Path],
@@ -1482,6 +1514,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     edges = mesh_edges([read_mesh(capture.mesh)] + [read_mesh(p) for p in capture.context])
     before, after, moved_deg, warnings, refined, agreement = [], [], [], [], [], []
     restarted = 0
+    greys = {}
     for img in recon.images.values():
         if not img.has_pose:
             continue
@@ -1495,11 +1528,13 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             if grey is None:
                 raise CaptureError(f"{path}: missing; re-run the pose stage")
         image = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), conf.edge_blur_px)
+        coarse = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), conf.edge_coarse_blur_px)
+        greys[img.name] = grey
         cam = recon.cameras[img.camera_id]
         pose = img.cam_from_world()
         camera = Camera(img.name, cam.model.name, cam.width, cam.height, list(cam.params),
                         pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
-        new, info = refine_camera_multistart(camera, image, edges, surfaces, conf)
+        new, info = refine_camera_multistart(camera, image, edges, surfaces, conf, coarse)
         restarted += bool(info.get("restarted"))
         if "contour_agreement" in info:
             agreement.append(info["contour_agreement"])
@@ -1541,13 +1576,43 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             near = np.linalg.norm(xyz - q, axis=-1) < conf.inlier_fraction_of_size * surfaces.object_size
             off_surface = int(np.sum(~near))
             tracks = [t for t, k in zip(tracks, near) if k]
-        adjusted, joint = joint_edge_adjustment([r[2] for r in refined], [r[3] for r in refined], edges, surfaces,
-                                                tracks, rounds=conf.joint_rounds,
-                                                edge_sigma_px=conf.joint_edge_sigma_px,
-                                                feature_sigma_px=conf.joint_feature_sigma_px,
-                                                refine_intrinsics=refine_intrinsics and conf.joint_intrinsics)
+        def adjust(starts):
+            return joint_edge_adjustment(starts, [r[3] for r in refined], edges, surfaces, tracks,
+                                         rounds=conf.joint_rounds, edge_sigma_px=conf.joint_edge_sigma_px,
+                                         feature_sigma_px=conf.joint_feature_sigma_px,
+                                         refine_intrinsics=refine_intrinsics and conf.joint_intrinsics)
+
+        adjusted, joint = adjust([r[2] for r in refined])
+        names = [img.name for img, _, _, _ in refined]
+        bad = feature_outliers(joint, conf)
+        if bad:
+            # A camera whose own feature tracks disagree with its pose was fitted to the
+            # wrong edges: fit it again from COLMAP's pose with a smoother coarse search,
+            # then adjust again. (Restarted at COLMAP's pose alone, the joint adjustment,
+            # whose edge search reaches 2 px, hardly moves it: COLMAP's points agree with it.
+            # Measured on default, a camera turned 8 deg: 1.52 -> 1.24 deg.)
+            log.info("registration: the poses of %s disagree with their feature tracks after the edge fits; "
+                     "fitting them again from COLMAP's poses", ", ".join(names[k] for k in bad))
+            starts = list(adjusted)
+            for k in bad:
+                img, camera, _, image = refined[k]
+                smoother = cv2.GaussianBlur(greys[img.name].astype(np.float32), (0, 0), 2 * conf.edge_coarse_blur_px)
+                starts[k], _ = refine_camera_multistart(camera, image, edges, surfaces, conf, smoother)
+            adjusted, joint = adjust(starts)
+            joint["refitted"] = [names[k] for k in bad]
+            bad = feature_outliers(joint, conf)
         joint["tracks_off_surface"] = off_surface
-        refined = [(img, camera, new, image) for (img, camera, _, image), new in zip(refined, adjusted)]
+        for k in bad:
+            img = refined[k][0]
+            per_camera = joint["feature_px_median_per_camera"]
+            warnings.append(
+                f"{img.name} left unregistered: its pose disagrees with its own feature tracks (median reprojection "
+                f"{per_camera[k]:.2f} px against a median {np.nanmedian(per_camera):.2f} px over the photos) "
+                "after fitting the meshes' edges, twice; it sees the edges of something else (or the mesh is "
+                "wrong there)")
+            recon.deregister_frame(img.frame_id)
+        refined = [(img, camera, new, image) for k, ((img, camera, _, image), new) in enumerate(zip(refined, adjusted))
+                   if k not in bad]
         if "intrinsics_after" in joint:
             for cam_id in {img.camera_id for img, _, _, _ in refined}:
                 recon.cameras[cam_id].params = np.asarray(joint["intrinsics_after"], np.float64)

@@ -305,3 +305,43 @@ def test_object_shape_checked_by_silhouette_when_no_points_lie_on_it(run):
     assert metrics["contour_agreement"] >= register.Conf().min_contour_agreement
     assert not any("sparse points on or outside the object" in w for w in run["register"].warnings)
     assert any("checked by its silhouette" in line for line in run["log"])
+
+
+def test_a_camera_fitted_to_wrong_edges_is_caught(run, monkeypatch):
+    # One camera's edge fit settles in a wrong basin, 8 deg off, its edges' RMS still fine
+    # (seen on default with pose's SIFT threshold at 0.00097 and a sharp coarse search:
+    # v08 8.9 deg off, unnoticed). Its own feature tracks disagree with that pose after the
+    # joint adjustment; the stage must fit it again from COLMAP's pose (here the wrong
+    # basin is found once) and end within the issue's target, and say so in its record.
+    import pycolmap
+
+    if run["name"] != "default":
+        pytest.skip("one capture is enough")
+    record = json.loads((run["out"] / "register" / "register.json").read_text())
+    sim = record["similarity"]
+    recon = pycolmap.Reconstruction(str(run["out"] / "pose" / "sparse"))
+    recon.transform(pycolmap.Sim3d(sim["scale"], pycolmap.Rotation3d(np.array(sim["R"])), np.array(sim["t"])))
+    surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
+    centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
+    victim = sorted(img.name for img in recon.images.values())[3]
+    fit_one = register.refine_camera_multistart
+    fitted = []
+
+    def wrong_basin(camera, image, *args, **kwargs):
+        new, info = fit_one(camera, image, *args, **kwargs)
+        if camera.photo == victim and victim not in fitted:
+            new = register.orbit(new, centre, np.radians([8.0, 0.0, 0.0]))
+        fitted.append(camera.photo)
+        return new, info
+
+    monkeypatch.setattr(register, "refine_camera_multistart", wrong_basin)
+    linear = {v["image"]: run["out"] / "linear" / f"{v['view']}.exr"
+              for v in json.loads((run["out"] / "pose" / "pose.json").read_text())["views"]}
+    metrics, warnings = register.refine_with_edges(recon, surfaces, run["capture"], linear, register.Conf())
+    assert metrics["joint_refitted"] == [victim] and fitted.count(victim) == 2
+    assert not warnings, warnings
+    truth = {Path(c["photo"]).stem: c for c in run["truth"]["cameras"]}
+    img = next(i for i in recon.images.values() if i.name == victim)
+    assert img.has_pose
+    error = rotation_deg(img.cam_from_world().rotation.matrix(), np.array(truth[Path(victim).stem]["R"]))
+    assert error < TOL["rotation_deg_max"], error
