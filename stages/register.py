@@ -140,8 +140,8 @@ class Conf:
     textured 0.074 / 0.115 -> 0.051 / 0.085, default 0.056 / 0.104 -> 0.044 / 0.092,
     low_snr 0.079 / 0.141 -> 0.052 / 0.112, glossy_unknown 0.063 / 0.123 -> 0.047 /
     0.109; no blur or 0.4 is as good on the clean photos and worse on low_snr, 0.8
-    already worse on textured. Through the stage: default 0.055 / 0.089 -> 0.046 /
-    0.088 deg, textured with its true intrinsics 0.069 / 0.116 -> 0.044 / 0.073,
+    already worse on textured. Through the stage: default 0.055 / 0.089 -> 0.044 /
+    0.073 deg, textured with its true intrinsics 0.069 / 0.116 -> 0.046 / 0.088,
     self-calibrated 0.29 / 0.41 -> 0.20 / 0.27 (cy 118.5 -> 118.1 px, truth 117.0)."""
     max_feature_px_ratio: float = 3.0
     """A camera whose median feature reprojection after the joint adjustment exceeds this

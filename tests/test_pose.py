@@ -22,15 +22,16 @@ from stages.pose import tone_map, tone_map_range
 ROOT = Path(__file__).resolve().parents[1] / "fixtures"
 
 TOL = {
-    # Camera centres: the target, 0.5% of the object size, for every photo
-    # (measured on default: max 0.29%, mean 0.19%).
+    # Camera centres: the target, 0.5% of the object size, for every photo.
     "centre_frac_max": 0.005,
-    # Rotations: the target is 0.1 deg per photo. Measured on default over 11
-    # small perturbations of the pose stage (SIFT threshold 0.00097-0.00103, tone map's
-    # high percentile 98.8-99.2), which stand in for another machine's floating point:
-    # mean 0.054-0.056 deg, worst photo 0.088-0.095 deg. The project's CI once got
-    # 0.274 deg on one photo (a wrong basin of its edge fit, since mended by restarts),
-    # so the mean is held to the target and the worst photo to 0.15 deg.
+    # Rotations: the target is 0.1 deg per photo. Measured over 11 small
+    # perturbations of the pose stage (SIFT threshold 0.00097-0.00103, tone map's high
+    # percentile 98.8-99.2), which stand in for another machine's floating point
+    # (2026-12-18, edge searches at 0.6 px blur): default mean 0.043-0.047 deg, worst
+    # photo 0.073-0.083, centre worst 0.20-0.23 %; textured+intrinsics mean 0.046-0.049,
+    # worst 0.088-0.092, centre worst 0.23-0.25 %. The project's CI once got 0.274 deg on
+    # one photo (a wrong basin of its edge fit, since mended by restarts and the feature
+    # guard), so the mean is held to the target and the worst photo to 0.15 deg.
     "rotation_deg_mean": 0.1,
     "rotation_deg_max": 0.15,
 }
@@ -51,10 +52,11 @@ SELF_CALIBRATED_TOL = {
     # to about 0.5 px (their Gauss-Newton SE at 0.5 px per sample, counted as independent,
     # which they are not), i.e. 0.1 deg of pitch at f = 330 px, so ten self-calibrated
     # 320 x 240 photos cannot meet the 0.1 deg. Measured 2026-12-18 (edge blur
-    # 0.6 px): cy 118.1 against 117.0, f 0.27 % short, rotation 0.20 / 0.27 deg mean /
-    # max, centre 0.56 / 0.66 % of the size (with the 1 px blur before: 0.29 / 0.41 deg,
-    # centre 1.15 %). The same photos with the true intrinsics (textured+intrinsics) are
-    # held to the targets (TOL).
+    # 0.6 px): cy 118.1 against 117.0, f 0.27 % short, rotation 0.20 / 0.26 deg mean /
+    # max, centre 0.53 / 0.63 % of the size (with the 1 px blur before: 0.29 / 0.41 deg,
+    # centre 1.15 %); over the 11 perturbations of TOL's note, mean 0.16-0.22, worst
+    # 0.23-0.31 deg, centre worst 0.49-0.71 %. The same photos with the true intrinsics
+    # (textured+intrinsics) are held to the targets (TOL).
     "rotation_deg_mean": 0.3,
     "rotation_deg_max": 0.4,
     "centre_frac_max": 0.01,
