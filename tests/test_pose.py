@@ -29,7 +29,7 @@ TOL = {
     # percentile 98.8-99.2), which stand in for another machine's floating point
     # (2026-12-18, edge searches at 0.6 px blur): default mean 0.043-0.047 deg, worst
     # photo 0.073-0.083, centre worst 0.20-0.23 %; textured+intrinsics mean 0.046-0.049,
-    # worst 0.088-0.092, centre worst 0.23-0.25 %. The project's CI once got 0.274 deg on
+    # worst 0.088-0.093, centre worst 0.23-0.25 %. The project's CI once got 0.274 deg on
     # one photo (a wrong basin of its edge fit, since mended by restarts and the feature
     # guard), so the mean is held to the target and the worst photo to 0.15 deg.
     "rotation_deg_mean": 0.1,
