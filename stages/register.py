@@ -1889,7 +1889,10 @@ def verify_fit(fit: dict, size: float, conf: Conf, where: str) -> list[str]:
         raise StageError(
             f"{where} does not fit: {numbers} (need inlier fraction >= {conf.min_inlier_fraction} and RMS <= "
             f"{100 * conf.max_rms_fraction:.2f}% of the size). Check that the meshes are the ones photographed "
-            f"and that pose registered enough photos")
+            f"and that pose registered enough photos. A glossy object's reflections, matched as features, can "
+            f"also bend the SfM model itself (measured on a synthetic glossy sphere: COLMAP's camera centres "
+            f"20-100 % of their distance off the truth's after the best similarity): then give the poses "
+            f"([poses] path in capture.toml) or add textured markers around the object")
     if fit["object_region_points"] >= conf.min_object_points and \
             fit["object_inlier_fraction"] < conf.min_object_inlier_fraction:
         raise StageError(
