@@ -1321,6 +1321,60 @@ def outline_weights(outline: np.ndarray, offset: np.ndarray, sqrt_w: np.ndarray,
         "outlines": int(line.sum()), "outlines_rejected": int(np.sum(line & (tukey == 0)))}
 
 
+MIN_SE_PHOTOS = 6
+"""The fewest photos (clusters) for the photo-clustered SEs of self-calibrated
+intrinsics (`cluster_covariance`): with fewer, the sandwich's spread is itself too
+uncertain to report."""
+
+
+def cluster_covariance(jac, fun: np.ndarray, cluster: np.ndarray, point_cols: tuple[int, int],
+                       f_scale: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Cluster-robust (sandwich) covariance of a robust least-squares solution, for every
+    parameter but the sparse points, which are eliminated (their 3 x 3 blocks of the
+    Gauss-Newton matrix, Schur complement). `jac` (N, P) sparse and `fun` (N,) at the
+    solution; `cluster` (N,) integer labels of residuals whose errors may be correlated
+    (the samples of one outline, one arc of contour, the observations of one track);
+    `point_cols` the column range of the points (3 per point); Huber's IRLS weights with
+    constant f_scale. Returns the covariance of the other columns (in their order), the
+    indices of those columns, and the number of clusters.
+
+    Cov = H^-1 (sum_g s_g s_g^T) H^-1 G / (G - 1), s_g the cluster's score J_g^T w_g r_g
+    and H = J^T W J: the residuals' size and their correlation within a cluster come
+    from the data, not from the weights."""
+    from scipy import sparse
+
+    jac = sparse.csr_matrix(jac)
+    n_par = jac.shape[1]
+    a, b = point_cols
+    u = np.abs(fun)
+    w = np.where(u <= f_scale, 1.0, f_scale / np.maximum(u, 1e-300))
+    H = (jac.T @ sparse.diags(w) @ jac).tocsc()
+    labels, inv = np.unique(cluster, return_inverse=True)
+    Z = sparse.csr_matrix((w * fun, (inv, np.arange(len(fun)))), shape=(len(labels), len(fun)))
+    S = (Z @ jac).tocsc()  # (G, P) cluster scores
+    keep = np.r_[np.arange(a), np.arange(b, n_par)]
+    n_pts = (b - a) // 3
+    Hcc = H[keep][:, keep].toarray()
+    Sc = S[:, keep].toarray()
+    if n_pts:
+        Hpp = H[a:b][:, a:b].tocsr()
+        blocks = np.zeros((n_pts, 3, 3))
+        for j in range(3):
+            for k in range(3):
+                diag = Hpp.diagonal(k - j)
+                blocks[:, j, k] = diag[3 * np.arange(n_pts) + min(j, k)]
+        blocks += 1e-12 * np.trace(blocks, axis1=1, axis2=2)[:, None, None] * np.eye(3) + 1e-300 * np.eye(3)
+        Hpp_inv = sparse.block_diag(list(np.linalg.inv(blocks)), format="csr")
+        Hcp = H[keep][:, a:b].tocsr()
+        K = (Hpp_inv @ Hcp.T).toarray()  # (3 n_pts, C): H_pp^-1 H_pc
+        Hcc = Hcc - Hcp @ K
+        Sc = Sc - S[:, a:b] @ K
+    G = len(labels)
+    Hinv = np.linalg.pinv(Hcc, rcond=1e-12, hermitian=True)
+    cov = Hinv @ (Sc.T @ Sc) @ Hinv * (G / max(G - 1, 1))
+    return cov, keep, G
+
+
 def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges: MeshEdges,
                           surfaces: Surfaces, tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
                           rounds: int = 3, edge_sigma_px: float = 0.25, feature_sigma_px: float = 0.7,
@@ -1473,6 +1527,17 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
     params = intrinsics(x).tolist()
     if n_par:
         info["intrinsics_before"], info["intrinsics_after"] = params0.tolist(), params
+        info["model"] = model
+        if n_cam >= MIN_SE_PHOTOS:
+            # The shared intrinsics' SEs with the photos as clusters: an edge search's
+            # biases are common to a whole photo (its texture, its shading, its blur),
+            # and only their spread from photo to photo shows in the data. With the
+            # samples as independent (Gauss-Newton) or clustered by outline, the SEs came
+            # out 3-6 times narrower than textured's errors (cy 0.24 and 0.52 px against
+            # 1.45 px); clustered by photo, 0.89 px.
+            cluster = np.concatenate([e_cam, np.repeat(obs_cam, 2)])
+            cov, _, _ = cluster_covariance(sol.jac, sol.fun, cluster, (6 * n_cam, 6 * n_cam + 3 * len(X0)), 2.0)
+            info["intrinsics_se"] = np.sqrt(np.maximum(np.diag(cov)[-n_par:], 0.0)).tolist()
     if n_o:
         err = np.linalg.norm(sol.fun[n_e: n_e + 2 * n_o].reshape(-1, 2), axis=-1) * feature_sigma_px
         info["feature_px_median_per_camera"] = [float(np.median(err[obs_cam == k])) if np.any(obs_cam == k)
@@ -2178,12 +2243,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             warnings.append(f"only {object_points} sparse points on or outside the object: the sparse points did "
                             f"not check its shape, only the context's, and no silhouette check ran either")
     if pose.get("camera", {}).get("source") == "self-calibrated":
-        warnings.append(
-            "the camera was self-calibrated (no calib/charuco and no [camera] intrinsics): its principal "
-            "point trades off against a common pitch and yaw of every camera, which only the photos' perspective "
-            "tells apart. Measured on two fixtures (ten 320 x 240 photos each), it was left 0.2 and 1.1 px off, "
-            "and the worst camera turned 0.19 and 0.27 deg, against 0.07-0.09 deg with known intrinsics; calibrate "
-            "the camera (calib/charuco) for better poses")
+        warnings.append(self_calibration_warning(metrics))
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)
     registered = sum(c.registered for c in cameras)
@@ -2200,6 +2260,26 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     write_record(record, fp, result, similarity=sim.to_json(), hypotheses=fit["hypotheses"],
                  alternatives=alternatives, ambiguity=ambiguity, conf=dataclasses.asdict(conf))
     return result
+
+
+def self_calibration_warning(metrics: dict) -> str:
+    """What a self-calibrated camera costs the poses, with this capture's own numbers when
+    the joint adjustment measured them (`joint_intrinsics_se`)."""
+    text = ("the camera was self-calibrated (no calib/charuco and no [camera] intrinsics): its principal point "
+            "trades off against a common pitch and yaw of every camera, which only the photos' perspective tells "
+            "apart")
+    after, se = metrics.get("joint_intrinsics_after"), metrics.get("joint_intrinsics_se")
+    model = metrics.get("joint_model")
+    if after and se and model in PRINCIPAL_POINT:
+        i, j = PRINCIPAL_POINT[model]
+        fx, fy = intrinsic_matrix(model, after)[[0, 1], [0, 1]]
+        turn = float(np.degrees(np.hypot(se[i] / fx, se[j] / fy)))
+        text += (f". The joint adjustment put it at ({after[i]:.1f}, {after[j]:.1f}) +- ({se[i]:.1f}, {se[j]:.1f}) "
+                 f"px (standard errors with the photos as clusters), so every camera's turn carries a shared "
+                 f"uncertainty of about {turn:.2f} deg (one SE), and the focal length {after[0]:.1f} +- {se[0]:.1f} "
+                 f"px")
+    return text + ("; measured on two fixtures of ten 320 x 240 photos, the worst camera turned 0.19 and 0.26 deg, "
+                   "against 0.07-0.09 deg with known intrinsics. Calibrate the camera (calib/charuco) for better poses")
 
 
 def cameras_from_reconstruction(recon, pose: dict, capture: Capture) -> list[Camera]:

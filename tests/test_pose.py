@@ -94,15 +94,17 @@ def run(request, tmp_path_factory):
         data = with_true_intrinsics(data, tmp_path_factory.mktemp(f"capture_{base}") / base, truth)
     out = tmp_path_factory.mktemp(f"run_{base}")
     capture = load_capture(data)
-    handler = Lines()
-    logging.getLogger("pipeline").addHandler(handler)
-    logging.getLogger("pipeline").setLevel(logging.INFO)
+    handler, logger = Lines(), logging.getLogger("pipeline")
+    level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
     try:
         linearize.run(linearize.Conf(), capture, out)
         pose_result = pose.run(pose.Conf(), capture, out)
         register_result = register.run(register.Conf(), capture, out)
     finally:
-        logging.getLogger("pipeline").removeHandler(handler)
+        logger.removeHandler(handler)
+        logger.setLevel(level)  # later tests (the CLI's -q) rely on the level they set
     return {"name": name, "capture": capture, "out": out, "truth": truth,
             "pose": pose_result, "register": register_result, "log": handler.lines}
 
@@ -159,6 +161,24 @@ def test_poses_match_the_truth(run):
     # A self-calibrated camera's cost is said, and only then.
     warned = any("self-calibrated" in w for w in run["register"].warnings)
     assert warned == (run["name"] in SELF_CALIBRATED), run["register"].warnings
+
+
+def test_self_calibrated_intrinsics_carry_their_error_bars(run):
+    # The joint adjustment's SEs of the shared camera, with the photos as clusters (an edge
+    # search's biases are common to a photo): the truth within 3 SEs of each parameter,
+    # and the warning says them. Measured (2026-12-18): textured f 329.2 +- 0.49 (truth
+    # 330), cx 156.1 +- 0.14 (156.0), cy 118.1 +- 0.61 (117.0), |z| <= 1.7; the same
+    # photos' SEs counting edge samples as independent were 0.24 px for cy, a 6-SE miss.
+    if run["name"] not in SELF_CALIBRATED:
+        pytest.skip("intrinsics given")
+    metrics = run["register"].metrics
+    after, se = np.array(metrics["joint_intrinsics_after"]), np.array(metrics["joint_intrinsics_se"])
+    truth = run["truth"]["cameras"][0]
+    assert truth["model"] == "PINHOLE" and metrics["joint_model"] == "SIMPLE_RADIAL"
+    f, cx, cy = truth["params"][0], truth["params"][2], truth["params"][3]
+    z = (after[:3] - [f, cx, cy]) / se[:3]
+    assert np.all(np.abs(z) < 3.0), (after, se, z)
+    assert any(f"+- ({se[1]:.1f}, {se[2]:.1f}) px" in w for w in run["register"].warnings), run["register"].warnings
 
 
 def test_colmap_model_and_database_are_readable(run):
