@@ -1328,15 +1328,14 @@ uncertain to report."""
 
 
 def cluster_covariance(jac, fun: np.ndarray, cluster: np.ndarray, point_cols: tuple[int, int],
-                       f_scale: float) -> tuple[np.ndarray, np.ndarray, int]:
+                       f_scale: float) -> np.ndarray:
     """Cluster-robust (sandwich) covariance of a robust least-squares solution, for every
     parameter but the sparse points, which are eliminated (their 3 x 3 blocks of the
     Gauss-Newton matrix, Schur complement). `jac` (N, P) sparse and `fun` (N,) at the
     solution; `cluster` (N,) integer labels of residuals whose errors may be correlated
-    (the samples of one outline, one arc of contour, the observations of one track);
-    `point_cols` the column range of the points (3 per point); Huber's IRLS weights with
-    constant f_scale. Returns the covariance of the other columns (in their order), the
-    indices of those columns, and the number of clusters.
+    (joint_edge_adjustment: the rows of one photo); `point_cols` the column range of the
+    points (3 per point); Huber's IRLS weights with constant f_scale. Returns the
+    covariance of the other columns, in their order.
 
     Cov = H^-1 (sum_g s_g s_g^T) H^-1 G / (G - 1), s_g the cluster's score J_g^T w_g r_g
     and H = J^T W J: the residuals' size and their correlation within a cluster come
@@ -1371,8 +1370,7 @@ def cluster_covariance(jac, fun: np.ndarray, cluster: np.ndarray, point_cols: tu
         Sc = Sc - S[:, a:b] @ K
     G = len(labels)
     Hinv = np.linalg.pinv(Hcc, rcond=1e-12, hermitian=True)
-    cov = Hinv @ (Sc.T @ Sc) @ Hinv * (G / max(G - 1, 1))
-    return cov, keep, G
+    return Hinv @ (Sc.T @ Sc) @ Hinv * (G / max(G - 1, 1))
 
 
 def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges: MeshEdges,
@@ -1536,7 +1534,7 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
             # out 3-6 times narrower than textured's errors (cy 0.24 and 0.52 px against
             # 1.45 px); clustered by photo, 0.89 px.
             cluster = np.concatenate([e_cam, np.repeat(obs_cam, 2)])
-            cov, _, _ = cluster_covariance(sol.jac, sol.fun, cluster, (6 * n_cam, 6 * n_cam + 3 * len(X0)), 2.0)
+            cov = cluster_covariance(sol.jac, sol.fun, cluster, (6 * n_cam, 6 * n_cam + 3 * len(X0)), 2.0)
             info["intrinsics_se"] = np.sqrt(np.maximum(np.diag(cov)[-n_par:], 0.0)).tolist()
     if n_o:
         err = np.linalg.norm(sol.fun[n_e: n_e + 2 * n_o].reshape(-1, 2), axis=-1) * feature_sigma_px
@@ -1561,6 +1559,24 @@ def feature_outliers(joint: dict, conf: Conf) -> list[int]:
     return [int(k) for k in np.flatnonzero(np.nan_to_num(per_camera, nan=0.0) > limit)]
 
 
+def edge_photos(path: Path, *blur_px: float) -> list[np.ndarray]:
+    """A photo for the edge searches, read once and blurred by each of blur_px (Gaussian
+    sigmas): linear/<view>.exr's luminance, clipped or invalid pixels keeping their (capped)
+    value (an edge is still an edge), or pose's 8-bit PNG."""
+    import cv2
+
+    from stages.pose import read_linear_view
+
+    if path.suffix == ".exr":
+        grey = np.nan_to_num(read_linear_view(path)[0], nan=0.0)
+    else:
+        grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if grey is None:
+            raise CaptureError(f"{path}: missing; re-run the pose stage")
+    grey = grey.astype(np.float32)
+    return [cv2.GaussianBlur(grey, (0, 0), sigma) for sigma in blur_px]
+
+
 def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[str, Path],
                       conf: Conf, refine_intrinsics: bool = False) -> tuple[dict, list[str]]:
     """`refine_camera_to_edges` for every registered image of a reconstruction already in
@@ -1571,30 +1587,15 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     conf.max_edge_rms_px keeps its pose, with a warning. With `refine_intrinsics` (and
     conf.joint_intrinsics) the joint adjustment refines the shared camera too. Modifies
     `recon` in place."""
-    import cv2
     import pycolmap
-
-    from stages.pose import read_linear_view
 
     edges = mesh_edges([read_mesh(capture.mesh)] + [read_mesh(p) for p in capture.context])
     before, after, moved_deg, warnings, refined, agreement = [], [], [], [], [], []
     restarted = 0
-    greys = {}
     for img in recon.images.values():
         if not img.has_pose:
             continue
-        path = images[img.name]
-        if path.suffix == ".exr":
-            lum, mask, _ = read_linear_view(path)
-            # Clipped or invalid pixels keep their (capped) value: an edge is still an edge.
-            grey = np.nan_to_num(lum, nan=0.0)
-        else:
-            grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if grey is None:
-                raise CaptureError(f"{path}: missing; re-run the pose stage")
-        image = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), conf.edge_blur_px)
-        coarse = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), conf.edge_coarse_blur_px)
-        greys[img.name] = grey
+        image, coarse = edge_photos(images[img.name], conf.edge_blur_px, conf.edge_coarse_blur_px)
         cam = recon.cameras[img.camera_id]
         pose = img.cam_from_world()
         camera = Camera(img.name, cam.model.name, cam.width, cam.height, list(cam.params),
@@ -1661,7 +1662,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             starts = list(adjusted)
             for k in bad:
                 img, camera, _, image = refined[k]
-                smoother = cv2.GaussianBlur(greys[img.name].astype(np.float32), (0, 0), 2 * conf.edge_coarse_blur_px)
+                smoother, = edge_photos(images[img.name], 2 * conf.edge_coarse_blur_px)
                 starts[k], _ = refine_camera_multistart(camera, image, edges, surfaces, conf, smoother)
             adjusted, joint = adjust(starts)
             joint["refitted"] = [names[k] for k in bad]
@@ -1996,16 +1997,12 @@ def silhouette_scores(candidates: list[Similarity], recon, surfaces: Surfaces, o
     candidate puts them, over up to `max_views` registered photos (linear luminance,
     blurred by sigma = 1 px). An object that is not itself symmetric (an ellipsoid among
     six equal cards) shows its silhouette where one turn puts it and not the others."""
-    import cv2
     import pycolmap
-
-    from stages.pose import read_linear_view
 
     edges = mesh_edges([read_mesh(object_mesh)])
     chosen = [img for img in recon.images.values() if img.has_pose and img.name in images]
     chosen = chosen[:: max(1, len(chosen) // max_views)][:max_views]
-    photos = {img.name: cv2.GaussianBlur(np.nan_to_num(read_linear_view(images[img.name])[0]).astype(np.float32),
-                                         (0, 0), 1.0) for img in chosen}
+    photos = {img.name: edge_photos(images[img.name], 1.0)[0] for img in chosen}
     scores = []
     for cand in candidates:
         turned = pycolmap.Reconstruction(recon)
