@@ -55,9 +55,13 @@ from pipeline.inverse.factorize import FactorizeConf, estimated_environment, pro
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting
 from pipeline.inverse.samples import NoiseModel, load_samples, stratified_subset
 from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
-from pipeline.reflect.latlong import load_envmap
+from pipeline.reflect.latlong import load_envmap, upsample_latlong
 from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
 from pipeline.stage import StageResult, fingerprint, log, up_to_date, write_record
+
+LIGHTING_EXR_HEIGHT = 64
+"""Rows of an estimated lighting.exr (the estimate's basis repeated up to it, or the SH
+rendered at it)."""
 
 
 @dataclass(frozen=True)
@@ -816,7 +820,7 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
         lighting = {"sh_order": 2, "sh": dl.sh[:9].tolist(), "sh_se": dl.sh_se[:9].tolist(),
                     "identifiable_order": ident_order, "envmap": "lighting.exr", "estimated": True,
                     "gauge": "mean lighting radiance = 1 per channel (L00 = 2 sqrt(pi))", "warnings": lw}
-        image = np.maximum(sh_render_latlong(dl.sh[:9], 64, 128), 0.0)
+        image = np.maximum(sh_render_latlong(dl.sh[:9], LIGHTING_EXR_HEIGHT, 2 * LIGHTING_EXR_HEIGHT), 0.0)
         info.update(condition_number=dl.condition, reduced_chi2=dl.reduced_chi2)
         if texture_asked:
             _texture_confounded(material, lighting, warnings)
@@ -855,16 +859,10 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
                             "F0 was 5 % low)")
     lw = [scale_warn]
     if light.identifiable_order < conf.lighting.sh_order:
-        lw.append(f"lighting above SH order {light.identifiable_order} is not determined by these data "
-                  "(the BRDF's filter or the sampled normals do not reach it)")
+        lw.append(_order_warning(light.identifiable_order))
     warnings.extend(lw + [cond_warn])
-    sh_se = np.where(np.isfinite(light.sh_se), light.sh_se, None).tolist()
-    lighting = {"sh_order": conf.lighting.sh_order, "sh": light.sh.tolist(), "sh_se": sh_se,
-                "identifiable_order": light.identifiable_order, "envmap": "lighting.exr", "estimated": True,
-                "gauge": "mean lighting radiance = 1 per channel", "warnings": lw}
-    h = light.radiance.shape[0]
-    f = max(1, 64 // h)
-    image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
+    lighting, image = _estimated_lighting(conf, light, light.identifiable_order, lw,
+                                          gauge="mean lighting radiance = 1 per channel")
     info.update(condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
                 covariance=_covariance_record(unc), roughness_profile=profile, regularization=light.lam.tolist())
     if not material["identifiable"]["ks"] and lighting["identifiable_order"] > 2:
@@ -967,6 +965,20 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         return _run(conf, capture, out_dir, force)
 
 
+def _order_warning(order: int) -> str:
+    return (f"lighting above SH order {order} is not determined by these data (the BRDF's filter or the "
+            "sampled normals do not reach it)")
+
+
+def _estimated_lighting(conf: Conf, light, order: int, warnings: list[str], **extra) -> tuple[dict, np.ndarray]:
+    """lighting.json's record of a lighting estimated in the angular basis (`light`, an
+    AngularLightingFit) with `order` its identifiable SH order, and lighting.exr's image."""
+    sh_se = np.where(np.isfinite(light.sh_se), light.sh_se, None).tolist()
+    record = {"sh_order": conf.lighting.sh_order, "sh": light.sh.tolist(), "sh_se": sh_se,
+              "identifiable_order": order, "envmap": "lighting.exr", "estimated": True, **extra, "warnings": warnings}
+    return record, upsample_latlong(light.radiance, LIGHTING_EXR_HEIGHT)
+
+
 def _known_material(conf: Conf, capture: Capture, sub, warnings: list[str]):
     """Known BRDF -> lighting ([material] known, capture.known_values): the lighting in
     the angular basis by Tikhonov-regularized non-negative least squares with GCV
@@ -990,14 +1002,12 @@ def _known_material(conf: Conf, capture: Capture, sub, warnings: list[str]):
             robust = robust_weights(sub.radiance - pred, w0, conf.fit.robust_k)
     order = light.identifiable_order
     lw = []
-    if given["model"] == "lambert" and order > 2:
-        order = 2
     if given["model"] == "lambert":
+        order = min(order, 2)
         lw.append("lighting estimated from a diffuse object: orders above 2 cannot be determined (the clamped "
                   "cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)")
     elif order < conf.lighting.sh_order:
-        lw.append(f"lighting above SH order {order} is not determined by these data (the BRDF's filter or the "
-                  "sampled normals do not reach it)")
+        lw.append(_order_warning(order))
     warnings.extend(lw)
     rel = capture.known_material.relative_to(capture.root).as_posix()
     none = {"kd": None, "ks": None, "roughness": None, "ior": None}
@@ -1007,11 +1017,7 @@ def _known_material(conf: Conf, capture: Capture, sub, warnings: list[str]):
                 "scale_known": True, "given": rel}
     warnings.append(f"the material is given ([material] known = {rel}), not measured: only the lighting is "
                     "estimated, in the material's units")
-    sh_se = np.where(np.isfinite(light.sh_se), light.sh_se, None).tolist()
-    lighting = {"sh_order": conf.lighting.sh_order, "sh": light.sh.tolist(), "sh_se": sh_se,
-                "identifiable_order": order, "envmap": "lighting.exr", "estimated": True, "warnings": lw}
-    f = max(1, 64 // light.radiance.shape[0])
-    image = np.repeat(np.repeat(light.radiance, f, axis=0), f, axis=1)
+    lighting, image = _estimated_lighting(conf, light, order, lw)
     n_basis = light.radiance.shape[0] * light.radiance.shape[1]
     red = float(np.sum(w0 * robust[:, None] * (sub.radiance - pred) ** 2)) / max(3 * len(sub) - 3 * n_basis, 1)
     info = {"selection": {"chosen": given["model"], "criterion": f"given: [material] known = {rel}"},

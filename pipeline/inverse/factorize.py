@@ -23,6 +23,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from threadpoolctl import threadpool_limits
 
+from ..reflect.latlong import upsample_latlong
 from .basis import latlong_directions, latlong_solid_angles, sh_eval
 from .brdf_fit import BrdfFit, BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
 from .forward import Environment, ForwardConf
@@ -84,7 +85,7 @@ def estimated_environment(radiance: np.ndarray, env_height: int, fconf: ForwardC
                           samples: SampleSet) -> Environment:
     """The BRDF step's Environment of an estimated basis map: upsampled to env_height rows, no
     point lights (`_no_lights`), occluded by the samples' visibility when they carry it."""
-    env = Environment.from_latlong(_upsample(radiance, env_height), _no_lights(fconf))
+    env = Environment.from_latlong(upsample_latlong(radiance, env_height), _no_lights(fconf))
     return env.with_visibility(samples.vis) if samples.vis is not None else env
 
 
@@ -98,11 +99,6 @@ def _to_gauge(light: AngularLightingFit, radiance: np.ndarray, sh_order: int) ->
     light.radiance = radiance
     light.sh = (sh_eval(latlong_directions(h, 2 * h).reshape(-1, 3), sh_order)
                 * latlong_solid_angles(h, 2 * h).reshape(-1, 1)).T @ radiance.reshape(-1, 3)
-
-
-def _upsample(radiance: np.ndarray, height: int) -> np.ndarray:
-    f = max(1, height // radiance.shape[0])
-    return np.repeat(np.repeat(radiance, f, axis=0), f, axis=1)
 
 
 def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf(),

@@ -220,7 +220,7 @@ def _design_geometry(env_height: int, height: int):
     """The pyramid of an `env_height`-row map (geometry only) and the sparse map from its
     levels' pixels to the `height`-row basis pixels: each level pixel is a solid-angle mean
     of env pixels (MapPyramid.expansion), and env pixel (r, c) repeats basis pixel
-    (r // f, c // f) (factorize._upsample). Shared by every roughness of a profile."""
+    (r // f, c // f) (reflect.latlong.upsample_latlong). Shared by every roughness of a profile."""
     from scipy.sparse import csr_matrix
 
     from .forward import MapPyramid

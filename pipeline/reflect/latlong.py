@@ -120,6 +120,14 @@ def _overlap_matrix(src_edges: np.ndarray, dst_edges: np.ndarray) -> np.ndarray:
     return np.maximum(hi - lo, 0.0)
 
 
+def upsample_latlong(image: np.ndarray, height: int) -> np.ndarray:
+    """An (h, w, C) map repeated to the largest integer multiple of its height up to
+    `height` (each pixel a block of f x f: the same piecewise-constant radiance; at least
+    the map itself)."""
+    f = max(1, height // image.shape[0])
+    return np.repeat(np.repeat(image, f, axis=0), f, axis=1)
+
+
 def downsample_latlong(image: np.ndarray, height: int, width: int) -> np.ndarray:
     """Resample an (H, W, C) map to (height, width) by exact solid-angle overlap.
 
