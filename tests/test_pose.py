@@ -271,27 +271,34 @@ def test_self_calibrated_principal_point(tmp_path):
     assert max(errors) < 0.35, errors
 
 
-def _symmetric_candidates(run):
-    """The COLMAP model in the mesh frame under register's similarity, and the
-    similarity with each symmetric turn register considered (register.json)."""
+def _model_in_mesh_frame(run):
+    """The COLMAP model under register's similarity (before the edge refinement), the
+    similarity, register.json, and the linear photos by COLMAP image name."""
     import pycolmap
 
     record = json.loads((run["out"] / "register" / "register.json").read_text())
-    amb = record.get("ambiguity")
-    if amb is None:
-        pytest.skip(f"{run['name']}: no symmetric alternatives")
     sim = record["similarity"]
     best = register.Similarity(sim["scale"], np.array(sim["R"]), np.array(sim["t"]))
     recon = pycolmap.Reconstruction(str(run["out"] / "pose" / "sparse"))
     recon.transform(pycolmap.Sim3d(best.scale, pycolmap.Rotation3d(best.R), best.t))
+    images = {v["image"]: run["out"] / "linear" / f"{v['view']}.exr"
+              for v in json.loads((run["out"] / "pose" / "pose.json").read_text())["views"]}
+    return recon, best, record, images
+
+
+def _symmetric_candidates(run):
+    """The COLMAP model in the mesh frame under register's similarity, and the
+    similarity with each symmetric turn register considered (register.json)."""
     from scipy.spatial.transform import Rotation
 
+    recon, best, record, images = _model_in_mesh_frame(run)
+    amb = record.get("ambiguity")
+    if amb is None:
+        pytest.skip(f"{run['name']}: no symmetric alternatives")
     candidates = [best]
     for axis, turn in zip(amb["axes"][1:], amb["turns_deg"][1:]):
         G = Rotation.from_rotvec(np.radians(turn) * np.array(axis)).as_matrix()
         candidates.append(register.Similarity(best.scale, G @ best.R, best.t))
-    images = {v["image"]: run["out"] / "linear" / f"{v['view']}.exr"
-              for v in json.loads((run["out"] / "pose" / "pose.json").read_text())["views"]}
     return recon, candidates, images
 
 
@@ -335,14 +342,9 @@ def test_a_camera_fitted_to_wrong_edges_is_caught(run, monkeypatch):
     # v08 8.9 deg off, unnoticed). Its own feature tracks disagree with that pose after the
     # joint adjustment; the stage must fit it again from COLMAP's pose (here the wrong
     # basin is found once) and end within the issue's target, and say so in its record.
-    import pycolmap
-
     if run["name"] != "default":
         pytest.skip("one capture is enough")
-    record = json.loads((run["out"] / "register" / "register.json").read_text())
-    sim = record["similarity"]
-    recon = pycolmap.Reconstruction(str(run["out"] / "pose" / "sparse"))
-    recon.transform(pycolmap.Sim3d(sim["scale"], pycolmap.Rotation3d(np.array(sim["R"])), np.array(sim["t"])))
+    recon, _, _, linear = _model_in_mesh_frame(run)
     surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
     centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
     victim = sorted(img.name for img in recon.images.values())[3]
@@ -357,8 +359,6 @@ def test_a_camera_fitted_to_wrong_edges_is_caught(run, monkeypatch):
         return new, info
 
     monkeypatch.setattr(register, "refine_camera_multistart", wrong_basin)
-    linear = {v["image"]: run["out"] / "linear" / f"{v['view']}.exr"
-              for v in json.loads((run["out"] / "pose" / "pose.json").read_text())["views"]}
     metrics, warnings = register.refine_with_edges(recon, surfaces, run["capture"], linear, register.Conf())
     assert metrics["joint_refitted"] == [victim] and fitted.count(victim) == 2
     assert not warnings, warnings
