@@ -328,7 +328,9 @@ class Conf:
     chart, wrong patch order, or a non-uniformly lit chart)."""
 
 
-def _given_corners(folder: Path) -> np.ndarray | None:
+def given_corners(folder: Path) -> np.ndarray | None:
+    """corners_px of colorchecker.toml in `folder` (OpenCV pixels), None without the file;
+    CaptureError naming it when malformed."""
     path = folder / "colorchecker.toml"
     if not path.is_file():
         return None
@@ -348,6 +350,12 @@ def _given_corners(folder: Path) -> np.ndarray | None:
     return corners - 0.5  # COLMAP pixel convention (centres at +0.5) -> OpenCV's
 
 
+def validate(in_dir: Path) -> None:
+    """Check the folder before any stage runs: colorchecker.toml when present, and a photo."""
+    given_corners(Path(in_dir))
+    find_photos(Path(in_dir), "ColorChecker calibration")
+
+
 def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=None) -> dict:
     """Fit the colour matrix of the ColorChecker photo (or bracket) in `in_dir` and write
     `out_path` (JSON, CAPTURE.md): {"matrix", "delta_e2000", "reference"} plus the
@@ -360,7 +368,7 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     files = find_photos(in_dir, "ColorChecker calibration", exclude=out_path)
     image = linearize(files, linearize_conf, colour_matrix=np.eye(3))
     warnings: list[str] = []
-    corners = _given_corners(in_dir)
+    corners = given_corners(in_dir)
     if corners is not None:
         polygons = patches_from_corners(corners)
         method = "corners_px of colorchecker.toml"

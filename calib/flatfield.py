@@ -146,6 +146,11 @@ class Conf:
     """A fitted gain below this anywhere (an extrapolated or black corner) is refused."""
 
 
+def validate(in_dir: Path) -> None:
+    """Check the folder before any stage runs: at least one photo."""
+    find_photos(Path(in_dir), "flat field")
+
+
 def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=None) -> dict:
     """Fit the flat-field gain of the photos in `in_dir` and write it to `out_path` (EXR,
     channels R, G, B, full sensor size). Returns a summary: residual, gain range, photos."""

@@ -14,11 +14,12 @@ from pipeline.capture import PHOTO_SUFFIXES
 from pipeline.errors import CaptureError
 
 
-def find_photos(folder: Path, what: str, exclude: Path | None = None) -> list[Path]:
+def find_photos(folder: Path, what: str, exclude: Path | None = None, images: Sequence[str] = ()) -> list[Path]:
     """The RAW (or linear EXR/TIFF) files directly in `folder`, sorted, except `exclude`
     (the calibration's own output, when it is written into the same folder).
 
-    `what` names the calibration in the error raised when there is none.
+    `what` names the calibration in the error raised when there is none; `images`: more
+    suffixes the calibration accepts (display images, for geometry-only ChArUco).
     """
     folder = Path(folder)
     skip = Path(exclude).resolve() if exclude is not None else None
@@ -26,13 +27,14 @@ def find_photos(folder: Path, what: str, exclude: Path | None = None) -> list[Pa
         raise CaptureError(f"{folder}: not a directory; give the {what} folder")
     files = sorted(
         p for p in folder.iterdir()
-        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in PHOTO_SUFFIXES
+        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in PHOTO_SUFFIXES + tuple(images)
         and p.resolve() != skip
     )
     if not files:
+        also = f" or images ({', '.join(s.lstrip('.').upper() for s in images)})" if images else ""
         raise CaptureError(
             f"{folder}: no photos found for the {what}; put its RAW files "
-            f"({', '.join(PHOTO_SUFFIXES[:4])}, ...) directly in this folder"
+            f"({', '.join(PHOTO_SUFFIXES[:4])}, ...){also} directly in this folder"
         )
     return files
 

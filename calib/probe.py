@@ -355,6 +355,12 @@ class Conf:
     """A ball smaller than this in the photo is refused: too few pixels to map the sphere."""
 
 
+def validate(in_dir: Path) -> None:
+    """Check the folder before any stage runs: probe.toml and a photo."""
+    load_probe_toml(Path(in_dir) / "probe.toml")
+    find_photos(Path(in_dir), "light probe")
+
+
 def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=None,
               colour_matrix: np.ndarray | None = None, flatfield: Path | None = None) -> dict:
     """Unwrap the mirror ball of the photo (or bracket) in `in_dir` (with probe.toml) into

@@ -10,6 +10,8 @@ calibration (OpenCV's detector and calibrateCamera).
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,7 +112,8 @@ def test_exact_corners_give_exact_camera():
     for angles in POSES_DEG:
         R, t = _pose(angles)
         detections.append((project("OPENCV", TRUE_PARAMS, obj @ R.T + t) - 0.5, ids))
-    params, rms, per_photo = calibrate_from_corners(board, detections, (WIDTH, HEIGHT))
+    fit = calibrate_from_corners(board, detections, (WIDTH, HEIGHT))
+    params, rms, per_photo = fit.params, fit.rms_px, fit.per_photo_rms_px
     assert rms < TOL["exact_rms_px"] and per_photo.max() < TOL["exact_rms_px"]
     np.testing.assert_allclose(params, TRUE_PARAMS, rtol=TOL["exact_params"], atol=TOL["exact_params"])
 
@@ -162,3 +165,105 @@ def test_board_toml_validation(tmp_path, text, words):
 def test_missing_board_toml(tmp_path):
     with pytest.raises(CaptureError, match="board.toml: missing"):
         calibrate(tmp_path, tmp_path / "out.json")
+
+
+# ---------------------------------------------------------------------------
+# The real ChArUco set (../shared/realdata/charuco, see its README.md): OpenCV's own
+# tutorial photos (640 x 480 JPEGs) and OpenCV's calibration of them.
+
+REAL_CHARUCO = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "charuco"
+needs_real_charuco = pytest.mark.skipif(not REAL_CHARUCO.is_dir(),
+                                        reason=f"{REAL_CHARUCO} is absent (the shared real-data folder)")
+# The board of the README: 5 x 7 squares of 0.04 m, markers 0.02 m, DICT_6X6_250, and the
+# detector parameters shipped with the photos.
+REAL_BOARD_TOML = """squares_x = 5
+squares_y = 7
+square_length = 0.04
+marker_length = 0.02
+dictionary = "DICT_6X6_250"
+detector_params = "detector_params.yml"
+"""
+REAL_TOL = {
+    # Issue 21: fx, fy, cx, cy within 1 % of OpenCV's calibration, by the same procedure
+    # (its detector parameters, its corners, its 5-coefficient model). Four photos pin
+    # the focal length to only ~3.5 % (OpenCV's standard error), so the bound checks the
+    # procedure, not the camera (bench/README.md, "calibration on a real ChArUco set").
+    "reference_rel": 0.01,
+    "rms_px": 0.3,
+}
+
+
+def _real_charuco(folder: Path) -> Path:
+    folder.mkdir(parents=True)
+    for f in sorted(REAL_CHARUCO.glob("*.jpg")) + [REAL_CHARUCO / "detector_params.yml"]:
+        shutil.copyfile(f, folder / f.name)
+    (folder / "board.toml").write_text(REAL_BOARD_TOML)
+    return folder
+
+
+def _opencv_reference() -> tuple[np.ndarray, float]:
+    """fx, fy, cx, cy (OpenCV's pixel convention) and the average reprojection error of
+    tutorial_camera_charuco.yml, as OpenCV wrote them."""
+    import cv2
+
+    fs = cv2.FileStorage(str(REAL_CHARUCO / "tutorial_camera_charuco.yml"), cv2.FILE_STORAGE_READ)
+    k = fs.getNode("camera_matrix").mat()
+    rms = fs.getNode("avg_reprojection_error").real()
+    fs.release()
+    return np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]]), rms
+
+
+@needs_real_charuco
+def test_real_charuco_jpegs_match_opencv_reference(tmp_path):
+    """OpenCV's procedure on its own tutorial JPEGs (the set's detector parameters,
+    CharucoDetector's corners, k1 k2 p1 p2 k3) through calib.intrinsics' reader, detector
+    and calibration: within 1 % of OpenCV's reference calibration."""
+    from calib.intrinsics import _display_gray, calibrate_from_corners
+
+    folder = _real_charuco(tmp_path / "charuco")
+    spec = load_board(folder / "board.toml")
+    board, params = spec.opencv(), spec.detector_parameters()
+    detections = []
+    for f in sorted(folder.glob("*.jpg")):
+        gray = _display_gray(f)
+        assert gray.shape == (480, 640)
+        detections.append(detect_corners(gray, board, params, refine=False))
+    fit = calibrate_from_corners(board, detections, (640, 480), fix_k3=False)
+    reference, reference_rms = _opencv_reference()
+    ours = fit.params[:4] - np.array([0, 0, 0.5, 0.5])  # back to OpenCV's pixel centres
+    rel = np.abs(ours / reference - 1)
+    assert np.all(rel < REAL_TOL["reference_rel"]), (ours, reference, rel)
+    assert fit.rms_px < REAL_TOL["rms_px"] and reference_rms < REAL_TOL["rms_px"]
+
+
+@needs_real_charuco
+def test_real_charuco_jpegs_calibrate(tmp_path):
+    """`calibrate` on the JPEG folder (the pipeline's defaults: OPENCV model, refined
+    corners): accepted, RMS < 0.3 px, the record saying geometry only, and a warning that
+    four photos leave the focal length undetermined."""
+    folder = _real_charuco(tmp_path / "charuco")
+    result = calibrate(folder, tmp_path / "intrinsics.json")
+    assert (result["model"], result["width"], result["height"]) == ("OPENCV", 640, 480)
+    assert result["rms_px"] < REAL_TOL["rms_px"]
+    assert "geometry only" in result["inputs"]
+    assert len(result["photos"]) == 4 and set(result["se_px"]) == {"fx", "fy", "cx", "cy"}
+    assert any("do not determine it" in w for w in result["warnings"])
+
+
+def test_calibration_folder_without_photos_names_images(tmp_path):
+    folder = tmp_path / "charuco"
+    folder.mkdir()
+    (folder / "board.toml").write_text(BOARD_TOML)
+    with pytest.raises(CaptureError, match="JPG"):
+        calibrate(folder, tmp_path / "intrinsics.json")
+
+
+def test_bad_detector_params_named(tmp_path):
+    folder = tmp_path / "charuco"
+    folder.mkdir()
+    (folder / "board.toml").write_text(BOARD_TOML + 'detector_params = "params.yml"\n')
+    with pytest.raises(CaptureError, match="params.yml.*missing"):
+        load_board(folder / "board.toml")
+    (folder / "params.yml").write_text("not: [yaml\n")
+    with pytest.raises(CaptureError, match="params.yml: not an OpenCV DetectorParameters"):
+        load_board(folder / "board.toml")
