@@ -63,6 +63,10 @@ SELF_CALIBRATED_TOL = {
 }
 """Bounds for the self-calibrated captures (see test_poses_match_the_truth)."""
 
+SFM_WRONG_DEG = 5.0
+"""COLMAP's own model more than this far off the truth (mean rotation after the best
+similarity) is wrong, and a refusal of it is right."""
+
 TURN_DEG = 5.0
 """A registration turned by a wrong multiple of a symmetry angle is 60 deg or more off;
 this bound tells the right turn from a wrong one, whatever the precision."""
@@ -98,15 +102,42 @@ def run(request, tmp_path_factory):
     level = logger.level
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
+    refused = None
     try:
         linearize.run(linearize.Conf(), capture, out)
         pose_result = pose.run(pose.Conf(), capture, out)
-        register_result = register.run(register.Conf(), capture, out)
+        try:
+            register_result = register.run(register.Conf(), capture, out)
+        except StageError as exc:
+            register_result, refused = None, str(exc)
     finally:
         logger.removeHandler(handler)
         logger.setLevel(level)  # later tests (the CLI's -q) rely on the level they set
-    return {"name": name, "capture": capture, "out": out, "truth": truth,
-            "pose": pose_result, "register": register_result, "log": handler.lines}
+    from bench.generalize import sfm_errors
+
+    return {"name": name, "capture": capture, "out": out, "truth": truth, "pose": pose_result,
+            "register": register_result, "log": handler.lines, "refused": refused, "sfm": sfm_errors(out, truth)}
+
+
+def _need_registration(run) -> None:
+    """Skip a test of the registered cameras where register refused the capture
+    (test_registered_or_rightly_refused judges the refusal)."""
+    if run["refused"] is not None:
+        pytest.skip(f"{run['name']}: register refused it (COLMAP's own model "
+                    f"{run['sfm'].get('sfm_rot_mean_deg', float('nan')):.1f} deg off the truth on average)")
+
+
+def test_registered_or_rightly_refused(run):
+    # A capture registers, or register refuses it because COLMAP's own model is wrong:
+    # more than SFM_WRONG_DEG off the truth on average after the best similarity (so no
+    # registration could hold). Self-calibration from ten 320 x 240 photos is fragile:
+    # on the full-transport render of textured, COLMAP converged to f = 162 px (truth 330)
+    # and a model 79 deg off; with the true intrinsics the same photos register.
+    if run["refused"] is None:
+        return
+    assert run["sfm"].get("sfm_rot_mean_deg", 0.0) > SFM_WRONG_DEG, (run["sfm"], run["refused"])
+    assert "does not" in run["refused"] or "ambiguous" in run["refused"], run["refused"]
+    assert run["name"] in SELF_CALIBRATED, f"{run['name']}: a capture with known intrinsics must register"
 
 
 def with_true_intrinsics(src: Path, dst: Path, truth: dict) -> Path:
@@ -122,6 +153,7 @@ def with_true_intrinsics(src: Path, dst: Path, truth: dict) -> Path:
 
 
 def test_every_photo_registered(run):
+    _need_registration(run)
     n = len(run["capture"].views)
     assert run["pose"].counts["registered"] == n
     assert f"registered {n} of {n} photos" in run["log"]
@@ -145,6 +177,7 @@ def pose_errors(run) -> tuple[list[float], list[float]]:
 
 
 def test_the_symmetric_turn_is_the_true_one(run):
+    _need_registration(run)
     rot, _ = pose_errors(run)
     assert np.max(rot) < TURN_DEG, rot
     record = json.loads((run["out"] / "register" / "register.json").read_text())
@@ -153,6 +186,7 @@ def test_the_symmetric_turn_is_the_true_one(run):
 
 
 def test_poses_match_the_truth(run):
+    _need_registration(run)
     rot, centre = pose_errors(run)
     tol = SELF_CALIBRATED_TOL if run["name"] in SELF_CALIBRATED else TOL
     assert np.mean(rot) < tol["rotation_deg_mean"], rot
@@ -164,6 +198,7 @@ def test_poses_match_the_truth(run):
 
 
 def test_self_calibrated_intrinsics_carry_their_error_bars(run):
+    _need_registration(run)
     # The joint adjustment's SEs of the shared camera, with the photos as clusters (an edge
     # search's biases are common to a photo): the truth within 3 SEs of each parameter,
     # and the warning says them. Measured (2026-12-18): textured f 329.2 +- 0.49 (truth
@@ -182,6 +217,7 @@ def test_self_calibrated_intrinsics_carry_their_error_bars(run):
 
 
 def test_colmap_model_and_database_are_readable(run):
+    _need_registration(run)
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(run["out"] / "pose" / "sparse"))
@@ -193,7 +229,29 @@ def test_colmap_model_and_database_are_readable(run):
     assert record["result"]["metrics"]["rms_fraction_of_size"] < register.Conf().max_rms_fraction
 
 
+def test_the_same_photos_give_the_same_cameras(run, tmp_path):
+    _need_registration(run)
+    # Issue 18: the same capture gives the same cameras.json, bit for bit. pose and
+    # register again on the fixture run's linear photos, in this process after that run
+    # (COLMAP's and open3d's generators keep their state between calls, and threads that
+    # share work or a generator reorder it): COLMAP's model and cameras.json byte for byte,
+    # and every hypothesis of register's global search the same (open3d's threaded RANSAC
+    # gave other ones in each run, which lose on this capture and leave cameras.json alone).
+    if run["name"] != "default":
+        pytest.skip("one capture is enough")
+    out = tmp_path / "again"
+    shutil.copytree(run["out"] / "linear", out / "linear")
+    pose.run(pose.Conf(), run["capture"], out)
+    register.run(register.Conf(), run["capture"], out)
+    outputs = [f"pose/sparse/{f.name}" for f in sorted((run["out"] / "pose" / "sparse").iterdir())] + ["cameras.json"]
+    differ = [name for name in outputs if (out / name).read_bytes() != (run["out"] / name).read_bytes()]
+    assert not differ, differ
+    first, again = (json.loads((d / "register" / "register.json").read_text())["hypotheses"] for d in (run["out"], out))
+    assert again == first
+
+
 def test_wrong_mesh_is_refused(run, tmp_path):
+    _need_registration(run)
     # The same photos and COLMAP model, with an ellipsoid in place of the object's mesh.
     data = tmp_path / "data"
     shutil.copytree(run["capture"].root, data)
@@ -303,6 +361,7 @@ def _symmetric_candidates(run):
 
 
 def test_view_dependence_needs_light_that_varies(run):
+    _need_registration(run)
     # Under a uniform map the mirror radiance is the same in every direction: the view
     # test must find nothing to choose by (R^2 0, no decision), and so must the shading
     # test, rather than pick a turn from noise.
@@ -325,6 +384,7 @@ def test_sign_test():
 
 
 def test_object_shape_checked_by_silhouette_when_no_points_lie_on_it(run):
+    _need_registration(run)
     # default's glossy sphere gives SIFT nothing (0 sparse points on it): the silhouette
     # check of the edge refinement tests its shape instead, and no warning says otherwise.
     record = json.loads((run["out"] / "register" / "register.json").read_text())
@@ -336,34 +396,90 @@ def test_object_shape_checked_by_silhouette_when_no_points_lie_on_it(run):
     assert any("checked by its silhouette" in line for line in run["log"])
 
 
-def test_a_camera_fitted_to_wrong_edges_is_caught(run, monkeypatch):
-    # One camera's edge fit settles in a wrong basin, 8 deg off, its edges' RMS still fine
-    # (seen on default with pose's SIFT threshold at 0.00097 and a sharp coarse search:
-    # v08 8.9 deg off, unnoticed). Its own feature tracks disagree with that pose after the
-    # joint adjustment; the stage must fit it again from COLMAP's pose (here the wrong
-    # basin is found once) and end within the issue's target, and say so in its record.
-    if run["name"] != "default":
-        pytest.skip("one capture is enough")
+def _wrong_basin(monkeypatch, run, turn_deg: float, victims=None, times: int = 1):
+    """refine_camera_multistart patched so that the fits of `victims` (default: the 4th
+    photo by name; "all": every photo) end turned by `turn_deg` about the object's centre,
+    the first `times` times each is fitted. Returns the model in the mesh frame, the
+    surfaces, the linear photos, the victims, and the list of photos fitted so far."""
     recon, _, _, linear = _model_in_mesh_frame(run)
     surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
     centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
-    victim = sorted(img.name for img in recon.images.values())[3]
+    names = sorted(img.name for img in recon.images.values())
+    victims = names if victims == "all" else [names[3]]
     fit_one = register.refine_camera_multistart
     fitted = []
 
-    def wrong_basin(camera, image, *args, **kwargs):
+    def wrong(camera, image, *args, **kwargs):
         new, info = fit_one(camera, image, *args, **kwargs)
-        if camera.photo == victim and victim not in fitted:
-            new = register.orbit(new, centre, np.radians([8.0, 0.0, 0.0]))
+        if camera.photo in victims and fitted.count(camera.photo) < times:
+            new = register.orbit(new, centre, np.radians([turn_deg, 0.0, 0.0]))
         fitted.append(camera.photo)
         return new, info
 
-    monkeypatch.setattr(register, "refine_camera_multistart", wrong_basin)
-    metrics, warnings = register.refine_with_edges(recon, surfaces, run["capture"], linear, register.Conf())
-    assert metrics["joint_refitted"] == [victim] and fitted.count(victim) == 2
-    assert not warnings, warnings
+    # Patched where refine_with_edges looks it up (stages/register/refine.py).
+    monkeypatch.setattr(register.refine, "refine_camera_multistart", wrong)
+    return recon, surfaces, linear, victims, fitted
+
+
+def _rotation_error(run, recon, photo) -> float:
     truth = {Path(c["photo"]).stem: c for c in run["truth"]["cameras"]}
-    img = next(i for i in recon.images.values() if i.name == victim)
+    img = next(i for i in recon.images.values() if i.name == photo)
     assert img.has_pose
-    error = rotation_deg(img.cam_from_world().rotation.matrix(), np.array(truth[Path(victim).stem]["R"]))
+    return rotation_deg(img.cam_from_world().rotation.matrix(), np.array(truth[Path(photo).stem]["R"]))
+
+
+def test_a_camera_fitted_to_wrong_edges_far_off_is_undone(run, monkeypatch):
+    _need_registration(run)
+    # One camera's edge fit settles in a wrong basin 8 deg off (the issue saw 80-167 deg):
+    # its own feature tracks refuse it at once, the warning names the photo and the
+    # numbers, and the camera, held by its tracks alone in the joint adjustment, still
+    # ends within the issue's target.
+    if run["name"] != "default":
+        pytest.skip("one capture is enough")
+    recon, surfaces, linear, (victim,), _ = _wrong_basin(monkeypatch, run, 8.0)
+    metrics, warnings = register.refine_with_edges(recon, surfaces, run["capture"], linear, register.Conf())
+    assert len(warnings) == 1 and warnings[0].startswith(f"edge fit of {victim} not used"), warnings
+    assert "deg from its SfM pose" in warnings[0] and "px at the fitted one" in warnings[0]
+    assert "fitted again from the pose its feature tracks give" in warnings[0]
+    assert metrics["joint_refitted"] == [victim] and metrics["edge_refined"] == len(recon.images)
+    error = _rotation_error(run, recon, victim)
     assert error < TOL["rotation_deg_max"], error
+
+
+def test_a_camera_fitted_to_wrong_edges_nearby_is_refitted(run, monkeypatch):
+    _need_registration(run)
+    # A wrong basin too near for the first check (3 deg about the object: its tracks and
+    # its edges hardly tell). Its centre, which the SfM model fixes far better than its
+    # direction, moves several times further than the other cameras' do: the stage holds
+    # it by its tracks alone, fits its edges again from there (the wrong basin is found
+    # once), and it ends within the target. (A turn of a few tenths of a degree is not
+    # told from the SfM model's own error; bench/README.md, "register".)
+    if run["name"] != "default":
+        pytest.skip("one capture is enough")
+    recon, surfaces, linear, (victim,), fitted = _wrong_basin(monkeypatch, run, 3.0)
+    metrics, warnings = register.refine_with_edges(recon, surfaces, run["capture"], linear, register.Conf())
+    assert metrics.get("joint_disagreed") == [victim] and metrics.get("joint_refitted") == [victim], metrics
+    assert not warnings, warnings
+    error = _rotation_error(run, recon, victim)
+    assert error < TOL["rotation_deg_max"], error
+
+
+def test_a_capture_whose_edges_confirm_no_pose_is_refused(run, monkeypatch):
+    _need_registration(run)
+    # Every camera's edge fit ends 30 deg off (props unlike their meshes): the stage must
+    # refuse with the numbers and what to do, or, asked to, fall back to the SfM poses.
+    if run["name"] != "default":
+        pytest.skip("one capture is enough")
+    recon, surfaces, linear, victims, _ = _wrong_basin(monkeypatch, run, 30.0, "all", times=99)
+    with pytest.raises(StageError, match=r"registration does not hold: 0 of 12 posed photos.*on_failure=similarity"):
+        register.refine_with_edges(recon, surfaces, run["capture"], linear, register.Conf())
+    recon, surfaces, linear, victims, _ = _wrong_basin(monkeypatch, run, 30.0, "all", times=99)
+    sfm = {img.name: img.cam_from_world().rotation.matrix() for img in recon.images.values()}
+    metrics, warnings = register.refine_with_edges(recon, surfaces, run["capture"], linear,
+                                                   register.Conf(on_failure="similarity"))
+    assert any(w.startswith("registration fell back to the SfM poses") for w in warnings), warnings
+    # The same matrices back, up to the quaternion round trip (a rotation's angle by
+    # arccos near 1 would turn that rounding into 1e-6 deg).
+    change = max(np.abs(img.cam_from_world().rotation.matrix() - sfm[img.name]).max() for img in recon.images.values())
+    assert change < 1e-12, change
+

@@ -99,16 +99,22 @@ def test_few_views_refusal_names_the_reason(tmp_path):
 
 
 def test_bracket_refusal_names_the_failed_threshold(tmp_path):
-    # Measured: only the two pairs 120 degrees apart at the same elevation match (v03-v05 68,
-    # v01-v03 58 verified); their matches lie on the ground plane of the cards, so COLMAP's
-    # geometry is a homography whose translation is in units of the plane's distance, and
-    # the mapper's forward-motion test (|t_z| < 0.95) compares 1.59 with it; as a unit
-    # vector the pair's t_z is 0.73 and the pair would pass, but no point is seen in a third
-    # photo either way.
+    # Measured on the full-transport render: three pairs 120 degrees apart match (v03-v05
+    # 64, v01-v03 56, v00-v04 29 verified) and v02 matches none; the best pair's matches lie
+    # on the ground plane of the cards, so COLMAP's geometry is a homography whose
+    # translation is in units of the plane's distance, and the mapper's forward-motion test
+    # (|t_z| < 0.95) compares 1.31 with it; as a unit vector the pair's t_z is 0.73 and the
+    # pair would pass, but no point is seen in a third photo either way. Which photos match
+    # depends on the render's noise: the message must name the pairs and the photos left.
     text = _pose_error("bracket", tmp_path)
     assert "registered none of 6 photos" in text
     assert "no point is seen in three photos" in text
-    assert "v00.png, v02.png, v04.png match no other photo" in text
+    pairs = re.findall(r"(v\d\d\.png)-(v\d\d\.png) \d+", text)
+    alone = re.search(r"; ((?:v\d\d\.png(?:, )?)+) match(?:es)? no other photo", text)
+    assert pairs and alone, text
+    # Every photo is either in a named pair or named as matching none.
+    named = {p for pair in pairs for p in pair} | set(alone.group(1).split(", "))
+    assert named == {f"v0{k}.png" for k in range(6)}, text
     forward = re.search(r"forward motion ([\d.]+) >= 0\.95 .*as a unit vector ([\d.]+)\)", text)
     assert forward, text
     # The test's own numbers: the raw value fails the threshold, the unit one would pass.
