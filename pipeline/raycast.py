@@ -234,10 +234,14 @@ def visibility(scene: Scene, points: np.ndarray, normals: np.ndarray, directions
 
     points (N, 3), normals (N, 3) unit geometric normals, directions (D, 3) unit,
     offset: distance (mesh units) along the normal from which shadow rays start, so that
-    they do not hit their own triangle. Directions below the tangent plane (d . n <= 0)
-    are blocked by the surface itself and are not cast. Everything in the scene (the
-    object and the context) occludes. Returns (N, ceil(D / 8)) uint8, np.packbits over D
-    (bit order 'big'), 1 = unoccluded.
+    they do not hit their own triangle. Directions below the triangle's plane (d . n <= 0)
+    are not cast and are marked 1: a bit records what a cast ray met, and whether light
+    from below the tangent plane counts is the reflection model's clamped cosine about the
+    *shading* normal. (Marked 0, they read as occluders wherever the interpolated shading
+    normal and the face normal straddle a direction's horizon: a thin band along a great
+    circle of every faceted sphere lost that direction's whole visibility cell, the dark arc
+    of issue 19.) Everything in the scene (the object and the context) occludes. Returns
+    (N, ceil(D / 8)) uint8, np.packbits over D (bit order 'big'), 1 = unoccluded.
     """
     import open3d as o3d
 
@@ -254,7 +258,7 @@ def visibility(scene: Scene, points: np.ndarray, normals: np.ndarray, directions
         rays[:, :3] = (p + offset * nrm).astype(np.float32)[idx_point]
         rays[:, 3:] = dirs32[idx_dir]
         occluded = scene.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy()
-        free = np.zeros_like(above)
+        free = np.ones_like(above)
         free[above] = ~occluded.astype(bool)
         packed[s:s + per_chunk] = np.packbits(free, axis=1)
     return packed

@@ -52,8 +52,8 @@ from pipeline.inverse import align, forward, select, texture
 from pipeline.inverse.basis import downsample_latlong
 from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
 from pipeline.inverse.factorize import FactorizeConf, estimated_environment, profile_factorize
-from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting
-from pipeline.inverse.samples import NoiseModel, load_samples, stratified_subset
+from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting, near_share
+from pipeline.inverse.samples import NoiseModel, load_samples, read_near_field, stratified_subset
 from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
 from pipeline.reflect.latlong import load_envmap, upsample_latlong
 from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
@@ -185,6 +185,18 @@ class Conf:
     error."""
     min_grazing_deg: float = 60.0
     """ior is determined only if some view is at least this far from the normal."""
+    near_field: bool = True
+    """Light the samples by gather's near field too (pipeline.inverse.forward.NearField): the
+    radiance the photos measured on the context surfaces an occluded direction hits, and the
+    object's own (one bounce) where it hits the object. False is the distant-only model, in
+    which an occluded direction is dark (bench/README.md "Near-field light" compares them)."""
+    bounce_rounds: int = 1
+    """Where occluded directions hit the object itself: fits whose radiance fills those
+    directions before the final fit (each starts from the previous one's object radiance)."""
+    near_rounds: int = 1
+    """Unknown lighting: rounds of the near field's scale into the lighting's gauge (the
+    measured near field is in photo units, the estimated lighting in its gauge), each a
+    factorization of the photos less the near field's share at the last round's scale."""
     render: bool = True
     """Re-render every view from gather/maps for the report."""
     check_lobe: tuple[int, int] | None = (10, 16)
@@ -435,6 +447,75 @@ def _known_lighting_fit(conf: Conf, capture: Capture, env: forward.Environment, 
                 "parameters": {k: v[1] for k, v in cands.items()},
                 "fit_seconds": {f"{m}{' textured' if t else ''}": s for (m, t), (_, _, s) in fits.items()}}
     return key, problem, fit, unc, evidence
+
+
+def _object_bounce(conf: Conf, capture: Capture, env: forward.Environment, samples):
+    """`samples` with the object's own radiance in the near-field directions that hit it: the
+    radiance of a homogeneous lambert+beckmann fit (lambert if that is the only model), under
+    known lighting, `conf.bounce_rounds` times. Unchanged when no direction hits the object."""
+    vis = samples.vis
+    if vis is None or vis.near is None or not vis.near.has_object:
+        return samples
+    models, _ = _candidates(capture, samples)
+    model = "lambert+beckmann" if "lambert+beckmann" in models else "lambert"
+    for _ in range(conf.bounce_rounds):
+        problem = BrdfProblem(env, samples, np.zeros(len(samples), np.int64), 1, conf.forward)
+        fit = fit_brdf(problem, model, conf.fit)
+        spec = model != "lambert"
+        values = forward.object_radiance(env, samples.vis, fit.kd[0], fit.ks, fit.roughness if spec else None,
+                                         fit.ior if spec else None, conf.forward)
+        samples = dataclasses.replace(samples, vis=dataclasses.replace(
+            samples.vis, near=samples.vis.near.with_object_radiance(values)))
+    return samples
+
+
+@dataclass
+class _NearSource:
+    """The near field for re-renders: each object pixel borrows the near field of the gathered
+    sample nearest to it (positions within a sample spacing: a context point a unit away is
+    seen from there along nearly the same line), its object entries filled from the material
+    (one bounce) when the fit's environment is known."""
+
+    tree: object
+    vis: forward.Visibility
+    material: dict
+    env: forward.Environment | None
+    fconf: forward.ForwardConf
+    scale: np.ndarray | None = None
+    """(3,) the measured near field's radiance into the lighting's gauge (unknown lighting), None: 1."""
+
+    @classmethod
+    def of(cls, samples_path: Path, samples, material: dict, env, conf: Conf,
+           scale=None) -> "_NearSource | None":
+        if samples.vis is None or samples.vis.near is None:
+            return None
+        from scipy.spatial import cKDTree
+
+        # Every gathered row, as written (load_samples drops rows it cannot use).
+        with np.load(samples_path) as z:
+            if "position" not in z.files:
+                return None
+            position = np.asarray(z["position"], np.float64)
+            near = read_near_field(z, len(position), samples_path)
+        vis = dataclasses.replace(samples.vis, bits=np.zeros((len(position), samples.vis.bits.shape[1]), np.uint8),
+                                  near=near)
+        return cls(cKDTree(position), vis, material, env, conf.forward,
+                   None if scale is None else np.asarray(scale, np.float64))
+
+    def for_points(self, points: np.ndarray, bits: np.ndarray) -> forward.NearField:
+        _, nearest = self.tree.query(points)
+        near = self.vis.near.subset(np.asarray(nearest, np.int64))
+        if self.scale is not None:
+            near = dataclasses.replace(near, radiance=(near.radiance * self.scale).astype(np.float32))
+        if near.has_object and self.env is not None:
+            m = self.material
+            spec = m["model"] != "lambert"
+            own = forward.Visibility(self.vis.dirs, bits, self.vis.table, near)
+            values = forward.object_radiance(self.env, own, np.asarray(m["kd"]), np.asarray(m["ks"]),
+                                             m["roughness"] if spec else None, m["ior"] if spec else None,
+                                             self.fconf)
+            near = near.with_object_radiance(values)
+        return near
 
 
 def _covariance_record(unc) -> dict:
@@ -777,6 +858,46 @@ def _texture_confounded(material: dict, lighting: dict, warnings: list[str]) -> 
 
 
 def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
+    """Unknown lighting with a near field: the measured near field is in photo units, the
+    estimated lighting (and so the material) in the gauge of mean radiance 1, and their ratio
+    per channel is unknown. So the photos less the near field's share (at the last round's
+    ratio) are factorized under the distant-only model, and the ratio is then the weighted
+    least-squares scale of the near-field prediction of that fit against what the distant
+    lighting leaves unexplained; `conf.near_rounds` rounds, from ratio 0 (the distant-only
+    fit). Object hits stay dark here (no one-bounce term under unknown lighting yet). Returns
+    what _unknown_lighting_distant returns, the prediction including the near field, and
+    info["near_field_scale"]."""
+    near_vis = sub.vis if sub.vis is not None and sub.vis.near is not None else None
+    if near_vis is None:
+        return _unknown_lighting_distant(conf, capture, sub, warnings)
+    distant = dataclasses.replace(sub, vis=near_vis.without_near())
+    scale = np.zeros(3)
+    share = np.zeros_like(sub.radiance)
+    w = sub.fit_weights()
+    history = []
+    for rnd in range(conf.near_rounds + 1):
+        round_warnings: list[str] = []
+        corrected = dataclasses.replace(distant, radiance=sub.radiance - share)
+        result = _unknown_lighting_distant(conf, capture, corrected, round_warnings)
+        material, pred = result[0], result[4]
+        if rnd == conf.near_rounds:
+            break
+        spec = material["model"] != "lambert"
+        unit = near_share(sub, np.broadcast_to(np.asarray(material["kd"], float), sub.radiance.shape),
+                          np.asarray(material["ks"], float), material["roughness"] if spec else None,
+                          material["ior"] if spec else None, conf.forward)
+        resid = sub.radiance - pred
+        scale = np.maximum(np.sum(w * resid * unit, axis=0) / np.maximum(np.sum(w * unit * unit, axis=0), 1e-300), 0.0)
+        share = unit * scale
+        history.append(scale.tolist())
+    warnings.extend(round_warnings)
+    material, lighting, image, env, pred, info = result
+    info["near_field_scale"] = {"scale": scale.tolist(), "rounds": history,
+                                "meaning": "photo-unit near-field radiance x scale = its radiance in the gauge"}
+    return material, lighting, image, env, pred + share, info
+
+
+def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[str]):
     """Unknown lighting: the diffuse order-2 fit and, if the model allows, the factorization
     with a specular lobe; chosen by BIC. Returns material, lighting (JSON), lighting map,
     Environment for re-renders, predictions on `sub`, and record info."""
@@ -877,7 +998,8 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     return material, lighting, image, fac.env, pred_s, info
 
 
-def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warnings: list[str]) -> dict[str, str]:
+def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warnings: list[str],
+                  near: "_NearSource | None" = None) -> dict[str, str]:
     maps_dir = out_dir / "gather" / "maps"
     outputs = {}
     if not maps_dir.is_dir():
@@ -907,6 +1029,9 @@ def _render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warn
             vis, renv = _map_visibility(path, m, idx, env, tables)
             if vis is None:
                 unoccluded.append(path.stem)
+            elif near is not None and len(vis.dirs) == len(near.vis.dirs):
+                points = np.asarray(m["position"], np.float64).reshape(-1, 3)[idx]
+                vis = dataclasses.replace(vis, near=near.for_points(points, vis.bits))
             kdp = kd
             if kd_image is not None:
                 kdp = texture.sample_texture(kd_image, np.asarray(m["uv"], dtype=np.float64).reshape(-1, 2)[idx], kd)
@@ -1042,6 +1167,8 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
     timings: dict[str, float] = {}
     warnings: list[str] = []
     samples_all, photo_names = load_samples(samples_path)
+    if not conf.near_field and samples_all.vis is not None:
+        samples_all = dataclasses.replace(samples_all, vis=samples_all.vis.without_near())
     sub = samples_all.subset(stratified_subset(samples_all, conf.max_fit_samples, conf.seed))
     info: dict = {"samples": len(samples_all), "fit_samples": len(sub), "photos": photo_names}
     outputs: dict[str, str] = {}
@@ -1052,6 +1179,9 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
         if sub.vis is not None:
             env = env.with_visibility(sub.vis)
         timings["prepare_lighting"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sub = _object_bounce(conf, capture, env, sub)
+        timings["object_bounce"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         key, problem, fit, unc, evidence = _known_lighting_fit(conf, capture, env, sub, warnings)
         timings["fit"] = time.perf_counter() - t0
@@ -1132,7 +1262,9 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
     outputs.update({"material": "material.json", "lighting": "lighting.json", "lighting_exr": "lighting.exr"})
     if conf.render:
         t0 = time.perf_counter()
-        outputs.update(_render_views(conf, out_dir, env, material, kd_image, warnings))
+        outputs.update(_render_views(conf, out_dir, env, material, kd_image, warnings,
+                                     _NearSource.of(samples_path, samples_all, material, env, conf,
+                                                    info.get("near_field_scale", {}).get("scale"))))
         timings["render"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     info["timings"] = timings

@@ -49,9 +49,22 @@ directions; float32 unless said; rows sorted by bin, then photo, then pixel:
     weight     (N,)              how many gathered samples this one stands for
     vis_dirs   (D, 3)            unit directions (Fibonacci sphere) of the visibility test
     visibility (N, ceil(D/8)) uint8   np.packbits over D (bit order big): 1 = unoccluded;
-                                 directions below the hit triangle's plane are 0
+                                 directions below the hit triangle's plane are not cast
+                                 and are 1 (pipeline.raycast.visibility)
     photos     (P,) str          view names
     nbins      () int            number of normal bins
+
+Near field (`Conf.near_field`; pipeline.nearfield): every direction occluded above the
+hit triangle's plane, one entry per (sample, direction), grouped by sample (K entries):
+
+    near_ptr       (N + 1,) int64   the entries of sample i are near_ptr[i]:near_ptr[i+1]
+    near_dir       (K,) int16       index into vis_dirs
+    near_object    (K,) bool        the direction hits the object itself (else context)
+    near_radiance  (K, 3)           context: the radiance the photos measure over the cell (mean of near_rays_per_cell rays)
+                                    (diffuse assumption, pipeline.nearfield); object: NaN
+    near_obj_position (K_o, 3)      the object hits (near_object order): position,
+    near_obj_normal   (K_o, 3)      shading normal,
+    near_obj_visibility (K_o, ceil(D/8)) uint8  and their own visibility, packed as above
 
 OUT/gather/maps/<view>.npz: per-pixel geometry of the view at linear resolution (H, W):
 position, normal (H, W, 3) float32, NaN off the object; view (H, W, 3) float32, unit,
@@ -86,6 +99,7 @@ from pipeline.camera import Camera, intrinsic_matrix, load_cameras, unproject
 from pipeline.capture import Capture
 from pipeline.errors import CaptureError, StageError
 from pipeline.files import atomic_path
+from pipeline.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
 from pipeline.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
 from pipeline.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
 from stages.linearize import read_linear
@@ -113,6 +127,10 @@ def check_conf(conf: "Conf") -> None:
                            f"{2 * conf.normal_bands ** 2}; raise it or lower normal_bands")
     if conf.ray_chunk < 1:
         raise CaptureError(f"{where}: ray_chunk must be >= 1, got {conf.ray_chunk}")
+    if conf.near_rays_per_cell < 1:
+        raise CaptureError(f"{where}: near_rays_per_cell must be >= 1, got {conf.near_rays_per_cell}")
+    if conf.near_tolerance <= 0:
+        raise CaptureError(f"{where}: near_tolerance must be > 0, got {conf.near_tolerance}")
     if conf.map_visibility_stride < 0:
         raise CaptureError(f"{where}: map_visibility_stride must be >= 0 (0 = off), got {conf.map_visibility_stride}")
 
@@ -140,6 +158,21 @@ class Conf:
     """Seed of the stratified subsample's random keys."""
     ray_chunk: int = 1 << 20
     """Rays cast per batch: bounds the temporary memory of a 24 MP photo."""
+    near_field: bool = True
+    """Trace the occluded directions of every sample to the surface they hit and measure the
+    context surfaces' radiance in the photos (module docstring, pipeline.nearfield), so that
+    estimate lights the object by its surroundings too, not by the distant map alone."""
+    near_rays_per_cell: int = 5
+    """Rays over each occluded direction's cell whose measured context radiance is averaged
+    (pipeline.nearfield.cell_rays): one ray reads one point of a textured card, which a
+    glossy lobe sees as blotches in the re-renders (bench/README.md "nearfield")."""
+    near_tolerance: float = 2e-3
+    """A context hit point counts as seen by a photo when the camera ray towards it first
+    hits its mesh within this fraction of the object's bounding-box diagonal of it."""
+    near_max_unmeasured: float = 0.5
+    """Warn when more than this fraction of the context points the object sees is in no
+    photo: those get their mesh's mean measured radiance, so beyond half the near field is
+    more assumed than measured."""
     map_visibility_stride: int = 2
     """Per-pixel visibility in maps/<view>.npz (for occlusion-aware re-renders) is cast on
     the grid of every s-th pixel of the object (module docstring); 0 leaves it out. On the
@@ -619,13 +652,19 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     vis = visibility(scene, samples["position"].astype(np.float64), geometric, dirs, offset, conf.ray_chunk)
     vis_seconds = time.perf_counter() - t0
     n = len(samples["bin"])
+    near_keys, near_metrics = {}, {}
+    if conf.near_field:
+        t0 = time.perf_counter()
+        near_keys, near_metrics = _near_field(conf, scene, samples["position"].astype(np.float64), geometric,
+                                              dirs, offset, vis, pairs, linear_paths, warnings)
+        near_metrics["near_field_seconds"] = time.perf_counter() - t0
     samples_path = gather_dir / "samples.npz"
     with atomic_path(samples_path) as tmp:
         np.savez_compressed(
             tmp, **{k: samples[k].astype(np.float32) if samples[k].dtype.kind == "f" else
                     samples[k].astype(np.int32) for k in _SAMPLE_KEYS},
             vis_dirs=dirs.astype(np.float32), visibility=vis, photos=np.array(names, dtype=str),
-            nbins=np.array(nbins))
+            nbins=np.array(nbins), **near_keys)
     outputs["samples"] = str(samples_path.relative_to(out_dir))
 
     free = np.unpackbits(vis, axis=1, count=conf.visibility_dirs).astype(bool)
@@ -643,7 +682,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         metrics={"trace_seconds": trace_seconds, "rays_per_second": totals["pixels"] / max(trace_seconds, 1e-9),
                  "visibility_seconds": vis_seconds, "map_visibility_seconds": map_vis_seconds,
                  "shadow_rays_per_second": float(above.sum()) / max(vis_seconds, 1e-9),
-                 "max_weight": float(samples["weight"].max()), "mean_weight": float(samples["weight"].mean())},
+                 "max_weight": float(samples["weight"].max()), "mean_weight": float(samples["weight"].mean()),
+                 **near_metrics},
         warnings=warnings)
     if bins_kept < bins_gathered:
         raise StageError(f"gather: {bins_gathered - bins_kept} normal bins lost all their samples in the "
@@ -652,6 +692,62 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     log.info("gather: %d samples from %d photos (%d valid of %d object pixels)", n, len(pairs),
              totals["valid"], totals["object"])
     return result
+
+
+def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndarray, dirs: np.ndarray,
+                offset: float, vis: np.ndarray, pairs, linear_paths, warnings: list[str]) -> tuple[dict, dict]:
+    """samples.npz's near_* keys (module docstring) and gather.json's near-field metrics."""
+    hits = trace_occluded(scene, points, geometric, dirs, offset, vis, conf.ray_chunk)
+    k = len(hits.dirs)
+    radiance = np.full((k, 3), np.nan, np.float32)
+    ctx = ~hits.on_object
+    metrics = {"near_entries": int(k), "near_object_entries": int(hits.on_object.sum()),
+               "near_context_entries": int(ctx.sum())}
+    if ctx.any():
+        # Each context entry is measured over near_rays_per_cell rays across its cell.
+        entry = np.nonzero(ctx)[0]
+        rows = np.repeat(np.arange(len(points)), np.diff(hits.ptr))[entry]
+        rays = cell_rays(dirs, conf.near_rays_per_cell)[hits.dirs[entry]]  # (E, R, 3)
+        nr = rays.shape[1]
+        origins = np.repeat(points[rows] + offset * geometric[rows], nr, axis=0)
+        sub = cast_rays(scene, origins, rays.reshape(-1, 3).astype(np.float64))
+        sub_ctx = (sub["geometry"] >= 0) & (sub["geometry"] != scene.object_id) & np.isfinite(sub["t"])
+        sub_ctx[::nr] = False  # the central ray is the entry's own hit
+        sub_pos = origins[sub_ctx] + sub["t"][sub_ctx, None] * rays.reshape(-1, 3)[sub_ctx]
+        owner = np.concatenate([np.arange(len(entry)), np.repeat(np.arange(len(entry)), nr)[sub_ctx]])
+        meas = ContextRadiance(np.concatenate([hits.position[ctx], sub_pos]),
+                               np.concatenate([hits.geometry[ctx], sub["geometry"][sub_ctx]]))
+        tol = conf.near_tolerance * scene.mesh.diagonal
+        for (name, cam), path in zip(pairs, linear_paths):
+            lin = read_linear_view(path)
+            view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
+            meas.add_view(scene, view_cam, lin.rgb, lin.mask, tol, conf.ray_chunk)
+            del lin
+        filled, measured = meas.filled()
+        total = np.zeros((len(entry), 3))
+        np.add.at(total, owner, filled)
+        radiance[ctx] = total / np.bincount(owner, minlength=len(entry))[:, None]
+        metrics["near_context_rays"] = int(len(owner))
+        spread = meas.spread()
+        mean = meas.mean()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel = (spread / np.maximum(mean, 1e-12)).mean(axis=1)
+        rel = rel[np.isfinite(rel)]
+        unmeasured = float(1.0 - measured.mean())
+        metrics.update({"near_context_unmeasured_fraction": unmeasured,
+                        "near_context_photos_median": float(np.median(meas.count)),
+                        "near_context_view_spread_rel_median": float(np.median(rel)) if len(rel) else None})
+        if unmeasured > conf.near_max_unmeasured:
+            warnings.append(f"gather: {unmeasured:.0%} of the context points the object sees are in no photo; "
+                            f"they are given their mesh's mean measured radiance")
+    keys = {"near_ptr": hits.ptr, "near_dir": hits.dirs.astype(np.int16), "near_object": hits.on_object,
+            "near_radiance": radiance}
+    attrs = object_hit_attributes(scene, hits)
+    obj_vis = (visibility(scene, attrs["position"], attrs["geometric"], dirs, offset, conf.ray_chunk)
+               if hits.on_object.any() else np.zeros((0, (len(dirs) + 7) // 8), np.uint8))
+    keys.update(near_obj_position=attrs["position"].astype(np.float32),
+                near_obj_normal=attrs["normal"].astype(np.float32), near_obj_visibility=obj_vis)
+    return keys, metrics
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -138,17 +138,17 @@ def test_missing_samples_is_a_capture_error(tmp_path):
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
-@pytest.mark.parametrize("name", ["few_views", "glossy_unknown", "textured"])
+@pytest.mark.parametrize("name", ["default", "few_views", "glossy_unknown", "textured"])
 def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
-    """Regression on committed Mitsuba fixtures, the whole run from the truth poses (about
-    20 s each), scored by pipeline.score against fixtures/truth/NAME.json with its
-    ACCURACY_TARGETS. few_views: 3 photos, known lighting (measured: kd 0.03 %, ks 1.1 %,
-    roughness 0.4 %, ior 0.5 %). glossy_unknown: unknown lighting, scored after the best
-    per-channel scale (measured: kd 0.29 %, roughness 0.84 %, order <= 2 lighting 0.38 %;
-    its roughness is flagged, the lobe being under 1.5 lighting-basis pixels). textured:
-    kd.exr's median per-texel error 0.92 %, ks 4.4 % (z 0.4-1.1 against its reported SEs),
-    roughness 0.64 % (z 0.7); the shared lobe must be reported as determined, with SEs that
-    cover its errors (3 sigma)."""
+    """Regression on committed Mitsuba fixtures, the whole run from the truth poses (20-90 s
+    each), scored by pipeline.score against fixtures/truth/NAME.json with its
+    ACCURACY_TARGETS. The fixtures carry the light the cards bounce (max_depth 6), which the
+    estimate's near field models; default, the glossy sphere over cards, misses the roughness
+    target under the distant-only model (bench/README.md "nearfield"). few_views: 3 photos,
+    known lighting. glossy_unknown: unknown lighting, scored after the best per-channel
+    scale; its roughness is flagged, the lobe being under 1.5 lighting-basis pixels.
+    textured: kd.exr's median per-texel error; the shared lobe must be reported as
+    determined, with SEs that cover its errors (3 sigma). Measured errors: bench/README.md."""
     from pipeline import score as scoring
 
     from fixtures.posed import posed_copy
@@ -170,7 +170,11 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     chosen = metrics["selection"]["chosen"]
     assert chosen.split()[0] == m["model"] and metrics["selection"]["criterion"]
     assert (metrics["texture_resolution"] is not None) == ("kd_texture" in m) == chosen.endswith("textured")
-    if name == "few_views":
+    if name == "default":
+        # Over the cards the lobe is determined once their light is modelled (issue 19: the
+        # distant-only model reported ks, roughness and ior not identifiable on glossy_known).
+        assert m["scale_known"] and all(m["identifiable"][k] for k in ("kd", "ks", "roughness", "ior"))
+    elif name == "few_views":
         assert m["identifiable"]["roughness"] and m["scale_known"]
     elif name == "textured":
         assert m["kd_texture"] == "kd.exr" and m["identifiable"]["ks"] and m["identifiable"]["roughness"]

@@ -374,3 +374,18 @@ def test_ring_symmetries_finds_the_regular_ring_and_not_an_irregular_one():
     assert ring_symmetries([0, 40, 110, 165, 250, 300], [0.95] * 6, 10.0, 0.02) == []
     assert ring_symmetries([0, 120, 240], [0.95, 0.95, 0.95], 1.0, 0.01) == [120.0, 240.0]
     assert ring_symmetries([0, 120, 240], [0.95, 0.95, 0.8], 1.0, 0.01) == []
+
+
+def test_committed_fixtures_carry_interreflection():
+    """Issue 19: every committed capture is rendered with full light transport (the cards and
+    supports light the object, as in a real capture), except the direct-light diagnostic,
+    and its truth says so; the max_depth in the truth is the case's."""
+    from fixtures.cases import CASES
+
+    assert "default_direct" in COMMITTED_CASES and CASES["default_direct"].max_depth == 2
+    for name in COMMITTED_CASES:
+        truth = _truth(name)
+        assert truth.get("max_depth") == CASES[name].max_depth, name
+        if name != "default_direct":
+            assert truth["max_depth"] >= 4, name
+            assert f"max_depth {truth['max_depth']}" in truth["generator"], name

@@ -59,6 +59,12 @@ TOL = {
     # A pixel counts as shadowed when occlusion removes more than 1 % of its brightest channel
     # (the plane hides about half the sky of the sphere's bottom: tens of percent there).
     "occlusion_visible": 0.01,
+    # A context point's radiance from the nearest pixel: the smooth test texture changes by
+    # <= 0.3 per unit, a pixel covers ~0.025 units at these distances (0.75 %).
+    "near_pixel": 0.01,
+    # ... its worst point: a camera at 10-20 deg above the plane stretches the footprint 3-6x
+    # (measured: median 0.09 %, 99th percentile 0.7 %, worst 1.6 %).
+    "near_pixel_max": 0.03,
 }
 SPHERE_SUBDIV = 5
 PLANE_Z, PLANE_HALF = -1.2, 3.0
@@ -366,10 +372,11 @@ def test_visibility_plane_occludes_directions_towards_it(polar_deg):
         t = (PLANE_Z - p[2]) / dirs[:, 2]
     q = p + t[:, None] * dirs
     onplane = (t > 0) & (np.abs(q[:, 0]) <= PLANE_HALF) & (np.abs(q[:, 1]) <= PLANE_HALF)
-    truth = above & ~onplane  # a convex object does not shadow itself from above its tangent plane
+    # A convex object does not shadow itself from above its tangent plane; below it nothing is cast (1).
+    truth = ~above | ~onplane
     clear = (np.abs(dirs @ n) > 0.03) & ~(np.isclose(np.abs(q[:, :2]), PLANE_HALF, atol=0.1).any(-1) & (t > 0))
     assert np.array_equal(free[clear], truth[clear])
-    assert not free[~above].any()
+    assert free[~above].all()  # not cast: the shading normal's clamped cosine decides (raycast.visibility)
     if polar_deg == 180.0:
         assert (~free[above]).mean() > 0.9  # the bottom sees mostly plane
     assert free[above & (dirs[:, 2] > 0)].all()  # nothing is above the sphere
@@ -390,6 +397,46 @@ def test_visibility_object_shadows_itself():
     judged = above & miss_margin
     assert np.array_equal(free[judged], ~np.isfinite(t_b)[judged] | (t_b[judged] < 0))
     assert (~free[above & np.isfinite(t_b)]).sum() > 10
+
+
+def test_convex_object_alone_darkens_nothing_in_the_forward_model():
+    """Issue 19's seam: a thin dark arc in every re-rendering of a glossy sphere. On a faceted
+    mesh the shading normal (interpolated) and the face normal (from which shadow rays are
+    cast) differ by a degree or two, so for every visibility direction there is a band of
+    points, along a great circle, where the direction is below the face's plane but above the
+    shading normal's. Visibility marked those directions 0 and the forward model took them
+    for occluders, removing their whole cell from the irradiance and the lobe. A convex
+    object with no context occludes nothing: with its visibility, the forward model must
+    give exactly what it gives without (float32 rounding of the lookups)."""
+    from pipeline.inverse import forward
+    from pipeline.raycast import cast_rays, surface_attributes
+    from pipeline.reflect.latlong import load_envmap
+    from fixtures import LIGHTING
+
+    v, f = icosphere(2)  # coarse: shading and face normals differ by up to ~4 deg
+    scene = build_scene(TriMesh(v, f, v.copy()))
+    rng = np.random.default_rng(4)
+    toward = rng.normal(size=(4000, 3))
+    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
+    hits = cast_rays(scene, 1.5 * toward, -toward)
+    attrs = surface_attributes(scene.mesh, hits["face"], hits["bary"])
+    normal = attrs["normal"]
+    view = normal + rng.normal(scale=0.5, size=normal.shape)
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    keep = np.sum(view * normal, axis=1) > 0.2
+    normal, view, pos, geo = normal[keep], view[keep], attrs["position"][keep], attrs["geometric"][keep]
+    dirs = fibonacci_sphere(128)
+    vis = forward.Visibility.build(dirs, visibility(scene, pos, geo, dirs, 1e-5))
+    straddle = ((normal @ dirs.T > 0) & (geo @ dirs.T <= 0)).any(axis=1)
+    assert straddle.mean() > 0.2  # the case the seam came from is common here, not a corner
+    image = load_envmap(str(LIGHTING / "sunset.exr"))
+    env = forward.Environment.from_latlong(forward.downsample_if_larger(image, 64))
+    e_open = env.irradiance(normal)
+    e_vis = env.with_visibility(vis).irradiance(normal, vis)
+    np.testing.assert_allclose(e_vis, e_open, rtol=TOL["render_float32"], atol=0)
+    s_open = forward.specular_terms(env, normal, view, 0.15).evaluate(1.5)
+    s_vis = forward.specular_terms(env, normal, view, 0.15, vis=vis).evaluate(1.5)
+    np.testing.assert_allclose(s_vis, s_open, rtol=TOL["render_float32"], atol=0)
 
 
 def test_fibonacci_sphere_is_uniform():
@@ -489,6 +536,12 @@ SCHEMA = {  # key: (dtype kind/name, shape builder from N, D, P)
     "weight": ("float32", lambda n, d, p: (n,)), "vis_dirs": ("float32", lambda n, d, p: (d, 3)),
     "visibility": ("uint8", lambda n, d, p: (n, (d + 7) // 8)), "photos": ("U", lambda n, d, p: (p,)),
     "nbins": ("int", lambda n, d, p: ()),
+    # The near field (one entry per occluded direction, K of them; the plane is context, so no
+    # object entries): shapes checked against near_ptr in test_stage_near_field_*.
+    "near_ptr": ("int64", lambda n, d, p: (n + 1,)), "near_dir": ("int16", None),
+    "near_object": ("bool", None), "near_radiance": ("float32", None),
+    "near_obj_position": ("float32", None), "near_obj_normal": ("float32", None),
+    "near_obj_visibility": ("uint8", None),
 }
 
 
@@ -501,8 +554,12 @@ def test_stage_samples_schema_radiance_and_masks(tmp_path):
         s = {k: z[k] for k in z.files}
     n, d, p = len(s["bin"]), 60, len(cams)
     assert set(s) == set(SCHEMA)
+    k = int(s["near_ptr"][-1])
+    assert s["near_dir"].shape == s["near_object"].shape == (k,) and s["near_radiance"].shape == (k, 3)
+    assert s["near_obj_position"].shape[0] == s["near_obj_visibility"].shape[0] == int(s["near_object"].sum())
     for key, (dtype, shape) in SCHEMA.items():
-        assert s[key].shape == shape(n, d, p), key
+        if shape is not None:
+            assert s[key].shape == shape(n, d, p), key
         assert (s[key].dtype.kind == "U") if dtype == "U" else (s[key].dtype.kind == "i") if dtype == "int" \
             else s[key].dtype == dtype, key
     assert list(s["photos"]) == ["v0", "v1", "v2", "v3"] and int(s["nbins"]) == 128
@@ -739,3 +796,112 @@ def test_visibility_anchors_match_a_slow_loop():
                 assert got[r, c] == want, (stride, r, c)
         if stride == 1:
             assert np.array_equal(got[mask], np.flatnonzero(mask))
+
+
+# --- near field ---------------------------------------------------------------------------------
+
+def plane_radiance(q):
+    """A smooth Lambertian texture on the plane (radiance at world points q (N, 3)), RGB."""
+    f = 1.0 + 0.3 * np.sin(q[:, 0]) * np.cos(q[:, 1])
+    return f[:, None] * np.array([1.0, 0.8, 0.6])
+
+
+def photo_of_plane(scene, cam, view_gain=0.0):
+    """A linear image of `scene` in which plane pixels carry plane_radiance (times
+    1 + view_gain * (viewing direction . +x): not diffuse unless view_gain is 0) and
+    object pixels a constant; the mask everywhere valid."""
+    from pipeline.raycast import cast_rays
+    rows, cols = np.mgrid[0:cam.height, 0:cam.width]
+    origin, dirs = cam.pixel_rays(np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 2).astype(float))
+    hits = cast_rays(scene, origin, dirs)
+    rgb = np.zeros((len(dirs), 3))
+    on_plane = (hits["geometry"] >= 0) & (hits["geometry"] != scene.object_id)
+    q = origin + hits["t"][:, None] * dirs
+    rgb[on_plane] = plane_radiance(q[on_plane]) * (1.0 + view_gain * dirs[on_plane, :1])
+    rgb[hits["geometry"] == scene.object_id] = 0.3
+    return rgb.reshape(cam.height, cam.width, 3), np.ones((cam.height, cam.width), bool)
+
+
+def test_context_radiance_is_measured_where_the_photos_see_it():
+    """pipeline.nearfield on a sphere over a plane whose (diffuse) radiance is known: the plane
+    points that the sphere's occluded directions hit are measured in the photos to within the
+    texture's change over a pixel (gradient <= 0.3 per unit, footprint ~0.025 units: 0.75 %),
+    by exactly the cameras whose line of sight to them the analytic sphere leaves open; their
+    spread over photos is at the noise level (0: no noise) for the diffuse plane and large
+    for one whose radiance depends on the viewing direction, which is how a capture shows
+    that the diffuse assumption fails."""
+    from pipeline.nearfield import ContextRadiance, trace_occluded
+
+    scene = sphere_scene()
+    cams = four_cameras(width=320, height=240, focal=400.0)
+    rng = np.random.default_rng(3)
+    toward = rng.normal(size=(300, 3))
+    toward[:, 2] = -np.abs(toward[:, 2]) - 0.5  # the sphere's lower half, facing the plane
+    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
+    pn = [surface_point(scene, d) for d in toward]
+    p, n = np.array([a for a, _ in pn]), np.array([b for _, b in pn])
+    dirs = fibonacci_sphere(64)
+    bits = visibility(scene, p, n, dirs, 1e-5)
+    hits = trace_occluded(scene, p, n, dirs, 1e-5, bits)
+    assert len(hits.dirs) > 1000 and not hits.on_object.any()
+    # Every entry is an occluded direction above the plane of its point, and lies on the plane.
+    free = np.unpackbits(bits, axis=1, count=64).astype(bool)
+    rows = np.repeat(np.arange(len(p)), np.diff(hits.ptr))
+    assert not free[rows, hits.dirs].any() and (np.einsum("kc,kc->k", n[rows], dirs[hits.dirs]) > 0).all()
+    np.testing.assert_allclose(hits.position[:, 2], PLANE_Z, atol=1e-5)
+
+    for gain, diffuse in ((0.0, True), (0.5, False)):
+        meas = ContextRadiance(hits.position, hits.geometry)
+        for cam in cams:
+            rgb, mask = photo_of_plane(scene, cam, gain)
+            meas.add_view(scene, cam, rgb, mask, 1e-3 * scene.mesh.diagonal)
+        expected = np.zeros(len(hits.position), int)
+        for cam in cams:
+            uv, z = cam.world_to_pixel(hits.position)
+            inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            ray = hits.position - cam.centre
+            dist = np.linalg.norm(ray, axis=1)
+            t = sphere_hit(cam.centre, ray / dist[:, None])
+            expected += inside & ~(np.isfinite(t) & (t < dist))
+        assert (expected == 0).any() and (expected >= 2).any()  # some are seen by none, some by several
+        # Lines of sight grazing the faceted sphere's outline may go either way, and a pixel
+        # next to an outline is refused (its centre shows the other side).
+        assert np.mean(meas.count == expected) > 0.95 and np.mean(meas.count <= expected) > 0.995
+        mean = meas.mean()
+        seen = meas.count > 0
+        rel = np.abs(mean[seen] / plane_radiance(hits.position[seen]) - 1)
+        spread = np.nanmedian((meas.spread() / mean).mean(axis=1))
+        if diffuse:
+            assert np.median(rel) < TOL["near_pixel"] and rel.max() < TOL["near_pixel_max"]
+            assert spread < TOL["near_pixel"]
+            filled, measured = meas.filled()
+            assert np.array_equal(measured, seen)
+            np.testing.assert_allclose(filled[~seen], mean[seen].mean(axis=0)[None].repeat((~seen).sum(), 0))
+        else:
+            assert spread > 10 * TOL["near_pixel"]
+
+
+def test_occluded_directions_that_hit_the_object_are_its_own_points():
+    """Self-hits (a concave object, here two spheres in one mesh): the entries of directions
+    that hit the object are on sphere B where the closed-form ray-sphere intersection puts
+    them (to the facets' sagitta), with B's outward normals; they are the object's, not
+    context, so no photo measures them (estimate fills them with its own fit)."""
+    from pipeline.nearfield import object_hit_attributes, trace_occluded
+
+    va, fa = icosphere(3, (0, 0, 0), 1.0)
+    vb, fb = icosphere(3, (2.5, 0, 0), 0.8)
+    scene = build_scene(TriMesh(np.r_[va, vb], np.r_[fa, fb + len(va)], np.r_[va, (vb - [2.5, 0, 0]) / 0.8]))
+    p, n = surface_point(scene, [1.0, 0.05, 0.02])
+    dirs = fibonacci_sphere(512)
+    bits = visibility(scene, p[None], n[None], dirs, 1e-5)
+    hits = trace_occluded(scene, p[None], n[None], dirs, 1e-5, bits)
+    assert hits.on_object.all() and len(hits.dirs) > 10
+    attrs = object_hit_attributes(scene, hits)
+    np.testing.assert_allclose(np.linalg.norm(attrs["position"] - [2.5, 0, 0], axis=1), 0.8, atol=5e-3)
+    t_b = sphere_hit(p, dirs[hits.dirs], np.array([2.5, 0, 0]), 0.8)
+    # Rays grazing B's outline meet a facet up to sagitta / cos further along: compare the others.
+    true_hit = p + t_b[:, None] * dirs[hits.dirs]
+    facing = np.sum((true_hit - [2.5, 0, 0]) / 0.8 * -dirs[hits.dirs], axis=1) > 0.3
+    assert facing.mean() > 0.8
+    np.testing.assert_allclose(attrs["position"][facing], true_hit[facing], atol=1e-2)
+    assert (np.sum(attrs["normal"] * -dirs[hits.dirs], axis=1) > 0).all()  # B's side facing A

@@ -16,6 +16,11 @@ TOL = {
     "radiance_rms": 0.005,     # issue 7: forward model within 0.5 % of brute force (measured 0.04-0.25 %)
     "irradiance_rms": 0.001,   # tabulated direct sum, bilinear on a 128-row normal grid (measured < 0.03 %)
     "occluded_rms": 0.005,     # with visibility (64 directions, nearest-direction rule as in the reference; measured 0.24 %)
+    # With a near field: the same reference with each occluded pixel given its cell's near
+    # radiance. The irradiance sums each cell over the same 32-row pixels as the reference,
+    # the lobe nodes read the cell's value exactly; what is left is the lobe quadrature.
+    "near_rms": 0.005,         # (measured 0.05 %)
+    "near_furnace": 1e-6,      # near field = the uniform map: occlusion changes nothing (float32 lookups)
     "furnace_rms": 2e-3,       # uniform map, alpha 0.1: the lobe quadrature alone, 48 nodes (measured ~1e-3)
     "furnace_max": 0.015,      # its worst sample (lobe cut by the horizon; measured 1.1 %)
     "fresnel": 2e-4,           # rank-8 Fresnel basis vs the exact formula, ior 1.33-3 (measured 1.6e-4: grid interpolation)
@@ -88,6 +93,98 @@ def test_occluded_radiance_matches_brute_force(maps32):
     lit = ref.mean(1) > 0.05 * ref.mean()
     rel = np.abs(got - ref)[lit] / ref[lit]
     assert np.sqrt(np.mean(rel ** 2)) < TOL["occluded_rms"]
+
+
+def _near_field_of(bits, normal, dirs, radiance_of):
+    """forward.NearField with an entry per occluded direction above the horizon, radiance
+    radiance_of(sample, direction) (grey), as gather writes it."""
+    d = len(dirs)
+    occluded = (np.unpackbits(bits, axis=1, count=d) == 0) & (normal @ dirs.T > 0)
+    rows, cols = np.nonzero(occluded)
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(normal)))])
+    rad = np.repeat(radiance_of(rows, cols)[:, None], 3, axis=1)
+    return forward.NearField.build(ptr, cols, rad, np.zeros(len(rows), bool), np.zeros((0, 3)),
+                                   np.zeros((0, 3)), np.zeros((0, (d + 7) // 8), np.uint8))
+
+
+def test_near_field_matches_brute_force(maps32):
+    """Occluded directions lit by a near field (a different grey radiance per sample and
+    direction): the brute-force sum over every map pixel with the pixel's visibility, plus
+    the sum over the occluded pixels of a unit grey map weighted by their cell's near
+    radiance (brute force is linear in the light)."""
+    env_map = maps32["sunset"]
+    normal, view = random_geometry(200, 2)
+    rng = np.random.default_rng(5)
+    from pipeline.reflect.sh import fibonacci_sphere
+    dirs = fibonacci_sphere(64)
+    cap = rng.normal(size=(len(normal), 3))
+    cap /= np.linalg.norm(cap, axis=1, keepdims=True)
+    open_ = ((dirs @ cap.T).T < 0.3) | ((normal @ dirs.T) <= 0)  # gather's bits: below the plane is open
+    bits = np.packbits(open_.astype(np.uint8), axis=1)
+    level = float(env_map.mean())
+    table = rng.uniform(0.5, 2.0, size=(len(normal), len(dirs))) * level
+    near = _near_field_of(bits, normal, dirs, lambda r, c: table[r, c])
+    vis = forward.Visibility.build(dirs, bits, near=near)
+    nearest = vis.nearest(basis.latlong_directions(32, 64).reshape(-1, 3))
+    pix_open = open_[:, nearest].reshape(len(normal), 32, 64).astype(float)
+    pix_near = (table * ~open_)[:, nearest].reshape(len(normal), 32, 64)
+    mat = Material(kd=(0.5, 0.5, 0.5), ks=(0.1, 0.1, 0.1), roughness=0.2, ior=1.5)
+    ref = (radiance_brute(env_map, mat, normal, view, visibility=pix_open)
+           + radiance_brute(np.ones((32, 64, 1)), mat, normal, view, visibility=pix_near))
+    env = forward.Environment.from_latlong(env_map).with_visibility(vis)
+    got = forward.render(env, normal, view, mat.kd, mat.ks, 0.2, 1.5, vis=vis)
+    rel = np.abs(got - ref) / ref
+    assert np.sqrt(np.mean(rel ** 2)) < TOL["near_rms"]
+    # The near field is a real part of these samples' light: without it the model is far off.
+    dark = forward.render(env, normal, view, mat.kd, mat.ks, 0.2, 1.5, vis=vis.without_near())
+    assert np.sqrt(np.mean(((dark - ref) / ref) ** 2)) > 10 * TOL["near_rms"]
+
+
+def test_near_field_furnace():
+    """A uniform map, and every occluded direction seeing that same radiance: occlusion must
+    change nothing, in the irradiance and in the lobe (the near field replaces exactly the
+    light the occluders remove)."""
+    normal, view = random_geometry(400, 7)
+    from pipeline.reflect.sh import fibonacci_sphere
+    dirs = fibonacci_sphere(128)
+    open_ = (dirs[:, 2] > -0.2)[None] | (normal @ dirs.T <= 0)
+    bits = np.packbits(open_.astype(np.uint8), axis=1)
+    vis = forward.Visibility.build(dirs, bits, near=_near_field_of(bits, normal, dirs, lambda r, c: np.full(len(r), 2.0)))
+    assert (~open_).any(axis=1).mean() > 0.5
+    env = forward.Environment.from_latlong(np.full((64, 128, 3), 2.0))
+    occ_env = env.with_visibility(vis)
+    np.testing.assert_allclose(occ_env.irradiance(normal, vis), env.irradiance(normal), rtol=TOL["near_furnace"])
+    for alpha in (0.1, 0.3):
+        np.testing.assert_allclose(forward.specular_terms(occ_env, normal, view, alpha, vis=vis).evaluate(1.5),
+                                   forward.specular_terms(env, normal, view, alpha).evaluate(1.5),
+                                   rtol=TOL["near_furnace"])
+
+
+def test_near_field_subset_matches_slow_loop():
+    """NearField.subset / dense against a per-sample loop over the entries."""
+    rng = np.random.default_rng(2)
+    n, d = 50, 16
+    counts = rng.integers(0, 6, n)
+    ptr = np.concatenate([[0], np.cumsum(counts)])
+    cols = np.concatenate([np.sort(rng.choice(d, c, replace=False)) for c in counts]).astype(np.int64)
+    rad = rng.random((len(cols), 3))
+    obj = rng.random(len(cols)) < 0.3
+    k_o = int(obj.sum())
+    near = forward.NearField.build(ptr, cols, rad, obj, rng.random((k_o, 3)), rng.random((k_o, 3)),
+                                   rng.integers(0, 255, (k_o, 2)).astype(np.uint8))
+    index = rng.permutation(n)[:30]
+    sub = near.subset(index)
+    dense = sub.dense(np.arange(30), d)
+    for i, j in enumerate(index):
+        want = np.zeros((d, 3), np.float32)
+        for e in range(ptr[j], ptr[j + 1]):
+            want[cols[e]] = 0.0 if obj[e] else rad[e]
+        np.testing.assert_array_equal(dense[i], want)
+    # Object hits follow their sample, in order.
+    want_pos = np.concatenate([near.obj_position[np.cumsum(obj)[ptr[j]:ptr[j + 1]][obj[ptr[j]:ptr[j + 1]]] - 1]
+                               for j in index])
+    np.testing.assert_array_equal(sub.obj_position, want_pos)
+    np.testing.assert_array_equal(sub.obj_sample, np.repeat(np.arange(30), [obj[ptr[j]:ptr[j + 1]].sum() for j in index]))
 
 
 def test_white_furnace_lobe_quadrature():

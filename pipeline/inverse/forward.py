@@ -34,8 +34,15 @@ cell, blending the two nearest levels (filtered importance sampling: Krivanek & 
 
 Visibility (samples.npz `visibility` over `vis_dirs`): a direction is occluded when
 its nearest visibility direction is; occluded point lights and lobe nodes contribute
-nothing, and the irradiance loses the remainder power of every occluded visibility
-cell (power-weighted cell centroid, clamped cosine).
+nothing of the distant map, and the irradiance loses the remainder power of every
+occluded visibility cell (power-weighted cell centroid, clamped cosine).
+
+Near field (samples.npz near_*, `NearField`): an occluded direction is not dark. It sees
+a card, a support or the object itself, and that surface's radiance towards the sample
+(measured by the photos for context, the fit's own for the object) replaces the distant
+map over the direction's cell: in the irradiance as L max(0, n.w) 4 pi / D per occluded
+cell, in the lobe as the radiance every occluded node reads. The distant map's SH stay
+the lighting to recover; the near field is part of the scene, not of the lighting.
 """
 
 from __future__ import annotations
@@ -88,9 +95,160 @@ def latlong_fractions(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return theta, phi
 
 
+CELL_HEIGHT = 32
+"""Rows of the lat-long grid over which visibility cells are integrated (Environment.with_visibility)."""
+
+_CELLS: dict = {}
+
+
+def _cell_pixels(vis: "Visibility") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel directions (M, 3) and solid angles (M,) of the CELL_HEIGHT-row grid grouped by
+    nearest visibility direction, and each direction's first and last pixel (D,), (D,)."""
+    key = vis.dirs.tobytes()
+    if key not in _CELLS:
+        dirs = basis.latlong_directions(CELL_HEIGHT, 2 * CELL_HEIGHT).reshape(-1, 3)
+        om = basis.latlong_solid_angles(CELL_HEIGHT, 2 * CELL_HEIGHT).ravel()
+        cell = vis.nearest(dirs)
+        order = np.argsort(cell, kind="stable")
+        bounds = np.searchsorted(cell[order], np.arange(len(vis.dirs) + 1))
+        _CELLS[key] = (dirs[order], om[order], bounds[:-1], bounds[1:])
+    return _CELLS[key]
+
+
+@dataclass(frozen=True)
+class NearField:
+    """The radiance that each sample's occluded visibility directions receive from the surface
+    they hit (gather's near_* keys, pipeline.nearfield): one entry per (sample, direction),
+    grouped by sample. Context entries hold the radiance the photos measured there; object
+    entries (concave parts) hold the object's own radiance towards the sample, 0 until
+    `with_object_radiance` fills it from a fit (one bounce).
+
+    In the forward model a visibility direction that is occluded receives its entry's
+    radiance over its whole cell (the cell a direction stands for, 4 pi / D sr, and the
+    cells the lobe nodes and point lights fall into by `Visibility.nearest`), instead of
+    nothing. So the near field is known per sample before any fit (precomputed transfer,
+    as in PRT): its irradiance (`irradiance`) is computed once, and the lobe reads it as
+    one dense (samples x directions) gather per chunk."""
+
+    ptr: np.ndarray
+    """(N + 1,) int64: the entries of sample i are ptr[i]:ptr[i+1]."""
+    dirs: np.ndarray
+    """(K,) int64 visibility direction of each entry."""
+    radiance: np.ndarray
+    """(K, 3) float32 radiance towards the sample, photo units."""
+    on_object: np.ndarray
+    """(K,) bool: the entry's direction hits the object itself."""
+    obj_position: np.ndarray
+    """(K_o, 3) the object hits (on_object order): positions,"""
+    obj_normal: np.ndarray
+    """(K_o, 3) their shading normals,"""
+    obj_bits: np.ndarray
+    """(K_o, ceil(D/8)) uint8 and their own visibility over the same directions."""
+    obj_sample: np.ndarray
+    """(K_o,) int64 the sample row each object hit belongs to (view direction = -dir)."""
+
+    @classmethod
+    def build(cls, ptr, dirs, radiance, on_object, obj_position, obj_normal, obj_bits) -> "NearField":
+        ptr = np.asarray(ptr, np.int64)
+        on_object = np.asarray(on_object, bool)
+        rad = np.nan_to_num(np.asarray(radiance, np.float32), nan=0.0)
+        rad[on_object] = 0.0
+        sample = np.repeat(np.arange(len(ptr) - 1), np.diff(ptr))
+        return cls(ptr, np.asarray(dirs, np.int64), rad, on_object, np.asarray(obj_position, np.float64),
+                   np.asarray(obj_normal, np.float64), np.asarray(obj_bits, np.uint8), sample[on_object])
+
+    def __len__(self) -> int:
+        return len(self.ptr) - 1
+
+    def entry_rows(self) -> np.ndarray:
+        """(K,) int64 the sample row of each entry."""
+        return np.repeat(np.arange(len(self)), np.diff(self.ptr))
+
+    def subset(self, index: np.ndarray) -> "NearField":
+        index = np.asarray(index, np.int64)
+        counts = self.ptr[index + 1] - self.ptr[index]
+        ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        # Entry positions of the kept samples, in their new order.
+        take = np.repeat(self.ptr[index] - ptr[:-1], counts) + np.arange(ptr[-1])
+        obj_index = np.cumsum(self.on_object) - 1  # entry -> its row in the obj_* arrays
+        on = self.on_object[take]
+        ot = obj_index[take[on]]
+        new_rows = np.repeat(np.arange(len(index)), counts)
+        return NearField(ptr, self.dirs[take], self.radiance[take], on, self.obj_position[ot],
+                         self.obj_normal[ot], self.obj_bits[ot], new_rows[on])
+
+    def dense(self, rows: np.ndarray, count: int) -> np.ndarray:
+        """(len(rows), count, 3) float32: each row's entries at their directions, 0 elsewhere."""
+        rows = np.asarray(rows, np.int64)
+        out = np.zeros((len(rows), count, 3), np.float32)
+        counts = self.ptr[rows + 1] - self.ptr[rows]
+        take = np.repeat(self.ptr[rows] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) \
+            + np.arange(int(counts.sum()))
+        out[np.repeat(np.arange(len(rows)), counts), self.dirs[take]] = self.radiance[take]
+        return out
+
+    def entry_index(self, rows: np.ndarray, count: int) -> np.ndarray:
+        """(len(rows), count) int64: the entry of each row at each direction, K (the zero row of
+        `radiance_or_zero`) where it has none."""
+        rows = np.asarray(rows, np.int64)
+        out = np.full((len(rows), count), len(self.dirs), np.int64)
+        counts = self.ptr[rows + 1] - self.ptr[rows]
+        take = np.repeat(self.ptr[rows] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) \
+            + np.arange(int(counts.sum()))
+        out[np.repeat(np.arange(len(rows)), counts), self.dirs[take]] = take
+        return out
+
+    @functools.cached_property
+    def radiance_or_zero(self) -> np.ndarray:
+        """(K + 1, 3) float32: `radiance` and a zero row for the directions with no entry."""
+        return np.concatenate([self.radiance, np.zeros((1, 3), np.float32)])
+
+    def irradiance(self, normals: np.ndarray, vis: "Visibility", rows: np.ndarray | None = None,
+                   bits: np.ndarray | None = None) -> np.ndarray:
+        """(len(rows), 3) sum over a sample's entries of L_c sum_j Omega_j max(0, n.w_j), j the
+        pixels of a `CELL_HEIGHT`-row lat-long grid whose nearest visibility direction is the
+        entry's c: the same cells, at the same resolution, whose distant light
+        `Environment.irradiance` removes (with_visibility's default), so that a near field
+        equal to the map gives back the unoccluded irradiance. With `bits` (the rows' packed
+        visibility, when it is not the one the near field was traced from: a re-render's pixel
+        borrowing a nearby sample's near field), entries whose direction is open count nothing."""
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows, np.int64)
+        counts = self.ptr[rows + 1] - self.ptr[rows]
+        take = np.repeat(self.ptr[rows] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) \
+            + np.arange(int(counts.sum()))
+        which = np.repeat(np.arange(len(rows)), counts)
+        cell = self.dirs[take]
+        pdirs, pom, first, last = _cell_pixels(vis)
+        weight = np.zeros(len(take))
+        order = np.argsort(cell, kind="stable")
+        bounds = np.searchsorted(cell[order], np.arange(len(first) + 1))
+        for c in range(len(first)):
+            e = order[bounds[c]:bounds[c + 1]]
+            if len(e) and last[c] > first[c]:
+                a, b = first[c], last[c]
+                weight[e] = np.maximum(normals[which[e]] @ pdirs[a:b].T, 0.0) @ pom[a:b]
+        if bits is not None:
+            d = self.dirs[take]
+            weight *= ((bits[which, d >> 3] >> (7 - (d & 7))) & 1) == 0
+        out = np.zeros((len(rows), 3))
+        np.add.at(out, which, self.radiance[take] * weight[:, None])
+        return out
+
+    def with_object_radiance(self, values: np.ndarray) -> "NearField":
+        """The same near field with the object entries' radiance (K_o, 3) set to `values`."""
+        rad = self.radiance.copy()
+        rad[self.on_object] = np.asarray(values, np.float32)
+        return dataclasses.replace(self, radiance=rad)
+
+    @property
+    def has_object(self) -> bool:
+        return bool(self.on_object.any())
+
+
 @dataclass(frozen=True)
 class Visibility:
-    """Per-sample visibility bits over a set of directions (samples.npz schema)."""
+    """Per-sample visibility bits over a set of directions (samples.npz schema), and the
+    near field the occluded ones receive (None: they receive nothing)."""
 
     dirs: np.ndarray
     """(D, 3) unit directions."""
@@ -98,19 +256,34 @@ class Visibility:
     """(N, ceil(D/8)) uint8, np.packbits over D: 1 = unoccluded."""
     table: np.ndarray
     """(h, 2h) int: index of the nearest of `dirs` for each lat-long cell, for fast lookup."""
+    near: NearField | None = None
+    """What the occluded directions see (gather's near field), or None."""
 
     @classmethod
-    def build(cls, dirs: np.ndarray, bits: np.ndarray, table_height: int = 64) -> "Visibility":
+    def build(cls, dirs: np.ndarray, bits: np.ndarray, table_height: int = 64,
+              near: NearField | None = None) -> "Visibility":
         dirs = np.asarray(dirs, dtype=np.float64)
         grid = basis.latlong_directions(table_height, 2 * table_height).reshape(-1, 3)
         nearest = np.empty(len(grid), dtype=np.int32)
         for s in range(0, len(grid), 4096):
             nearest[s:s + 4096] = np.argmax(grid[s:s + 4096] @ dirs.T, axis=1)
         return cls(dirs=dirs, bits=np.asarray(bits, dtype=np.uint8),
-                   table=nearest.reshape(table_height, 2 * table_height))
+                   table=nearest.reshape(table_height, 2 * table_height), near=near)
 
     def subset(self, index: np.ndarray) -> "Visibility":
-        return Visibility(self.dirs, self.bits[index], self.table)
+        return Visibility(self.dirs, self.bits[index], self.table,
+                          None if self.near is None else self.near.subset(index))
+
+    def without_near(self) -> "Visibility":
+        """The same visibility, its occluded directions receiving nothing (the distant-only model)."""
+        return dataclasses.replace(self, near=None)
+
+    def near_irradiance(self, normals: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray | None:
+        """(N, 3) irradiance of the near field at the samples' normals, None without one."""
+        if self.near is None:
+            return None
+        rows = np.arange(len(normals)) if rows is None else rows
+        return self.near.irradiance(normals, self, rows, self.bits[rows])
 
     def nearest(self, dirs: np.ndarray, fractions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """(...,) index of the visibility direction nearest each of `dirs` (..., 3) (table
@@ -325,7 +498,7 @@ class Environment:
                    pyramid=MapPyramid.build(rem),
                    irradiance_table=table.reshape(gh, 2 * gh, 3).astype(np.float32))
 
-    def with_visibility(self, vis: Visibility, height: int = 32) -> "Environment":
+    def with_visibility(self, vis: Visibility, height: int = CELL_HEIGHT) -> "Environment":
         """Assign each pixel of the remainder (at `height` rows) to its nearest visibility direction.
 
         An occluded sample then loses sum_j L_j Omega_j max(0, n.w_j) over the pixels j of its
@@ -343,7 +516,8 @@ class Environment:
     def irradiance(self, normals: np.ndarray, vis: Visibility | None = None,
                    rows: np.ndarray | None = None) -> np.ndarray:
         """E(n) (N, 3) for unit normals (N, 3); with `vis`, occluded light is removed
-        (`rows` index vis.bits, default 0..N-1; call `with_visibility` first)."""
+        (`rows` index vis.bits, default 0..N-1; call `with_visibility` first) and, when `vis`
+        carries a near field, the light its occluded directions receive is added."""
         e = basis.latlong_lookup(self.irradiance_table, normals).astype(np.float64)
         if vis is None:
             return e
@@ -367,7 +541,10 @@ class Environment:
                 li = vis.nearest(self.light_dirs)
                 occ_l = 1 - vis.visible(rows[idx][:, None], li[None, :], normals[idx][:, None, :])
                 e[idx] -= (np.maximum(normals[idx] @ self.light_dirs.T, 0.0) * occ_l) @ self.light_power
-        return np.maximum(e, 0.0)
+        e = np.maximum(e, 0.0)
+        if vis.near is not None:
+            e += vis.near_irradiance(normals, rows)
+        return e
 
 
 def downsample_if_larger(image: np.ndarray, height: int) -> np.ndarray:
@@ -555,11 +732,21 @@ def _specular_chunk(env: Environment, nn: np.ndarray, vv: np.ndarray, rr: np.nda
     """(R, n, 3) SpecularTerms.parts of one chunk of samples (normals nn, views vv, sample rows rr)."""
     wi, cos_dh, weight, cell = lobe_directions(nn, vv, alpha, conf, footprint=True)
     frac = latlong_fractions(wi)
+    near = None
     if vis is not None:
-        weight = weight * vis.visible(rr[:, None], vis.nearest(wi, frac), nn[:, None, :])
+        cell_index = vis.nearest(wi, frac)
+        bit = vis.visible(rr[:, None], cell_index, nn[:, None, :])
+        if vis.near is not None:
+            # An occluded node sees its cell's near-field radiance (NearField), not nothing.
+            entry = np.take_along_axis(vis.near.entry_index(rr, len(vis.dirs)), cell_index, axis=1)
+            near = vis.near.radiance_or_zero[np.where(bit > 0, len(vis.near.dirs), entry)]
+        else:
+            weight = weight * bit
     pixels = conf.lobe_footprint_pixels
     level = None if pixels is None else env.pyramid.level_for(cell, pixels)
     radiance = env.pyramid.lookup(wi, level, frac)
+    if near is not None:
+        radiance = np.where((bit > 0)[..., None], radiance, near)
     acc = _accumulate(cos_dh, weight, radiance)
     if len(env.light_dirs):
         lw = env.light_dirs
@@ -578,6 +765,27 @@ def _specular_chunk(env: Environment, nn: np.ndarray, vv: np.ndarray, rr: np.nda
         phi = fresnel_basis().phi_at(cos_dhl) * wl[None]
         acc += phi @ env.light_power
     return acc
+
+
+def object_radiance(env: Environment, vis: Visibility, kd: np.ndarray, ks: np.ndarray, roughness: float | None,
+                    ior: float | None, conf: ForwardConf = ForwardConf()) -> np.ndarray:
+    """(K_o, 3) the object's radiance at vis.near's object hits towards their samples (view
+    -w of the entry's direction), lit by `env` through each hit's own visibility and no near
+    field: one bounce of the object onto itself (NearField.with_object_radiance)."""
+    near = vis.near
+    if near is None or not near.has_object:
+        return np.zeros((0, 3))
+    wo = -vis.dirs[near.dirs[near.on_object]]
+    own = Visibility(vis.dirs, near.obj_bits, vis.table)
+    good = np.sum(near.obj_normal * wo, axis=1) > 1e-3
+    out = np.zeros((len(wo), 3))
+    if good.any():
+        idx = np.nonzero(good)[0]
+        sub = own.subset(idx)
+        spec = roughness is not None and np.any(np.asarray(ks) > 0)
+        out[idx] = render(env.with_visibility(sub), near.obj_normal[idx], wo[idx], kd,
+                          ks if spec else np.zeros(3), roughness if spec else 0.5, ior if spec else 1.5, conf, sub)
+    return out
 
 
 def render(env: Environment, normals: np.ndarray, wo: np.ndarray, kd: np.ndarray, ks: np.ndarray,

@@ -233,6 +233,23 @@ def _design_geometry(env_height: int, height: int):
     return pyr, (pyr.expansion @ up).tocsr()
 
 
+def near_share(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
+               fconf) -> np.ndarray:
+    """(N, 3) the radiance the samples' near field alone gives (kd (N, 3) per sample): kd / pi
+    E_near + ks S_near, the forward model under a black distant map."""
+    import dataclasses
+
+    from .forward import Environment, specular_terms
+
+    vis = samples.vis
+    out = kd * vis.near_irradiance(samples.normal) / math.pi
+    if roughness is not None and np.any(ks > 0):
+        black = Environment.from_latlong(np.zeros((8, 16, 3)), dataclasses.replace(fconf, max_lights=0))
+        out = out + ks * specular_terms(black.with_visibility(vis), samples.normal, samples.view, roughness,
+                                        fconf, vis).evaluate(ior)
+    return out
+
+
 def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
                  robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None,
                  env_height: int | None = None) -> AngularLightingFit:
@@ -262,6 +279,11 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     w_fit = samples.fit_weights() * robust[:, None]
     w_info = w_fit / samples.weight[:, None]
     m = len(pdirs)
+    radiance = samples.radiance
+    if samples.vis is not None and samples.vis.near is not None:
+        # The near field is known (measured, in the photos' units): its share of each sample
+        # is taken off before the distant lighting is fitted to the rest.
+        radiance = radiance - near_share(samples, kd, ks, roughness, ior, fconf)
     scale = np.sqrt(pom)  # c' = sqrt(Omega) c turns the penalty into a plain ridge
     out = np.zeros((m, 3))
     lam_out = np.zeros(3)
@@ -274,14 +296,14 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
             a = a + (spec * ks[c]).toarray()
         aw = a * w_fit[:, c:c + 1]
         g = a.T @ aw
-        r = aw.T @ samples.radiance[:, c]
+        r = aw.T @ radiance[:, c]
         grams.append((a.T @ (a * w_info[:, c:c + 1]), a))
         gs = g / np.outer(scale, scale)
         rs = r / scale
         ev, vec = np.linalg.eigh(gs)
         ev = np.maximum(ev, 0.0)
         z = vec.T @ rs
-        btb = float(np.sum(w_fit[:, c] * samples.radiance[:, c] ** 2))
+        btb = float(np.sum(w_fit[:, c] * radiance[:, c] ** 2))
         n_eff = len(samples)
         top = max(ev[-1], 1e-300)
         lams = top * np.logspace(-9, 0, conf.lambdas)
@@ -298,7 +320,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
         xs, _ = nnls(chol.T, rhs, maxiter=50 * m)
         out[:, c] = xs / scale
         lam_out[c] = lam
-        rss_total += float(np.sum(w_fit[:, c] * (samples.radiance[:, c] - a @ out[:, c]) ** 2))
+        rss_total += float(np.sum(w_fit[:, c] * (radiance[:, c] - a @ out[:, c]) ** 2))
     # SH of the map and their unregularized standard errors.
     from .basis import sh_eval
 
@@ -311,7 +333,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     chi2 = 0.0
     for c in range(3):
         _, a = grams[c]
-        chi2 += float(np.sum(w_info[:, c] * (samples.radiance[:, c] - a @ out[:, c]) ** 2))
+        chi2 += float(np.sum(w_info[:, c] * (radiance[:, c] - a @ out[:, c]) ** 2))
     red = chi2 / dof
     for c in range(3):
         g_info, a = grams[c]
@@ -319,7 +341,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
         # The jackknife's design is the map's SH coefficients' (a Y, the map x = Y s),
         # its residuals the regularized fit's.
         gn = red * np.linalg.pinv(g_sh, rcond=1e-12, hermitian=True)
-        cov = _with_jackknife(gn, a @ ypix, w_fit[:, c], samples.radiance[:, c] - a @ out[:, c], samples.photo)
+        cov = _with_jackknife(gn, a @ ypix, w_fit[:, c], radiance[:, c] - a @ out[:, c], samples.photo)
         sh_cov[c] = cov
         sh_se[:, c] = np.sqrt(np.maximum(np.diag(cov), 0.0))
         gn_se[:, c] = np.sqrt(np.maximum(np.diag(gn), 0.0))

@@ -11,7 +11,7 @@ import numpy as np
 
 from pipeline.errors import CaptureError
 
-from .forward import Visibility
+from .forward import NearField, Visibility
 
 REQUIRED = ("normal", "view", "radiance", "variance", "photo")
 
@@ -135,7 +135,7 @@ def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     names = [str(s) for s in data["photos"]] if "photos" in data.files else [str(i) for i in range(photo.max() + 1)]
     vis = None
     if "visibility" in data.files and "vis_dirs" in data.files and len(data["vis_dirs"]):
-        vis = Visibility.build(data["vis_dirs"], data["visibility"])
+        vis = Visibility.build(data["vis_dirs"], data["visibility"], near=read_near_field(data, n, path))
     cos_o = np.sum(normal * view, axis=1)
     good = (np.all(np.isfinite(normal), 1) & np.all(np.isfinite(view), 1) & np.all(np.isfinite(radiance), 1)
             & np.all(np.isfinite(variance), 1) & (cos_o > 1e-3) & np.isfinite(weight) & (weight > 0))
@@ -146,6 +146,24 @@ def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     if len(s) == 0:
         raise CaptureError(f"{path}: no usable samples (all non-finite or back-facing); check gather's masks")
     return s, names
+
+
+NEAR_KEYS = ("near_ptr", "near_dir", "near_object", "near_radiance", "near_obj_position", "near_obj_normal",
+             "near_obj_visibility")
+
+
+def read_near_field(data, n: int, path: Path) -> NearField | None:
+    """gather's near field (stages/gather.py near_*) of `n` samples, None when gather wrote none."""
+    if "near_ptr" not in data.files:
+        return None
+    missing = [k for k in NEAR_KEYS if k not in data.files]
+    if missing:
+        raise CaptureError(f"{path}: has near_ptr but lacks {', '.join(missing)}; re-run gather")
+    ptr = np.asarray(data["near_ptr"], np.int64)
+    if ptr.shape != (n + 1,) or ptr[0] != 0 or np.any(np.diff(ptr) < 0) or ptr[-1] != len(data["near_dir"]):
+        raise CaptureError(f"{path}: near_ptr is not a valid index of {n} samples' near field; re-run gather")
+    return NearField.build(ptr, data["near_dir"], data["near_radiance"], data["near_object"],
+                           data["near_obj_position"], data["near_obj_normal"], data["near_obj_visibility"])
 
 
 def stratified_subset(samples: SampleSet, budget: int, seed: int = 0) -> np.ndarray:
