@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import functools
 import json
 import logging
@@ -296,6 +297,141 @@ def interpolation_variance(cfa: np.ndarray, colours: np.ndarray, site_variance: 
     return out
 
 
+# ---------------------------------------------------------------------------
+# The fast path: the same filters on the four Bayer sub-planes (each a quarter of the
+# sensor), for even-sized images with one 2x2 pattern, the common case. The reference
+# functions above stay the definition; tests/test_linearize_fast.py holds the two
+# together (the tolerances and their reasons are there).
+
+
+def bayer_phases(colours: np.ndarray) -> np.ndarray | None:
+    """(2, 2) colour index of the four Bayer phases when `colours` (H, W; 0 R, 1 G, 2 B)
+    is an even-sized tiling of one 2x2 pattern with all three colours, else None (the
+    reference path then runs)."""
+    pattern = periodic_pattern(colours)
+    if pattern is None or set(pattern.ravel().tolist()) != {0, 1, 2}:
+        return None
+    return pattern
+
+
+def periodic_pattern(colours: np.ndarray) -> np.ndarray | None:
+    """The (2, 2) block of which `colours` (H, W, any labels) is an even-sized tiling, else None."""
+    h, w = colours.shape
+    if h % 2 or w % 2 or h < 8 or w < 8:
+        return None
+    pattern = np.array(colours[:2, :2])
+    for py in (0, 1):
+        for px in (0, 1):
+            if not np.all(colours[py::2, px::2] == pattern[py, px]):
+                return None
+    return pattern
+
+
+def _bilinear_terms(pattern: np.ndarray, c: int, py: int, px: int) -> list[tuple[int, int, int, int, float]]:
+    """The bilinear kernel's taps for channel c at phase (py, px), as (qy, qx, oy, ox, w):
+    the sub-plane (qy, qx) holding the tap, its offset (oy, ox) in sub-plane pixels and
+    the weight (the reference's kernel, whose taps of one colour sum to 1 inside)."""
+    k = _BILINEAR_G if c == 1 else _BILINEAR_RB
+    terms = []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            qy, qx = (py + dy) % 2, (px + dx) % 2
+            if pattern[qy, qx] == c and k[dy + 1, dx + 1] != 0:
+                terms.append((qy, qx, (py + dy) // 2, (px + dx) // 2, float(k[dy + 1, dx + 1])))
+    return terms
+
+
+def demosaic_bilinear_fast(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray | None = None,
+                           pattern: np.ndarray | None = None):
+    """`demosaic_bilinear` on the sub-planes: each output phase is a weighted sum of at most
+    four shifted sub-planes, so no work is spent on the zeros of the normalized
+    convolution. The outermost rows and columns, where the reference renormalizes its
+    weights, are taken from the reference run on thin strips. Same arguments and
+    returns; `pattern` is `bayer_phases(colours)` (computed when None; it must not be None)."""
+    import cv2
+
+    pattern = bayer_phases(colours) if pattern is None else pattern
+    if pattern is None:
+        raise ValueError("demosaic_bilinear_fast needs an even-sized image of one 2x2 Bayer pattern")
+    cfa = cfa.astype(np.float32, copy=False)
+    v32 = None if variance is None else variance.astype(np.float32, copy=False)
+    h, w = cfa.shape
+
+    def planes(a):
+        return {(qy, qx): cv2.copyMakeBorder(np.ascontiguousarray(a[qy::2, qx::2]), 1, 1, 1, 1,
+                                             cv2.BORDER_REPLICATE)
+                for qy in (0, 1) for qx in (0, 1)}
+
+    subs = planes(cfa)
+    vsubs = planes(v32) if v32 is not None else None
+    h2, w2 = h // 2, w // 2
+    # Written in place, phase by phase: interleaving separate planes (cv2.merge) costs
+    # more than all the sums.
+    out = np.empty((h, w, 3), np.float32)
+    vout = np.empty((h, w, 3), np.float32) if v32 is not None else None
+    for c in range(3):
+        for py in (0, 1):
+            for px in (0, 1):
+                terms = _bilinear_terms(pattern, c, py, px)
+                acc = vacc = None
+                for qy, qx, oy, ox, wt in terms:
+                    window = (slice(1 + oy, 1 + oy + h2), slice(1 + ox, 1 + ox + w2))
+                    term = subs[qy, qx][window] * np.float32(wt)
+                    acc = term if acc is None else acc + term
+                    if vsubs is not None:
+                        vterm = vsubs[qy, qx][window] * np.float32(wt * wt)
+                        vacc = vterm if vacc is None else vacc + vterm
+                out[py::2, px::2, c] = acc
+                if vout is not None:
+                    vout[py::2, px::2, c] = vacc
+    # The rim (one pixel, the kernels' radius) from the reference on 4-pixel strips:
+    # a strip's own cut edge changes only its pixels next to that edge.
+    vs = (lambda r, c: None) if v32 is None else (lambda r, c: v32[r, c])
+    strips = (((slice(0, 4), slice(None)), (0, slice(None)), (0, slice(None))),
+              ((slice(h - 4, h), slice(None)), (3, slice(None)), (h - 1, slice(None))),
+              ((slice(None), slice(0, 4)), (slice(None), 0), (slice(None), 0)),
+              ((slice(None), slice(w - 4, w)), (slice(None), 3), (slice(None), w - 1)))
+    for (rows, cols), keep, target in strips:
+        s_rgb, s_var = demosaic_bilinear(cfa[rows, cols], colours[rows, cols], vs(rows, cols))
+        out[target] = s_rgb[keep]
+        if vout is not None:
+            vout[target] = s_var[keep]
+    return out, vout
+
+
+def interpolation_variance_fast(cfa: np.ndarray, colours: np.ndarray, site_variance: np.ndarray,
+                                threshold: float = 3.0, pattern: np.ndarray | None = None) -> np.ndarray:
+    """`interpolation_variance` with each of its four kernels filtered once (the reference
+    filters R's and B's cases separately) and evaluated only at the phases that use it.
+    Same arguments and returns; `pattern` as in `demosaic_bilinear_fast`."""
+    import cv2
+
+    pattern = bayer_phases(colours) if pattern is None else pattern
+    if pattern is None:
+        raise ValueError("interpolation_variance_fast needs an even-sized image of one 2x2 Bayer pattern")
+    border = cv2.BORDER_REFLECT_101
+    cfa = cfa.astype(np.float32, copy=False)
+    v32 = site_variance.astype(np.float32, copy=False)
+    # Which phases each case serves, from a tile of the pattern (its inner 2x2 block).
+    tile = np.tile(pattern, (3, 3)).astype(np.int8)
+    uses: dict[str, list[tuple[int, int, int]]] = {}
+    for c, where, case in _bayer_cases(tile):
+        for py in (0, 1):
+            for px in (0, 1):
+                if where[2 + py, 2 + px]:
+                    uses.setdefault(case, []).append((c, py, px))
+    out = np.zeros(cfa.shape + (3,), np.float32)
+    for case, targets in uses.items():
+        k = _BILINEAR_KERNELS[case] - _MHC_KERNELS[case]
+        d = _filter(cfa, k, border)
+        n = _filter(v32, k * k, border)
+        for c, py, px in targets:
+            dd = d[py::2, px::2]
+            excess = dd * dd - np.float32(threshold) * n[py::2, px::2]
+            out[py::2, px::2, c] = np.maximum(excess, 0)
+    return out
+
+
 DEMOSAIC_METHODS = {"bilinear": demosaic_bilinear, "malvar": demosaic_malvar}
 """Demosaic name -> function(cfa, colours, variance) -> (rgb, variance)."""
 DEMOSAIC_FOOTPRINT = {"bilinear": 1, "malvar": 2}
@@ -332,9 +468,23 @@ class Conf:
     default_read_noise_dn: float = 3.0
     """Noise model when a file has no DNG NoiseProfile: read noise sigma in DN."""
     skip_bad: bool = False
-    """Skip (and list) unreadable or inconsistent photos instead of stopping with an error."""
+    """Skip (and list) unreadable, empty or inconsistent photos instead of stopping with an error
+    (`--skip-bad`)."""
+    min_valid_fraction: float = 0.01
+    """A view with fewer valid pixels than this fraction (the rest clipped or black) is an
+    error naming its files: a photo that yields nothing is not a measurement."""
     workers: int = 2
-    """Views linearized concurrently (threads; each holds one view's bracket in memory)."""
+    """Views linearized concurrently: worker processes, each holding one view's bracket in
+    memory (fewer when the free memory would not hold them, `_bounded_workers`)."""
+    fast: bool = True
+    """The vectorized path (`demosaic_bilinear_fast`, `interpolation_variance_fast`, per-phase
+    levels, OpenCV colour transforms) wherever it applies: bilinear demosaic of an even-sized
+    2x2 Bayer RAW. It gives the reference path's output to float32 rounding
+    (tests/test_linearize_fast.py); False runs the reference everywhere."""
+    compression: str = "none"
+    """OpenEXR compression of linear/<view>.exr (lossless, pipeline.files.EXR_COMPRESSIONS).
+    Noisy float32 photos shrink little ("zip": 17 % on a 24 MP photo) while zip costs more
+    than all of linearize's arithmetic (bench/README.md, "scale")."""
 
     def __post_init__(self):
         _check_conf(self)
@@ -345,8 +495,14 @@ def _check_conf(conf: Conf) -> None:
         raise CaptureError(f"linearize demosaic: {conf.demosaic!r} is not one of {', '.join(DEMOSAIC_METHODS)}")
     if not 0.0 < conf.clip_fraction <= 1.0:
         raise CaptureError(f"linearize clip_fraction: {conf.clip_fraction} must be in (0, 1]")
+    from pipeline.files import EXR_COMPRESSIONS
+
+    if conf.compression not in EXR_COMPRESSIONS:
+        raise CaptureError(f"linearize compression: {conf.compression!r} is not one of {', '.join(EXR_COMPRESSIONS)}")
     if conf.max_size < 0 or conf.workers < 1:
         raise CaptureError("linearize: max_size must be >= 0 and workers >= 1")
+    if not 0.0 <= conf.min_valid_fraction < 1.0:
+        raise CaptureError(f"linearize min_valid_fraction: {conf.min_valid_fraction} must be in [0, 1)")
     if conf.interpolation_variance < 0:
         raise CaptureError(f"linearize interpolation_variance: {conf.interpolation_variance} must be >= 0")
     if conf.default_gain_e_per_dn <= 0 or conf.default_read_noise_dn < 0:
@@ -398,6 +554,11 @@ class Shot:
     noise_profile: tuple[float, float] | None
     """DNG NoiseProfile (S, O) for normalized values, None when absent."""
     warnings: list[str] = field(default_factory=list)
+    rgb_cam: np.ndarray | None = None
+    """(3, 3) LibRaw's camera -> sRGB matrix (libraw_identity), the fallback when the file
+    has no usable ColorMatrix; None when LibRaw gave none."""
+    matrix_source: str = "file ColorMatrix"
+    """Where xyz_to_camera comes from: the file's DNG ColorMatrix or LibRaw's camera table."""
 
     @property
     def camera(self) -> str:
@@ -415,6 +576,22 @@ class BadFile(CaptureError):
     def __init__(self, path: Path, message: str):
         super().__init__(message)
         self.path = Path(path)
+
+    def __reduce__(self):
+        # Raised in a worker process, it crosses back by pickle with both arguments.
+        return type(self), (self.path, str(self))
+
+
+class BadView(CaptureError):
+    """A CaptureError about a whole view (its merged photo yields nothing); `files` lets
+    --skip-bad drop the view."""
+
+    def __init__(self, files: Sequence[Path], message: str):
+        super().__init__(message)
+        self.files = [Path(f) for f in files]
+
+    def __reduce__(self):
+        return type(self), (self.files, str(self))
 
 
 _JPEG_SUFFIXES = (".jpg", ".jpeg", ".jpe", ".png", ".heic", ".heif", ".webp", ".gif", ".bmp")
@@ -478,6 +655,100 @@ def _dng_colour_matrix(tags: dict) -> np.ndarray | None:
     return None
 
 
+@dataclass(frozen=True)
+class LibRawIdentity:
+    """What LibRaw knows of a file that rawpy does not expose: the camera's make and model
+    (CRW and other pre-TIFF formats carry them where EXIF readers do not look) and
+    LibRaw's camera -> sRGB matrix rgb_cam (rawpy's `color_matrix` is LibRaw's cmatrix,
+    filled for DNGs only; rgb_cam also holds the matrices some makers, e.g. Kodak, store
+    in their own tags)."""
+
+    make: str
+    model: str
+    rgb_cam: np.ndarray | None
+    """(3, 3) white-balanced camera RGB -> linear sRGB, rows summing to 1; LibRaw's
+    default, the identity, when it knows no matrix for the camera."""
+
+
+def _libraw_c():
+    """LibRaw's C API in the library rawpy ships (libraw_r), or None when it cannot be
+    loaded or is older than 0.20 (whose libraw_iparams_t starts with make[64], not guard[4])."""
+    import ctypes
+    import glob as globlib
+
+    import rawpy
+
+    candidates = sorted(globlib.glob(os.path.join(os.path.dirname(rawpy.__file__), "libraw_r.so*")))
+    for name in candidates + ["libraw_r.so"]:
+        try:
+            lib = ctypes.CDLL(name)
+            break
+        except OSError:
+            continue
+    else:
+        return None
+    lib.libraw_versionNumber.restype = ctypes.c_int
+    if lib.libraw_versionNumber() < (0 << 16 | 20 << 8):
+        return None
+    lib.libraw_init.restype = ctypes.c_void_p
+    lib.libraw_init.argtypes = [ctypes.c_uint]
+    lib.libraw_open_file.restype = ctypes.c_int
+    lib.libraw_open_file.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+    lib.libraw_get_iparams.restype = ctypes.c_void_p
+    lib.libraw_get_iparams.argtypes = [ctypes.c_void_p]
+    lib.libraw_get_rgb_cam.restype = ctypes.c_float
+    lib.libraw_get_rgb_cam.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+    lib.libraw_close.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+_LIBRAW_C = None
+
+
+def libraw_identity(path: Path) -> LibRawIdentity | None:
+    """Make, model and rgb_cam of a RAW file from LibRaw (metadata only, no decoding);
+    None when LibRaw's C API is unavailable or cannot open the file."""
+    import ctypes
+
+    global _LIBRAW_C
+    if _LIBRAW_C is None:
+        _LIBRAW_C = _libraw_c() or False
+    lib = _LIBRAW_C
+    if not lib:
+        return None
+    handle = lib.libraw_init(0)
+    if not handle:
+        return None
+    try:
+        if lib.libraw_open_file(handle, os.fsencode(str(path))) != 0:
+            return None
+        # libraw_iparams_t (LibRaw >= 0.20): char guard[4]; char make[64]; char model[64]; ...
+        params = ctypes.string_at(lib.libraw_get_iparams(handle), 4 + 2 * 64)
+        make, model = (params[4 + 64 * i:4 + 64 * (i + 1)].split(b"\0")[0].decode(errors="replace").strip()
+                       for i in range(2))
+        rgb_cam = np.array([[lib.libraw_get_rgb_cam(handle, i, j) for j in range(3)] for i in range(3)],
+                           dtype=np.float64)
+    finally:
+        lib.libraw_close(handle)
+    return LibRawIdentity(make, model, rgb_cam if np.all(np.isfinite(rgb_cam)) else None)
+
+
+def colour_matrix_problem(m: np.ndarray | None) -> str | None:
+    """Why a 3x3 colour matrix cannot map camera RGB to Rec.709 (missing, not finite,
+    all zeros, singular), or None when it can."""
+    if m is None:
+        return "missing"
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+        return "not a finite 3x3 matrix"
+    if not np.any(m):
+        return "all zeros"
+    # Relative to its size: a rank-deficient matrix maps some colour to black.
+    if abs(np.linalg.det(m)) < 1e-6 * np.abs(m).max() ** 3:
+        return "singular (rank < 3)"
+    return None
+
+
 def inspect_file(path: Path) -> Shot:
     """Open one photo and read its metadata (not its pixels).
 
@@ -535,13 +806,22 @@ def inspect_file(path: Path) -> Shot:
         time_s = time_s or _positive(other.shutter_speed)
         f_number = f_number or _positive(other.aperture)
         iso = iso or _positive(other.iso_speed)
+        identity = libraw_identity(path)
+        # EXIF readers find nothing in CRW (CIFF) files, for one: LibRaw parses them.
+        if identity is not None:
+            make, model = make or identity.make, model or identity.model
+        notes = []
         matrix = _dng_colour_matrix(tags)
-        if matrix is None and np.any(cam_xyz):
-            matrix = cam_xyz
+        if matrix is not None and (problem := colour_matrix_problem(matrix)):
+            notes.append(f"{path.name}: the file's ColorMatrix is {problem}: not used")
+            matrix = None
+        source = "file ColorMatrix"
+        if matrix is None and colour_matrix_problem(cam_xyz) is None:
+            matrix, source = cam_xyz, "LibRaw camera table (XYZ -> camera)"
         profile = _tag_floats(tags, "Image Tag 0xC761", "Image NoiseProfile")
         noise = (float(profile[0]), float(profile[1])) if profile is not None and profile.size >= 2 else None
         shot = Shot(path, "raw", int(sizes.width), int(sizes.height), make, model, time_s, f_number, iso,
-                    matrix, noise)
+                    matrix, noise, notes, None if identity is None else identity.rgb_cam, source)
     if photo_exposure(shot.time_s, shot.f_number, shot.iso) is None:
         missing = [n for n, v in (("exposure time", shot.time_s), ("f-number", shot.f_number), ("ISO", shot.iso))
                    if v is None]
@@ -580,8 +860,6 @@ class CameraFrame:
     """(S, O): site variance S x + O for normalized value x."""
     neutral: np.ndarray
     """(3,) camera RGB of a neutral (white balance divisor), green = 1."""
-    rgb_cam: np.ndarray | None
-    """LibRaw's camera -> sRGB matrix, the fallback when the file has no ColorMatrix."""
     levels: dict
     """Black (per channel) and white levels, as read."""
     interpolation: np.ndarray | None = None
@@ -602,8 +880,14 @@ def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
 
 
-def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
+def decode_raw(shot: Shot, conf: Conf, alone: bool = True) -> CameraFrame:
     """Decode and demosaic one RAW file explicitly (no LibRaw post-processing).
+
+    A file whose raw values are all 0 (its image data cut off) or one constant is a
+    BadFile before anything else is computed; so is one that recorded no light, or
+    saturated every site, when it is `alone` (a single-photo view; a bracket's shortest
+    or longest exposure may legitimately be nearly black or white, and the merged view is
+    checked instead).
 
     The CFA is normalized per site, x = (raw - black_c) / (white - black_c), with the
     per-channel black levels of LibRaw (which has already mapped a DNG
@@ -616,7 +900,13 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
     path = shot.path
     try:
         with rawpy.imread(str(path)) as raw:
-            data = raw.raw_image_visible.astype(np.float32)
+            visible = raw.raw_image_visible
+            # Before any arithmetic on the pixels: a file whose image data is cut off
+            # decodes (LibRaw pads it with zeros) but holds nothing.
+            lo, hi = int(visible.min()), int(visible.max())
+            if lo == hi and (alone or lo < raw.white_level):
+                raise BadFile(path, _constant_message(path, lo, int(raw.white_level)))
+            data = visible.astype(np.float32)
             colours = raw.raw_colors_visible.astype(np.int8)
             desc = raw.color_desc.decode(errors="replace")
             black_c = np.array(raw.black_level_per_channel, dtype=np.float32)
@@ -624,7 +914,6 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
             white_c = raw.camera_white_level_per_channel
             wb = np.array(raw.camera_whitebalance[:4], dtype=np.float64)
             day = np.array(raw.daylight_whitebalance[:3], dtype=np.float64)
-            rgb_cam = np.array(raw.color_matrix)[:, :3]
     except rawpy.LibRawError as exc:
         raise BadFile(
             path, f"{path}: LibRaw cannot decode the pixels ({type(exc).__name__}: {exc}); the file is truncated or "
@@ -632,20 +921,38 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
         ) from None
     warnings = []
     # LibRaw numbers the second green of RGBG as colour 3; both greens are G here.
-    black = black_c[colours]
-    channel = np.array([{"R": 0, "G": 1, "B": 2}.get(ch, 1) for ch in desc[:4]], dtype=np.int8)[colours]
+    lut = np.array([{"R": 0, "G": 1, "B": 2}.get(ch, 1) for ch in desc[:4]], dtype=np.int8)
     # Some formats give a saturation level per channel (LibRaw's linear_max); it wins.
+    whites = None
     if white_c is not None and len(white_c) >= 4 and all(v > 0 for v in white_c[:4]):
         whites = np.array(white_c[:4], dtype=np.float32)
-        white_site = whites[colours]
         white = float(whites.max())
+    raw_phases = periodic_pattern(colours) if conf.fast and conf.demosaic == "bilinear" else None
+    phases = None
+    if raw_phases is not None and set(lut[raw_phases].ravel().tolist()) == {0, 1, 2}:
+        phases = lut[raw_phases]
+    if phases is not None:
+        # Levels per Bayer phase (four numbers each) instead of per-site arrays.
+        channel = phases[np.newaxis, :, np.newaxis, :]
+        h2, w2 = data.shape[0] // 2, data.shape[1] // 2
+        black = black_c[raw_phases][np.newaxis, :, np.newaxis, :]
+        white_site = (whites[raw_phases][np.newaxis, :, np.newaxis, :] if whites is not None else np.float32(white))
+        scale = white_site - black
+        if np.any(scale <= 0):
+            raise BadFile(path, f"{path}: white level {white} is not above the black levels {black_c.tolist()}; "
+                               f"the file's levels are wrong")
+        blocks = data.reshape(h2, 2, w2, 2)
+        cfa = ((blocks - black) / scale).reshape(data.shape)
+        channel = np.broadcast_to(channel, (h2, 2, w2, 2)).reshape(data.shape)
     else:
-        white_site = np.float32(white)
-    scale = white_site - black
-    if np.any(scale <= 0):
-        raise BadFile(path, f"{path}: white level {white} is not above the black levels {black_c.tolist()}; "
-                           f"the file's levels are wrong")
-    cfa = (data - black) / scale
+        black = black_c[colours]
+        channel = lut[colours]
+        white_site = whites[colours] if whites is not None else np.float32(white)
+        scale = white_site - black
+        if np.any(scale <= 0):
+            raise BadFile(path, f"{path}: white level {white} is not above the black levels {black_c.tolist()}; "
+                               f"the file's levels are wrong")
+        cfa = (data - black) / scale
     mean_scale = float(white - black_c[:3].mean())
     if shot.noise_profile is not None:
         s_noise, o_noise = shot.noise_profile
@@ -656,12 +963,23 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
     # Rounding to integer DN adds 1/12 DN^2.
     o_noise = o_noise + 1.0 / (12.0 * mean_scale ** 2)
     read_sigma_dn = math.sqrt(o_noise) * mean_scale
-    clipped_sites = data >= black + conf.clip_fraction * scale
-    dead_sites = (black > 0) & (data <= black - conf.dead_sigma * read_sigma_dn)
-    demosaic = DEMOSAIC_METHODS[conf.demosaic]
+    if alone:
+        _check_light(path, cfa, math.sqrt(o_noise))
+    if phases is not None:
+        blocks = data.reshape(h2, 2, w2, 2)
+        clipped_sites = (blocks >= black + conf.clip_fraction * scale).reshape(data.shape)
+        dead_sites = ((black > 0) & (blocks <= black - conf.dead_sigma * read_sigma_dn)).reshape(data.shape)
+    else:
+        clipped_sites = data >= black + conf.clip_fraction * scale
+        dead_sites = (black > 0) & (data <= black - conf.dead_sigma * read_sigma_dn)
     site_var = s_noise * np.maximum(cfa, 0) + o_noise
-    camera, variance = demosaic(cfa, channel, site_var)
-    interp = interpolation_variance(cfa, channel, site_var) if conf.interpolation_variance > 0 else None
+    if phases is not None:
+        camera, variance = demosaic_bilinear_fast(cfa, channel, site_var, phases)
+        interp = (interpolation_variance_fast(cfa, channel, site_var, pattern=phases)
+                  if conf.interpolation_variance > 0 else None)
+    else:
+        camera, variance = DEMOSAIC_METHODS[conf.demosaic](cfa, channel, site_var)
+        interp = interpolation_variance(cfa, channel, site_var) if conf.interpolation_variance > 0 else None
     radius = DEMOSAIC_FOOTPRINT[conf.demosaic]
     clipped = _dilate(clipped_sites, radius)
     valid = ~(clipped | _dilate(dead_sites, radius))
@@ -674,11 +992,63 @@ def decode_raw(shot: Shot, conf: Conf) -> CameraFrame:
         neutral = g / wb[:3]
     else:
         neutral = day[1] / day if np.all(day > 0) else np.ones(3)
-        warnings.append(f"{path.name}: no as-shot white balance: daylight balance used")
+        # dcraw's convention: cam_mul[0] = -1 marks a camera set to auto white balance
+        # whose file does not keep the multipliers it chose (the Canon EOS D30, for one).
+        why = ("the camera was set to auto white balance and the file does not keep its multipliers"
+               if wb[0] == -1 else "none in the file")
+        used = "the camera's daylight balance (LibRaw)" if np.all(day > 0) else "no balance (1, 1, 1)"
+        warnings.append(f"{path.name}: no as-shot white balance ({why}): {used} used")
     shot.warnings.extend(warnings)
     levels = {"black": black_c.tolist(), "white": white, "channels": desc[:4]}
-    return CameraFrame(camera, variance, valid, clipped, channel, (s_noise, o_noise), neutral, rgb_cam, levels,
-                       interp)
+    return CameraFrame(camera, variance, valid, clipped, channel, (s_noise, o_noise), neutral, levels, interp)
+
+
+def _constant_message(path: Path, value: int, white: int) -> str:
+    if value == 0:
+        cause = ("the image data is missing: the file was cut off (copied or downloaded incompletely) or holds "
+                 "only metadata")
+    elif value >= white:
+        cause = "every sensor site is saturated: grossly overexposed"
+    else:
+        cause = "the sensor data is one constant value: a damaged file, or not a photo at all (a wrong file)"
+    return (f"{path}: every raw value is {value}; {cause}. Copy it again from the camera card, or remove it "
+            f"(--skip-bad skips it)")
+
+
+NO_LIGHT_SIGMAS = 5.0
+"""A RAW photo whose 99.9th percentile CFA value is within this many read-noise sigmas of
+the black level recorded no light (lens cap, shutter closed)."""
+
+
+def _check_light(path: Path, cfa: np.ndarray, read_sigma: float) -> None:
+    """BadFile when the CFA (normalized, black subtracted) holds no light above the noise.
+    A subsample is enough: the percentile of a 1/16 sample of millions of sites."""
+    sample = cfa[::4, ::4]
+    top = float(np.percentile(sample, 99.9)) if sample.size else 0.0
+    if top <= NO_LIGHT_SIGMAS * read_sigma:
+        raise BadFile(
+            path, f"{path}: no light recorded: 99.9 % of the sensor sites are within {NO_LIGHT_SIGMAS:g} noise sigmas "
+            f"of the black level (brightest 0.1 % at {top:.2e} of full scale). Was the lens cap on, or the exposure "
+            f"far too short? Reshoot it, or remove it (--skip-bad skips it)")
+
+
+def _check_usable(files: Sequence[Path], valid_fraction: float, clipped: float, black: float, stops: float,
+                  conf: Conf) -> None:
+    """BadView when the view yields (almost) no valid pixel or no dynamic range."""
+    names = ", ".join(str(f) for f in files)
+    if valid_fraction < conf.min_valid_fraction or stops <= 0:
+        if clipped >= black and clipped > 0:
+            cause = (f"{clipped:.1%} of the pixels are clipped: overexposed (a shorter exposure, or a bracket, "
+                     f"records them)")
+        elif black > 0:
+            cause = f"{black:.1%} of the pixels recorded no light: underexposed, or the lens cap was on"
+        else:
+            cause = "the colour matrix or the file's levels leave no valid pixel: a wrong or damaged file"
+        what = (f"{valid_fraction:.2%} of the pixels are valid (minimum {conf.min_valid_fraction:.0%}, "
+                f"linearize.min_valid_fraction)" if valid_fraction < conf.min_valid_fraction
+                else f"no dynamic range ({stops:.2f} stops above the noise floor)")
+        raise BadView(files, f"{names}: this photo yields nothing: {what}; {cause}. Reshoot it, or remove it "
+                             f"(--skip-bad skips it)")
 
 
 def _read_linear_file(shot: Shot, conf: Conf) -> CameraFrame:
@@ -726,7 +1096,7 @@ def _read_linear_file(shot: Shot, conf: Conf) -> CameraFrame:
         shot.warnings.append(f"{path.name}: linear input without variance: noise from the default model")
     shot.warnings.append(f"{path.name}: linear input taken as white-balanced linear Rec.709")
     return CameraFrame(rgb.astype(np.float32), variance, valid, clipped, None, (s_noise, o_noise), np.ones(3),
-                       np.eye(3), {"black": [0.0], "white": levels, "channels": "RGB"})
+                       {"black": [0.0], "white": levels, "channels": "RGB"})
 
 
 def _remosaic_variance(frame: CameraFrame, expected: np.ndarray, conf: Conf) -> np.ndarray:
@@ -874,14 +1244,23 @@ def _colour_for(shot: Shot, frame: CameraFrame, colour_matrix) -> tuple[np.ndarr
         return np.eye(3), "identity (linear Rec.709 input)"
     if colour_matrix is not None:
         m = np.asarray(colour_matrix, dtype=np.float64)
-        if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-            raise CaptureError(f"colour matrix from calib must be a finite 3x3 matrix, got {m.tolist()}; "
+        if problem := colour_matrix_problem(m):
+            raise CaptureError(f"colour matrix from calib is {problem} ({m.tolist()}); "
                                f"re-run `python -m pipeline calib colour`")
         return m, "calibrated (ColorChecker)"
     if shot.xyz_to_camera is not None:
-        return camera_to_rec709_matrix(shot.xyz_to_camera, frame.neutral), "file ColorMatrix"
-    shot.warnings.append(f"{shot.path.name}: no colour matrix in the file: LibRaw's built-in camera matrix used")
-    return np.asarray(frame.rgb_cam, dtype=np.float64), "LibRaw rgb_cam"
+        return camera_to_rec709_matrix(shot.xyz_to_camera, frame.neutral), shot.matrix_source
+    rgb_cam = shot.rgb_cam
+    problem = colour_matrix_problem(rgb_cam)
+    if problem is None and not np.allclose(rgb_cam, np.eye(3)):
+        shot.warnings.append(f"{shot.path.name}: no ColorMatrix in the file: LibRaw's camera matrix (rgb_cam) used")
+        return np.asarray(rgb_cam, dtype=np.float64), "LibRaw rgb_cam"
+    # LibRaw's rgb_cam is the identity when it knows no matrix for the camera.
+    why = "LibRaw knows none for this camera" if problem is None else f"LibRaw's is {problem}"
+    shot.warnings.append(
+        f"{shot.path.name}: no colour matrix ({why}): camera RGB is taken as linear Rec.709 (identity matrix), "
+        f"so colours are the camera's own; photograph a ColorChecker into calib/colorchecker to calibrate them")
+    return np.eye(3), "identity (no colour matrix known)"
 
 
 def _load_flatfield(flatfield, height: int, width: int) -> np.ndarray | None:
@@ -900,6 +1279,16 @@ def _load_flatfield(flatfield, height: int, width: int) -> np.ndarray | None:
         raise CaptureError(f"{where}: {ff.shape[1]}x{ff.shape[0]} but the photos are {width}x{height}; "
                            f"the flat field must be at full sensor size: re-run `python -m pipeline calib flatfield`")
     return ff.astype(np.float32)
+
+
+def _colour_transform(image: np.ndarray, matrix: np.ndarray, fast: bool) -> np.ndarray:
+    """(H, W, 3) float32 -> image @ matrix.T (float32), by OpenCV's per-pixel transform when
+    `fast` (the same products, summed in another order)."""
+    if fast:
+        import cv2
+
+        return cv2.transform(np.ascontiguousarray(image, dtype=np.float32), matrix.astype(np.float32))
+    return image @ matrix.T.astype(np.float32)
 
 
 def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=None, flatfield=None) -> LinearImage:
@@ -924,7 +1313,8 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
         raise CaptureError("linearize: a view with no files; give at least one photo")
     shots = [inspect_file(f) for f in files]
     _check_consistent(shots, "the photos of a bracket")
-    frames = [(_read_linear_file if s.kind == "linear" else decode_raw)(s, conf) for s in shots]
+    frames = [_read_linear_file(s, conf) if s.kind == "linear" else decode_raw(s, conf, alone=len(shots) == 1)
+              for s in shots]
     exposures = [s.exposure for s in shots]
     ff = _load_flatfield(flatfield, shots[0].height, shots[0].width)
     values, variances = [], []
@@ -970,29 +1360,41 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
     m, colour_source = _colour_for(shots[0], frames[0], colour_matrix)
     # White balance folded into the colour matrix: rgb = M diag(1 / neutral) camera.
     m_wb = m / neutral[None, :]
-    rgb = merged @ m_wb.T.astype(np.float32)
+    fast = conf.fast
     # The colour matrix mixes channels; per-pixel covariances are dropped (diagonal
     # approximation, exact for bilinear whose channels share no sites):
     # var_i = sum_j (M_ij / n_j)^2 var_j.
-    variance = merged_var @ (m_wb ** 2).T.astype(np.float32)
-    sigma = np.sqrt(noise_var @ (m_wb ** 2).T.astype(np.float32))
-    black = ~np.any(rgb > conf.black_snr * sigma, axis=2)
-    mask = any_valid & ~black & np.all(np.isfinite(rgb), axis=2)
-    clipped_all = np.all(np.stack([f.clipped for f in frames]), axis=0)
+    rgb = _colour_transform(merged, m_wb, fast)
+    variance = _colour_transform(merged_var, m_wb ** 2, fast)
+    sigma = np.sqrt(_colour_transform(noise_var, m_wb ** 2, fast))
+    if fast:
+        # Or-ed over channel views: numpy's reductions over a last axis of 3 are slow.
+        above = rgb > np.float32(conf.black_snr) * sigma
+        black = ~(above[:, :, 0] | above[:, :, 1] | above[:, :, 2])
+        finite = np.isfinite(rgb, out=above)
+        mask = any_valid & ~black & finite[:, :, 0] & finite[:, :, 1] & finite[:, :, 2]
+        del above, finite
+    else:
+        black = ~np.any(rgb > conf.black_snr * sigma, axis=2)
+        mask = any_valid & ~black & np.all(np.isfinite(rgb), axis=2)
+    del sigma
+    clipped_all = frames[0].clipped if len(frames) == 1 else np.all(np.stack([f.clipped for f in frames]), axis=0)
     # Dynamic range: brightest valid green over the noise floor at zero signal of the
     # longest exposure (its read noise in photo units).
     longest = int(np.argmax(exposures))
     floor = math.sqrt(frames[longest].noise[1]) / exposures[longest] / float(neutral[1])
     peak = float(rgb[:, :, 1][mask].max()) if mask.any() else 0.0
     stops = math.log2(peak / floor) if peak > 0 and floor > 0 else 0.0
+    _check_usable(files, float(mask.mean()), float(clipped_all.mean()), float((black & any_valid).mean()), stops,
+                  conf)
     factor = downscale_factor(rgb.shape[0], rgb.shape[1], conf.max_size)
     if factor > 1:
         # Block means in camera space, where the demosaic's correlation factor is known
         # per channel; the colour matrix commutes with the mean.
         kappa = (1.0, 1.0, 1.0) if shots[0].kind == "linear" else block_variance_factor(conf.demosaic, factor)
         merged, merged_var, mask = downscale_area(merged, merged_var, mask, factor, kappa)
-        rgb = merged @ m_wb.T.astype(np.float32)
-        variance = merged_var @ (m_wb ** 2).T.astype(np.float32)
+        rgb = _colour_transform(merged, m_wb, fast)
+        variance = _colour_transform(merged_var, m_wb ** 2, fast)
     # Neighbouring output pixels stay correlated: a mean over many of them has this
     # much more variance (per camera channel) than the independent-pixel formula.
     if shots[0].kind == "linear":
@@ -1032,7 +1434,7 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
 LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
 
 
-def write_linear(path: str | os.PathLike, image: LinearImage) -> Path:
+def write_linear(path: str | os.PathLike, image: LinearImage, compression: str = "zip") -> Path:
     """linear/<view>.exr: float32 channels R, G, B, mask, var.R, var.G, var.B, and the
     metadata (lists and dicts as JSON strings), atomically.
 
@@ -1042,7 +1444,7 @@ def write_linear(path: str | os.PathLike, image: LinearImage) -> Path:
     variance sum / n^2.
     """
     data = np.concatenate([image.rgb, image.mask[:, :, None].astype(np.float32), image.variance], axis=2)
-    return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta)
+    return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta, compression=compression)
 
 
 def read_linear(path: str | os.PathLike) -> LinearImage:
@@ -1151,6 +1553,75 @@ def _bounded_workers(requested: int, views, shots: dict[Path, Shot]) -> int:
     return workers
 
 
+def _worker_init() -> None:
+    """A linearize worker process computes on one thread: the pool's processes are the
+    parallelism (one view each), and nested OpenCV or OpenEXR threads would only contend."""
+    import cv2
+    import OpenImageIO as oiio
+
+    cv2.setNumThreads(1)
+    oiio.attribute("threads", 1)
+    oiio.attribute("exr_threads", 1)
+
+
+WORKER_MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 40)}
+"""glibc malloc settings of the worker processes: freed blocks are kept for reuse instead of
+returned to the system (no mmap for large blocks, no heap trimming). A view's arrays are
+hundreds of MB each, above malloc's largest mmap threshold (32 MB), so by default every one
+is fresh pages that the kernel zero-fills on first touch; on a 24 MP photo that was more
+system time than the computation (bench/README.md, "scale"). A worker's resident memory then
+stays at its largest view's peak, which bounds it anyway. Given by environment because
+mallopt's trim threshold is an int, below one 24 MP view's heap. Ignored by other C libraries."""
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]):
+    """os.environ updated by `values` for the body (processes spawned in it inherit them)."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _linearize_task(name: str, files: list[Path], conf: Conf, colour_matrix, flatfield, staging: Path):
+    """`_linearize_one` in a worker: (name, (summary or None, the files skip_bad dropped))."""
+    skipped: list[dict] = []
+    return name, (_linearize_one(name, files, conf, colour_matrix, flatfield, staging, skipped), skipped)
+
+
+def _linearize_all(views, conf: Conf, colour_matrix, flatfield, staging: Path, workers: int):
+    """Yield (name, (summary, skipped files)) per view as each finishes. With one worker in
+    this process; otherwise in a pool of `workers` processes (spawned: the parent may hold
+    threads), each holding one view at a time, so memory is bounded by the workers' count
+    (`_bounded_workers`) and not by the views'."""
+    if workers <= 1:
+        for name, files in views:
+            yield _linearize_task(name, files, conf, colour_matrix, flatfield, staging)
+        return
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                initializer=_worker_init) as pool:
+        # The workers are spawned by the submits, with this environment.
+        with _environment(WORKER_MALLOC_ENV):
+            futures = [pool.submit(_linearize_task, name, files, conf, colour_matrix, flatfield, staging)
+                       for name, files in views]
+        try:
+            for fut in concurrent.futures.as_completed(futures):
+                yield fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
 def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flatfield, staging: Path,
                    skipped: list[dict]) -> dict | None:
     """Linearize one view into staging/<name>.exr; its summary for linearize.json, or None
@@ -1170,7 +1641,12 @@ def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flat
             files.remove(exc.path)
             if not files:
                 return None
-    write_linear(staging / f"{name}.exr", image)
+        except BadView as exc:
+            if not conf.skip_bad:
+                raise
+            skipped.extend({"file": str(f), "reason": str(exc)} for f in files)
+            return None
+    write_linear(staging / f"{name}.exr", image, conf.compression)
     seconds = time.perf_counter() - start
     meta = image.meta
     w, h = meta["pipeline:sensor_size"]
@@ -1235,14 +1711,12 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     start = time.perf_counter()
     workers = _bounded_workers(conf.workers, views, shots)
     try:
-        with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(_linearize_one, name, files, conf, colour_matrix, flatfield, staging, skipped):
-                       name for name, files in views}
-            for fut in progress(concurrent.futures.as_completed(futures), desc="linearize", total=len(futures),
-                                unit="view"):
-                summary = fut.result()
-                if summary is not None:
-                    summaries[futures[fut]] = summary
+        for name, (summary, dropped_files) in progress(
+                _linearize_all(views, conf, colour_matrix, flatfield, staging, workers), desc="linearize",
+                total=len(views), unit="view"):
+            skipped.extend(dropped_files)
+            if summary is not None:
+                summaries[name] = summary
         if not summaries:
             raise CaptureError(f"no usable photos: every file was skipped; the first: {skipped[0]['reason']}")
         views = [(name, files) for name, files in views if name in summaries]

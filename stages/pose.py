@@ -4,14 +4,33 @@ arbitrary frame; stage register then takes them into the mesh's frame.
 The linear photos (OUT/linear/<view>.exr) are tone-mapped to 8-bit grey PNGs with one
 global map for every view (a display gamma, or log, of the luminance between
 percentiles of all views together), so that a surface has the same grey level in
-every photo and SIFT's matches do not depend on exposure. Then: SIFT extraction, matching (exhaustive up to
+every photo and SIFT's matches do not depend on exposure. Photos whose long side
+exceeds `Conf.max_image_size` are first reduced by the smallest integer factor f that
+brings them under it (means of f x f blocks of linear luminance, COLMAP's own
+`max_image_size` practice: SIFT's features and the poses they give need no more), one
+photo at a time, so only the reduced copies are held. Then: SIFT extraction, matching (exhaustive up to
 `exhaustive_max` photos, sequential beyond), incremental mapping. The camera is one
 shared camera: from OUT/calib/intrinsics.json, else capture.toml [camera], held fixed
 unless [camera] refine = true; otherwise self-calibrated by COLMAP.
 
-Outputs: OUT/pose/images/<view>.png, OUT/pose/database.db, OUT/pose/sparse/ (COLMAP
-binary model of the largest reconstruction) and OUT/pose/pose.json (record, views
-with registered true/false, the intrinsics used at the linear images' size).
+Outputs: OUT/pose/images/<view>.png (the reduced copies), OUT/pose/database.db (their
+features, in the copies' pixels), OUT/pose/sparse/ (COLMAP binary model of the largest
+reconstruction) and OUT/pose/pose.json (record, views with registered true/false, the
+intrinsics used at the linear images' size).
+
+Pixel scale. The sparse model is written in pixels of the images register reads: the
+linear photos (OUT/linear/<view>.exr), or the PNG copies when linearize has not run.
+With COLMAP's coordinates (origin at the image's top-left corner, pixel (i, j) centred
+at (j + 0.5, i + 0.5)) a copy reduced by f x f blocks maps exactly as u_linear = f u_copy:
+copy pixel j covers linear pixels [f j, f j + f), centred at f (j + 0.5). So the model is
+taken to linear pixels by multiplying its focal lengths, principal point and every
+feature's position by f (distortion acts on normalized coordinates: unchanged), with no
+half-pixel shift; the camera's size becomes the linear photo's (trailing rows and
+columns that fill no block are in the linear photo, not in the copy), and the points'
+reprojection errors are recomputed in linear pixels. pose.json's camera gives f
+(`colmap_scale`) and the copies' size. Given intrinsics go the other way, divided by
+linearize's downscale times f. Pixel thresholds handed to COLMAP (abs_pose_max_error_px,
+its matching and mapping errors) are in the copies' pixels.
 """
 
 from __future__ import annotations
@@ -97,6 +116,11 @@ class Conf:
     calibrated principal point 2.3 px off instead of 0.25. On one thread the numbering
     follows the names; extraction takes about twice as long (1.3 -> 2.4 s on that
     capture). The "fast" preset keeps all cores."""
+    max_image_size: int = 2000
+    """COLMAP works on copies whose longer side is at most this many pixels, reduced from the
+    linear photos by the smallest integer factor that fits (block means; see the module
+    docstring for the exact pixel scale back); 0 keeps the linear photos' size. COLMAP's own
+    default (SiftExtraction.max_image_size 3200) and practice (1600-2000 px for SfM)."""
     match_threads: int = 1
     """Threads of COLMAP's matching and two-view verification. On more than one, the
     verification's RANSAC draws depend on the threads' scheduling: fixtures/captures/default
@@ -244,22 +268,31 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     warnings: list[str] = []
     if not have_linear:
         warnings.append("linear photos missing (linearize not run): features from LibRaw's linear decode of the RAW files")
-    lums, masks, scales = [], [], []
+    # One photo at a time: only the reduced copies stay in memory.
+    lums, masks, scales, sizes = [], [], [], set()
+    factor = None
     for view in progress(capture.views, "pose: reading", unit="photo"):
         lum, mask, ds = read_linear_view(linear[view.name]) if have_linear else read_raw_view(view)
-        lums.append(lum), masks.append(mask), scales.append(ds)
-    sizes = {l.shape for l in lums}
+        sizes.add(lum.shape)
+        if factor is None:
+            factor = reduction_factor(*lum.shape, conf.max_image_size)
+        small, small_mask = reduce_view(lum, mask, factor)
+        del lum, mask
+        lums.append(small), masks.append(small_mask), scales.append(ds)
     if len(sizes) != 1 or len(set(scales)) != 1:
         raise CaptureError(f"{out_dir / 'linear'}: the photos differ in size or downscale ({sorted(sizes)}); "
                            f"one shared camera needs photos of one size")
-    height, width = lums[0].shape
+    height, width = next(iter(sizes))
     downscale = scales[0]
     full_size = (int(round(width * downscale)), int(round(height * downscale)))
     if calib_size is not None and calib_size != full_size:
         raise CaptureError(f"{out_dir / 'calib' / 'intrinsics.json'}: calibrated for {calib_size[0]}x{calib_size[1]} "
                            f"but the photos are {full_size[0]}x{full_size[1]}; calibrate with this camera setting")
+    copy_h, copy_w = lums[0].shape
     lo, hi = tone_map_range(lums, masks, conf.tone_curve, conf.tone_low_percentile, conf.tone_high_percentile)
     t_read = time.perf_counter() - t0
+    # The model goes to the pixels of what register reads: the linear photos, else the PNGs.
+    model_scale = factor if have_linear else 1
 
     import cv2
 
@@ -269,12 +302,14 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         images = work / "images"
         images.mkdir()
         names = []
-        for view, lum in zip(capture.views, lums):
+        for view, lum in progress(list(zip(capture.views, lums)), "pose: COLMAP's copies", unit="photo"):
             name = f"{view.name}.png"
             if not cv2.imwrite(str(images / name), tone_map(lum, conf.tone_curve, lo, hi)):
                 raise OSError(f"{images / name}: cannot write PNG")
             names.append(name)
-        result = _colmap(conf, work, names, model, params, refine, downscale, (width, height), warnings)
+        del lums, masks
+        result = _colmap(conf, work, names, model, params, refine, downscale * factor, (copy_w, copy_h), warnings,
+                         model_scale, (width, height))
         rec, timings = result
         # Publish: images, database, sparse, then the record last.
         for sub in ("images", "sparse"):
@@ -284,6 +319,9 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         os.replace(work / "database.db", pose_dir / "database.db")
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    if not have_linear:
+        # The model is in the PNG copies' pixels: register reads those.
+        width, height, downscale = copy_w, copy_h, downscale * factor
 
     reg_names = {img.name for img in rec.images.values() if img.has_pose}
     views = [{"view": v.name, "photo": v.photo, "image": n, "registered": n in reg_names}
@@ -297,14 +335,15 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     cam = next(iter(rec.cameras.values()))
     camera = {"model": cam.model.name, "params": list(map(float, cam.params)), "width": width, "height": height,
               "downscale": downscale, "full_width": full_size[0], "full_height": full_size[1],
-              "source": source, "refine": refine}
+              "source": source, "refine": refine, "colmap_scale": factor, "colmap_width": copy_w,
+              "colmap_height": copy_h}
     timings["read_and_tone_map"] = t_read
     total = time.perf_counter() - t0
     stage = StageResult(
         "pose",
         outputs={"database": "pose/database.db", "sparse": "pose/sparse", "images": "pose/images",
                  "record": "pose/pose.json"},
-        counts={"photos": n_all, "registered": n_reg, "points": rec.num_points3D(),
+        counts={"photos": n_all, "registered": n_reg, "points": rec.num_points3D(), "colmap_scale": factor,
                 "observations": rec.compute_num_observations()},
         metrics={"reprojection_px": float(rec.compute_mean_reprojection_error()),
                  "mean_track_length": float(rec.compute_mean_track_length()),
@@ -323,16 +362,24 @@ def _matcher(conf: Conf, n: int) -> str:
 
 
 def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params: list[float] | None,
-            refine: bool, downscale: float, size: tuple[int, int], warnings: list[str]):
-    """Extraction, matching and mapping in `work`; returns the largest reconstruction
-    (written to work/sparse) and the time of each step."""
+            refine: bool, downscale: float, size: tuple[int, int], warnings: list[str], model_scale: int = 1,
+            model_size: tuple[int, int] | None = None):
+    """Extraction, matching and mapping in `work` on images of `size` (width, height),
+    `downscale` times smaller than the full sensor (given `params` are full-sensor);
+    returns the largest reconstruction, rescaled by `model_scale` to images of
+    `model_size` (`rescale_reconstruction`) and written to work/sparse, and the time of
+    each step."""
     import pycolmap
 
     db = work / "database.db"
     timings = {}
+    # What COLMAP is not given a seed for draws from the calling thread's generator:
+    # seeded here, a run does not depend on what ran before it in the process.
+    pycolmap.set_random_seed(conf.seed)
     reader = pycolmap.ImageReaderOptions()
     if model is not None:
-        lin = Camera("", model, *size, params).scaled(downscale) if downscale != 1.0 else Camera("", model, *size, params)
+        full = Camera("", model, int(round(size[0] * downscale)), int(round(size[1] * downscale)), params)
+        lin = full.scaled(downscale) if downscale != 1.0 else full
         reader.camera_model = model
         reader.camera_params = ",".join(repr(float(p)) for p in lin.params)
     else:
@@ -392,9 +439,68 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     if rec.num_reg_images() < conf.min_registered:
         raise StageError(f"pose: COLMAP registered only {rec.num_reg_images()} of {len(names)} photos "
                          f"(need {conf.min_registered}). {_why_no_model(db, options)}")
+    if model_scale != 1:
+        rescale_reconstruction(rec, model_scale, model_size)
     (work / "sparse").mkdir()
     rec.write(work / "sparse")
     return rec, timings
+
+
+FOCAL_AND_CENTRE = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 3, "RADIAL": 3, "OPENCV": 4,
+                    "FULL_OPENCV": 4, "SIMPLE_RADIAL_FISHEYE": 3, "RADIAL_FISHEYE": 3, "OPENCV_FISHEYE": 4}
+"""COLMAP camera model -> how many leading parameters are pixel lengths (focal lengths and
+principal point); the rest act on normalized coordinates."""
+
+
+def rescale_reconstruction(rec, factor: int, size: tuple[int, int]) -> None:
+    """Express a COLMAP reconstruction of images reduced by `factor` (f x f block means) in
+    pixels of the unreduced images of `size` (width, height), in place.
+
+    In COLMAP's convention (origin at the top-left corner, pixel centres at +0.5) reduced
+    pixel j covers [f j, f j + f) and u = f u_reduced exactly: focal lengths, principal
+    point and every feature position scale by f, with no half-pixel term; distortion
+    parameters and the poses and 3D points are unchanged; the points' reprojection errors
+    are recomputed in the new pixels."""
+    for cam in rec.cameras.values():
+        name = cam.model.name
+        if name not in FOCAL_AND_CENTRE:
+            raise StageError(f"pose: cannot rescale COLMAP camera model {name}")
+        p = np.asarray(cam.params, dtype=np.float64).copy()
+        p[:FOCAL_AND_CENTRE[name]] *= factor
+        cam.params = p
+        cam.width, cam.height = int(size[0]), int(size[1])
+    for img in rec.images.values():
+        # Point2DList holds references: the positions change in the reconstruction itself.
+        for pt in img.points2D:
+            pt.xy = np.asarray(pt.xy, dtype=np.float64) * factor
+    rec.update_point_3d_errors()
+
+
+def reduction_factor(height: int, width: int, max_size: int) -> int:
+    """The smallest integer f with max(height, width) / f <= max_size (1 when max_size is 0
+    or the image already fits)."""
+    if max_size <= 0 or max(height, width) <= max_size:
+        return 1
+    return int(-(-max(height, width) // max_size))
+
+
+def reduce_view(lum: np.ndarray, mask: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """Luminance (H, W) and mask (H, W) -> their f x f block means (H // f, W // f) float32
+    and the blocks whose pixels are all valid; trailing rows and columns that fill no
+    block are dropped (so reduced pixel j covers [f j, f j + f)). NaN counts as 0 in a
+    block; factor 1 returns the inputs as they are (the tone map then sees exactly what it
+    saw before reduced copies existed)."""
+    if factor == 1:
+        return lum, mask
+    import cv2
+
+    lum = np.nan_to_num(np.asarray(lum, dtype=np.float32), nan=0.0)
+
+    h, w = (lum.shape[0] // factor) * factor, (lum.shape[1] // factor) * factor
+    # INTER_AREA at an integer factor is exactly the f x f block mean.
+    small = cv2.resize(lum[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    valid = cv2.resize(mask[:h, :w].astype(np.float32), (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    return small, valid >= 1.0 - 1e-6
 
 
 def tracks_in_three_photos(matches: dict[tuple[int, int], np.ndarray]) -> tuple[dict, dict]:

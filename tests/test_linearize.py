@@ -598,17 +598,19 @@ def test_failure_while_decoding_leaves_no_output(tmp_path, monkeypatch):
     root = make_capture(tmp_path / "cap", {"photos/a.dng": good, "photos/b.dng": good, "photos/c.dng": good})
     real = lin.decode_raw
 
-    def failing(shot, conf):
+    def failing(shot, conf, **kwargs):
         if shot.path.name == "c.dng":
             raise lin.BadFile(shot.path, f"{shot.path}: LibRaw cannot decode the pixels")
-        return real(shot, conf)
+        return real(shot, conf, **kwargs)
 
     monkeypatch.setattr(lin, "decode_raw", failing)
     out = tmp_path / "out"
     with pytest.raises(CaptureError, match="c.dng"):
         lin.run(lin.Conf(workers=1), load_capture(root), out)
     assert list((out / "linear").iterdir()) == []
-    result = lin.run(lin.Conf(skip_bad=True), load_capture(root), out)
+    # One worker: in this process, where the patched decode_raw is (worker processes are
+    # spawned and import the real one).
+    result = lin.run(lin.Conf(skip_bad=True, workers=1), load_capture(root), out)
     assert sorted(result.outputs) == ["a", "b"] and result.counts["dropped_views"] == 1
 
 

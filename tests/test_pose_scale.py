@@ -1,0 +1,138 @@
+"""pose on reduced copies (Conf.max_image_size) against pose at the photos' own size,
+through the real COLMAP.
+
+fixtures/captures/default (12 photos of 320 x 240, PINHOLE intrinsics given) is
+linearized; a copy of its linear photos upsampled 2x (fixtures.upsample: 640 x 480, the
+intrinsics doubled, exactly, in COLMAP's pixel convention) is posed with
+max_image_size 320, so COLMAP works on 2x2 block means of the upsampled photos and the
+model is scaled back to 640 x 480. The original is posed at its own size. Both are
+compared with the truth cameras after the best common rotation (the SfM frame is
+arbitrary).
+
+Tolerances, with reasons:
+- INTRINSICS_REL: the given intrinsics pass through a division and a multiplication by
+  2 in float64: exact up to rounding.
+- SFM_MAX_DEG: COLMAP's own poses on this fixture, before register refines them, are
+  off the truth by up to ~1 degree per camera after the common rotation (the 320 x 240
+  photos hold a few hundred features each); 2.5 degrees fails a broken scale (a wrong
+  principal point or focal length turns every camera by several degrees).
+- SCALED_NOT_WORSE_DEG: the reduced-copy path may differ from the full-size one by SfM
+  noise, not by more: its RMS error stays within this of the full-size path's.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fixtures.upsample import copy_capture_layout, upsample_linear_image
+from pipeline.capture import load_capture
+from stages import linearize, pose
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / "fixtures" / "captures" / "default"
+TRUTH = ROOT / "fixtures" / "truth" / "default.json"
+INTRINSICS_REL = 1e-12
+SFM_MAX_DEG = 2.5
+SCALED_NOT_WORSE_DEG = 0.5
+
+
+def _angle(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+
+def rotation_errors(model: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict[str, float]:
+    """Per camera, the angle (deg) between its world-to-camera rotation and the truth's
+    after the one world rotation Q that fits all best (R_i Q ~ T_i, orthogonal Procrustes)."""
+    names = sorted(set(model) & set(truth))
+    m = sum(model[n].T @ truth[n] for n in names)
+    u, _, vt = np.linalg.svd(m)
+    q = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    return {n: _angle(model[n] @ q, truth[n]) for n in names}
+
+
+def test_rotation_errors_sees_a_turned_camera():
+    rng = np.random.default_rng(0)
+    truth = {f"v{i}": np.linalg.qr(rng.normal(size=(3, 3)))[0] for i in range(6)}
+    truth = {k: v * np.sign(np.linalg.det(v)) for k, v in truth.items()}
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    q *= np.sign(np.linalg.det(q))
+    model = {k: v @ q.T for k, v in truth.items()}
+    assert max(rotation_errors(model, truth).values()) < 1e-4       # a common rotation is free (arccos near 1: ~1e-6 deg)
+    c, s = np.cos(np.radians(3)), np.sin(np.radians(3))
+    model["v2"] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ model["v2"]
+    assert rotation_errors(model, truth)["v2"] > 2.0
+
+
+def _rotations(out: Path) -> dict[str, np.ndarray]:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "pose" / "sparse"))
+    return {Path(im.name).stem: im.cam_from_world().rotation.matrix() for im in rec.images.values() if im.has_pose}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("pose_scale")
+    small = base / "small"
+    linearize.run(linearize.Conf(), load_capture(DEFAULT), small)
+    pose.run(pose.Conf(), load_capture(DEFAULT), small)
+    cap2 = copy_capture_layout(DEFAULT, base / "cap2", 2)
+    for p in sorted((DEFAULT / "photos").glob("*.dng")):
+        shutil.copy2(p, cap2 / "photos" / p.name)       # names the views; pose reads the linear photos
+    big = base / "big"
+    (big / "linear").mkdir(parents=True)
+    for p in sorted((small / "linear").glob("*.exr")):
+        linearize.write_linear(big / "linear" / p.name, upsample_linear_image(linearize.read_linear(p), 2))
+    result = pose.run(pose.Conf(max_image_size=320), load_capture(cap2), big)
+    return small, big, result
+
+
+def test_reduced_copies_are_scaled_back_exactly(runs):
+    import pycolmap
+
+    small, big, result = runs
+    info = json.loads((big / "pose" / "pose.json").read_text())["camera"]
+    assert info["colmap_scale"] == 2 and (info["colmap_width"], info["colmap_height"]) == (320, 240)
+    assert (info["width"], info["height"]) == (640, 480)
+    given = np.array([330.0, 330.0, 160.900759, 116.125604])
+    np.testing.assert_allclose(info["params"], 2 * given, rtol=INTRINSICS_REL)
+    rec = pycolmap.Reconstruction(str(big / "pose" / "sparse"))
+    cam = next(iter(rec.cameras.values()))
+    assert (cam.width, cam.height) == (640, 480)
+    np.testing.assert_allclose(cam.params, 2 * given, rtol=INTRINSICS_REL)
+    # The features are in the 640 x 480 photos' pixels, and the stored errors agree with a
+    # projection by the rescaled camera.
+    xy = np.array([p.xy for im in rec.images.values() for p in im.points2D])
+    assert xy[:, 0].max() > 320 and xy[:, 0].max() < 640 and xy[:, 1].max() < 480
+    errors: dict[int, list[float]] = {}
+    for im in rec.images.values():
+        pose_ = im.cam_from_world()
+        for p in im.points2D:
+            if p.has_point3D():
+                x = pose_.rotation.matrix() @ rec.points3D[p.point3D_id].xyz + pose_.translation
+                errors.setdefault(p.point3D_id, []).append(np.linalg.norm(cam.img_from_cam(x[None])[0] - p.xy))
+    # COLMAP's mean reprojection error: the mean over points of each point's mean error.
+    mean = np.mean([np.mean(e) for e in errors.values()])
+    assert mean == pytest.approx(result.metrics["reprojection_px"], rel=1e-6)
+    # The PNG copies are what COLMAP saw.
+    import cv2
+
+    assert cv2.imread(str(big / "pose" / "images" / "v00.png"), cv2.IMREAD_GRAYSCALE).shape == (240, 320)
+
+
+def test_reduced_copies_give_the_same_poses(runs):
+    small, big, _ = runs
+    truth = {Path(c["photo"]).stem: np.array(c["R"]) for c in json.loads(TRUTH.read_text())["cameras"]}
+    full, reduced = _rotations(small), _rotations(big)
+    assert len(full) == len(reduced) == 12
+    e_full, e_reduced = rotation_errors(full, truth), rotation_errors(reduced, truth)
+    assert max(e_full.values()) < SFM_MAX_DEG
+    assert max(e_reduced.values()) < SFM_MAX_DEG
+    rms = {k: float(np.sqrt(np.mean(np.square(list(e.values()))))) for k, e in (("full", e_full),
+                                                                               ("reduced", e_reduced))}
+    assert rms["reduced"] <= rms["full"] + SCALED_NOT_WORSE_DEG, rms
