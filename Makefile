@@ -8,7 +8,7 @@ OUT     ?= runs/$(notdir $(patsubst %/,%,$(DATA)))
 LLVM19  := /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
 export DRJIT_LIBLLVM_PATH ?= $(LLVM19)
 
-.PHONY: setup setup-fixtures setup-browser run test bench fixtures clean
+.PHONY: setup setup-fixtures setup-browser setup-gltf-validator setup-blender run test bench fixtures clean
 
 setup: $(STAMP)
 
@@ -51,10 +51,33 @@ $(VENV)/.browser: $(STAMP)
 
 setup-browser: $(VENV)/.browser
 
+# tests/test_export.py checks the exported glTF with the Khronos glTF validator (npm); where
+# npm is missing or the install fails, that one test skips (retried on the next make test).
+GLTF_VALIDATOR := $(VENV)/gltf-validator
+$(GLTF_VALIDATOR)/.installed: $(STAMP)
+	@if command -v npm >/dev/null 2>&1; then \
+	  npm install --silent --no-audit --no-fund --prefix $(GLTF_VALIDATOR) gltf-validator@2.0.0-dev.3.10 >/dev/null 2>&1 \
+	    && touch $@ || echo "gltf-validator could not be installed: its test will skip"; \
+	else echo "npm not found: the glTF validator test will skip"; fi
+
+setup-gltf-validator: $(GLTF_VALIDATOR)/.installed
+
+# Blender as a module (bpy) pins numpy < 2 and the project needs numpy >= 2, so it gets its own
+# venv; tests/test_export.py's Blender test runs bench/blender_check.py with it (and skips
+# without it). bpy wants the Python its Blender was built with (3.11 for Blender 4.x-5.0).
+BLENDER_VENV := .venv-blender
+$(BLENDER_VENV)/.installed:
+	@[ -x $(BLENDER_VENV)/bin/python ] || $(PY) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install -q --upgrade pip
+	$(BLENDER_VENV)/bin/python -m pip install -q bpy
+	@touch $@
+
+setup-blender: $(BLENDER_VENV)/.installed
+
 run: $(STAMP)
 	$(BIN)/python -m pipeline run $(DATA) --out $(OUT)
 
-test: $(STAMP) $(VENV)/.browser
+test: $(STAMP) $(VENV)/.browser $(GLTF_VALIDATOR)/.installed
 	$(BIN)/python -m pytest -q
 
 # The whole bench takes about an hour on 2 cores; `make bench BENCH="--quick"` is a smoke run,

@@ -1,6 +1,6 @@
-"""The command line: `python -m pipeline <run|stage|report|calib|score> ...`.
+"""The command line: `python -m pipeline <run|stage|report|calib|export|score> ...`.
 
-It only parses arguments and calls pipeline.run, pipeline.report, calib.<kind> and
+It only parses arguments and calls pipeline.run, pipeline.report, calib.<kind>, pipeline.export and
 pipeline.score (hloc's thin __main__). Stage modules are imported only for the command
 that needs them, so `--help` is fast and a missing stage is a clear error.
 
@@ -26,7 +26,7 @@ from typing import Sequence
 from .errors import CaptureError, StageError
 from .run import CALIB_KINDS, STAGES, StageMissing
 # Flags every stage command has; a Conf field of the same name is reachable by --set only.
-RESERVED = {"out", "force", "preset", "set", "verbose", "quiet", "help", "data", "no_report"}
+RESERVED = {"out", "force", "preset", "set", "verbose", "quiet", "help", "data", "no_report", "no_export", "skip_bad"}
 
 STAGE_HELP = {
     "linearize": "RAW photos (and brackets) -> linear/<view>.exr in photo units, linear Rec.709",
@@ -102,6 +102,11 @@ def _options(parser: argparse.ArgumentParser, single: str | None) -> None:
                              f"(numbers, true/false, [lists]) else as a string; wins over --preset "
                              f"and capture.toml [stages.<stage>]")
     parser.add_argument("--force", action="store_true", help="redo the stage(s) even when up to date")
+    if single in (None, "linearize"):
+        parser.add_argument("--skip-bad", action="store_true",
+                            help="drop a photo that cannot be read or yields nothing (cut off, lens cap, wrong "
+                                 "file), with a warning, instead of stopping with an error "
+                                 "(linearize.skip_bad)")
 
 
 def _stage_flags(parser: argparse.ArgumentParser, name: str) -> None:
@@ -160,6 +165,8 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("data", metavar="DATA", help="capture directory (CAPTURE.md)")
     p.add_argument("--out", metavar="OUT", help="run directory (default: runs/<name of DATA>)")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
+    p.add_argument("--no-export", action="store_true",
+                   help="skip OUT/export/ (Mitsuba, glTF, MERL, Blender; `python -m pipeline export` writes it later)")
     _options(p, None)
     _common(p)
     p.set_defaults(func=cmd_run)
@@ -204,6 +211,28 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         _common(c)
         c.set_defaults(func=cmd_calib)
 
+    p = sub.add_parser("export", formatter_class=_Formatter,
+                       help="the measured material and lighting as Mitsuba 3, glTF 2.0, MERL and Blender files",
+                       description="Export a finished run: a Mitsuba 3 scene (meshes, every registered camera, "
+                                   "the lighting, the BSDF), glTF 2.0 (mesh + metallic-roughness material with "
+                                   "KHR_materials_ior/specular, fitted to lambert+beckmann), a MERL binary BRDF "
+                                   "table, and the lighting map in Blender's Environment Texture orientation. "
+                                   "`make run` writes them all into OUT/export/.",
+                       epilog=textwrap.dedent("""\
+                           examples:
+                             python -m pipeline export runs/default --to all
+                             python -m pipeline export runs/default --to gltf,merl --out /tmp/mat
+                             python -m pipeline export runs/default --to mitsuba --data path/to/capture"""))
+    p.add_argument("run", metavar="RUN", help="a finished run directory")
+    p.add_argument("--to", default="all", metavar="TARGETS",
+                   help="mitsuba, gltf, merl, blender, comma-separated, or all")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: RUN/export)")
+    p.add_argument("--data", metavar="DATA", help="the capture directory, when it moved since the run "
+                                                  "(default: the one run.json names)")
+    p.add_argument("--force", action="store_true", help="write again even when up to date")
+    _common(p)
+    p.set_defaults(func=cmd_export)
+
     p = sub.add_parser("score", formatter_class=_Formatter, help="errors of a run against a fixture's truth",
                        description="Score a run directory against a truth file: material (relative %), "
                                    "lighting (relative L2 up to order 2), cameras (degrees, fraction of size).",
@@ -231,6 +260,8 @@ def _options_from(args: argparse.Namespace, single: str | None):
         for key, value in vars(args).items():
             if key.startswith("opt__"):
                 flags.setdefault(single, {})[key[5:]] = parse_value(value)
+    if getattr(args, "skip_bad", False):
+        flags.setdefault("linearize", {})["skip_bad"] = True
     return Options(preset=args.preset, flags=flags)
 
 
@@ -241,7 +272,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     try:
         run = run_pipeline(args.data, out, _options_from(args, None), force=args.force,
-                           report=not args.no_report, command=sys.argv)
+                           report=not args.no_report, command=sys.argv, export=not args.no_export)
     except (CaptureError, StageError):
         _summary_of_failed_run(out, started)
         raise
@@ -289,6 +320,19 @@ def cmd_calib(args: argparse.Namespace) -> int:
         if isinstance(value, (int, float, str, bool)):
             print(f"{key}: {value}")
     print(out)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .export import export_run, parse_targets
+
+    result = export_run(Path(args.run), parse_targets(args.to), Path(args.out) if args.out else None,
+                        data=args.data, force=args.force)
+    out = Path(args.out) if args.out else Path(args.run) / "export"
+    for name, path in result.outputs.items():
+        print(f"{name}: {out / path}")
+    for w in result.warnings:
+        print(f"warning: {w}")
     return 0
 
 

@@ -40,11 +40,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
+from threadpoolctl import threadpool_limits
+
 from . import __version__
 from .capture import Capture, check_options, load_capture
 from .errors import CaptureError, StageError
 from .files import read_json, write_json
 from .stage import StageResult, fingerprint, up_to_date, write_record
+from .validate import validate_capture
 
 log = logging.getLogger("pipeline.run")
 
@@ -77,14 +80,15 @@ def stage_module(name: str) -> types.ModuleType:
     except ModuleNotFoundError as exc:
         if exc.name in ("stages", f"stages.{name}"):
             raise StageMissing(
-                f"stage {name!r} is not installed: stages/{name}.py is missing from this checkout "
+                f"stage {name!r} is not installed: stages/{name}.py is missing from this checkout (nor is there a "
+                f"package stages/{name}/) "
                 f"(reinstall with `make setup`, or run the stages that exist one by one)"
             ) from None
         raise
     missing = [a for a in ("Conf", "PRESETS", "run") if not hasattr(module, a)]
     if missing:
         raise StageMissing(
-            f"stages/{name}.py lacks {', '.join(missing)}: every stage needs a Conf dataclass, "
+            f"stages.{name} lacks {', '.join(missing)}: every stage needs a Conf dataclass, "
             f"a PRESETS dict and run(conf, capture, out_dir, force) (docs/DESIGN.md)"
         )
     return module
@@ -463,6 +467,16 @@ def capture_calibrations(capture: Capture) -> dict[str, Path]:
     return {k: v for k, v in found.items() if v is not None}
 
 
+def validate_inputs(capture: Capture) -> None:
+    """Read every input of the capture before any stage runs (pipeline.validate: meshes,
+    lighting map, poses file; each calib/ folder through calib.<kind>.validate)."""
+    validate_capture(capture)
+    for kind, folder in capture_calibrations(capture).items():
+        check = getattr(calib_module(kind), "validate", None)
+        if check is not None:
+            check(folder)
+
+
 def calibrate_one(kind: str, input_dir: Path, out_path: Path, linearize_conf: Any = None) -> dict[str, Any]:
     """Run calib.<kind>.calibrate(input_dir, out_path[, linearize_conf=...]); its summary dict (or {})."""
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
@@ -546,7 +560,15 @@ def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mappi
     runlog.stage_conf(name, conf, sources)
     log.debug("%s options: %s (set by: %s)", name, conf, sources or "defaults only")
     log.info("%s: %s", name, "forced" if force else "starting")
-    return _measured(name, runlog, lambda: module.run(conf, capture, Path(out_dir), force=force))
+
+    def work():
+        # OpenBLAS divides some sums among its threads, one per core, so on more than one
+        # the last bits of a stage's results follow the machine's core count; the stages
+        # run their own threads where those pay.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return module.run(conf, capture, Path(out_dir), force=force)
+
+    return _measured(name, runlog, work)
 
 
 def _report(out: Path, runlog: RunLog) -> None:
@@ -562,9 +584,10 @@ def _report(out: Path, runlog: RunLog) -> None:
 
 def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = Options(),
                  force: bool = False, stages: Sequence[str] = STAGES, report: bool = True,
-                 command: Sequence[str] = ()) -> dict[str, Any]:
-    """Calibrate (when the capture carries calib/), run `stages` in order, write run.json
-    and report.html into `out_dir`. Returns run.json's content.
+                 command: Sequence[str] = (), export: bool = True) -> dict[str, Any]:
+    """Calibrate (when the capture carries calib/), run `stages` in order, export the
+    material and lighting into OUT/export/ (pipeline.export, when estimate ran and `export`),
+    write run.json and report.html into `out_dir`. Returns run.json's content.
 
     A failed run still gets its report (it shows the error and what was done), then the
     stage's exception propagates.
@@ -572,6 +595,8 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
     capture, capture_options = load_capture_and_options(data_dir)
     out = Path(out_dir)
     _refuse_out_inside_data(capture, out)
+    # Every input read before the first stage: a bad lighting map costs seconds, not a pose run.
+    validate_inputs(capture)
     modules = {name: stage_module(name) for name in stages}
     check_preset(options.preset, modules)
     # Check every stage's options before the first one runs: a typo in the last
@@ -579,20 +604,31 @@ def run_pipeline(data_dir: str | Path, out_dir: str | Path, options: Options = O
     confs = {name: resolve_conf(name, module, capture_options, options)[0] for name, module in modules.items()}
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
-        return _run_locked(capture, out, modules, confs, capture_options, options, force, report, command)
+        return _run_locked(capture, out, modules, confs, capture_options, options, force, report, command, export)
+
+
+def _export(capture: Capture, out: Path, force: bool) -> StageResult:
+    """OUT/export/: every target of pipeline.export, from the stages' outputs just written."""
+    from .export import export_run
+
+    return export_run(out, data=capture.root, require_complete=False, force=force)
 
 
 def _run_locked(capture: Capture, out: Path, modules: Mapping[str, types.ModuleType], confs: Mapping[str, Any],
                 capture_options: Mapping[str, Any], options: Options, force: bool, report: bool,
-                command: Sequence[str]) -> dict[str, Any]:
+                command: Sequence[str], export: bool = True) -> dict[str, Any]:
     runlog = RunLog(out, capture, command, keep=False)
     runlog.set_options(options)
     runlog.write()
     failure: BaseException | None = None
     try:
         _measured("calib", runlog, lambda: run_calibrations(capture, out, force, confs.get("linearize")))
+        results = {}
         for name, module in modules.items():
-            run_stage(name, capture, out, capture_options, options, force, runlog, module)
+            results[name] = run_stage(name, capture, out, capture_options, options, force, runlog, module)
+        # Only what estimate wrote is exported (a run without the estimate stage has no material).
+        if export and "material" in getattr(results.get("estimate"), "outputs", {}):
+            _measured("export", runlog, lambda: _export(capture, out, force))
     except BaseException as exc:
         runlog.finish("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         failure = exc
@@ -617,6 +653,7 @@ def run_single_stage(name: str, data_dir: str | Path, out_dir: str | Path, optio
     capture, capture_options = load_capture_and_options(data_dir)
     out = Path(out_dir)
     _refuse_out_inside_data(capture, out)
+    validate_inputs(capture)
     module = stage_module(name)
     check_preset(options.preset, {name: module})
     resolve_conf(name, module, capture_options, options)

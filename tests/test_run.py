@@ -113,10 +113,17 @@ def fake_stages(monkeypatch):
         monkeypatch.setitem(sys.modules, f"stages.{name}", make_stage(name, STAGES[i - 1] if i else None))
 
 
+# A tetrahedron, wound outward: the smallest mesh that input validation accepts.
+TETRAHEDRON_PLY = (
+    "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face 4\nproperty list uchar int vertex_indices\nend_header\n"
+    "0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n")
+
+
 def make_capture(root: Path, toml: str = "", photos=("photos/a.dng", "photos/b.dng")) -> Path:
     root.mkdir(parents=True, exist_ok=True)
     (root / "capture.toml").write_text(toml)
-    (root / "object.ply").write_text("ply\n")
+    (root / "object.ply").write_text(TETRAHEDRON_PLY)
     for p in photos:
         (root / p).parent.mkdir(parents=True, exist_ok=True)
         (root / p).write_bytes(b"raw " + p.encode())
