@@ -897,12 +897,14 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     return material, lighting, image, env, pred + share, info
 
 
+SCALE_WARNING = ("unknown lighting: the per-channel scale is not determined (gauge: mean lighting radiance 1 in "
+                 "every channel; kd and ks carry the light's colour and level)")
+
+
 def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[str]):
     """Unknown lighting: the diffuse order-2 fit and, if the model allows, the factorization
     with a specular lobe; chosen by BIC. Returns material, lighting (JSON), lighting map,
     Environment for re-renders, predictions on `sub`, and record info."""
-    scale_warn = ("unknown lighting: the per-channel scale is not determined (gauge: mean lighting radiance 1 "
-                  "in every channel; kd and ks carry the light's colour and level)")
     models, textured = _candidates(capture, sub)
     texture_asked = True in textured and False not in textured
     dl = fit_diffuse_lighting(sub, order=conf.diffuse_order, noise=_noise_model(conf, sub))
@@ -926,14 +928,31 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
     info = {"selection": {"chosen": name, "criterion": "BIC (unknown noise scale); lighting parameters counted "
                           "as 3 (identifiable order + 1)^2", "bic": scores,
                           "rss": {k: v[0] for k, v in cands.items()}, "parameters": {k: v[1] for k, v in cands.items()}}}
-    if name == "lambert":
+    if name == "lambert+beckmann":
+        lobe_warnings: list[str] = []
+        lobe = _unknown_lobe(conf, fac, profile, sub, texture_asked, lobe_warnings, info)
+        if lobe[0]["identifiable"]["ks"] or lobe[0]["identifiable"]["roughness"] or "lambert" not in cands:
+            warnings.extend(lobe_warnings)
+            return lobe
+        # A lobe whose strength and width the data both leave undetermined is not a detected
+        # lobe: BIC's gain from it is light the lobe absorbs (the near field's, or lighting the
+        # basis cannot hold), so the model that needs no lobe is reported, with the evidence.
+        info["selection"]["chosen"] = "lambert"
+        info["selection"]["overruled"] = {
+            "model": "lambert+beckmann", "ks": lobe[0]["ks"], "roughness": lobe[0]["roughness"],
+            "why": "neither ks nor roughness determined (their relative standard errors above estimate.max_rel_se)"}
+        warnings.append("a specular lobe improved the fit (BIC) but neither its strength nor its width is determined: "
+                        "lambert reported (estimate.json selection.overruled has the lobe)")
+    if name == "lambert" or "overruled" in info["selection"]:
         rel_se = dl.sh_se[1:9] / GAUGE_L00
         ident_order = 2 if np.all(rel_se < conf.max_rel_se) else 1 if np.all(rel_se[:3] < conf.max_rel_se) else 0
         kd_ok = bool(np.all(dl.kd_se <= conf.max_rel_se * np.maximum(dl.kd, 1e-12)))
         lw = ["lighting estimated from a diffuse object: orders above 2 cannot be determined (the clamped "
-              "cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)", scale_warn]
-        warnings.extend(lw + ["no specular reflection detected (lambert chosen): ks is 0 and roughness, ior are "
-                              "not determined"])
+              "cosine's A_l vanish or are < 1 % of A_0 beyond l = 2)", SCALE_WARNING]
+        warnings.extend(lw)
+        if "overruled" not in info["selection"]:
+            warnings.append("no specular reflection detected (lambert chosen): ks is 0 and roughness, ior are not "
+                            "determined")
         material = {"model": "lambert", "kd": dl.kd.tolist(), "ks": [0.0, 0.0, 0.0], "roughness": None,
                     "ior": None, "uncertainty": {"kd": dl.kd_se.tolist(), "ks": None, "roughness": None, "ior": None},
                     "identifiable": {"kd": kd_ok, "ks": False, "roughness": False, "ior": False},
@@ -946,7 +965,12 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
         if texture_asked:
             _texture_confounded(material, lighting, warnings)
         return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
+
+
+def _unknown_lobe(conf: Conf, fac, profile, sub, texture_asked: bool, warnings: list[str], info: dict):
+    """The lambert+beckmann result of `_unknown_lighting_distant` from its factorization."""
     fit, light = fac.brdf, fac.lighting
+    pred_s = fac.problem.predict(fit.kd, fit.ks, fit.roughness, fit.ior)
     unc = brdf_uncertainty(fac.problem, fit)
     cond_warn = (f"standard errors of ior are conditional on the recovered lighting, roughness's include a "
                  f"systematic floor of {100 * conf.unknown_roughness_rel_se:g} % for the lighting's trade with the "
@@ -978,7 +1002,7 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
                             "width the recovered lighting does not fix; ks is then the value at the fitted ior "
                             "(only ks x F0(ior) is measured: fixtures/glossy_unknown's ks was 5-7 % high where its "
                             "F0 was 5 % low)")
-    lw = [scale_warn]
+    lw = [SCALE_WARNING]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(_order_warning(light.identifiable_order))
     warnings.extend(lw + [cond_warn])

@@ -138,7 +138,7 @@ def test_missing_samples_is_a_capture_error(tmp_path):
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
-@pytest.mark.parametrize("name", ["default", "few_views", "glossy_unknown", "textured"])
+@pytest.mark.parametrize("name", ["default", "few_views", "glossy_unknown", "textured", "matte_unknown"])
 def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     """Regression on committed Mitsuba fixtures, the whole run from the truth poses (20-90 s
     each), scored by pipeline.score against fixtures/truth/NAME.json with its
@@ -147,6 +147,10 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     target under the distant-only model (bench/README.md "nearfield"). few_views: 3 photos,
     known lighting. glossy_unknown: unknown lighting, scored after the best per-channel
     scale; its roughness is flagged, the lobe being under 1.5 lighting-basis pixels.
+    matte_unknown: a Lambertian sphere under unknown lighting over cards, where a lobe
+    improves the fit (BIC) by absorbing the cards' light but neither its ks nor its width is
+    determined: lambert is reported, the lobe kept as evidence, and the order <= 2 lighting
+    meets its 5 % target (with the undetermined lobe it missed it).
     textured: kd.exr's median per-texel error; the shared lobe must be reported as
     determined, with SEs that cover its errors (3 sigma). Measured errors: bench/README.md."""
     from pipeline import score as scoring
@@ -182,6 +186,10 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
         z_ks = np.abs(np.asarray(m["ks"]) - t["ks"]) / np.asarray(m["uncertainty"]["ks"])
         z_a = abs(m["roughness"] - t["roughness"]) / m["uncertainty"]["roughness"]
         assert np.all(z_ks < 3) and z_a < 3, (z_ks, z_a)
+    elif name == "matte_unknown":
+        assert m["model"] == "lambert" and not m["scale_known"] and "lighting_rel_l2" in targets, targets
+        over = metrics["selection"].get("overruled")
+        assert metrics["selection"]["chosen"] == "lambert" and (over is None or over["model"] == "lambert+beckmann")
     else:
         assert not m["scale_known"] and "lighting_rel_l2" in targets, targets
         # Its roughness is flagged (the lobe under 1.5 basis pixels), and with it the ior, whose
