@@ -4,7 +4,10 @@
 
 Reported (see `score`):
 - material: kd and ks relative error in % (norm over RGB, and per channel), roughness and
-  ior relative %; for a textured truth, the median relative error of the kd texture;
+  ior relative %; for a textured truth, the median relative error of the kd texture. Where
+  the truth marks ior not identifiable, only ks x F0(ior) is measured (the lobe's strength
+  at normal incidence; ks and the Fresnel factor trade off), so ks_rel_pct compares ks x
+  F0(ior) of the run with the truth's; ks_f0_rel_pct is that comparison in every case;
 - lighting: relative L2 error of the SH coefficients up to order 2 (9 per channel);
 - cameras: rotation error in degrees and camera-centre error as a fraction of the
   object's size (bounding-box diagonal), per photo, with median and max.
@@ -39,6 +42,7 @@ import numpy as np
 
 from .errors import CaptureError
 from .files import read_exr, read_json
+from .reflect.microfacet import fresnel_dielectric
 from .reflect.sh import sh_rotation
 
 LIGHTING_ORDER = 2
@@ -236,6 +240,11 @@ def load_truth(truth_path: str | Path) -> dict:
     return truth
 
 
+def _f0(ior: float) -> float:
+    """Fresnel reflectance at normal incidence of a dielectric of relative index `ior`."""
+    return float(fresnel_dielectric(np.array(1.0), ior))
+
+
 def score(run_dir: str | Path, truth_path: str | Path) -> dict:
     """Errors of a run directory (material.json, lighting.json, cameras.json) against a truth file.
 
@@ -305,6 +314,12 @@ def score(run_dir: str | Path, truth_path: str | Path) -> dict:
             "ks_rel_pct": relative_pct(ks, true_ks),
             "ks_abs_max": float(np.max(np.abs(ks - true_ks))),
         }
+        if material.get("ior") is not None and any(true_ks):
+            ks_f0 = ks * _f0(_number(material["ior"], f"{path} ior"))
+            true_ks_f0 = true_ks * _f0(float(tm["ior"]))
+            res.update(ks_f0=ks_f0.tolist(), ks_f0_rel_pct=relative_pct(ks_f0, true_ks_f0))
+            if not truth["identifiable"].get("ior", True):
+                res["ks_rel_pct"] = res["ks_f0_rel_pct"]
         for key in ("roughness", "ior"):
             if material.get(key) is not None:
                 value = _number(material[key], f"{path} {key}")

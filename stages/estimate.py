@@ -56,6 +56,7 @@ from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffus
 from pipeline.inverse.samples import NoiseModel, load_samples, read_near_field, stratified_subset
 from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
 from pipeline.reflect.latlong import load_envmap, upsample_latlong
+from pipeline.reflect.microfacet import fresnel_dielectric
 from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
 from pipeline.stage import StageResult, fingerprint, log, up_to_date, write_record
 
@@ -185,6 +186,13 @@ class Conf:
     error."""
     min_grazing_deg: float = 60.0
     """ior is determined only if some view is at least this far from the normal."""
+    held_ior: float = 1.5
+    """The ior reported where the photos do not determine it (a typical dielectric: glass 1.5,
+    plastics and varnishes 1.45-1.6). Only ks x F0(ior) is measured then, so ks is reported as
+    that product over F0 at this ior, with its standard error at the ior held."""
+    max_ks: float = 1.0
+    """With the photo units known, ks at the held ior may not exceed this (a specular albedo
+    above 1 reflects more than arrives); the held ior is raised until it does not."""
     near_field: bool = True
     """Light the samples by gather's near field too (pipeline.inverse.forward.NearField): the
     radiance the photos measured on the context surfaces an occluded direction hits, and the
@@ -821,9 +829,19 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
             warnings.append(f"ior is not determined (standard error {mu_se:.3g} for {fit.ior:.3g}, ks-ior "
                             f"correlation {ks_ior_corr:.3f}): ks and F(ior) trade off except at grazing "
                             "half-angles, which these views sample too sparsely; only ks x F0(ior) is well measured")
+        ks_f0, ks_f0_se = _ks_f0(fit, unc, ks_se)
+        out["ks_f0"], unc_out["ks_f0"] = ks_f0.tolist(), ks_f0_se.tolist()
+        at_bound = min(fit.ior - conf.fit.ior_min, conf.fit.ior_max - fit.ior) < 1e-3 * fit.ior
+        if ident["ior"] and at_bound:
+            ident["ior"] = False
+            warnings.append(f"ior is not determined: the fit reached the search bound ({fit.ior:.3g}), where the "
+                            "photos prefer an even more extreme Fresnel curve")
+        if not ident["ior"]:
+            ks_se = hold_ior(conf, out, ks_f0_se, scale_known, warnings)
+            ident["ks"] = bool(np.all(ks_f0_se <= conf.max_rel_se * np.maximum(ks_f0, 1e-12)))
         if not ident["ks"]:
             warnings.append(f"ks is poorly determined (standard errors {np.round(ks_se, 4).tolist()} for "
-                            f"{np.round(fit.ks, 4).tolist()})")
+                            f"{np.round(np.asarray(out['ks']), 4).tolist()})")
             if ident["roughness"] or ident["ior"]:
                 # The lobe's shape means nothing without its strength (bench stability,
                 # matte under unknown light: a noise-level lobe of roughness 0.57 for ks 0).
@@ -838,6 +856,43 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
     if tex:
         out["kd_texture"] = "kd.exr"
     return out
+
+
+def _ks_f0(fit, unc, ks_se: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ks x F0(ior) per channel, the strength of the lobe at normal incidence, which the photos
+    measure even where ks and ior trade off, and its standard error: the delta method on the
+    shared covariance (the larger of Gauss-Newton's and the jackknife's), plus what ks_se
+    holds beyond the covariance (systematic terms, floors) at the same relative size."""
+    mu, h = fit.ior, 1e-4
+    f0 = float(fresnel_dielectric(np.array(1.0), mu))
+    df0 = float(fresnel_dielectric(np.array(1.0), mu + h) - fresnel_dielectric(np.array(1.0), mu - h)) / (2 * h)
+    q = fit.ks * f0
+    covs = [unc.shared_cov] + ([unc.jackknife_cov] if unc.jackknife_cov is not None else [])
+    var = np.max([f0 ** 2 * np.diag(c)[:3] + 2 * f0 * fit.ks * df0 * c[:3, 4] + (fit.ks * df0) ** 2 * c[4, 4]
+                  for c in covs], axis=0)
+    ks_var = np.max([np.diag(c)[:3] for c in covs], axis=0)
+    extra_rel = np.sqrt(np.maximum(ks_se ** 2 - ks_var, 0.0)) / np.maximum(fit.ks, 1e-300)
+    return q, np.sqrt(np.maximum(var, 0.0) + (extra_rel * q) ** 2)
+
+
+def hold_ior(conf: Conf, material: dict, ks_f0_se: np.ndarray, scale_known: bool, warnings: list[str]) -> np.ndarray:
+    """An ior the photos do not determine is held (material.json ior_held): at Conf.held_ior,
+    raised where ks at it would exceed Conf.max_ks with the photo units known (F0(mu) =
+    ((mu - 1) / (mu + 1))^2 = max ks_f0 / max_ks), and ks becomes the measured ks x F0 over
+    F0 at the held ior. Updates `material` (ks, ior, ior_held) and returns ks's standard
+    errors at the held ior."""
+    ks_f0 = np.asarray(material["ks_f0"], float)
+    held, need = conf.held_ior, float(np.max(ks_f0)) / conf.max_ks
+    if scale_known and need > float(fresnel_dielectric(np.array(1.0), held)):
+        r = math.sqrt(min(need, 0.99))
+        held = (1 + r) / (1 - r)
+    f0 = float(fresnel_dielectric(np.array(1.0), held))
+    warnings.append(f"ior held at {held:.3g} (fitted {material['ior']:.3g}, not determined): only ks x F0(ior) is "
+                    f"measured ({np.round(ks_f0, 4).tolist()}, material.json ks_f0); ks is reported at the held ior"
+                    + ("" if held == conf.held_ior else
+                       f", raised from {conf.held_ior:g} so that ks <= {conf.max_ks:g}"))
+    material.update(ks=(ks_f0 / f0).tolist(), ior=held, ior_held=True)
+    return ks_f0_se / f0
 
 
 def _texture_confounded(material: dict, lighting: dict, warnings: list[str]) -> None:
@@ -999,9 +1054,10 @@ def _unknown_lobe(conf: Conf, fac, profile, sub, texture_asked: bool, warnings: 
             material["identifiable"]["ior"] = False
             material["uncertainty"]["ior"] = None
             warnings.append("ior is not determined either: the Fresnel factor is read off the same lobe, whose "
-                            "width the recovered lighting does not fix; ks is then the value at the fitted ior "
-                            "(only ks x F0(ior) is measured: fixtures/glossy_unknown's ks was 5-7 % high where its "
-                            "F0 was 5 % low)")
+                            "width the recovered lighting does not fix")
+            ks_se = hold_ior(conf, material, np.asarray(material["uncertainty"]["ks_f0"]), False, warnings)
+            if material["uncertainty"]["ks"] is not None:
+                material["uncertainty"]["ks"] = ks_se.tolist()
     lw = [SCALE_WARNING]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(_order_warning(light.identifiable_order))
