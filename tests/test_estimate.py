@@ -320,6 +320,31 @@ def test_known_material_bad_inputs_are_capture_errors(tmp_path):
         load_capture(data)
 
 
+@pytest.mark.parametrize("ks, ior, held", [(0.08, 1.6, 1.5), (0.9, 2.2, None)])
+def test_an_undetermined_ior_is_held_and_ks_f0_reported(tmp_path, ks, ior, held):
+    """Where the views do not determine ior (here by asking for views beyond any photo's:
+    min_grazing_deg 90), material.json holds it (ior_held) at estimate.held_ior, reports the
+    measured ks x F0(ior) (ks_f0) within 3 of its standard errors of the truth's, and ks as
+    ks_f0 / F0(held). A lobe too strong for ks <= 1 at 1.5 (ks 0.9 at ior 2.2: ks_f0 0.126)
+    raises the held ior until ks = 1 instead. F0 in closed form, independent of the model."""
+    import dataclasses
+
+    f0 = lambda mu: ((mu - 1) / (mu + 1)) ** 2  # noqa: E731
+    kd = (0.6, 0.45, 0.3) if ks < 0.5 else (0.08, 0.06, 0.05)
+    mat = Material(kd=kd, ks=(ks,) * 3, roughness=0.15, ior=ior)
+    data, out, env, truth, _ = make_run(tmp_path, mat, '[lighting]\nenvmap = "env.exr"\n', SCENE)
+    estimate.run(dataclasses.replace(estimate.PRESETS["default"], min_grazing_deg=90.0), load_capture(data), out)
+    m = json.loads((out / "material.json").read_text())
+    assert m["ior_held"] and not m["identifiable"]["ior"] and m["uncertainty"]["ior"] is None
+    z = (np.asarray(m["ks_f0"]) - ks * f0(ior)) / np.asarray(m["uncertainty"]["ks_f0"])
+    assert np.all(np.abs(z) < 3), z
+    if held is not None:
+        assert m["ior"] == held
+    else:
+        assert m["ior"] > 1.5 and max(m["ks"]) == pytest.approx(1.0, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(m["ks"]) * f0(m["ior"]), m["ks_f0"], rtol=1e-9)
+
+
 @pytest.mark.parametrize("light, roughness", [("sunset", 0.55), ("studio", 0.45)])
 def test_unknown_lighting_lobe_is_never_confidently_wrong(tmp_path, monkeypatch, light, roughness):
     """Unknown lighting on brute-force samples where the profile's lobe is off (sunset 0.55:

@@ -159,6 +159,21 @@ def test_not_identifiable_parameters_are_not_failed(tmp_path):
     assert failures(s, {"ior_rel_pct": 5.0}) == []
 
 
+def test_ks_scored_as_ks_f0_where_the_ior_is_not_identifiable(tmp_path):
+    # The same lobe at normal incidence reported at another ior: ks x F0(ior) equal, ks not.
+    # F0 = ((mu - 1) / (mu + 1))^2 in closed form (the scorer uses the model's Fresnel).
+    path, truth = _truth(tmp_path)
+    f0 = lambda mu: ((mu - 1) / (mu + 1)) ** 2  # noqa: E731
+    ks = (np.asarray(truth["material"]["ks"]) * f0(1.5) / f0(1.8)).tolist()
+    run = _run(tmp_path, truth, material=dict(truth["material"], ks=ks, ior=1.8))
+    s = score(run, path)
+    assert s["material"]["ks_f0_rel_pct"] < TOL["exact"]
+    assert s["material"]["ks_rel_pct"] == pytest.approx(100 * (1 - f0(1.5) / f0(1.8)), rel=1e-9)
+    truth["identifiable"]["ior"] = False
+    path.write_text(json.dumps(truth))
+    assert score(run, path)["material"]["ks_rel_pct"] < TOL["exact"]
+
+
 def test_texture_scored_in_uv_space(tmp_path):
     path, truth = _truth(tmp_path, textured=True)
     run = _run(tmp_path, truth)
