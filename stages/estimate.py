@@ -50,7 +50,7 @@ from pipeline.errors import CaptureError
 from pipeline.files import write_exr, write_json
 from pipeline.inverse import align, forward, select, texture
 from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf, robust_weights
+from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf, lobe_t_statistic, robust_weights
 from pipeline.inverse.factorize import FactorizeConf, estimated_environment, profile_factorize
 from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting, near_share
 from pipeline.inverse.samples import NoiseModel, load_samples, read_near_field, stratified_subset
@@ -213,13 +213,13 @@ class Conf:
     min_lobe_over_basis: float = 1.5
     """Unknown lighting: roughness (radians of slope) below this many lighting-basis pixels is flagged."""
     unknown_roughness_rel_se: float = 0.085
-    """Unknown lighting: a systematic floor on roughness's standard error, as a fraction of it,
-    added in quadrature to the profile's own SE (conditional on the recovered lighting, 0.4-2 %).
-    It is the RMS error of the profile's roughness over synthetic spheres (3000 brute-force
-    samples, 1 % noise, 32-row maps, the 16-row basis, seeds 2 and 3) under sunset, courtyard and
-    forest at roughness 0.3-0.7 (20 fits, errors -25 to +5 %: forest 0.3 -25 / -10 %, 0.45 -13 /
-    -1 %; sunset 0.45-0.7 -9 to -11 %; courtyard within 5 %), where the conditional SEs left
-    z up to 32. fixtures/glossy_unknown (Mitsuba, 8000 samples) was 0.84 % off."""
+    """Unknown lighting: the least relative standard error of roughness, a systematic floor
+    for the lobe width's trade with the lighting basis's blockiness (the RMS error of the
+    profile's roughness over synthetic spheres under sunset, courtyard and forest, bench/README.md
+    "Unknown lighting over more maps and roughnesses"). The reported SE is the larger of it and
+    the factorization's lighting-marginalized SE (profile_se: the profile's curvature and its
+    jackknife over photo groups), which exceeds it where the capture's views move the lobe
+    width more (bench/README.md "unknown_lobe"); added in quadrature to the fit's own SE."""
     max_unknown_reduced_chi2: float = 2.0
     """Unknown lighting: a factorization whose reduced chi^2 exceeds this leaves roughness (and
     ior) not determined: the lighting basis does not hold the light, and the lobe width absorbs
@@ -745,7 +745,8 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
                    roughness_floor: float = 0.0) -> dict:
     """material.json's record; `roughness_floor`: a systematic relative SE of the roughness
     added in quadrature before it is carried into kd and ks (roughness_profile_spread; under
-    unknown lighting, Conf.unknown_roughness_rel_se). `counts` (T,): the texels' sample counts
+    unknown lighting, the larger of Conf.unknown_roughness_rel_se and the factorization's
+    lighting-marginalized profile_se). `counts` (T,): the texels' sample counts
     behind fit.kd (default: the problem's own). `level_rel_se` (3,), under unknown lighting: the lighting level's
     relative SE (factorize, before the gauge fixed L00), which the gauge moves into kd and ks,
     so each of their SEs is at least value x it. The fit's own SEs hold the lighting fixed (bench
@@ -837,16 +838,18 @@ def _material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[s
             warnings.append(f"ior is not determined: the fit reached the search bound ({fit.ior:.3g}), where the "
                             "photos prefer an even more extreme Fresnel curve")
         if not ident["ior"]:
-            ks_se = hold_ior(conf, out, ks_f0_se, scale_known, warnings)
+            # Only ks x F0 is measured: ks is determined as far as that product is.
             ident["ks"] = bool(np.all(ks_f0_se <= conf.max_rel_se * np.maximum(ks_f0, 1e-12)))
         if not ident["ks"]:
             warnings.append(f"ks is poorly determined (standard errors {np.round(ks_se, 4).tolist()} for "
-                            f"{np.round(np.asarray(out['ks']), 4).tolist()})")
+                            f"{np.round(fit.ks, 4).tolist()})")
             if ident["roughness"] or ident["ior"]:
                 # The lobe's shape means nothing without its strength (bench stability,
                 # matte under unknown light: a noise-level lobe of roughness 0.57 for ks 0).
                 ident["roughness"] = ident["ior"] = False
                 warnings.append("roughness and ior are not determined: the lobe they shape is not (ks)")
+        if not ident["ior"]:
+            ks_se = hold_ior(conf, out, ks_f0_se, scale_known, warnings)
         unc_out.update(ks=ks_se.tolist() if ident["ks"] else None,
                        roughness=a_se if ident["roughness"] else None,
                        ior=mu_se if ident["ior"] else None)
@@ -933,7 +936,7 @@ def _unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
     for rnd in range(conf.near_rounds + 1):
         round_warnings: list[str] = []
         corrected = dataclasses.replace(distant, radiance=sub.radiance - share)
-        result = _unknown_lighting_distant(conf, capture, corrected, round_warnings)
+        result = _unknown_lighting_distant(conf, capture, corrected, round_warnings, final=rnd == conf.near_rounds)
         material, pred = result[0], result[4]
         if rnd == conf.near_rounds:
             break
@@ -956,10 +959,11 @@ SCALE_WARNING = ("unknown lighting: the per-channel scale is not determined (gau
                  "every channel; kd and ks carry the light's colour and level)")
 
 
-def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[str]):
+def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[str], final: bool = True):
     """Unknown lighting: the diffuse order-2 fit and, if the model allows, the factorization
     with a specular lobe; chosen by BIC. Returns material, lighting (JSON), lighting map,
-    Environment for re-renders, predictions on `sub`, and record info."""
+    Environment for re-renders, predictions on `sub`, and record info. Not `final` (a round
+    of the near field's scale, which reads only the fit): no jackknife of the roughness."""
     models, textured = _candidates(capture, sub)
     texture_asked = True in textured and False not in textured
     dl = fit_diffuse_lighting(sub, order=conf.diffuse_order, noise=_noise_model(conf, sub))
@@ -971,7 +975,10 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
         cands["lambert"] = (float(np.sum(w * dl.robust[:, None] * (sub.radiance - pred_l) ** 2)), n_lambert)
     fac = None
     if "lambert+beckmann" in models:
-        fac, profile = profile_factorize(sub, conf.forward, conf.fit, FactorizeConf(lighting=conf.lighting))
+        fac_conf = FactorizeConf(lighting=conf.lighting)
+        if not final:
+            fac_conf = dataclasses.replace(fac_conf, jackknife_groups=0)
+        fac, profile = profile_factorize(sub, conf.forward, conf.fit, fac_conf)
         fit = fac.brdf
         pred_s = fac.problem.predict(fit.kd, fit.ks, fit.roughness, fit.ior)
         common = fit.robust if "lambert" not in cands else np.minimum(fit.robust, dl.robust)
@@ -986,18 +993,25 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
     if name == "lambert+beckmann":
         lobe_warnings: list[str] = []
         lobe = _unknown_lobe(conf, fac, profile, sub, texture_asked, lobe_warnings, info)
-        if lobe[0]["identifiable"]["ks"] or lobe[0]["identifiable"]["roughness"] or "lambert" not in cands:
+        t = lobe_t_statistic(fac.problem, fac.brdf.roughness, fac.brdf.ior, fac.brdf.robust)
+        info["selection"]["lobe_t"] = t.tolist()
+        ident = lobe[0]["identifiable"]
+        if ident["ks"] or ident["roughness"] or np.all(t >= conf.fit.lobe_min_t) or "lambert" not in cands:
             warnings.extend(lobe_warnings)
             return lobe
-        # A lobe whose strength and width the data both leave undetermined is not a detected
-        # lobe: BIC's gain from it is light the lobe absorbs (the near field's, or lighting the
-        # basis cannot hold), so the model that needs no lobe is reported, with the evidence.
+        # The model's lobe is a dielectric's, which reflects every wavelength: one missing from
+        # some channel (ks under lobe_min_t of its standard errors there), whose strength and
+        # width the data both leave undetermined, is not a detected lobe. BIC's gain from it is
+        # light it absorbs (the near field's, or lighting the basis cannot hold), so the model
+        # without a lobe is reported, with the evidence.
         info["selection"]["chosen"] = "lambert"
         info["selection"]["overruled"] = {
-            "model": "lambert+beckmann", "ks": lobe[0]["ks"], "roughness": lobe[0]["roughness"],
-            "why": "neither ks nor roughness determined (their relative standard errors above estimate.max_rel_se)"}
-        warnings.append("a specular lobe improved the fit (BIC) but neither its strength nor its width is determined: "
-                        "lambert reported (estimate.json selection.overruled has the lobe)")
+            "model": "lambert+beckmann", "ks": lobe[0]["ks"], "roughness": lobe[0]["roughness"], "lobe_t": t.tolist(),
+            "why": f"ks under {conf.fit.lobe_min_t:g} standard errors in some channel, and neither ks nor roughness "
+                   "determined (relative standard errors above estimate.max_rel_se)"}
+        warnings.append("a specular lobe improved the fit (BIC) but is missing from some colour channel and neither its "
+                        "strength nor its width is determined: lambert reported (estimate.json selection.overruled "
+                        "has the lobe)")
     if name == "lambert" or "overruled" in info["selection"]:
         rel_se = dl.sh_se[1:9] / GAUGE_L00
         ident_order = 2 if np.all(rel_se < conf.max_rel_se) else 1 if np.all(rel_se[:3] < conf.max_rel_se) else 0
@@ -1027,13 +1041,16 @@ def _unknown_lobe(conf: Conf, fac, profile, sub, texture_asked: bool, warnings: 
     fit, light = fac.brdf, fac.lighting
     pred_s = fac.problem.predict(fit.kd, fit.ks, fit.roughness, fit.ior)
     unc = brdf_uncertainty(fac.problem, fit)
-    cond_warn = (f"standard errors of ior are conditional on the recovered lighting, roughness's include a "
-                 f"systematic floor of {100 * conf.unknown_roughness_rel_se:g} % for the lighting's trade with the "
-                 "lobe width (estimate.unknown_roughness_rel_se), those of kd and ks include the lighting's overall "
-                 "level (the lighting's own uncertainty is in lighting.json sh_se)")
+    marginal = fac.profile_se["rel_se"]
+    lobe_rel = max(conf.unknown_roughness_rel_se, marginal)
+    cond_warn = ("standard errors of ior are conditional on the recovered lighting; roughness's include "
+                 f"{100 * lobe_rel:.2g} % for the lighting's trade with the lobe width (the larger of the systematic "
+                 f"floor estimate.unknown_roughness_rel_se and this capture's lighting-marginalized "
+                 f"{100 * marginal:.2g} %: the roughness profile's curvature and its jackknife over photo groups); "
+                 "those of kd and ks include the lighting's overall level (the lighting's own uncertainty is in "
+                 "lighting.json sh_se)")
     material = _material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
-                              scale_known=False, level_rel_se=light.l00_rel_se,
-                              roughness_floor=conf.unknown_roughness_rel_se)
+                              scale_known=False, level_rel_se=light.l00_rel_se, roughness_floor=lobe_rel)
     pixel = math.pi / conf.lighting.height
     why = None
     if fit.roughness < conf.min_lobe_over_basis * pixel:
@@ -1065,7 +1082,8 @@ def _unknown_lobe(conf: Conf, fac, profile, sub, texture_asked: bool, warnings: 
     lighting, image = _estimated_lighting(conf, light, light.identifiable_order, lw,
                                           gauge="mean lighting radiance = 1 per channel")
     info.update(condition_number=unc.condition, reduced_chi2=unc.reduced_chi2,
-                covariance=_covariance_record(unc), roughness_profile=profile, regularization=light.lam.tolist())
+                covariance=_covariance_record(unc), roughness_profile=profile, regularization=light.lam.tolist(),
+                roughness_marginal=fac.profile_se)
     if not material["identifiable"]["ks"] and lighting["identifiable_order"] > 2:
         # Orders above 2 are seen only through the lobe; an undetermined lobe cannot carry them.
         lighting["identifiable_order"] = 2

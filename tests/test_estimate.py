@@ -148,9 +148,9 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     known lighting. glossy_unknown: unknown lighting, scored after the best per-channel
     scale; its roughness is flagged, the lobe being under 1.5 lighting-basis pixels.
     matte_unknown: a Lambertian sphere under unknown lighting over cards, where a lobe
-    improves the fit (BIC) by absorbing the cards' light but neither its ks nor its width is
-    determined: lambert is reported, the lobe kept as evidence, and the order <= 2 lighting
-    meets its 5 % target (with the undetermined lobe it missed it).
+    improves the fit (BIC) by absorbing the cards' light, in one colour channel only, and
+    neither its ks nor its width is determined: lambert is reported, the lobe kept as
+    evidence, and the order <= 2 lighting meets its 5 % target (with the lobe it missed it).
     textured: kd.exr's median per-texel error; the shared lobe must be reported as
     determined, with SEs that cover its errors (3 sigma). Measured errors: bench/README.md."""
     from pipeline import score as scoring

@@ -236,3 +236,17 @@ def test_pole_merge_keeps_pixels_about_square(height):
         north_south = np.pi / height
         assert 0.5 <= east_west / north_south <= 2.0, (r, k)
     assert pole_merge(16).shape[1] == 392
+
+
+def test_roughness_jackknife_covers_what_the_floor_misses():
+    """The lighting-marginalized roughness SE (profile_factorize's profile_se) on the case of
+    bench/unknown_lobe.py whose profile is furthest off (forest, roughness 0.3, seed 3: the lobe
+    width traded against the 16-row basis's blockiness), more than 2 x the stage's 8.5 % floor
+    (estimate.unknown_roughness_rel_se) and 10 x the profile's curvature SE off: the jackknife
+    over photo groups, each profile run again with the lighting re-solved, sees the views move
+    the minimum and covers the error within 2 of its SEs (bench/README.md "unknown_lobe")."""
+    from bench.unknown_lobe import one_case
+
+    case = one_case("forest", 0.3, 3)
+    assert abs(case["log_error"]) > 2 * 0.085 and abs(case["log_error"]) > 10 * case["curvature_se"]
+    assert case["jackknife_se"] > 0.085 and abs(case["z"]) < 2, case

@@ -54,6 +54,18 @@ class FactorizeConf:
     seeds 2-7) the roughness errors move within their spread over seeds (sunset -9.5 to
     +5.4 % without, -9.5 to +6.9 % with; studio -17.4 to -11.3 %, -18.1 to -9.5 %) at 0.7x
     the time. (Both are the basis's blockiness, see the stage's min_lobe_over_basis.)"""
+    profile_xtol: float = 0.005
+    """Tolerance of the profile's minimum in log roughness (0.5 %). The jackknife's spread is
+    a spread of minima, so they must be resolved well below it: Brent's steps from the same
+    grid bracket can land every leave-one-out minimum on one point, a jackknife of 0
+    (bench/README.md "Unknown lighting: the lobe's uncertainty")."""
+    jackknife_groups: int = 8
+    """The roughness's standard error with the lighting marginalized: the photos are dealt
+    round-robin into at most this many groups, and the whole profile (the lighting re-solved
+    at every roughness) is run again without each group in turn; the delete-a-group
+    jackknife of log roughness (0: none). It sees what the profile's curvature cannot: how
+    far the lobe width moves with the views that trade it against the lighting basis's
+    blockiness. bench/README.md "Unknown lighting: the lobe's uncertainty"."""
 
 
 @dataclass
@@ -66,6 +78,10 @@ class Factorization:
     history: list
     """Per round: rss of the BRDF step, roughness, ior."""
     converged: bool
+    profile_se: dict | None = None
+    """Roughness's relative standard errors with the lighting marginalized: the profile's
+    curvature (`profile_curvature`), the photo-group jackknife (FactorizeConf.jackknife_groups)
+    and rel_se, the larger."""
 
 
 def mean_radiance(radiance: np.ndarray) -> np.ndarray:
@@ -248,8 +264,9 @@ def fit_at_roughness(problem: BrdfProblem, roughness: float, bconf: BrdfFitConf)
     return BrdfFit("lambert+beckmann", kd, ks, roughness, mu, rss, robust, bconf.irls_iterations + 1, [])
 
 
-def _profile_minimum(cached, grid: np.ndarray):
-    """The profile's minimum over log roughness: the grid, then Brent from its bracket."""
+def _profile_minimum(cached, grid: np.ndarray, xtol: float):
+    """The profile's minimum over log roughness: the grid, then Brent from its bracket, to
+    `xtol` in log roughness."""
     vals = [cached(float(x)) for x in grid]
     i = int(np.argmin(vals))
     if 0 < i < len(grid) - 1:
@@ -257,12 +274,12 @@ def _profile_minimum(cached, grid: np.ndarray):
         # first steps are parabolic through points already known, where the bounded
         # search on the bracket's interval started over with golden-section points
         # (10 evaluations after the grid's 7 on glossy_unknown; each is one design and
-        # three Gram blocks). The same tolerance, 0.02 in log roughness (2 %).
+        # three Gram blocks).
         res = minimize_scalar(cached, bracket=(float(grid[i - 1]), float(grid[i]), float(grid[i + 1])),
-                              method="brent", options={"xtol": 0.02 / max(abs(float(grid[i])), 1.0)})
+                              method="brent", options={"xtol": xtol / max(abs(float(grid[i])), 1.0)})
     else:
         res = minimize_scalar(cached, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
-                              method="bounded", options={"xatol": 0.02})
+                              method="bounded", options={"xatol": xtol})
     return res
 
 
@@ -291,20 +308,10 @@ def pole_merge(height: int):
     return csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(height * width, first))
 
 
-def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bconf: BrdfFitConf = BrdfFitConf(),
-                      conf: FactorizeConf = FactorizeConf(), ior: float = 1.5) -> tuple[Factorization, list]:
-    """lambert+beckmann under unknown lighting by profiling the roughness.
-
-    For a given roughness alpha and ratio rho_c = ks_c / kd_c the radiance is linear in
-    u_c = kd_c L_c: B_c = (D / pi + rho_c S_alpha) u_c, D the clamped-cosine design and
-    S_alpha the lobe design of the angular basis (lighting_fit). Its ridge solution's GCV
-    score (Golub, Heath & Wahba 1979), minimized over the ridge and rho_c, is the profile
-    objective of alpha; the three Gram blocks D^T W D, D^T W S, S^T W S make every rho
-    cheap. The best alpha (log grid, then Brent) fixes the lighting shape; the
-    gauge (mean lighting radiance 1 per channel) gives kd, and a final known-lighting
-    BRDF fit under that map refines kd, ks, alpha and ior. Returns the factorization
-    and the profile (roughness, GCV) for the record.
-    """
+def roughness_profile(samples: SampleSet, fconf: ForwardConf, bconf: BrdfFitConf, conf: FactorizeConf, ior: float,
+                      curvature: bool = True) -> tuple[ProfilePoint, list, bool, dict | None]:
+    """The roughness profile (see profile_factorize): its best point, every point evaluated,
+    whether Brent converged, and the curvature's standard error (`profile_curvature`)."""
     from .lighting_fit import _diffuse_design, _specular_design
 
     h = conf.lighting.height
@@ -375,8 +382,30 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     # 392-wide matrices oversubscribe the cores (glossy_unknown's profile: 9.6 s with them,
     # 7.4 s without, 6.5 s with the channels two at a time).
     with threadpool_limits(limits=1, user_api="blas"):
-        res = _profile_minimum(cached, grid)
-    best = min(profile, key=lambda p: p.gcv)
+        res = _profile_minimum(cached, grid, conf.profile_xtol)
+        best = min(profile, key=lambda p: p.gcv)
+        curv = profile_curvature(cached, best, 3 * n) if curvature else None
+    return best, profile, bool(res.success), curv
+
+
+def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bconf: BrdfFitConf = BrdfFitConf(),
+                      conf: FactorizeConf = FactorizeConf(), ior: float = 1.5) -> tuple[Factorization, list]:
+    """lambert+beckmann under unknown lighting by profiling the roughness.
+
+    For a given roughness alpha and ratio rho_c = ks_c / kd_c the radiance is linear in
+    u_c = kd_c L_c: B_c = (D / pi + rho_c S_alpha) u_c, D the clamped-cosine design and
+    S_alpha the lobe design of the angular basis (lighting_fit). Its ridge solution's GCV
+    score (Golub, Heath & Wahba 1979), minimized over the ridge and rho_c, is the profile
+    objective of alpha; the three Gram blocks D^T W D, D^T W S, S^T W S make every rho
+    cheap. The best alpha (log grid, then Brent) fixes the lighting shape; the
+    gauge (mean lighting radiance 1 per channel) gives kd, and a final known-lighting
+    BRDF fit under that map refines kd, ks, alpha and ior. Returns the factorization
+    and the profile (roughness, GCV) for the record.
+    """
+    best, profile, converged, curv = roughness_profile(samples, fconf, bconf, conf, ior)
+    jk = photo_group_jackknife(samples, fconf, bconf, conf, ior)
+    spread = {"curvature": curv, "jackknife": jk, "rel_se": max(curv["rel_se"], jk["rel_se"] or 0.0)}
+    n = len(samples)
     # The lighting shape at the best roughness, with non-negativity, in the lighting fit's terms.
     kd_unit = np.ones((n, 3))
     light = fit_lighting(samples, kd_unit, best.ratio, best.roughness, ior, np.ones(n), conf.lighting, fconf,
@@ -391,4 +420,36 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     _to_gauge(light, radiance, conf.lighting.sh_order)
     history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist(), "rss": p.rss, "dof": p.dof}
                for p in profile]
-    return Factorization(fit, light, env, problem, len(profile), history, bool(res.success)), history
+    return Factorization(fit, light, env, problem, len(profile), history, converged, spread), history
+
+
+def photo_group_jackknife(samples: SampleSet, fconf: ForwardConf, bconf: BrdfFitConf, conf: FactorizeConf,
+                          ior: float) -> dict:
+    """The delete-a-group jackknife of the profile's log roughness over photo groups
+    (FactorizeConf.jackknife_groups): {"rel_se", "groups", "roughness" per group left out};
+    rel_se None with fewer than 2 groups."""
+    photos = np.unique(samples.photo)
+    g = min(conf.jackknife_groups, len(photos))
+    if g < 2:
+        return {"rel_se": None, "groups": g, "roughness": []}
+    group = np.searchsorted(photos, samples.photo) % g
+    u = np.array([math.log(roughness_profile(samples.subset(np.nonzero(group != k)[0]), fconf, bconf, conf, ior,
+                                             curvature=False)[0].roughness) for k in range(g)])
+    se = math.sqrt((g - 1) / g * float(np.sum((u - u.mean()) ** 2)))
+    return {"rel_se": se, "groups": g, "roughness": np.exp(u).tolist()}
+
+
+def profile_curvature(cached, best: ProfilePoint, n_obs: int, step: float = 0.1) -> dict:
+    """Roughness's relative standard error from the profile, in which the lighting is
+    re-solved at every roughness: the lighting's coefficients are nuisance parameters, so
+    the profile's curvature over log roughness is the information on the lobe width with
+    the lighting marginalized (its trade with the lobe included), where the Gauss-Newton
+    covariance at the fitted lighting holds the lighting fixed. The profile's GCV, scaled
+    to chi^2 at its minimum (the fit weights are 1 / variance; times the reduced chi^2 where
+    that exceeds 1), is evaluated at log roughness +-step: the parabola's second difference."""
+    u0 = math.log(best.roughness)
+    lo, hi = cached(u0 - step), cached(u0 + step)
+    red = best.rss / max(n_obs - best.dof, 1.0)
+    curvature = best.rss * (lo + hi - 2 * best.gcv) / (best.gcv * step ** 2)
+    rel_se = math.sqrt(2 * max(red, 1.0) / curvature) if curvature > 0 else float("inf")
+    return {"rel_se": rel_se, "reduced_chi2": red, "curvature": curvature, "step": step}
