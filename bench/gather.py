@@ -32,7 +32,7 @@ from pipeline.files import read_json
 from pipeline.raycast import TriMesh, build_scene
 from pipeline.stage import StageResult
 from stages.gather import camera_ray_grid, trace_view
-from stages.linearize import LinearImage, write_linear
+from pipeline.linear import LinearImage, write_linear
 
 _CHILD = ("import sys\nfrom stages.gather import main\nrc = main(sys.argv[1:])\n"
           "print(*[line for line in open('/proc/self/status') if line.startswith('VmHWM')])\nsys.exit(rc)")

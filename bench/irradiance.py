@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from pipeline.linear import LUMA_709
 from pipeline.reflect.brute import irradiance_brute
 from pipeline.reflect.irradiance import irradiance, irradiance_quadratic
 from pipeline.reflect.latlong import downsample_latlong, load_envmap
@@ -29,7 +30,6 @@ from fixtures import LIGHTING
 
 MAPS = ("studio", "courtyard", "sunset", "forest")
 ORDERS = (0, 1, 2, 4, 8)
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec.709 / sRGB primaries
 SEED_RMS = {0: 0.25, 1: 0.08, 2: 0.01}  # the seed's figures (Grace Cathedral), for reading the table
 REPEATS = 3  # the fast paths take milliseconds: best of a few runs, as the machine is shared
 
@@ -54,7 +54,7 @@ def sphere_normals(size: int) -> np.ndarray:
 
 
 def _errors(approx: np.ndarray, truth: np.ndarray) -> dict:
-    a, t = approx @ LUMINANCE, truth @ LUMINANCE
+    a, t = approx @ LUMA_709, truth @ LUMA_709
     rel = a / t - 1.0
     return {
         "rms_rel": float(np.sqrt(np.mean(rel * rel))),

@@ -48,7 +48,7 @@ from pipeline.files import read_json
 from pipeline.reflect.latlong import load_envmap
 from pipeline.run import Options, run_pipeline
 from pipeline.score import relative_pct, score
-from stages.linearize import read_linear
+from pipeline.linear import read_linear
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "fixtures" / "captures" / "default"

@@ -32,9 +32,7 @@ import numpy as np
 
 from .errors import CaptureError
 from .files import atomic_path, read_exr, read_json
-
-# Rec.709 luminance weights (ITU-R BT.709-6, item 3.3).
-LUMA = np.array([0.2126, 0.7152, 0.0722])
+from .linear import LUMA_709
 
 
 @dataclass(frozen=True)
@@ -82,7 +80,7 @@ def white_level(images: Iterable[tuple[np.ndarray, np.ndarray | None]], percenti
     """The `percentile` of luminance over the valid pixels of every (rgb (H,W,3), mask (H,W) or None)."""
     values = []
     for rgb, mask in images:
-        y = np.asarray(rgb[..., :3], dtype=np.float64) @ LUMA
+        y = np.asarray(rgb[..., :3], dtype=np.float64) @ LUMA_709
         keep = np.isfinite(y) if mask is None else (mask & np.isfinite(y))
         values.append(y[keep])
     pooled = np.concatenate(values) if values else np.zeros(0)
@@ -225,7 +223,7 @@ def _digest_view(out_dir: Path, name: str, conf: ReportConf) -> _ViewDigest:
     rgb, pmask = read_rgb_mask(out_dir / "linear" / f"{name}.exr")
     finite = np.all(np.isfinite(rgb), axis=-1)
     pvalid = finite if pmask is None else (pmask & finite)
-    y = rgb.astype(np.float64) @ LUMA
+    y = rgb.astype(np.float64) @ LUMA_709
     digest = _ViewDigest(photo=shrink(rgb, conf.max_width),
                          luminance_sample=_stride_sample(y[pvalid], conf.max_samples_per_view))
     path = out_dir / "estimate" / "render" / f"{name}.exr"
@@ -238,7 +236,7 @@ def _digest_view(out_dir: Path, name: str, conf: ReportConf) -> _ViewDigest:
         return digest
     # The re-rendering is 0 off the object (DESIGN.md) unless it carries its own mask.
     valid = pvalid & (rmask if rmask is not None else np.any(render > 0, axis=-1))
-    res = np.where(valid, y - render.astype(np.float64) @ LUMA, 0.0)
+    res = np.where(valid, y - render.astype(np.float64) @ LUMA_709, 0.0)
     digest.render = shrink(render, conf.max_width)
     digest.residual = shrink(res, conf.max_width)
     digest.on_object = shrink(valid.astype(np.float64), conf.max_width) > 0.5
@@ -397,7 +395,7 @@ def lobe_plot(material: Mapping[str, Any]) -> str:
     for deg in (0, 30, 60, 75):
         t = np.radians(deg)
         wi = np.broadcast_to(np.array([-np.sin(t), 0.0, np.cos(t)]), wo.shape)
-        f = brdf_eval(mat, n, wi, wo) @ LUMA
+        f = brdf_eval(mat, n, wi, wo) @ LUMA_709
         ax.plot(-theta_o, f * np.cos(theta_o), label=f"incidence {deg} deg")
     ax.set_yticklabels([])  # radial labels collide with the legend; the scale is in the title
     ax.set_title(f"f cos(theta_o), luminance, radius to {ax.get_ylim()[1]:.3g} /sr")

@@ -102,7 +102,7 @@ from pipeline.files import atomic_path
 from pipeline.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
 from pipeline.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
 from pipeline.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
-from stages.linearize import read_linear
+from pipeline.linear import LinearImage, read_linear
 
 STAGE = "gather"
 
@@ -469,28 +469,6 @@ def map_visibility(scene: Scene, tr: dict[str, np.ndarray], dirs: np.ndarray, of
 
 # --- inputs ------------------------------------------------------------------------------------
 
-@dataclass
-class _Linear:
-    rgb: np.ndarray
-    mask: np.ndarray
-    variance: np.ndarray
-    downscale: float
-
-
-def read_linear_view(path: Path) -> _Linear:
-    """linear/<view>.exr (stages.linearize.read_linear) with its downscale factor checked."""
-    image = read_linear(path)
-    value = image.meta.get("pipeline:downscale", 1)
-    try:
-        downscale = float(value)
-    except (TypeError, ValueError):
-        raise CaptureError(f"{path}: metadata pipeline:downscale = {value!r} is not a number; "
-                           f"re-run the linearize stage") from None
-    if not downscale > 0:
-        raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
-    return _Linear(image.rgb, image.mask, image.variance, downscale)
-
-
 def match_views(capture: Capture, cameras: list[Camera]) -> tuple[list[tuple[str, Camera]], list[str]]:
     """Pair registered cameras with the capture's views (by photo path, else by name)."""
     by_photo = {v.photo: v.name for v in capture.views}
@@ -522,7 +500,7 @@ _SAMPLE_KEYS = ("position", "normal", "view", "radiance", "variance", "uv", "pho
                 "weight")
 
 
-def _view_masks(tr: dict[str, np.ndarray], lin: _Linear, min_cos_view: float) -> dict[str, np.ndarray]:
+def _view_masks(tr: dict[str, np.ndarray], lin: LinearImage, min_cos_view: float) -> dict[str, np.ndarray]:
     obj = tr["object"]
     finite = np.isfinite(lin.rgb).all(-1) & np.isfinite(lin.variance).all(-1)
     clipped = obj & ~(lin.mask & finite)
@@ -533,7 +511,7 @@ def _view_masks(tr: dict[str, np.ndarray], lin: _Linear, min_cos_view: float) ->
     return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~tr["front"]}
 
 
-def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray], lin: _Linear,
+def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray], lin: LinearImage,
               valid: np.ndarray, stride: int, nbins: int, chunk: int) -> int:
     """Offer one photo's valid pixels (every stride-th) to the reservoir; return how many."""
     candidates = valid.copy()
@@ -602,7 +580,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     offset = conf.shadow_offset * scene.mesh.diagonal
     map_vis_seconds = 0.0
     for p, ((name, cam), path) in enumerate(progress(zip(pairs, linear_paths), "gather", len(pairs), "view")):
-        lin = read_linear_view(path)
+        lin = read_linear(path)
         view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
         if (view_cam.height, view_cam.width) != lin.rgb.shape[:2]:
             raise CaptureError(
@@ -719,7 +697,7 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
                                np.concatenate([hits.geometry[ctx], sub["geometry"][sub_ctx]]))
         tol = conf.near_tolerance * scene.mesh.diagonal
         for (name, cam), path in zip(pairs, linear_paths):
-            lin = read_linear_view(path)
+            lin = read_linear(path)
             view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
             meas.add_view(scene, view_cam, lin.rgb, lin.mask, tol, conf.ray_chunk)
             del lin

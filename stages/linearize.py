@@ -29,7 +29,6 @@ import collections
 import concurrent.futures
 import contextlib
 import functools
-import json
 import logging
 import math
 import os
@@ -43,7 +42,8 @@ import numpy as np
 
 from pipeline.capture import LINEAR_SUFFIXES, Capture
 from pipeline.errors import CaptureError
-from pipeline.files import read_exr, read_json, write_exr
+from pipeline.files import read_exr, read_json
+from pipeline.linear import LinearImage, write_linear
 from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
 log = logging.getLogger("pipeline.linearize")
@@ -519,20 +519,6 @@ PRESETS: dict[str, Conf] = {
 
 # ---------------------------------------------------------------------------
 # Reading one file
-
-
-@dataclass
-class LinearImage:
-    """One view in photo units: the stage's output and what calib and gather consume."""
-
-    rgb: np.ndarray
-    """(H, W, 3) float32 linear Rec.709 radiance, photo units (CAPTURE.md)."""
-    mask: np.ndarray
-    """(H, W) bool, True where the pixel is valid (not clipped, dead or black)."""
-    variance: np.ndarray
-    """(H, W, 3) float32 noise variance of rgb (photo units squared)."""
-    meta: dict = field(default_factory=dict)
-    """Metadata: exposure, downscale, source files, dynamic range, camera, warnings."""
 
 
 @dataclass
@@ -1429,46 +1415,6 @@ def linearize_view(files: Sequence[Path], conf: Conf = Conf(), colour_matrix=Non
         "pipeline:warnings": warnings,
     }
     return LinearImage(rgb.astype(np.float32, copy=False), mask, variance.astype(np.float32, copy=False), meta)
-
-
-LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
-
-
-def write_linear(path: str | os.PathLike, image: LinearImage, compression: str = "zip") -> Path:
-    """linear/<view>.exr: float32 channels R, G, B, mask, var.R, var.G, var.B, and the
-    metadata (lists and dicts as JSON strings), atomically.
-
-    The var channels are per-pixel variances. Pixels share CFA sites through the
-    demosaic, so a mean over n pixels has about "pipeline:noise_correlation" (per camera
-    channel, ~7/3/7 for bilinear at full size, ~1.4 after a 4x downscale) times the
-    variance sum / n^2.
-    """
-    data = np.concatenate([image.rgb, image.mask[:, :, None].astype(np.float32), image.variance], axis=2)
-    return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta, compression=compression)
-
-
-def read_linear(path: str | os.PathLike) -> LinearImage:
-    """Read a linear/<view>.exr written by write_linear (CaptureError naming it when not)."""
-    image, channels, meta = read_exr(path)
-    missing = [c for c in LINEAR_CHANNELS if c not in channels]
-    if missing:
-        raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
-                           f"it was not written by linearize: re-run `python -m pipeline linearize`")
-    idx = [channels.index(c) for c in LINEAR_CHANNELS]
-    decoded = {}
-    for k, v in meta.items():
-        if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
-            try:
-                v = json.loads(v)
-            except json.JSONDecodeError:
-                pass
-        decoded[k] = v
-    return LinearImage(
-        rgb=np.ascontiguousarray(image[:, :, idx[:3]]),
-        mask=image[:, :, idx[3]] > 0.5,
-        variance=np.ascontiguousarray(image[:, :, idx[4:]]),
-        meta=decoded,
-    )
 
 
 # ---------------------------------------------------------------------------

@@ -51,7 +51,8 @@ import numpy as np
 from pipeline.camera import Camera, check_model
 from pipeline.capture import Capture, View
 from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_exr, read_json
+from pipeline.files import read_json
+from pipeline.linear import luminance, read_luminance
 from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
 log = logging.getLogger("pipeline.pose")
@@ -62,8 +63,6 @@ TONE_CURVES = ("gamma", "log")
 MATCHERS = ("auto", "exhaustive", "sequential")
 """Feature matching choices: auto is exhaustive up to Conf.exhaustive_max photos, then sequential."""
 
-# Rec.709 luminance weights (ITU-R BT.709-6, item 3.2).
-LUMA_709 = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass(frozen=True)
@@ -143,11 +142,6 @@ PRESETS: dict[str, Conf] = {
 # ---------------------------------------------------------------------------------------
 
 
-def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Linear Rec.709 RGB (..., 3) -> relative luminance Y (...), same units."""
-    return np.asarray(rgb, dtype=np.float64) @ LUMA_709
-
-
 def tone_map_range(lums: list[np.ndarray], masks: list[np.ndarray], curve: str, low: float,
                    high: float) -> tuple[float, float]:
     """The global tone map of a set of views, (lo, hi) in the curve's domain, from the
@@ -177,19 +171,6 @@ def tone_map(lum: np.ndarray, curve: str, lo: float, hi: float) -> np.ndarray:
     with np.errstate(divide="ignore"):
         c = np.log(y) if curve == "log" else y ** (1 / 2.2)
     return np.round(255 * np.clip((c - lo) / (hi - lo), 0, 1)).astype(np.uint8)
-
-
-def read_linear_view(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
-    """A linear/<view>.exr (DESIGN.md channels R,G,B,mask,...) -> luminance (H, W),
-    valid mask (H, W) and its downscale factor (metadata "pipeline:downscale")."""
-    image, channels, meta = read_exr(path)
-    try:
-        rgb = image[..., [channels.index(c) for c in ("R", "G", "B")]]
-    except ValueError:
-        raise CaptureError(f"{path}: no R, G, B channels (has {', '.join(channels)}); re-run linearize") from None
-    mask = image[..., channels.index("mask")] > 0.5 if "mask" in channels else np.ones(rgb.shape[:2], bool)
-    downscale = float(meta.get("pipeline:downscale", 1.0))
-    return luminance(rgb), mask & np.all(np.isfinite(rgb), axis=-1), downscale
 
 
 def read_raw_view(view: View) -> tuple[np.ndarray, np.ndarray, float]:
@@ -272,7 +253,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     lums, masks, scales, sizes = [], [], [], set()
     factor = None
     for view in progress(capture.views, "pose: reading", unit="photo"):
-        lum, mask, ds = read_linear_view(linear[view.name]) if have_linear else read_raw_view(view)
+        lum, mask, ds = read_luminance(linear[view.name]) if have_linear else read_raw_view(view)
         sizes.add(lum.shape)
         if factor is None:
             factor = reduction_factor(*lum.shape, conf.max_image_size)

@@ -11,6 +11,7 @@ import pytest
 from fixtures.rawsim import Exposure, Sensor, photo_to_camera, photo_to_raw, write_dng
 from pipeline.capture import load_capture
 from pipeline.errors import CaptureError
+from pipeline.linear import read_linear, write_linear
 from stages import linearize as lin
 
 TOL = {
@@ -458,21 +459,30 @@ def test_block_variance_factor_against_monte_carlo():
 
 
 def test_write_read_linear_and_max_size(tmp_path):
+    from pipeline.files import write_exr
+    from pipeline.linear import read_luminance
+
     photo = smooth_scene(48, 64) * 20
     image = lin.linearize_view([shoot(tmp_path, "d", photo)], lin.Conf(max_size=32))
     assert image.rgb.shape == (24, 32, 3) and image.meta["pipeline:downscale"] == 2
-    path = lin.write_linear(tmp_path / "linear" / "d.exr", image)
-    back = lin.read_linear(path)
+    path = write_linear(tmp_path / "linear" / "d.exr", image)
+    back = read_linear(path)
     np.testing.assert_array_equal(back.rgb, image.rgb)
     np.testing.assert_array_equal(back.mask, image.mask)
     np.testing.assert_array_equal(back.variance, image.variance)
-    assert back.meta["pipeline:downscale"] == 2
+    assert back.meta["pipeline:downscale"] == 2 and back.downscale == 2.0
     assert back.meta["pipeline:source"] == [str(tmp_path / "d.dng")]
     assert back.meta["pipeline:colour_matrix"] == image.meta["pipeline:colour_matrix"]
-    from pipeline.files import write_exr
+    lum, valid, downscale = read_luminance(path)
+    np.testing.assert_allclose(lum, image.rgb.astype(np.float64) @ [0.2126, 0.7152, 0.0722], rtol=1e-12)
+    assert downscale == 2.0 and np.array_equal(valid, image.mask & np.isfinite(image.rgb).all(-1))
     write_exr(tmp_path / "rgb.exr", np.zeros((4, 4, 3)))
     with pytest.raises(CaptureError, match="not written by linearize"):
-        lin.read_linear(tmp_path / "rgb.exr")
+        read_linear(tmp_path / "rgb.exr")
+    for bad, why in (("two", "is not a number"), ("0", "must be > 0")):
+        image.meta["pipeline:downscale"] = bad
+        with pytest.raises(CaptureError, match=why):
+            read_linear(write_linear(tmp_path / "bad.exr", image))
 
 
 def test_linear_tiff_input(tmp_path):
@@ -495,7 +505,7 @@ def test_linear_exr_input_round_trip(tmp_path):
     """linearize's own EXR, fed back as input, comes out unchanged (mask and variance kept)."""
     photo = smooth_scene(32, 40) * 0.4 / (smooth_scene(32, 40).max() * Exposure().value)
     first = lin.linearize_view([shoot(tmp_path, "r", photo)], lin.Conf())
-    path = lin.write_linear(tmp_path / "r.exr", first)
+    path = write_linear(tmp_path / "r.exr", first)
     again = lin.linearize_view([path], lin.Conf())
     np.testing.assert_array_equal(again.rgb, first.rgb)
     np.testing.assert_array_equal(again.mask, first.mask)
@@ -540,7 +550,7 @@ def test_run_writes_outputs_and_skips(tmp_path):
     assert info["levels"]["white"] == SENSOR.white_level
     assert info["exposure"] == pytest.approx([Exposure(1 / 100, 8, 100).value, Exposure(1 / 400, 8, 100).value])
     assert np.array(info["colour_matrix"]).shape == (3, 3)
-    b = lin.read_linear(out / "linear" / "b.exr")
+    b = read_linear(out / "linear" / "b.exr")
     np.testing.assert_allclose(np.median(b.rgb / scene(), axis=(0, 1)), 1.0, rtol=0.01)
     assert not list((out / "linear").glob(".staging-*"))
     again = lin.run(lin.Conf(workers=1), capture, out)

@@ -20,6 +20,7 @@ import pytest
 
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from pipeline.capture import load_capture
+from pipeline.linear import read_linear
 from stages import linearize as lin
 
 KERNEL_ULPS = 4
@@ -127,6 +128,6 @@ def test_fast_bracket_and_stage_in_processes(tmp_path):
     result = lin.run(lin.Conf(fast=True, workers=2), capture, tmp_path / "fast")
     assert sorted(result.outputs) == ["a", "b"]
     for name in ("a", "b"):
-        ref = lin.read_linear(tmp_path / "ref" / "linear" / f"{name}.exr")
-        fast = lin.read_linear(tmp_path / "fast" / "linear" / f"{name}.exr")
+        ref = read_linear(tmp_path / "ref" / "linear" / f"{name}.exr")
+        fast = read_linear(tmp_path / "fast" / "linear" / f"{name}.exr")
         _assert_close(fast, ref)

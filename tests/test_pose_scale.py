@@ -31,6 +31,7 @@ import pytest
 
 from fixtures.upsample import copy_capture_layout, upsample_linear_image
 from pipeline.capture import load_capture
+from pipeline.linear import read_linear, write_linear
 from stages import linearize, pose
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,7 +88,7 @@ def runs(tmp_path_factory):
     big = base / "big"
     (big / "linear").mkdir(parents=True)
     for p in sorted((small / "linear").glob("*.exr")):
-        linearize.write_linear(big / "linear" / p.name, upsample_linear_image(linearize.read_linear(p), 2))
+        write_linear(big / "linear" / p.name, upsample_linear_image(read_linear(p), 2))
     result = pose.run(pose.Conf(max_image_size=320), load_capture(cap2), big)
     return small, big, result
 

@@ -548,7 +548,7 @@ def test_edge_restarts_leave_a_wrong_basin():
     import cv2
 
     from stages import linearize
-    from stages.pose import read_linear_view
+    from pipeline.linear import read_luminance
 
     root = Path(__file__).resolve().parents[1] / "fixtures"
     data = root / "captures" / "default"
@@ -565,7 +565,7 @@ def test_edge_restarts_leave_a_wrong_basin():
         found = None
         for t in sorted(truth["cameras"], key=lambda c: c["photo"]):
             name = Path(t["photo"]).stem
-            lum, _, _ = read_linear_view(Path(tmp) / "linear" / f"{name}.exr")
+            lum, _, _ = read_luminance(Path(tmp) / "linear" / f"{name}.exr")
             image = cv2.GaussianBlur(np.nan_to_num(lum).astype(np.float32), (0, 0), 1.0)
             cam = Camera(name, t["model"], t["width"], t["height"], t["params"], t["R"], t["t"], True)
             rng = np.random.default_rng(1)

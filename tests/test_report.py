@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from pipeline.files import write_exr, write_json
+from pipeline.linear import LUMA_709
 from pipeline.report import (
-    LUMA, ReportConf, build_report, shrink, signed_colormap, srgb_encode, tonemap, white_level, write_report,
+    ReportConf, build_report, shrink, signed_colormap, srgb_encode, tonemap, white_level, write_report,
 )
 
 TOL = {
@@ -122,7 +123,7 @@ def test_tonemap_and_white_level():
     rng = np.random.default_rng(1)
     img = rng.random((10, 10, 3))
     mask = rng.random((10, 10)) > 0.3
-    y = img @ LUMA
+    y = img @ LUMA_709
     assert white_level([(img, mask)], 90.0) == pytest.approx(np.percentile(y[mask], 90.0), rel=1e-12)
 
 
@@ -164,7 +165,7 @@ def test_report_residual_numbers(tmp_path):
     from pipeline.files import read_exr
 
     img, _, _ = read_exr(run / "linear" / "v.exr")
-    y = img[..., :3].astype(np.float64) @ LUMA
+    y = img[..., :3].astype(np.float64) @ LUMA_709
     res = 0.1 * y[:, : y.shape[1] // 2]
     rms = float(np.sqrt(np.mean(res ** 2)))
     text = build_report(run)

@@ -239,10 +239,10 @@ def edge_photos(path: Path, *blur_px: float) -> list[np.ndarray]:
     value (an edge is still an edge), or pose's 8-bit PNG."""
     import cv2
 
-    from stages.pose import read_linear_view
+    from pipeline.linear import read_luminance
 
     if path.suffix == ".exr":
-        grey = np.nan_to_num(read_linear_view(path)[0], nan=0.0)
+        grey = np.nan_to_num(read_luminance(path)[0], nan=0.0)
     else:
         grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if grey is None:

@@ -63,7 +63,7 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: in
     pixels are left out."""
     import open3d as o3d
 
-    from stages.pose import read_linear_view
+    from pipeline.linear import read_luminance
 
     parts = []
     for index, img in enumerate(recon.images.values()):
@@ -73,7 +73,7 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: in
         pose = img.cam_from_world()
         camera = Camera("", cam.model.name, cam.width, cam.height, list(cam.params),
                         pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
-        lum, mask, _ = read_linear_view(images[img.name])
+        lum, mask, _ = read_luminance(images[img.name])
         if lum.shape != (cam.height, cam.width):
             raise CaptureError(f"{images[img.name]}: {lum.shape[1]}x{lum.shape[0]} but COLMAP's camera is "
                                f"{cam.width}x{cam.height}; re-run pose after linearize")
@@ -114,7 +114,7 @@ def photometric_choice(candidates: list[Similarity], px: ObjectPixels, envmap: n
     geometry gives every candidate the same pixels; only the light falls differently."""
     from pipeline.reflect.irradiance import irradiance
     from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
-    from stages.pose import LUMA_709
+    from pipeline.linear import LUMA_709
 
     if len(px.luminance) < 100:
         return [0.0] * len(candidates)
@@ -163,7 +163,7 @@ def view_dependent_choice(candidates: list[Similarity], px: ObjectPixels, envmap
     options"). The trim depends on the photos alone, so it is the same for every
     candidate. Frames as in `photometric_choice`."""
     from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
-    from stages.pose import LUMA_709
+    from pipeline.linear import LUMA_709
 
     n_photos = int(px.photo.max()) + 1 if len(px.photo) else 0
     if len(px.luminance) < 100:

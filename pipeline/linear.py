@@ -1,0 +1,101 @@
+"""The linear-image format, linear/<view>.exr: one view in photo units (CAPTURE.md), as
+linearize writes it and every later stage reads it, and the luminance of its colours.
+
+Channels R, G, B (float32 linear Rec.709 radiance), mask (1 where the pixel is valid: not
+clipped, dead or black), var.R, var.G, var.B (the noise variance of R, G, B); metadata under
+"pipeline:" (lists and dicts as JSON strings), among them "pipeline:downscale", how many
+sensor pixels one pixel spans along each axis (1 when absent).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import CaptureError
+from .files import read_exr, write_exr
+
+LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
+
+LUMA_709 = np.array([0.2126, 0.7152, 0.0722])
+"""Rec.709 relative-luminance weights of linear R, G, B (ITU-R BT.709-6, item 3.2)."""
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Linear Rec.709 RGB (..., 3) -> relative luminance Y (...), same units."""
+    return np.asarray(rgb, dtype=np.float64) @ LUMA_709
+
+
+@dataclass
+class LinearImage:
+    """One view in photo units: linearize's output and what calib and the later stages consume."""
+
+    rgb: np.ndarray
+    """(H, W, 3) float32 linear Rec.709 radiance, photo units (CAPTURE.md)."""
+    mask: np.ndarray
+    """(H, W) bool, True where the pixel is valid (not clipped, dead or black)."""
+    variance: np.ndarray
+    """(H, W, 3) float32 noise variance of rgb (photo units squared)."""
+    meta: dict = field(default_factory=dict)
+    """Metadata: exposure, downscale, source files, dynamic range, camera, warnings."""
+
+    @property
+    def downscale(self) -> float:
+        """Sensor pixels per pixel along each axis (metadata "pipeline:downscale", else 1)."""
+        return float(self.meta.get("pipeline:downscale", 1.0))
+
+
+def write_linear(path: str | os.PathLike, image: LinearImage, compression: str = "zip") -> os.PathLike:
+    """linear/<view>.exr: float32 channels R, G, B, mask, var.R, var.G, var.B, and the
+    metadata (lists and dicts as JSON strings), atomically.
+
+    The var channels are per-pixel variances. Pixels share CFA sites through the
+    demosaic, so a mean over n pixels has about "pipeline:noise_correlation" (per camera
+    channel, ~7/3/7 for bilinear at full size, ~1.4 after a 4x downscale) times the
+    variance sum / n^2.
+    """
+    data = np.concatenate([image.rgb, image.mask[:, :, None].astype(np.float32), image.variance], axis=2)
+    return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta, compression=compression)
+
+
+def read_linear(path: str | os.PathLike) -> LinearImage:
+    """Read a linear/<view>.exr written by write_linear; a CaptureError naming the file when
+    it was not (channels missing) or its downscale is not a positive number."""
+    image, channels, meta = read_exr(path)
+    missing = [c for c in LINEAR_CHANNELS if c not in channels]
+    if missing:
+        raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
+                           f"it was not written by linearize: re-run `python -m pipeline linearize`")
+    idx = [channels.index(c) for c in LINEAR_CHANNELS]
+    decoded = {}
+    for k, v in meta.items():
+        if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
+            try:
+                v = json.loads(v)
+            except json.JSONDecodeError:
+                pass
+        decoded[k] = v
+    value = decoded.get("pipeline:downscale", 1)
+    try:
+        downscale = float(value)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {value!r} is not a number; "
+                           f"re-run the linearize stage") from None
+    if not downscale > 0:
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
+    return LinearImage(
+        rgb=np.ascontiguousarray(image[:, :, idx[:3]]),
+        mask=image[:, :, idx[3]] > 0.5,
+        variance=np.ascontiguousarray(image[:, :, idx[4:]]),
+        meta=decoded,
+    )
+
+
+def read_luminance(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
+    """A linear/<view>.exr as luminance (H, W), its valid pixels (H, W: the mask, and R, G, B
+    finite) and its downscale: what the geometric stages (pose, register) look at."""
+    image = read_linear(path)
+    return luminance(image.rgb), image.mask & np.all(np.isfinite(image.rgb), axis=-1), image.downscale
