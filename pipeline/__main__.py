@@ -212,7 +212,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         c.set_defaults(func=cmd_calib)
 
     p = sub.add_parser("export", formatter_class=_Formatter,
-                       help="the measured material and lighting as Mitsuba 3, glTF 2.0, MERL and Blender files",
+                       help="a finished run's material and lighting as Mitsuba 3, glTF 2.0, MERL and Blender files",
                        description="Export a finished run: a Mitsuba 3 scene (meshes, every registered camera, "
                                    "the lighting, the BSDF), glTF 2.0 (mesh + metallic-roughness material with "
                                    "KHR_materials_ior/specular, fitted to lambert+beckmann), a MERL binary BRDF "

@@ -179,16 +179,15 @@ class ContextRadiance:
             return np.where(self.count[:, None] > 1, np.sqrt(np.maximum(var, 0.0)), np.nan)
 
     def filled(self) -> tuple[np.ndarray, np.ndarray]:
-        """(K, 3) radiance with the unseen points given the mean of the seen points of their
-        own mesh (0 when none was seen), and (K,) bool: measured. Unseen points are mostly
+        """(K, 3) radiance with the points no photo sees given the mean of the seen points of
+        their own mesh (0 when none was seen), and (K,) bool: seen. Unseen points are mostly
         the parts of a card under the object, which no camera sees; their mesh's mean is
-        the nearest measured value a card offers (brighter than the object's shadow on it,
-        so it over-lights a little: gather.json counts them)."""
+        the nearest value a card offers (brighter than the object's shadow on it, so it
+        over-lights a little: gather.json counts them)."""
         mean = self.mean()
-        measured = self.count > 0
+        seen = self.count > 0
         out = mean.copy()
-        for g in np.unique(self.geometry[~measured]):
+        for g in np.unique(self.geometry[~seen]):
             on = self.geometry == g
-            seen = on & measured
-            out[on & ~measured] = mean[seen].mean(axis=0) if seen.any() else 0.0
-        return out, measured
+            out[on & ~seen] = mean[on & seen].mean(axis=0) if np.any(on & seen) else 0.0
+        return out, seen

@@ -992,7 +992,7 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
                           "rss": {k: v[0] for k, v in cands.items()}, "parameters": {k: v[1] for k, v in cands.items()}}}
     if name == "lambert+beckmann":
         lobe_warnings: list[str] = []
-        lobe = _unknown_lobe(conf, fac, profile, sub, texture_asked, lobe_warnings, info)
+        lobe = _unknown_lobe(conf, fac, profile, pred_s, sub, texture_asked, lobe_warnings, info)
         t = lobe_t_statistic(fac.problem, fac.brdf.roughness, fac.brdf.ior, fac.brdf.robust)
         info["selection"]["lobe_t"] = t.tolist()
         ident = lobe[0]["identifiable"]
@@ -1036,10 +1036,11 @@ def _unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[
         return material, lighting, image, forward.Environment.from_latlong(image, conf.forward), pred_l, info
 
 
-def _unknown_lobe(conf: Conf, fac, profile, sub, texture_asked: bool, warnings: list[str], info: dict):
-    """The lambert+beckmann result of `_unknown_lighting_distant` from its factorization."""
+def _unknown_lobe(conf: Conf, fac, profile, pred_s: np.ndarray, sub, texture_asked: bool, warnings: list[str],
+                  info: dict):
+    """The lambert+beckmann result of `_unknown_lighting_distant` from its factorization and
+    that fit's predictions on `sub` (`pred_s`)."""
     fit, light = fac.brdf, fac.lighting
-    pred_s = fac.problem.predict(fit.kd, fit.ks, fit.roughness, fit.ior)
     unc = brdf_uncertainty(fac.problem, fit)
     marginal = fac.profile_se["rel_se"]
     lobe_rel = max(conf.unknown_roughness_rel_se, marginal)

@@ -169,10 +169,10 @@ class Conf:
     near_tolerance: float = 2e-3
     """A context hit point counts as seen by a photo when the camera ray towards it first
     hits its mesh within this fraction of the object's bounding-box diagonal of it."""
-    near_max_unmeasured: float = 0.5
+    near_max_unseen: float = 0.5
     """Warn when more than this fraction of the context points the object sees is in no
-    photo: those get their mesh's mean measured radiance, so beyond half the near field is
-    more assumed than measured."""
+    photo: those are given their mesh's mean radiance over the points photos do see, so
+    beyond this fraction the near field is more assumed than read from the photos."""
     map_visibility_stride: int = 2
     """Per-pixel visibility in maps/<view>.npz (for occlusion-aware re-renders) is cast on
     the grid of every s-th pixel of the object (module docstring); 0 leaves it out. On the
@@ -701,7 +701,7 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
             view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
             meas.add_view(scene, view_cam, lin.rgb, lin.mask, tol, conf.ray_chunk)
             del lin
-        filled, measured = meas.filled()
+        filled, seen = meas.filled()
         total = np.zeros((len(entry), 3))
         np.add.at(total, owner, filled)
         radiance[ctx] = total / np.bincount(owner, minlength=len(entry))[:, None]
@@ -711,13 +711,13 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
         with np.errstate(invalid="ignore", divide="ignore"):
             rel = (spread / np.maximum(mean, 1e-12)).mean(axis=1)
         rel = rel[np.isfinite(rel)]
-        unmeasured = float(1.0 - measured.mean())
-        metrics.update({"near_context_unmeasured_fraction": unmeasured,
+        unseen = float(1.0 - seen.mean())
+        metrics.update({"near_context_unseen_fraction": unseen,
                         "near_context_photos_median": float(np.median(meas.count)),
                         "near_context_view_spread_rel_median": float(np.median(rel)) if len(rel) else None})
-        if unmeasured > conf.near_max_unmeasured:
-            warnings.append(f"gather: {unmeasured:.0%} of the context points the object sees are in no photo; "
-                            f"they are given their mesh's mean measured radiance")
+        if unseen > conf.near_max_unseen:
+            warnings.append(f"gather: {unseen:.0%} of the context points the object sees are in no photo; "
+                            f"they are given their mesh's mean radiance over the points photos see")
     keys = {"near_ptr": hits.ptr, "near_dir": hits.dirs.astype(np.int16), "near_object": hits.on_object,
             "near_radiance": radiance}
     attrs = object_hit_attributes(scene, hits)

@@ -67,17 +67,24 @@ def test_radiance_matches_brute_force(maps32, name, alpha):
     assert np.sqrt(np.mean(((e - e_ref) / e_ref) ** 2)) < TOL["irradiance_rms"]
 
 
+def _random_caps(n: int, seed: int = 5):
+    """64 visibility directions, per sample which lie outside a random spherical cap (n, 64):
+    the occluders of the occlusion tests, and the generator that drew them, for what follows."""
+    from pipeline.reflect.sh import fibonacci_sphere
+
+    rng = np.random.default_rng(seed)
+    dirs = fibonacci_sphere(64)
+    cap = rng.normal(size=(n, 3))
+    cap /= np.linalg.norm(cap, axis=1, keepdims=True)
+    return dirs, (dirs @ cap.T).T < 0.3, rng
+
+
 def test_occluded_radiance_matches_brute_force(maps32):
     env_map = maps32["sunset"]
     normal, view = random_geometry(200, 2)
-    rng = np.random.default_rng(5)
-    from pipeline.reflect.sh import fibonacci_sphere
-    dirs = fibonacci_sphere(64)
     # Occluders: a random half-space cap per sample plus the surface's own horizon.
-    cap = rng.normal(size=(len(normal), 3))
-    cap /= np.linalg.norm(cap, axis=1, keepdims=True)
-    open_ = (dirs @ cap.T).T < 0.3
-    open_ &= (normal @ dirs.T) > 0
+    dirs, outside_cap, rng = _random_caps(len(normal))
+    open_ = outside_cap & ((normal @ dirs.T) > 0)
     bits = np.packbits(open_.astype(np.uint8), axis=1)
     vis = forward.Visibility.build(dirs, bits)
     pix = basis.latlong_directions(32, 64).reshape(-1, 3)
@@ -114,12 +121,8 @@ def test_near_field_matches_brute_force(maps32):
     radiance (brute force is linear in the light)."""
     env_map = maps32["sunset"]
     normal, view = random_geometry(200, 2)
-    rng = np.random.default_rng(5)
-    from pipeline.reflect.sh import fibonacci_sphere
-    dirs = fibonacci_sphere(64)
-    cap = rng.normal(size=(len(normal), 3))
-    cap /= np.linalg.norm(cap, axis=1, keepdims=True)
-    open_ = ((dirs @ cap.T).T < 0.3) | ((normal @ dirs.T) <= 0)  # gather's bits: below the plane is open
+    dirs, outside_cap, rng = _random_caps(len(normal))
+    open_ = outside_cap | ((normal @ dirs.T) <= 0)  # gather's bits: below the plane is open
     bits = np.packbits(open_.astype(np.uint8), axis=1)
     level = float(env_map.mean())
     table = rng.uniform(0.5, 2.0, size=(len(normal), len(dirs))) * level
