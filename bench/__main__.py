@@ -25,7 +25,7 @@ import traceback
 from pathlib import Path
 from typing import Iterator
 
-from pipeline.files import write_json
+from core.files import write_json
 
 HERE = Path(__file__).resolve().parent
 
@@ -97,7 +97,7 @@ def merge_results(out: Path, updates: dict[str, dict]) -> dict[str, dict]:
 
     Read, merge and write happen under an exclusive lock, so `python -m bench` processes
     finishing at once each keep the others' modules; the write itself is atomic
-    (pipeline.files.write_json), so readers never see a partial file. An unreadable
+    (core.files.write_json), so readers never see a partial file. An unreadable
     results file counts as empty.
     """
     out = Path(out)

@@ -22,7 +22,7 @@ unknown lighting also the order <= 2 lighting coefficients, in the estimate's ga
 | ratio | std / se: 1 when the error bar is the scatter; below 1 too wide, above too narrow |
 | bias_se | (mean - truth) / se |
 | coverage | fraction of repeats with abs(estimate - truth) < 1.96 se (95 % if honest and unbiased) |
-| gn_se, stat_se | mean Gauss-Newton standard error (reduced-chi^2 scaled) alone, and the larger of it and the jackknife's (pipeline.inverse.uncertainty), before the stage's additions |
+| gn_se, stat_se | mean Gauss-Newton standard error (reduced-chi^2 scaled) alone, and the larger of it and the jackknife's (core.inverse.uncertainty), before the stage's additions |
 | ratio_gn, ratio_stat | std / gn_se, std / stat_se |
 | floor | mean radiometric floor (estimate Conf.radiometric_rel_se x value; kd, ks under known lighting) |
 | quad | mean dense-quadrature difference (estimate.json quadrature_systematic) |
@@ -49,7 +49,7 @@ from typing import Iterator
 import numpy as np
 
 from fixtures.cases import CASES, Case
-from pipeline.files import read_json
+from core.files import read_json
 from pipeline.run import Options, run_pipeline
 
 from bench.stability import SCRATCH, synthetic_capture

@@ -3,8 +3,8 @@ angular resolution of the specular term (lobe nodes, prefiltered or point lookup
 of the lighting map, as a Pareto table; plus the estimate stage's wall time on 2 million samples.
 
 Truth: radiance of a sphere under the sunset map (the hardest: a small bright sun)
-from pipeline.reflect.brute.radiance_brute over the map at `TRUTH_H` rows, 1 % noise
-(pipeline.inverse.synthetic). Errors are relative, in percent, of kd (worst channel),
+from core.reflect.brute.radiance_brute over the map at `TRUTH_H` rows, 1 % noise
+(core.inverse.synthetic). Errors are relative, in percent, of kd (worst channel),
 ks (worst channel), roughness and ior. A row is on the Pareto front when no other row
 is both faster and at least as accurate in the worst of the four errors.
 
@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.inverse import forward
-from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfProblem, fit_brdf
-from pipeline.inverse.samples import stratified_subset
-from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.reflect.latlong import load_envmap
-from pipeline.reflect.microfacet import Material
+from core.inverse import forward
+from core.inverse.basis import downsample_latlong
+from core.inverse.brdf_fit import BrdfProblem, fit_brdf
+from core.inverse.samples import stratified_subset
+from core.inverse.synthetic import SyntheticScene, synthetic_samples
+from core.reflect.latlong import load_envmap
+from core.reflect.microfacet import Material
 from fixtures import LIGHTING
 
 LIGHT = LIGHTING / "sunset.exr"
@@ -64,8 +64,8 @@ def stage_timing(n: int, glossy: bool, known: bool = True) -> dict:
     (MAT, rendered by the forward model: timing only), or a diffuse one, the worst case of
     the roughness search (ks -> 0 leaves it flat); with Gaussian noise of the variances it
     declares."""
-    from pipeline.capture import load_capture
-    from pipeline.files import write_exr
+    from core.capture import load_capture
+    from core.files import write_exr
     from stages import estimate
 
     rng = np.random.default_rng(0)
@@ -105,7 +105,7 @@ def stage_timing(n: int, glossy: bool, known: bool = True) -> dict:
 
 
 def forward_rows(quick: bool) -> list[dict]:
-    from pipeline.reflect.brute import radiance_brute
+    from core.reflect.brute import radiance_brute
 
     rng = np.random.default_rng(5)
     n = rng.normal(size=(400, 3))
@@ -142,8 +142,8 @@ def fixture_rows(quick: bool) -> list[dict]:
     import json
 
     from fixtures.posed import posed_copy
-    from pipeline.capture import load_capture
-    from pipeline.inverse.samples import NoiseModel, load_samples
+    from core.capture import load_capture
+    from core.inverse.samples import NoiseModel, load_samples
     from stages import estimate, gather, linearize, pose, register
 
     root = Path(__file__).resolve().parents[1] / "fixtures"

@@ -27,12 +27,12 @@ import numpy as np
 
 from fixtures.meshes import icosphere, write_ply
 from fixtures.mitsuba_scene import look_at
-from pipeline.camera import Camera, save_cameras
-from pipeline.files import read_json
-from pipeline.raycast import TriMesh, build_scene
-from pipeline.stage import StageResult
+from core.camera import Camera, save_cameras
+from core.files import read_json
+from core.raycast import TriMesh, build_scene
+from core.stage import StageResult
 from stages.gather import camera_ray_grid, trace_view
-from pipeline.linear import LinearImage, write_linear
+from core.linear import LinearImage, write_linear
 
 _CHILD = ("import sys\nfrom stages.gather import main\nrc = main(sys.argv[1:])\n"
           "print(*[line for line in open('/proc/self/status') if line.startswith('VmHWM')])\nsys.exit(rc)")

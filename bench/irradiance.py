@@ -21,11 +21,11 @@ import time
 
 import numpy as np
 
-from pipeline.linear import LUMA_709
-from pipeline.reflect.brute import irradiance_brute
-from pipeline.reflect.irradiance import irradiance, irradiance_quadratic
-from pipeline.reflect.latlong import downsample_latlong, load_envmap
-from pipeline.reflect.sh import sh_count, sh_project_latlong
+from core.linear import LUMA_709
+from core.reflect.brute import irradiance_brute
+from core.reflect.irradiance import irradiance, irradiance_quadratic
+from core.reflect.latlong import downsample_latlong, load_envmap
+from core.reflect.sh import sh_count, sh_project_latlong
 from fixtures import LIGHTING
 
 MAPS = ("studio", "courtyard", "sunset", "forest")

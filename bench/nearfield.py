@@ -45,8 +45,8 @@ def _run(args: list[str], log: Path) -> None:
 
 def lower_half_residual(out: Path) -> dict:
     """Residual statistics of the re-renderings on the lower half of the object (module docstring)."""
-    from pipeline.files import read_exr
-    from pipeline.linear import read_linear
+    from core.files import read_exr
+    from core.linear import read_linear
 
     res, var, photo = [], [], []
     zs = []

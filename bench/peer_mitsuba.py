@@ -41,14 +41,14 @@ import numpy as np
 
 from bench.stability import SCRATCH, subset_capture, synthetic_capture
 from fixtures.cases import CASES
-from pipeline.camera import load_cameras
-from pipeline.capture import load_capture
-from pipeline.errors import CaptureError
-from pipeline.files import read_json
-from pipeline.reflect.latlong import load_envmap
+from core.camera import load_cameras
+from core.capture import load_capture
+from core.errors import CaptureError
+from core.files import read_json
+from core.reflect.latlong import load_envmap
 from pipeline.run import Options, run_pipeline
 from pipeline.score import relative_pct, score
-from pipeline.linear import read_linear
+from core.linear import read_linear
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "fixtures" / "captures" / "default"

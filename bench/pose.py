@@ -36,10 +36,10 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.camera import load_cameras
-from pipeline.capture import load_capture
-from pipeline.errors import StageError
-from pipeline.files import read_json
+from core.camera import load_cameras
+from core.capture import load_capture
+from core.errors import StageError
+from core.files import read_json
 from stages import linearize, pose, register
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"

@@ -29,8 +29,8 @@ from pathlib import Path
 
 from fixtures.cases import CASES, Case
 from fixtures.posed import give_poses
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_json, write_json
+from core.errors import CaptureError, StageError
+from core.files import read_json, write_json
 from pipeline.run import Options, run_pipeline
 from pipeline.score import ACCURACY_TARGETS, failures, score
 

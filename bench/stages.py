@@ -37,7 +37,7 @@ import numpy as np
 
 from bench.stability import SCRATCH, subset_capture, synthetic_capture
 from fixtures.cases import CASES
-from pipeline.files import read_json
+from core.files import read_json
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -80,7 +80,7 @@ def footprint_mean(image: np.ndarray, uv: np.ndarray, jacobian: np.ndarray | Non
 
 
 def _score(tmp: Path, kd_image: np.ndarray, truth: np.ndarray) -> float:
-    from pipeline.files import write_exr
+    from core.files import write_exr
     from pipeline.score import _texture_error
 
     write_exr(tmp / "kd.exr", np.ascontiguousarray(kd_image, dtype=np.float32))
@@ -92,11 +92,11 @@ def run(quick: bool = False) -> list[dict]:
     import cv2
 
     from fixtures.posed import posed_copy
-    from pipeline.capture import load_capture
-    from pipeline.files import read_exr
-    from pipeline.inverse import forward, texture
-    from pipeline.inverse.brdf_fit import BrdfProblem
-    from pipeline.inverse.samples import load_samples, stratified_subset
+    from core.capture import load_capture
+    from core.files import read_exr
+    from core.inverse import forward, texture
+    from core.inverse.brdf_fit import BrdfProblem
+    from core.inverse.samples import load_samples, stratified_subset
     from stages import estimate, gather, linearize, pose, register
 
     root = Path(__file__).resolve().parents[1] / "fixtures"

@@ -1,8 +1,8 @@
 """The lobe's uncertainty under unknown lighting (issue 24): the roughness the profile
-factorization finds on brute-force samples (pipeline.inverse.synthetic, independent of the
+factorization finds on brute-force samples (core.inverse.synthetic, independent of the
 forward model) against the truth, over maps and roughnesses, with the standard errors the
 stage reports (the larger of the profile's curvature and its photo-group jackknife, both
-with the lighting re-solved: pipeline.inverse.factorize.profile_factorize's profile_se).
+with the lighting re-solved: core.inverse.factorize.profile_factorize's profile_se).
 
     python -m bench.unknown_lobe [--split tune|report|all] [--maps M,M] [--roughness A,A] [--markdown]
     python -m bench unknown_lobe            (the report split, into bench/results.json)
@@ -25,13 +25,13 @@ import time
 import numpy as np
 
 from fixtures import LIGHTING
-from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf
-from pipeline.inverse.factorize import FactorizeConf, photo_group_jackknife, roughness_profile
-from pipeline.inverse.forward import ForwardConf
-from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.reflect.latlong import load_envmap
-from pipeline.reflect.microfacet import Material
+from core.inverse.basis import downsample_latlong
+from core.inverse.brdf_fit import BrdfFitConf
+from core.inverse.factorize import FactorizeConf, photo_group_jackknife, roughness_profile
+from core.inverse.forward import ForwardConf
+from core.inverse.synthetic import SyntheticScene, synthetic_samples
+from core.reflect.latlong import load_envmap
+from core.reflect.microfacet import Material
 
 TUNE_SEEDS = (2, 3)
 REPORT_SEEDS = (4, 5)

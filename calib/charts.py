@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.camera import unproject
+from core.camera import unproject
 
 
 def rotation_from_euler_deg(x_deg: float, y_deg: float, z_deg: float) -> np.ndarray:
@@ -86,7 +86,7 @@ def render_charuco(board, pixels_per_square: int, model: str, params: Sequence[f
     The board texture is OpenCV's own `board.generateImage` (white 0.85, black 0.04
     reflectance); its frame is OpenCV's board frame (origin at the top-left chessboard
     corner, x right, y down, z = 0), placed by R, t. Each pixel averages supersample^2
-    rays through the exact COLMAP OPENCV distortion (pipeline.camera.unproject).
+    rays through the exact COLMAP OPENCV distortion (core.camera.unproject).
     """
     import cv2
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_json, write_json
+from core.errors import CaptureError, StageError
+from core.files import read_json, write_json
 
 from .photos import find_photos, linearize, shrink_for_detection, tone_map_bgr8
 

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_exr, write_exr
+from core.errors import CaptureError, StageError
+from core.files import read_exr, write_exr
 
 from .photos import find_photos, linearize
 

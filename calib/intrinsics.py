@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import write_json
+from core.errors import CaptureError, StageError
+from core.files import write_json
 
 from .photos import find_photos, linearize, tone_map_bgr8
 

@@ -10,8 +10,8 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.capture import PHOTO_SUFFIXES
-from pipeline.errors import CaptureError
+from core.capture import PHOTO_SUFFIXES
+from core.errors import CaptureError
 
 
 def find_photos(folder: Path, what: str, exclude: Path | None = None, images: Sequence[str] = ()) -> list[Path]:

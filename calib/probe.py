@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import check_model, project, unproject
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import write_exr
-from pipeline.reflect.latlong import latlong_solid_angles
+from core.camera import check_model, project, unproject
+from core.errors import CaptureError, StageError
+from core.files import write_exr
+from core.reflect.latlong import latlong_solid_angles
 
 from .photos import find_photos, linearize, shrink_for_detection
 

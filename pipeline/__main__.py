@@ -23,7 +23,7 @@ import traceback
 from pathlib import Path
 from typing import Sequence
 
-from .errors import CaptureError, StageError
+from core.errors import CaptureError, StageError
 from .run import CALIB_KINDS, STAGES, StageMissing
 # Flags every stage command has; a Conf field of the same name is reachable by --set only.
 RESERVED = {"out", "force", "preset", "set", "verbose", "quiet", "help", "data", "no_report", "no_export", "skip_bad"}
@@ -283,7 +283,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _summary_of_failed_run(out: Path, started: str) -> None:
     """The table of what a failed run did, when it got as far as writing run.json (an
     older run.json, from before `started`, is not this run's)."""
-    from .files import read_json
+    from core.files import read_json
     from .run import run_json_path, summary_table
 
     path = run_json_path(out)

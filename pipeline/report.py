@@ -30,9 +30,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import CaptureError
-from .files import atomic_path, read_exr, read_json
-from .linear import LUMA_709
+from core.errors import CaptureError
+from core.files import atomic_path, read_exr, read_json
+from core.linear import LUMA_709
 
 
 @dataclass(frozen=True)
@@ -298,8 +298,8 @@ def colourbar(limit: float) -> str:
 
 def lighting_section(out_dir: Path, conf: ReportConf) -> str:
     """The lighting map and its SH approximation, tone-mapped alike; the lighting table."""
-    from .reflect.latlong import downsample_latlong
-    from .reflect.sh import sh_render_latlong
+    from core.reflect.latlong import downsample_latlong
+    from core.reflect.sh import sh_render_latlong
 
     parts = ["<h2>Lighting</h2>"]
     info = _read(out_dir / "lighting.json")
@@ -379,7 +379,7 @@ def lobe_plot(material: Mapping[str, Any]) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .reflect.microfacet import Material, brdf_eval
+    from core.reflect.microfacet import Material, brdf_eval
 
     mat = Material(kd=tuple(material["kd"]), ks=tuple(material.get("ks", (0.0, 0.0, 0.0))),
                    roughness=float(material.get("roughness", 0.2)), ior=float(material.get("ior", 1.5)),

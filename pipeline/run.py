@@ -2,7 +2,7 @@
 
 hloc's shape (STYLE.md): a whole run is plain Python calling each stage's
 `run(conf, capture, out_dir, force)` in order. Each stage skips itself when its record
-matches (pipeline.stage.up_to_date), so a run killed at any moment and started again
+matches (core.stage.up_to_date), so a run killed at any moment and started again
 redoes only the stage that was interrupted; this module adds nothing that could go
 stale: run.json is rewritten (atomically) after every stage from what the stages return.
 
@@ -43,11 +43,11 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 from threadpoolctl import threadpool_limits
 
 from . import __version__
-from .capture import Capture, check_options, load_capture
-from .errors import CaptureError, StageError
-from .files import read_json, write_json
-from .stage import StageResult, fingerprint, up_to_date, write_record
-from .validate import validate_capture
+from core.capture import Capture, check_options, load_capture
+from core.errors import CaptureError, StageError
+from core.files import read_json, write_json
+from core.stage import StageResult, fingerprint, up_to_date, write_record
+from core.validate import validate_capture
 
 log = logging.getLogger("pipeline.run")
 
@@ -468,7 +468,7 @@ def capture_calibrations(capture: Capture) -> dict[str, Path]:
 
 
 def validate_inputs(capture: Capture) -> None:
-    """Read every input of the capture before any stage runs (pipeline.validate: meshes,
+    """Read every input of the capture before any stage runs (core.validate: meshes,
     lighting map, poses file; each calib/ folder through calib.<kind>.validate)."""
     validate_capture(capture)
     for kind, folder in capture_calibrations(capture).items():

@@ -40,10 +40,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import CaptureError
-from .files import read_exr, read_json
-from .reflect.microfacet import fresnel_dielectric
-from .reflect.sh import sh_rotation
+from core.errors import CaptureError
+from core.files import read_exr, read_json
+from core.reflect.microfacet import fresnel_dielectric
+from core.reflect.sh import sh_rotation
 
 LIGHTING_ORDER = 2
 """Lighting is scored up to this SH order: what a Lambertian reflection determines (RH2001)."""
@@ -420,7 +420,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     missed = failures(scores, targets_for(scores))
     print("accuracy targets: " + ("all met" if not missed else "missed: " + "; ".join(missed)))
     if args.json:
-        from .files import write_json
+        from core.files import write_json
 
         write_json(args.json, scores)
     return 0

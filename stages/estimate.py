@@ -2,27 +2,27 @@
 
 Which inverse problem is solved follows from the capture:
 - known lighting ([lighting] envmap, or probe -> OUT/calib/probe.exr): the BRDF by
-  variable projection (pipeline.inverse.brdf_fit), for each candidate model
+  variable projection (core.inverse.brdf_fit), for each candidate model
   (lambert, lambert+beckmann) and texture (homogeneous, per texel) that
   capture.toml [material] allows, chosen by held-out photos (each photo predicted
-  from the fit without it; BIC, pipeline.inverse.select, with fewer than 3 photos);
+  from the fit without it; BIC, core.inverse.select, with fewer than 3 photos);
   error bars: the larger of Gauss-Newton and jackknife (photos, surface regions),
   plus a dense-quadrature check and the roughness profile (see quadrature_systematic,
   roughness_profile_spread), and a radiometric floor on kd and ks; then each photo is
   aligned to the chosen fit by a sub-pixel shift and the fit redone on the re-read
-  samples (`_align_photos`, pipeline.inverse.align; the shifts marginalized in the error
+  samples (`_align_photos`, core.inverse.align; the shifts marginalized in the error
   bars) when some shift is significant; a chosen texture's
   texels are then solved again from more of the gathered samples with the specular
   parameters held, at the kd.exr resolution held-out photos choose (`_texture_pass`);
 - known material ([material] known, an extension of CAPTURE.md), unknown lighting: the
   lighting alone, in the angular basis with GCV (`_known_material`), in the material's units;
 - unknown lighting: the Lambertian fit of the albedo and the lighting (even orders to
-  `diffuse_order`, orders <= 2 reported; pipeline.inverse.lighting_fit) against the
-  factorization with a Beckmann lobe (pipeline.inverse.factorize: the roughness profile
+  `diffuse_order`, orders <= 2 reported; core.inverse.lighting_fit) against the
+  factorization with a Beckmann lobe (core.inverse.factorize: the roughness profile
   by GCV, then alternating BRDF and lighting fits), chosen by BIC; both up to one scale
   per channel. A texture asked for under unknown lighting is flagged (confounded).
 Fit weights come from the photos' noise model at the prediction when the SNR is low
-(`model_variance`, pipeline.inverse.samples.NoiseModel).
+(`model_variance`, core.inverse.samples.NoiseModel).
 
 Outputs: OUT/material.json, OUT/lighting.json, OUT/lighting.exr (CAPTURE.md),
 OUT/kd.exr for textured objects, OUT/estimate/estimate.json (record, selection
@@ -34,7 +34,6 @@ visibility over vis_dirs) when gather wrote it, else unoccluded (with a warning)
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import math
@@ -45,20 +44,20 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline.capture import Capture, load_capture
-from pipeline.errors import CaptureError
-from pipeline.files import write_exr, write_json
-from pipeline.inverse import align, forward, select, texture
-from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf, lobe_t_statistic, robust_weights
-from pipeline.inverse.factorize import FactorizeConf, estimated_environment, profile_factorize
-from pipeline.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting, near_share
-from pipeline.inverse.samples import NoiseModel, load_samples, read_near_field, stratified_subset
-from pipeline.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
-from pipeline.reflect.latlong import load_envmap, upsample_latlong
-from pipeline.reflect.microfacet import fresnel_dielectric
-from pipeline.reflect.sh import sh_project_latlong, sh_render_latlong
-from pipeline.stage import StageResult, fingerprint, log, up_to_date, write_record
+from core.capture import Capture
+from core.errors import CaptureError
+from core.files import write_exr, write_json
+from core.inverse import align, forward, select, texture
+from core.inverse.basis import downsample_latlong
+from core.inverse.brdf_fit import BrdfFitConf, BrdfProblem, best_ior, fit_brdf, lobe_t_statistic, robust_weights
+from core.inverse.factorize import FactorizeConf, estimated_environment, profile_factorize
+from core.inverse.lighting_fit import GAUGE_L00, LightingFitConf, fit_diffuse_lighting, fit_lighting, near_share
+from core.inverse.samples import NoiseModel, load_samples, read_near_field, stratified_subset
+from core.inverse.uncertainty import brdf_uncertainty, combine_larger, normal_groups
+from core.reflect.latlong import load_envmap, upsample_latlong
+from core.reflect.microfacet import fresnel_dielectric
+from core.reflect.sh import sh_project_latlong, sh_render_latlong
+from core.stage import StageResult, fingerprint, log, up_to_date, write_record
 
 LIGHTING_EXR_HEIGHT = 64
 """Rows of an estimated lighting.exr (the estimate's basis repeated up to it, or the SH
@@ -73,7 +72,7 @@ class Conf:
     """Samples (stratified over photos) the nonlinear fit runs on; more only narrows error bars."""
     align_photos: bool = True
     """Known lighting: after the fit, align each photo to it by a sub-pixel image shift
-    (pipeline.inverse.align), read the samples again there and refit, the shifts'
+    (core.inverse.align), read the samples again there and refit, the shifts'
     uncertainty marginalized into the error bars; applied when the shifts predict across
     the surface, to the photos whose shift is significant (align.shift_test). fixtures/default
     with COLMAP poses (rotation 0.056 deg median, 0.1-0.25 px on the object), 9 of 12 photos
@@ -162,7 +161,7 @@ class Conf:
     model_variance: bool = True
     """Weight the known-lighting fit and the Lambertian unknown-lighting fit by the photos'
     noise model at their prediction, not at the measured radiance
-    (pipeline.inverse.samples.NoiseModel: removes a low-SNR bias), when the samples' median
+    (core.inverse.samples.NoiseModel: removes a low-SNR bias), when the samples' median
     relative variance exceeds `model_variance_min_rel`."""
     model_variance_min_rel: float = 1e-3
     """The bias of measured-variance weights is about the relative variance (-4 to -5 % on
@@ -194,7 +193,7 @@ class Conf:
     """With the photo units known, ks at the held ior may not exceed this (a specular albedo
     above 1 reflects more than arrives); the held ior is raised until it does not."""
     near_field: bool = True
-    """Light the samples by gather's near field too (pipeline.inverse.forward.NearField): the
+    """Light the samples by gather's near field too (core.inverse.forward.NearField): the
     radiance the photos measured on the context surfaces an occluded direction hits, and the
     object's own (one bounce) where it hits the object. False is the distant-only model, in
     which an occluded direction is dark (bench/README.md "Near-field light" compares them)."""
@@ -318,7 +317,7 @@ def _noise_model(conf: Conf, samples) -> NoiseModel | None:
 
 
 def _align_photos(conf: Conf, load, names: list[str], problem: BrdfProblem, fit, warnings: list[str]):
-    """Sub-pixel shifts of the photos to the fit (Conf.align_*, pipeline.inverse.align), the
+    """Sub-pixel shifts of the photos to the fit (Conf.align_*, core.inverse.align), the
     photos read by `load` (align.linear_loader): returns (record, alignment), alignment None
     when the photos are not shifted, else (aligned samples, shifts (P, 2), their nuisance
     columns). Leaves `problem` as it found it."""
@@ -1376,19 +1375,3 @@ def _run(conf: Conf, capture: Capture, out_dir: Path, force: bool) -> StageResul
     write_record(record, fp, result, **info)
     log.info("estimate: %s in %.1f s", info["selection"]["chosen"], timings["total"])
     return result
-
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("data", type=Path, help="capture directory (CAPTURE.md)")
-    parser.add_argument("--out", type=Path, required=True, help="run directory holding gather/samples.npz")
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
-    parser.add_argument("--force", action="store_true")
-    args = parser.parse_args(argv)
-    result = run(PRESETS[args.preset], load_capture(args.data), args.out, args.force)
-    print(result.to_json())
-
-
-if __name__ == "__main__":
-    main()

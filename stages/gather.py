@@ -2,7 +2,7 @@
 
 For every registered photo, one ray per pixel goes through the camera model (with its
 distortion, `Camera.pixel_rays`) into an open3d RaycastingScene holding the object mesh
-and the context meshes (pipeline.raycast). A pixel whose first hit is the object is seen
+and the context meshes (core.raycast). A pixel whose first hit is the object is seen
 directly by the photo; it becomes a sample unless a mask rejects it:
 
 - clipped: linearize's validity mask is 0 there, or its radiance/variance is not finite;
@@ -50,18 +50,18 @@ directions; float32 unless said; rows sorted by bin, then photo, then pixel:
     vis_dirs   (D, 3)            unit directions (Fibonacci sphere) of the visibility test
     visibility (N, ceil(D/8)) uint8   np.packbits over D (bit order big): 1 = unoccluded;
                                  directions below the hit triangle's plane are not cast
-                                 and are 1 (pipeline.raycast.visibility)
+                                 and are 1 (core.raycast.visibility)
     photos     (P,) str          view names
     nbins      () int            number of normal bins
 
-Near field (`Conf.near_field`; pipeline.nearfield): every direction occluded above the
+Near field (`Conf.near_field`; core.nearfield): every direction occluded above the
 hit triangle's plane, one entry per (sample, direction), grouped by sample (K entries):
 
     near_ptr       (N + 1,) int64   the entries of sample i are near_ptr[i]:near_ptr[i+1]
     near_dir       (K,) int16       index into vis_dirs
     near_object    (K,) bool        the direction hits the object itself (else context)
     near_radiance  (K, 3)           context: the radiance the photos measure over the cell (mean of near_rays_per_cell rays)
-                                    (diffuse assumption, pipeline.nearfield); object: NaN
+                                    (diffuse assumption, core.nearfield); object: NaN
     near_obj_position (K_o, 3)      the object hits (near_object order): position,
     near_obj_normal   (K_o, 3)      shading normal,
     near_obj_visibility (K_o, ceil(D/8)) uint8  and their own visibility, packed as above
@@ -85,8 +85,6 @@ OUT/gather/gather.json: the stage record with counts per mask, totals and per vi
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -95,14 +93,14 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.camera import Camera, intrinsic_matrix, load_cameras, unproject
-from pipeline.capture import Capture
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import atomic_path
-from pipeline.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
-from pipeline.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
-from pipeline.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
-from pipeline.linear import LinearImage, read_linear
+from core.camera import Camera, intrinsic_matrix, load_cameras, unproject
+from core.capture import Capture
+from core.errors import CaptureError, StageError
+from core.files import atomic_path
+from core.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
+from core.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
+from core.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
+from core.linear import LinearImage, read_linear
 
 STAGE = "gather"
 
@@ -160,11 +158,11 @@ class Conf:
     """Rays cast per batch: bounds the temporary memory of a 24 MP photo."""
     near_field: bool = True
     """Trace the occluded directions of every sample to the surface they hit and measure the
-    context surfaces' radiance in the photos (module docstring, pipeline.nearfield), so that
+    context surfaces' radiance in the photos (module docstring, core.nearfield), so that
     estimate lights the object by its surroundings too, not by the distant map alone."""
     near_rays_per_cell: int = 5
     """Rays over each occluded direction's cell whose measured context radiance is averaged
-    (pipeline.nearfield.cell_rays): one ray reads one point of a textured card, which a
+    (core.nearfield.cell_rays): one ray reads one point of a textured card, which a
     glossy lobe sees as blotches in the re-renders (bench/README.md "nearfield")."""
     near_tolerance: float = 2e-3
     """A context hit point counts as seen by a photo when the camera ray towards it first
@@ -453,7 +451,7 @@ def map_visibility(scene: Scene, tr: dict[str, np.ndarray], dirs: np.ndarray, of
 
     tr: trace_view's output at stride 1 (position, face, object). offset: shadow-ray start
     along the geometric normal, mesh units. Returns packed bits (M, ceil(D/8)) uint8 (as
-    `pipeline.raycast.visibility`) for the M distinct anchors, and index (h, w) int32: each
+    `core.raycast.visibility`) for the M distinct anchors, and index (h, w) int32: each
     object pixel's row of them, -1 off the object.
     """
     anchors = visibility_anchors(tr["object"], stride)
@@ -726,17 +724,3 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
     keys.update(near_obj_position=attrs["position"].astype(np.float32),
                 near_obj_normal=attrs["normal"].astype(np.float32), near_obj_visibility=obj_vis)
     return keys, metrics
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m stages.gather DATA --out OUT`: the same as `python -m pipeline gather`
-    (one command line for every stage: options, presets, exit codes)."""
-    import sys
-
-    from pipeline.__main__ import main as pipeline_main
-
-    return pipeline_main(["gather", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -40,11 +40,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pipeline.capture import LINEAR_SUFFIXES, Capture
-from pipeline.errors import CaptureError
-from pipeline.files import read_exr, read_json
-from pipeline.linear import LinearImage, write_linear
-from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
+from core.capture import LINEAR_SUFFIXES, Capture
+from core.errors import CaptureError
+from core.files import read_exr, read_json
+from core.linear import LinearImage, write_linear
+from core.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
 log = logging.getLogger("pipeline.linearize")
 
@@ -482,7 +482,7 @@ class Conf:
     2x2 Bayer RAW. It gives the reference path's output to float32 rounding
     (tests/test_linearize_fast.py); False runs the reference everywhere."""
     compression: str = "none"
-    """OpenEXR compression of linear/<view>.exr (lossless, pipeline.files.EXR_COMPRESSIONS).
+    """OpenEXR compression of linear/<view>.exr (lossless, core.files.EXR_COMPRESSIONS).
     Noisy float32 photos shrink little ("zip": 17 % on a 24 MP photo) while zip costs more
     than all of linearize's arithmetic (bench/README.md, "scale")."""
 
@@ -495,7 +495,7 @@ def _check_conf(conf: Conf) -> None:
         raise CaptureError(f"linearize demosaic: {conf.demosaic!r} is not one of {', '.join(DEMOSAIC_METHODS)}")
     if not 0.0 < conf.clip_fraction <= 1.0:
         raise CaptureError(f"linearize clip_fraction: {conf.clip_fraction} must be in (0, 1]")
-    from pipeline.files import EXR_COMPRESSIONS
+    from core.files import EXR_COMPRESSIONS
 
     if conf.compression not in EXR_COMPRESSIONS:
         raise CaptureError(f"linearize compression: {conf.compression!r} is not one of {', '.join(EXR_COMPRESSIONS)}")
@@ -1427,7 +1427,7 @@ SIDECAR_SUFFIXES = (".xmp",)
 def _view_files(capture: Capture, result: StageResult) -> list[tuple[str, list[Path]]]:
     """The capture's views with their photo files; sidecars dropped, empty bracket
     folders refused."""
-    from pipeline.capture import PHOTO_SUFFIXES
+    from core.capture import PHOTO_SUFFIXES
 
     base = capture.root / capture.conf.photos.glob.split("*", 1)[0].rstrip("/")
     if base.is_dir():
@@ -1689,17 +1689,3 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     write_record(record, fp, result, views=views_info, skipped=skipped, dropped_views=dropped,
                  conf=dataclasses.asdict(conf))
     return result
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m stages.linearize DATA --out OUT`: the same as `python -m pipeline linearize`
-    (one command line for every stage: options, presets, exit codes)."""
-    import sys
-
-    from pipeline.__main__ import main as pipeline_main
-
-    return pipeline_main(["linearize", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

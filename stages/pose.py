@@ -35,8 +35,6 @@ its matching and mapping errors) are in the copies' pixels.
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import itertools
 import logging
 import os
@@ -48,12 +46,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import Camera, check_model
-from pipeline.capture import Capture, View
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_json
-from pipeline.linear import luminance, read_luminance
-from pipeline.stage import StageResult, fingerprint, progress, up_to_date, write_record
+from core.camera import Camera, check_model
+from core.capture import Capture, View
+from core.errors import CaptureError, StageError
+from core.files import read_json
+from core.linear import luminance, read_luminance
+from core.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
 log = logging.getLogger("pipeline.pose")
 
@@ -612,17 +610,3 @@ def _initial_pair_test(db, images: dict, matches: dict, options) -> str:
         "passes the mapper's initial-pair test, but too few of its matches are seen in a third photo"
     return (f"The best pair, {pair} ({config}, {n_in} inliers at {mapper.init_max_error:g} px, triangulation "
             f"angle {angle:.1f} degrees), {verdict}. ")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m stages.pose DATA --out OUT`: the same as `python -m pipeline pose`
-    (one command line for every stage: options, presets, exit codes)."""
-    import sys
-
-    from pipeline.__main__ import main as pipeline_main
-
-    return pipeline_main(["pose", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

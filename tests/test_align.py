@@ -1,15 +1,15 @@
-"""pipeline.inverse.align: per-photo sub-pixel shifts recovered from residuals against a
+"""core.inverse.align: per-photo sub-pixel shifts recovered from residuals against a
 known image, the samples re-read at the shifted place, and the shifts' uncertainty carried
 into the BRDF's error bars (uncertainty.brdf_uncertainty's nuisance columns)."""
 
 import numpy as np
 import pytest
 
-from pipeline.inverse import align
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf
-from pipeline.inverse.forward import Environment, ForwardConf
-from pipeline.inverse.samples import SampleSet
-from pipeline.inverse.uncertainty import brdf_uncertainty
+from core.inverse import align
+from core.inverse.brdf_fit import BrdfFitConf, BrdfProblem, fit_brdf
+from core.inverse.forward import Environment, ForwardConf
+from core.inverse.samples import SampleSet
+from core.inverse.uncertainty import brdf_uncertainty
 
 
 def smooth_image(h: int = 80, w: int = 100, shift=(0.0, 0.0)) -> np.ndarray:
@@ -79,8 +79,8 @@ def test_shift_nuisance_widens_error_bars():
     # A lambert+beckmann fit whose samples carry per-photo gradient columns: marginalizing
     # shifts the data can trade against (the gradient here is the lobe's own shape, so the
     # shift and the roughness compete) can only widen the BRDF's covariance, never narrow it.
-    from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-    from pipeline.reflect.microfacet import Material
+    from core.inverse.synthetic import SyntheticScene, synthetic_samples
+    from core.reflect.microfacet import Material
 
     env_map = np.full((16, 32, 3), 0.2)
     env_map[3:5, 10:12] = 40.0  # a small bright light: a sharp highlight
@@ -139,7 +139,7 @@ def test_stage_aligns_misregistered_photos(tmp_path):
 
     from fixtures.posed import posed_copy
     from pipeline import score as scoring
-    from pipeline.camera import load_cameras
+    from core.camera import load_cameras
 
     root = Path(__file__).resolve().parents[1]
     src = root / "fixtures" / "captures" / "default"

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.reflect import brute, sh
-from pipeline.reflect.irradiance import clamped_cosine_coeffs, irradiance
-from pipeline.reflect.latlong import latlong_directions, latlong_solid_angles
-from pipeline.reflect.microfacet import Material, brdf_eval
+from core.reflect import brute, sh
+from core.reflect.irradiance import clamped_cosine_coeffs, irradiance
+from core.reflect.latlong import latlong_directions, latlong_solid_angles
+from core.reflect.microfacet import Material, brdf_eval
 
 TOL = {
     # Pixel-centre sampling of the clamped cosine at a 64 x 128 map: measured 1.8e-4

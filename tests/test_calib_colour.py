@@ -17,7 +17,7 @@ from calib.colour import (
     lab_to_xyz, load_matrix, patch_means, patches_from_corners, rec709_to_lab, reference_rec709, xyz_to_lab,
 )
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
-from pipeline.errors import CaptureError
+from core.errors import CaptureError
 from stages.linearize import linearize_view
 
 TOL = {

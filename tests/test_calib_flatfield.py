@@ -12,8 +12,8 @@ import pytest
 
 from calib.flatfield import calibrate, fit_gain, load_gain, vignetting
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_exr
+from core.errors import CaptureError, StageError
+from core.files import read_exr
 from stages.linearize import camera_to_rec709_matrix, linearize_view
 
 TOL = {

@@ -1,8 +1,8 @@
 """calib.intrinsics: ChArUco photos rendered through a known distorted camera, turned
 into RAW (DNG) by fixtures.rawsim with sensor noise, calibrated back.
 
-Truth: the camera used to render (COLMAP OPENCV model, pipeline.camera). The renderer
-(calib.charts) traces every sub-pixel ray through pipeline.camera.unproject onto the
+Truth: the camera used to render (COLMAP OPENCV model, core.camera). The renderer
+(calib.charts) traces every sub-pixel ray through core.camera.unproject onto the
 board plane and samples OpenCV's own board texture, so it shares no code with the
 calibration (OpenCV's detector and calibrateCamera).
 """
@@ -19,8 +19,8 @@ import pytest
 from calib.charts import render_charuco, rotation_from_euler_deg
 from calib.intrinsics import Board, calibrate, detect_corners, load_board
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
-from pipeline.camera import project
-from pipeline.errors import CaptureError
+from core.camera import project
+from core.errors import CaptureError
 
 TOL = {
     # The issue's acceptance bounds (issue 10).
@@ -100,7 +100,7 @@ def test_recovers_known_camera(charuco_dir, tmp_path):
 
 
 def test_exact_corners_give_exact_camera():
-    """Corners projected by pipeline.camera.project (COLMAP convention) and shifted by
+    """Corners projected by core.camera.project (COLMAP convention) and shifted by
     -0.5 to OpenCV's: the calibration must return the same COLMAP parameters, which
     checks the half-pixel shift and the OPENCV model's parameter order exactly."""
     from calib.intrinsics import calibrate_from_corners
@@ -120,7 +120,7 @@ def test_exact_corners_give_exact_camera():
 
 def test_detected_corners_match_projection():
     """The corner detector against the true projection of the board's corners
-    (pipeline.camera.project, COLMAP pixels, minus 0.5 for OpenCV's convention)."""
+    (core.camera.project, COLMAP pixels, minus 0.5 for OpenCV's convention)."""
     board = BOARD.opencv()
     R, t = _pose((20, -15, 8))
     img = render_charuco(board, 40, "OPENCV", TRUE_PARAMS, WIDTH, HEIGHT, R, t, supersample=2)

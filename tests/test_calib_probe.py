@@ -15,10 +15,10 @@ import pytest
 from calib.charts import rotation_from_euler_deg
 from calib.probe import Conf, ball_cone, calibrate, load_probe_toml, mirror_points
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
-from pipeline.camera import project, unproject
-from pipeline.errors import CaptureError
-from pipeline.files import read_exr
-from pipeline.reflect.latlong import latlong_directions, latlong_solid_angles
+from core.camera import project, unproject
+from core.errors import CaptureError
+from core.files import read_exr
+from core.reflect.latlong import latlong_directions, latlong_solid_angles
 
 TOL = {
     # The acceptance bound: within 5 % outside the blind spot and the rim, for

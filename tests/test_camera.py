@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.camera import Camera, load_cameras, project, save_cameras, unproject
-from pipeline.errors import CaptureError
+from core.camera import Camera, load_cameras, project, save_cameras, unproject
+from core.errors import CaptureError
 
 # Tolerances: project is closed-form, so it agrees with OpenCV to float64 rounding on
 # pixel coordinates of a few hundred (1e-9 px); unproject iterates Newton to 1e-14 in

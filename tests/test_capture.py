@@ -2,8 +2,8 @@
 
 import pytest
 
-from pipeline.capture import load_capture
-from pipeline.errors import CaptureError
+from core.capture import load_capture
+from core.errors import CaptureError
 
 
 def make_capture(root, toml="", photos=("photos/a.dng",)):

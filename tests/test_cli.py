@@ -19,7 +19,7 @@ from test_run import calls, expected_values, install_fake_stages, make_capture, 
 
 TOL = {
     # `python -m pipeline --help` in a fresh process: interpreter start plus numpy (which
-    # pipeline.files imports); an import of open3d/pycolmap/matplotlib would add seconds.
+    # core.files imports); an import of open3d/pycolmap/matplotlib would add seconds.
     "help_s": 5.0,
 }
 

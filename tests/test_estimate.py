@@ -1,5 +1,5 @@
 """Stage estimate end to end on a synthetic capture: samples from the brute-force
-integrator (pipeline.reflect.brute) under a real map, known and unknown lighting."""
+integrator (core.reflect.brute) under a real map, known and unknown lighting."""
 
 import json
 import math
@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.capture import load_capture
-from pipeline.errors import CaptureError
-from pipeline.files import read_exr, write_exr
-from pipeline.inverse.basis import downsample_latlong, latlong_directions
-from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.reflect.latlong import load_envmap
-from pipeline.reflect.microfacet import Material
+from core.capture import load_capture
+from core.errors import CaptureError
+from core.files import read_exr, write_exr
+from core.inverse.basis import downsample_latlong, latlong_directions
+from core.inverse.synthetic import SyntheticScene, synthetic_samples
+from core.reflect.latlong import load_envmap
+from core.reflect.microfacet import Material
 from fixtures import LIGHTING
 from stages import estimate
 
@@ -112,7 +112,7 @@ def test_unknown_lighting_lambert(tmp_path):
     lj = json.loads((out / "lighting.json").read_text())
     assert m["scale_known"] is False and lj["estimated"] is True and lj["identifiable_order"] <= 2
     assert any("scale" in w for w in m["warnings"])
-    from pipeline.reflect.sh import sh_project_latlong
+    from core.reflect.sh import sh_project_latlong
     true_sh = sh_project_latlong(env, 2)
     est_sh = np.asarray(lj["sh"])
     kd = np.asarray(m["kd"])
@@ -281,7 +281,7 @@ def test_known_material_recovers_lighting(tmp_path, model):
     assert m["scale_known"] is True and m["given"] == "known.json" and m["kd"] == list(mat.kd)
     assert lj["estimated"] is True
     assert (lj["identifiable_order"] > 2) if glossy else (lj["identifiable_order"] <= 2)
-    from pipeline.reflect.sh import sh_project_latlong
+    from core.reflect.sh import sh_project_latlong
     true_sh = sh_project_latlong(env, 2)
     est_sh = np.asarray(lj["sh"])[:9]
     rel = np.linalg.norm(est_sh - true_sh, axis=0) / np.linalg.norm(true_sh, axis=0)
@@ -373,9 +373,9 @@ def test_registration_systematic_is_the_refit_difference(tmp_path):
     """estimate.registration_systematic: the fit again on re-read samples, differenced. On the
     same samples it is 0 (to the search's tolerance); with one photo's radiance moved as a shift
     would move it (here 3 % brighter on one side of the sphere) the lobe parameters move."""
-    from pipeline.inverse import forward
-    from pipeline.inverse.brdf_fit import BrdfProblem, fit_brdf
-    from pipeline.inverse.samples import SampleSet
+    from core.inverse import forward
+    from core.inverse.brdf_fit import BrdfProblem, fit_brdf
+    from core.inverse.samples import SampleSet
 
     env_map = downsample_latlong(load_envmap(LIGHT), MAP_H, 2 * MAP_H)
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)

@@ -30,18 +30,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import CaptureError
+from core.errors import CaptureError
 from pipeline.export import envmap, export_run, load_run, parse_targets
 from pipeline.export import mitsuba as mx
 from pipeline.export.gltf import GLTF_FROM_WORLD
 from pipeline.export.merl import MERL_DIMS, MERL_SCALE, merl_table, write_merl
-from pipeline.files import read_exr, read_json, write_exr, write_json
-from pipeline.reflect.gltf_brdf import (
+from core.files import read_exr, read_json, write_exr, write_json
+from core.reflect.gltf_brdf import (
     GltfMaterial, fit_gltf, gltf_brdf_eval, gltf_f0, gltf_mismatch, halfangle_grid,
 )
-from pipeline.reflect.halfangle import halfangle_measure, halfdiff_to_directions
-from pipeline.reflect.latlong import latlong_directions
-from pipeline.reflect.microfacet import Material, brdf_eval
+from core.reflect.halfangle import halfangle_measure, halfdiff_to_directions
+from core.reflect.latlong import latlong_directions
+from core.reflect.microfacet import Material, brdf_eval
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -315,7 +315,7 @@ def test_gltf_mismatch_is_measured_off_the_fit_grid(default_fit):
 
 def test_gltf_loads_with_pygltflib(run_dir):
     pygltflib = pytest.importorskip("pygltflib", reason="pygltflib is a dev dependency (pip install -e .[dev])")
-    from pipeline.raycast import load_mesh, orient_outward
+    from core.raycast import load_mesh, orient_outward
 
     path = run_dir / "export" / "gltf" / "object.gltf"
     doc = pygltflib.GLTF2().load(str(path))
@@ -485,7 +485,7 @@ def test_blender_reads_the_export(run_dir, tmp_path):
     # The map: Blender sees the capture's pixel in each direction (float32 EXR, exact).
     np.testing.assert_allclose(np.array(res["seen"]), lighting[rows, cols, :3], rtol=TOL["float32"])
     # The mesh: back in the capture's +Z-up frame after Blender's +Y-up conversion.
-    from pipeline.raycast import load_mesh, orient_outward
+    from core.raycast import load_mesh, orient_outward
 
     mesh, _ = orient_outward(load_mesh(load_run(run_dir).mesh))
     np.testing.assert_allclose(np.array(res["vertices"]), mesh.vertices, atol=TOL["blender_pos"])

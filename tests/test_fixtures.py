@@ -5,8 +5,8 @@ lighting map, and the committed convention renders agree with closed forms and b
 
 References: rawpy/LibRaw (raw values, levels, colour matrix), exifread (AsShotNeutral),
 stages.linearize.inspect_file (the metadata linearize uses), open3d (meshes), the
-brute-force irradiance sum (pipeline.reflect.brute), analytic ray-sphere reflection,
-pipeline.camera's projection.
+brute-force irradiance sum (core.reflect.brute), analytic ray-sphere reflection,
+core.camera's projection.
 """
 
 import json
@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from fixtures import conventions as conv
-from pipeline.camera import Camera
-from pipeline.capture import load_capture
-from pipeline.files import read_exr
+from core.camera import Camera
+from core.capture import load_capture
+from core.files import read_exr
 
 ROOT = Path(__file__).resolve().parent.parent
 CAPTURES = ROOT / "fixtures" / "captures"
@@ -147,8 +147,8 @@ def test_dngs_match_truth_radiance_within_noise(name):
 
 @pytest.mark.parametrize("name", CASE_NAMES)
 def test_truth_lighting_is_the_map_used(name):
-    from pipeline.reflect.latlong import load_envmap
-    from pipeline.reflect.sh import sh_project_latlong
+    from core.reflect.latlong import load_envmap
+    from core.reflect.sh import sh_project_latlong
 
     truth = _truth(name)
     light = truth["lighting"]
@@ -200,8 +200,8 @@ def test_committed_mirror_sphere_reflects_the_map():
 
 
 def test_committed_lambert_sphere_matches_brute_force(record_property):
-    from pipeline.reflect.irradiance import irradiance_quadratic
-    from pipeline.reflect.sh import sh_project_latlong
+    from core.reflect.irradiance import irradiance_quadratic
+    from core.reflect.sh import sh_project_latlong
     from fixtures.mitsuba_scene import rotation_z
 
     image = _convention("lambert")
@@ -233,7 +233,7 @@ def test_committed_markers_project_where_mitsuba_draws_them():
 
 def test_halve_latlong_matches_exact_overlap_downsampling():
     from fixtures.generate import halve_latlong
-    from pipeline.reflect.latlong import downsample_latlong
+    from core.reflect.latlong import downsample_latlong
 
     image = np.random.default_rng(0).random((16, 32, 3))
     assert np.abs(halve_latlong(image) - downsample_latlong(image, 8, 16)).max() < 1e-12

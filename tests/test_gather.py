@@ -17,11 +17,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from pipeline.camera import Camera, save_cameras
-from pipeline.capture import load_capture
-from pipeline.errors import CaptureError
-from pipeline.files import read_exr, write_exr
-from pipeline.raycast import TriMesh, build_scene, fibonacci_sphere, load_mesh, load_scene, visibility
+from core.camera import Camera, save_cameras
+from core.capture import load_capture
+from core.errors import CaptureError
+from core.files import read_exr, write_exr
+from core.raycast import TriMesh, build_scene, fibonacci_sphere, load_mesh, load_scene, visibility
 from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run,
                            stratified_allocation, trace_view, water_fill)
 
@@ -408,9 +408,9 @@ def test_convex_object_alone_darkens_nothing_in_the_forward_model():
     for occluders, removing their whole cell from the irradiance and the lobe. A convex
     object with no context occludes nothing: with its visibility, the forward model must
     give exactly what it gives without (float32 rounding of the lookups)."""
-    from pipeline.inverse import forward
-    from pipeline.raycast import cast_rays, surface_attributes
-    from pipeline.reflect.latlong import load_envmap
+    from core.inverse import forward
+    from core.raycast import cast_rays, surface_attributes
+    from core.reflect.latlong import load_envmap
     from fixtures import LIGHTING
 
     v, f = icosphere(2)  # coarse: shading and face normals differ by up to ~4 deg
@@ -704,16 +704,16 @@ def test_fixture_default_normals_radiance_and_object_mask(tmp_path):
 
 
 def test_rerender_uses_the_per_pixel_visibility_of_the_maps(tmp_path):
-    """estimate's re-render of a view equals the forward model (pipeline.inverse.forward.render,
+    """estimate's re-render of a view equals the forward model (core.inverse.forward.render,
     the fit's path) evaluated with each pixel's visibility, cast independently here by
     raycast.visibility at the anchor a slow loop picks (the nearest node of the stride-2 grid
     when on the object, else the pixel); the plane under the sphere darkens its bottom, so
     the unoccluded render must differ there. With map_visibility_stride = 0 the maps carry
     no visibility and the re-render is the unoccluded one, with a warning."""
-    from pipeline.inverse import forward
+    from core.inverse import forward
     from stages import estimate
     from fixtures import LIGHTING
-    from pipeline.reflect.latlong import load_envmap
+    from core.reflect.latlong import load_envmap
 
     cams = four_cameras()
     capture, out, _ = write_capture(tmp_path, cams)
@@ -810,7 +810,7 @@ def photo_of_plane(scene, cam, view_gain=0.0):
     """A linear image of `scene` in which plane pixels carry plane_radiance (times
     1 + view_gain * (viewing direction . +x): not diffuse unless view_gain is 0) and
     object pixels a constant; the mask everywhere valid."""
-    from pipeline.raycast import cast_rays
+    from core.raycast import cast_rays
     rows, cols = np.mgrid[0:cam.height, 0:cam.width]
     origin, dirs = cam.pixel_rays(np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 2).astype(float))
     hits = cast_rays(scene, origin, dirs)
@@ -823,14 +823,14 @@ def photo_of_plane(scene, cam, view_gain=0.0):
 
 
 def test_context_radiance_is_measured_where_the_photos_see_it():
-    """pipeline.nearfield on a sphere over a plane whose (diffuse) radiance is known: the plane
+    """core.nearfield on a sphere over a plane whose (diffuse) radiance is known: the plane
     points that the sphere's occluded directions hit are measured in the photos to within the
     texture's change over a pixel (gradient <= 0.3 per unit, footprint ~0.025 units: 0.75 %),
     by exactly the cameras whose line of sight to them the analytic sphere leaves open; their
     spread over photos is at the noise level (0: no noise) for the diffuse plane and large
     for one whose radiance depends on the viewing direction, which is how a capture shows
     that the diffuse assumption fails."""
-    from pipeline.nearfield import ContextRadiance, trace_occluded
+    from core.nearfield import ContextRadiance, trace_occluded
 
     scene = sphere_scene()
     cams = four_cameras(width=320, height=240, focal=400.0)
@@ -886,7 +886,7 @@ def test_occluded_directions_that_hit_the_object_are_its_own_points():
     that hit the object are on sphere B where the closed-form ray-sphere intersection puts
     them (to the facets' sagitta), with B's outward normals; they are the object's, not
     context, so no photo measures them (estimate fills them with its own fit)."""
-    from pipeline.nearfield import object_hit_attributes, trace_occluded
+    from core.nearfield import object_hit_attributes, trace_occluded
 
     va, fa = icosphere(3, (0, 0, 0), 1.0)
     vb, fb = icosphere(3, (2.5, 0, 0), 0.8)

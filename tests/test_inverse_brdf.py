@@ -1,4 +1,4 @@
-"""BRDF fit under known lighting (pipeline.inverse.brdf_fit, .uncertainty): the linear
+"""BRDF fit under known lighting (core.inverse.brdf_fit, .uncertainty): the linear
 solve against scipy's NNLS, recovery from brute-force samples, robustness to outliers,
 textures, and standard errors against the spread over fresh-noise repeats."""
 
@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from scipy.optimize import nnls
 
-from pipeline.inverse import forward, texture
-from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf, BrdfProblem, bounded_search, fit_brdf, solve_linear
-from pipeline.inverse.samples import SampleSet
-from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.inverse.uncertainty import brdf_uncertainty, photo_jackknife
-from pipeline.reflect.latlong import load_envmap
-from pipeline.reflect.microfacet import Material
+from core.inverse import forward, texture
+from core.inverse.basis import downsample_latlong
+from core.inverse.brdf_fit import BrdfFitConf, BrdfProblem, bounded_search, fit_brdf, solve_linear
+from core.inverse.samples import SampleSet
+from core.inverse.synthetic import SyntheticScene, synthetic_samples
+from core.inverse.uncertainty import brdf_uncertainty, photo_jackknife
+from core.reflect.latlong import load_envmap
+from core.reflect.microfacet import Material
 from fixtures import LIGHTING
 
 TOL = {
@@ -289,7 +289,7 @@ def test_noise_model_weights_remove_the_low_snr_bias(sunset):
     values, as linearize does: weighting by it biases kd low (the low pixels get the large
     weights); weights from the noise model at the prediction (samples.NoiseModel, the
     IRLS of fit_brdf) do not. Truth: brute-force radiance (synthetic_samples)."""
-    from pipeline.inverse.samples import NoiseModel
+    from core.inverse.samples import NoiseModel
 
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.0, 0.0, 0.0), model="lambert")
     s, truth = synthetic_samples(sunset, mat, SyntheticScene(n_samples=6000, map_height=MAP_H, noise=0.0, seed=4))

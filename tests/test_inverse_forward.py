@@ -1,13 +1,13 @@
-"""The forward model on samples (pipeline.inverse.forward) against the brute-force
-integrator pipeline.reflect.brute (a sum over every pixel of the lighting map)."""
+"""The forward model on samples (core.inverse.forward) against the brute-force
+integrator core.reflect.brute (a sum over every pixel of the lighting map)."""
 
 import numpy as np
 import pytest
 
-from pipeline.inverse import basis, forward
-from pipeline.reflect.brute import irradiance_brute, radiance_brute
-from pipeline.reflect.latlong import load_envmap
-from pipeline.reflect.microfacet import Material
+from core.inverse import basis, forward
+from core.reflect.brute import irradiance_brute, radiance_brute
+from core.reflect.latlong import load_envmap
+from core.reflect.microfacet import Material
 from fixtures import LIGHTING
 
 TOL = {
@@ -70,7 +70,7 @@ def test_radiance_matches_brute_force(maps32, name, alpha):
 def _random_caps(n: int, seed: int = 5):
     """64 visibility directions, per sample which lie outside a random spherical cap (n, 64):
     the occluders of the occlusion tests, and the generator that drew them, for what follows."""
-    from pipeline.reflect.sh import fibonacci_sphere
+    from core.reflect.sh import fibonacci_sphere
 
     rng = np.random.default_rng(seed)
     dirs = fibonacci_sphere(64)
@@ -148,7 +148,7 @@ def test_near_field_furnace():
     change nothing, in the irradiance and in the lobe (the near field replaces exactly the
     light the occluders remove)."""
     normal, view = random_geometry(400, 7)
-    from pipeline.reflect.sh import fibonacci_sphere
+    from core.reflect.sh import fibonacci_sphere
     dirs = fibonacci_sphere(128)
     open_ = (dirs[:, 2] > -0.2)[None] | (normal @ dirs.T <= 0)
     bits = np.packbits(open_.astype(np.uint8), axis=1)

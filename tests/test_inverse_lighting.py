@@ -1,19 +1,19 @@
-"""Lighting from known BRDF (pipeline.inverse.lighting_fit) and the factorization
-(pipeline.inverse.factorize), on brute-force samples (pipeline.reflect.brute) under a
-real map; SH truth from pipeline.reflect.sh.sh_project_latlong of the same map."""
+"""Lighting from known BRDF (core.inverse.lighting_fit) and the factorization
+(core.inverse.factorize), on brute-force samples (core.reflect.brute) under a
+real map; SH truth from core.reflect.sh.sh_project_latlong of the same map."""
 
 import numpy as np
 import pytest
 
-from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfFitConf
-from pipeline.inverse.factorize import FactorizeConf, _gcv_ridge, pole_merge, profile_factorize, tikhonov_ratio
-from pipeline.inverse.forward import ForwardConf
-from pipeline.inverse.lighting_fit import LightingFitConf, fit_lighting
-from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.reflect.latlong import latlong_solid_angles, load_envmap
-from pipeline.reflect.microfacet import Material
-from pipeline.reflect.sh import sh_project_latlong
+from core.inverse.basis import downsample_latlong
+from core.inverse.brdf_fit import BrdfFitConf
+from core.inverse.factorize import FactorizeConf, _gcv_ridge, pole_merge, profile_factorize, tikhonov_ratio
+from core.inverse.forward import ForwardConf
+from core.inverse.lighting_fit import LightingFitConf, fit_lighting
+from core.inverse.synthetic import SyntheticScene, synthetic_samples
+from core.reflect.latlong import latlong_solid_angles, load_envmap
+from core.reflect.microfacet import Material
+from core.reflect.sh import sh_project_latlong
 from fixtures import LIGHTING
 
 TOL = {
@@ -171,9 +171,9 @@ def test_diffuse_fit_with_higher_even_orders_is_unbiased_under_a_sun():
     the fit at order 2 biases kd x L00 (measured 4.9 %); fitting the even orders up to 8
     does not (measured 0.38 %, the remainder is orders > 8). Reference: brute-force
     irradiance over the map, independent of the SH code."""
-    from pipeline.inverse.lighting_fit import fit_diffuse_lighting
-    from pipeline.inverse.samples import SampleSet
-    from pipeline.reflect.brute import irradiance_brute
+    from core.inverse.lighting_fit import fit_diffuse_lighting
+    from core.inverse.samples import SampleSet
+    from core.reflect.brute import irradiance_brute
 
     light = downsample_latlong(load_envmap(LIGHTING / "sunset.exr"), 32, 64)
     rng = np.random.default_rng(3)
@@ -196,7 +196,7 @@ def test_gauge_standard_errors_match_monte_carlo():
     # Coefficients drawn from their covariance, then put in the gauge L00 = GAUGE_L00: the
     # delta-method SEs must match the spread (20000 draws: the sample std is within ~1 % of
     # the true one; the delta method's own error at these 2-5 % relative SEs is ~0.1 %); L00's is 0.
-    from pipeline.inverse.lighting_fit import GAUGE_L00, gauge_sh_se
+    from core.inverse.lighting_fit import GAUGE_L00, gauge_sh_se
 
     rng = np.random.default_rng(4)
     k = 4

@@ -13,8 +13,8 @@ import pytest
 from scipy.integrate import quad
 from scipy.special import eval_legendre
 
-from pipeline.reflect import irradiance as ir
-from pipeline.reflect import sh
+from core.reflect import irradiance as ir
+from core.reflect import sh
 
 TOL = {
     # scipy.integrate.quad of a polynomial of degree <= 41 on [0, 1]: near machine precision.

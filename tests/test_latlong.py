@@ -12,9 +12,9 @@ import pytest
 from scipy.integrate import quad
 from scipy.interpolate import RegularGridInterpolator
 
-from pipeline.errors import CaptureError
-from pipeline.files import write_exr
-from pipeline.reflect import latlong as ll
+from core.errors import CaptureError
+from core.files import write_exr
+from core.reflect import latlong as ll
 
 TOL = {
     # Closed-form trigonometry in double precision.

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from fixtures.rawsim import Exposure, Sensor, photo_to_camera, photo_to_raw, write_dng
-from pipeline.capture import load_capture
-from pipeline.errors import CaptureError
-from pipeline.linear import read_linear, write_linear
+from core.capture import load_capture
+from core.errors import CaptureError
+from core.linear import read_linear, write_linear
 from stages import linearize as lin
 
 TOL = {
@@ -459,8 +459,8 @@ def test_block_variance_factor_against_monte_carlo():
 
 
 def test_write_read_linear_and_max_size(tmp_path):
-    from pipeline.files import write_exr
-    from pipeline.linear import read_luminance
+    from core.files import write_exr
+    from core.linear import read_luminance
 
     photo = smooth_scene(48, 64) * 20
     image = lin.linearize_view([shoot(tmp_path, "d", photo)], lin.Conf(max_size=32))

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
-from pipeline.capture import load_capture
-from pipeline.linear import read_linear
+from core.capture import load_capture
+from core.linear import read_linear
 from stages import linearize as lin
 
 KERNEL_ULPS = 4

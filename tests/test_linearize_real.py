@@ -14,7 +14,7 @@ import pytest
 
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from pipeline.__main__ import main as cli
-from pipeline.errors import CaptureError
+from core.errors import CaptureError
 from stages import linearize as lin
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"

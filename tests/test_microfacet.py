@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from pipeline.errors import CaptureError
-from pipeline.reflect import microfacet as mf
+from core.errors import CaptureError
+from core.reflect import microfacet as mf
 
 TOL = {
     # Symmetric expressions evaluated in double precision.

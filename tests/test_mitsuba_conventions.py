@@ -3,9 +3,9 @@
 - the envmap's orientation and rotation: a mirror sphere shows the map at the
   analytically reflected direction;
 - its radiometry: a Lambertian sphere matches the brute-force irradiance sum;
-- the camera: points project with pipeline.camera where Mitsuba draws them;
+- the camera: points project with core.camera where Mitsuba draws them;
 - the BRDF: the blendbsdf of fixtures.mitsuba_scene evaluates CAPTURE.md's
-  lambert+beckmann (pipeline.reflect.microfacet, exact Smith G) up to Mitsuba's rational
+  lambert+beckmann (core.reflect.microfacet, exact Smith G) up to Mitsuba's rational
   Smith G1 approximation.
 
 tests/test_fixtures.py runs the same comparisons on the committed renders without Mitsuba.
@@ -71,7 +71,7 @@ def test_markers_project_where_mitsuba_draws_them(renders):
     ((0.7, 0.6, 0.5), (0.0, 0.0, 0.0), 0.3, 1.5),
 ])
 def test_blendbsdf_is_lambert_beckmann(kd, ks, roughness, ior):
-    from pipeline.reflect.microfacet import Material, brdf_eval
+    from core.reflect.microfacet import Material, brdf_eval
 
     mi = ms.load_mitsuba("llvm_ad_rgb")
     import drjit as dr
@@ -108,7 +108,7 @@ def test_textured_obj_follows_obj_uv_convention(tmp_path):
     from fixtures.cases import CASES
     from fixtures.generate import kd_texture
     from fixtures.meshes import uv_sphere, write_obj
-    from pipeline.reflect.brute import irradiance_brute
+    from core.reflect.brute import irradiance_brute
     from pipeline.score import _texture_lookup
 
     mi = ms.load_mitsuba("llvm_ad_rgb")

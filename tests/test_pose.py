@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from fixtures.meshes import ellipsoid, write_ply
-from pipeline.camera import load_cameras
-from pipeline.capture import load_capture
-from pipeline.errors import StageError
+from core.camera import load_cameras
+from core.capture import load_capture
+from core.errors import StageError
 from stages import linearize, pose, register
 from stages.pose import tone_map, tone_map_range
 

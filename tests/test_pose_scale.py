@@ -30,8 +30,8 @@ import numpy as np
 import pytest
 
 from fixtures.upsample import copy_capture_layout, upsample_linear_image
-from pipeline.capture import load_capture
-from pipeline.linear import read_linear, write_linear
+from core.capture import load_capture
+from core.linear import read_linear, write_linear
 from stages import linearize, pose
 
 ROOT = Path(__file__).resolve().parents[1]

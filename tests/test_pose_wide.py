@@ -14,8 +14,8 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pipeline.capture import load_capture
-from pipeline.errors import StageError
+from core.capture import load_capture
+from core.errors import StageError
 from stages import linearize, pose
 from stages.pose import tracks_in_three_photos
 

@@ -13,9 +13,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from fixtures.meshes import Card, cards_mesh, ellipsoid, icosphere, marker_cards, write_ply
-from pipeline.camera import Camera, project, save_cameras
-from pipeline.capture import load_capture
-from pipeline.errors import CaptureError, StageError
+from core.camera import Camera, project, save_cameras
+from core.capture import load_capture
+from core.errors import CaptureError, StageError
 from stages import register
 from stages.register import (
     Conf, DistanceGrid, Similarity, edge_offsets, fit_residuals, load_surfaces, mesh_edges, outline_weights,
@@ -438,7 +438,7 @@ def test_given_poses_are_validated_and_copied(tmp_path):
     cap = load_capture(given_capture(tmp_path, ["photos/b.dng", "photos/a.dng"]))
     result = register.run(Conf(), cap, tmp_path / "out")
     assert result.counts == {"photos": 2, "registered": 2}
-    from pipeline.camera import load_cameras
+    from core.camera import load_cameras
 
     assert [c.photo for c in load_cameras(tmp_path / "out" / "cameras.json")] == ["photos/a.dng", "photos/b.dng"]
 
@@ -462,7 +462,7 @@ def _flat_render(camera: Camera, surfaces, object_id: int, supersample: int = 4)
     import cv2
     import open3d as o3d
 
-    from pipeline.camera import unproject
+    from core.camera import unproject
 
     s = supersample
     v, u = np.meshgrid((np.arange(camera.height * s) + 0.5) / s, (np.arange(camera.width * s) + 0.5) / s,
@@ -548,7 +548,7 @@ def test_edge_restarts_leave_a_wrong_basin():
     import cv2
 
     from stages import linearize
-    from pipeline.linear import read_luminance
+    from core.linear import read_luminance
 
     root = Path(__file__).resolve().parents[1] / "fixtures"
     data = root / "captures" / "default"

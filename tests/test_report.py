@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.files import write_exr, write_json
-from pipeline.linear import LUMA_709
+from core.files import write_exr, write_json
+from core.linear import LUMA_709
 from pipeline.report import (
     ReportConf, build_report, shrink, signed_colormap, srgb_encode, tonemap, white_level, write_report,
 )
@@ -162,7 +162,7 @@ def test_report_residual_numbers(tmp_path):
     """The residual table against an independent computation: photo - 0.9 photo on the
     left half, luminance RMS, as make_run built it."""
     run = make_run(tmp_path / "run", names=("v",))
-    from pipeline.files import read_exr
+    from core.files import read_exr
 
     img, _, _ = read_exr(run / "linear" / "v.exr")
     y = img[..., :3].astype(np.float64) @ LUMA_709
@@ -181,7 +181,7 @@ def test_inline_photo_pixels_exact(tmp_path):
     text = build_report(run, conf)
     p = _Collector()
     p.feed(text)
-    from pipeline.files import read_exr
+    from core.files import read_exr
 
     img, _, _ = read_exr(run / "linear" / "v.exr")
     white = white_level([(img[..., :3], img[..., 3] > 0.5)], conf.white_percentile)

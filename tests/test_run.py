@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 
 from pipeline import run as run_mod
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import atomic_path
+from core.errors import CaptureError, StageError
+from core.files import atomic_path
 from pipeline.run import (
     STAGES, Measure, Options, check_options, dependency_versions, parse_sets, parse_value, run_pipeline,
     run_single_stage,
 )
-from pipeline.stage import StageResult, fingerprint, up_to_date, write_record
+from core.stage import StageResult, fingerprint, up_to_date, write_record
 
 TOL = {
     # A 256 MiB array written in full is resident: the stage's peak is at least its
@@ -562,7 +562,7 @@ def test_stage_tables_leave_the_capture_unchanged(tmp_path):
     (apart from the tables), and the same errors."""
     import shutil
 
-    from pipeline.capture import load_capture
+    from core.capture import load_capture
     from pipeline.run import load_capture_and_options
 
     body = ("[object]\ncontext = ['context/m.ply']\n[lighting]\nenvmap = 'lighting/env.exr'\nscale = 2.0\n"

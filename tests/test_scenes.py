@@ -94,7 +94,7 @@ def test_card_textures_are_deterministic_and_in_range(style):
 @pytest.mark.mitsuba
 def test_a_tiny_scene_renders_into_a_capture_the_pipeline_reads(tmp_path):
     pytest.importorskip("mitsuba", reason="Mitsuba 3 is an optional extra (pip install -e '.[fixtures]')")
-    from pipeline.capture import load_capture
+    from core.capture import load_capture
     from pipeline.score import load_truth
 
     d = scenes.draw_design(REPORT_SEEDS[0], scenes.RenderSettings(max_depth=5, spp_object=4, spp_background=4))

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.errors import CaptureError
-from pipeline.files import write_exr
+from core.errors import CaptureError
+from core.files import write_exr
 from pipeline.score import ACCURACY_TARGETS, best_channel_scale, failures, main, score, targets_for
 
 TOL = {
@@ -244,7 +244,7 @@ def test_estimated_lighting_scored_in_the_truths_frame(tmp_path):
     # A symmetric scene registered turned by 180 deg about z (the gauge register warns of
     # under unknown lighting): the run's cameras and lighting are both in the turned frame.
     # Scored in the truth's frame the lighting is exact; the cameras still show the turn.
-    from pipeline.reflect.sh import sh_rotation
+    from core.reflect.sh import sh_rotation
     from pipeline.score import frame_rotation
 
     path, truth = _truth(tmp_path, known=False)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy.special import sph_harm_y
 
-from pipeline.reflect import sh
-from pipeline.reflect.latlong import latlong_directions, latlong_lookup, rotate_latlong
+from core.reflect import sh
+from core.reflect.latlong import latlong_directions, latlong_lookup, rotate_latlong
 
 TOL = {
     # Recurrence vs scipy's independent implementation, relative to each function's

@@ -1,5 +1,5 @@
-"""The Gauss-Newton standard errors of the BRDF fit (pipeline.inverse.uncertainty) against
-the spread of the fit (pipeline.inverse.brdf_fit) over many fresh-noise datasets of one
+"""The Gauss-Newton standard errors of the BRDF fit (core.inverse.uncertainty) against
+the spread of the fit (core.inverse.brdf_fit) over many fresh-noise datasets of one
 synthetic capture; and the fixture generator's fresh-noise seeds (Case.noise_seed).
 
 The datasets' truth is the fit's own forward model at the true material, so the model is
@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 
 from fixtures import LIGHTING
-from pipeline.inverse import forward
-from pipeline.inverse.basis import downsample_latlong
-from pipeline.inverse.brdf_fit import BrdfProblem, fit_brdf
-from pipeline.inverse.samples import SampleSet
-from pipeline.inverse.synthetic import SyntheticScene, synthetic_samples
-from pipeline.inverse.uncertainty import brdf_uncertainty
-from pipeline.reflect.latlong import load_envmap
-from pipeline.reflect.microfacet import Material
+from core.inverse import forward
+from core.inverse.basis import downsample_latlong
+from core.inverse.brdf_fit import BrdfProblem, fit_brdf
+from core.inverse.samples import SampleSet
+from core.inverse.synthetic import SyntheticScene, synthetic_samples
+from core.inverse.uncertainty import brdf_uncertainty
+from core.reflect.latlong import load_envmap
+from core.reflect.microfacet import Material
 
 MAT = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.15, ior=1.6)
 NAMES = ["kd_r", "kd_g", "kd_b", "ks_r", "ks_g", "ks_b", "roughness", "ior"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.__main__ import main
-from pipeline.files import write_exr
+from core.files import write_exr
 from pipeline.run import load_capture_and_options, validate_inputs
 from test_run import TETRAHEDRON_PLY
 

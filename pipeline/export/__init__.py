@@ -6,7 +6,7 @@ sequences the writers, one module per on-disk format:
 
     mitsuba.py   Mitsuba 3 scene XML: meshes, every registered camera, the envmap, the BSDF
     gltf.py      glTF 2.0 with KHR_materials_ior / KHR_materials_specular (fit in
-                 pipeline.reflect.gltf_brdf)
+                 core.reflect.gltf_brdf)
     merl.py      the MERL 90 x 90 x 180 half-angle BRDF table
     envmap.py    the lat-long lighting in Blender's Environment Texture orientation
 
@@ -30,12 +30,12 @@ from typing import Sequence
 
 import numpy as np
 
-from ..camera import Camera, load_cameras
-from ..capture import PHOTO_SUFFIXES, REFUSED_PHOTO_SUFFIXES, inside, load_capture_conf
-from ..errors import CaptureError
-from ..files import read_exr, read_json, write_exr
-from ..reflect.microfacet import Material
-from ..stage import StageResult, fingerprint, up_to_date, write_record
+from core.camera import Camera, load_cameras
+from core.capture import PHOTO_SUFFIXES, REFUSED_PHOTO_SUFFIXES, inside, load_capture_conf
+from core.errors import CaptureError
+from core.files import read_exr, read_json, write_exr
+from core.reflect.microfacet import Material
+from core.stage import StageResult, fingerprint, up_to_date, write_record
 
 log = logging.getLogger("pipeline.export")
 
@@ -176,7 +176,7 @@ def _copy(src: Path, dst: Path) -> Path:
 
 
 def _export_mitsuba(inputs: RunInputs, mat: Material, tex, lighting, out: Path, warnings: list[str]) -> dict:
-    from ..raycast import load_mesh
+    from core.raycast import load_mesh
     from .mitsuba import MitsubaCamera, MitsubaScene, blend_weights, mitsuba_envmap_array, mitsuba_kd_texture, \
         write_scene_xml
 
@@ -225,8 +225,8 @@ def _export_mitsuba(inputs: RunInputs, mat: Material, tex, lighting, out: Path, 
 
 
 def _export_gltf(inputs: RunInputs, mat: Material, tex, out: Path, info: dict) -> dict:
-    from ..raycast import load_mesh, orient_outward
-    from ..reflect.gltf_brdf import GltfMaterial, fit_gltf, gltf_mismatch
+    from core.raycast import load_mesh, orient_outward
+    from core.reflect.gltf_brdf import GltfMaterial, fit_gltf, gltf_mismatch
     from .gltf import write_gltf
 
     gm = fit_gltf(mat)
@@ -273,7 +273,7 @@ def export_run(run_dir: str | Path, targets: Sequence[str] = TARGETS, out_dir: s
     out.mkdir(parents=True, exist_ok=True)
     record = out / RECORD
     from . import envmap, gltf, merl, mitsuba  # noqa: F401  (their source is part of the fingerprint)
-    from ..reflect import gltf_brdf, halfangle
+    from core.reflect import gltf_brdf, halfangle
 
     sources = [Path(m.__file__) for m in (envmap, gltf, merl, mitsuba, gltf_brdf, halfangle)] + [Path(__file__)]
     fp = fingerprint({"targets": list(targets)}, [*inputs.files, *sources], {"data": str(inputs.capture_root)})

@@ -2,7 +2,7 @@
 
 The object mesh with one material: pbrMetallicRoughness (metallic 0) with
 KHR_materials_ior and KHR_materials_specular, whose values come from
-pipeline.reflect.gltf_brdf.fit_gltf (the mapping and its measured mismatch are in the
+core.reflect.gltf_brdf.fit_gltf (the mapping and its measured mismatch are in the
 README and in the material's `extras`).
 
 Frames: glTF is +Y up (glTF 2.0 spec, 3.4 "Coordinate system and units"); CAPTURE.md's
@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_path
-from ..raycast import TriMesh
-from ..reflect.gltf_brdf import GltfMaterial, GltfMismatch
+from core.files import atomic_path
+from core.raycast import TriMesh
+from core.reflect.gltf_brdf import GltfMaterial, GltfMismatch
 
 GLTF_FROM_WORLD = np.array([[1.0, 0.0, 0.0],
                             [0.0, 0.0, 1.0],
@@ -139,7 +139,7 @@ def write_gltf(folder: str | os.PathLike, name: str, mesh: TriMesh, material: Gl
             if not cv2.imwrite(str(tmp), np.ascontiguousarray(png[..., ::-1])):
                 raise OSError(f"{paths['texture']}: cannot write PNG")
     extras = {"lambert+beckmann": source, "gltf_mismatch": None if mismatch is None else asdict(mismatch),
-              "mapping": "pipeline.reflect.gltf_brdf.fit_gltf; see README 'Use the material in a glTF viewer'"}
+              "mapping": "core.reflect.gltf_brdf.fit_gltf; see README 'Use the material in a glTF viewer'"}
     doc, binary = gltf_document(mesh, material, paths["bin"].name, tex_name, extras)
     with atomic_path(paths["bin"]) as tmp:
         tmp.write_bytes(binary)

@@ -6,7 +6,7 @@ Layout (the database's reference reader, BRDFRead.cpp): three little-endian int3
 The value at (i_h, i_d, i_p) is at index i_p + 180 (i_d + 90 i_h) of its channel and
 stores f / scale, with scale = (1/1500, 1.15/1500, 1.66/1500) for (R, G, B): a reader
 multiplies by scale to get the BRDF f in 1/sr (no cosine). The indices are Rusinkiewicz's
-angles (pipeline.reflect.halfangle), with the reader's lookup
+angles (core.reflect.halfangle), with the reader's lookup
     i_h = floor(90 sqrt(theta_h / (pi/2))),  i_d = floor(90 theta_d / (pi/2)),
     i_p = floor(180 phi_d / pi) after phi_d -> phi_d + pi for phi_d < 0 (reciprocity),
 each clamped to its range. This writer stores f at the centre of each of those bins in index
@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_path
-from ..reflect.halfangle import halfdiff_to_directions
-from ..reflect.microfacet import Material, brdf_eval
+from core.files import atomic_path
+from core.reflect.halfangle import halfdiff_to_directions
+from core.reflect.microfacet import Material, brdf_eval
 
 MERL_DIMS = (90, 90, 180)
 """(theta_h, theta_d, phi_d) bins of the table."""

@@ -18,7 +18,7 @@ give the same numbers, and renders an exported scene back against a photo.
 - Material: CAPTURE.md's lambert+beckmann is a blendbsdf (1 - w) diffuse(R_d) +
   w roughconductor(beckmann, alpha, eta = ior, k = 0, R_s): kd = (1 - w) R_d, ks = w R_s
   (blend_weights). Mitsuba's Smith G1 is Walter's rational approximation, < 0.5 % from the
-  exact form that pipeline.reflect.microfacet evaluates.
+  exact form that core.reflect.microfacet evaluates.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..files import atomic_path
+from core.files import atomic_path
 
 COLMAP_FROM_MITSUBA_CAMERA = np.diag([-1.0, -1.0, 1.0])
 """Mitsuba's camera axes in COLMAP's camera frame."""

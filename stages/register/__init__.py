@@ -30,11 +30,11 @@ import logging
 import time
 from pathlib import Path
 
-from pipeline.camera import load_cameras, save_cameras
-from pipeline.capture import Capture
-from pipeline.errors import CaptureError, StageError
-from pipeline.files import read_json
-from pipeline.stage import StageResult, fingerprint, up_to_date, write_record
+from core.camera import load_cameras, save_cameras
+from core.capture import Capture
+from core.errors import CaptureError, StageError
+from core.files import read_json
+from core.stage import StageResult, fingerprint, up_to_date, write_record
 
 from .conf import PRESETS, Conf, check_choices  # noqa: F401 (PRESETS: the stage interface, docs/DESIGN.md)
 from .model import SfmViews, cameras_from_reconstruction, reliable_points  # noqa: F401 (SfmViews: tests)
@@ -45,7 +45,7 @@ from .surfaces import load_surfaces
 from .symmetry import resolve_symmetry
 
 # The parts' names that other code and the tests reach through the stage's module.
-from pipeline.camera import Camera  # noqa: F401
+from core.camera import Camera  # noqa: F401
 from .conf import ON_AMBIGUITY, ON_FAILURE, POSE_REFINEMENTS  # noqa: F401
 from .edge_fit import EdgeFit, edge_fit_refusal, orbit, refine_camera_multistart, refine_camera_to_edges  # noqa: F401
 from .edges import EDGE_CLEARANCE_PX, MeshEdges, crowded_edges, edge_offsets, mesh_edges  # noqa: F401

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.errors import CaptureError
+from core.errors import CaptureError
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.camera import Camera, project
+from core.camera import Camera, project
 
 from .conf import Conf
 from .edges import MeshEdges, contour_sign, edge_offsets, edge_pixels, edge_samples, edge_weights

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import Camera, intrinsic_matrix
-from pipeline.errors import CaptureError
+from core.camera import Camera, intrinsic_matrix
+from core.errors import CaptureError
 
 from .surfaces import Surfaces
 
@@ -239,7 +239,7 @@ def edge_photos(path: Path, *blur_px: float) -> list[np.ndarray]:
     value (an edge is still an edge), or pose's 8-bit PNG."""
     import cv2
 
-    from pipeline.linear import read_luminance
+    from core.linear import read_luminance
 
     if path.suffix == ".exr":
         grey = np.nan_to_num(read_luminance(path)[0], nan=0.0)

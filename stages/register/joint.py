@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.camera import Camera, check_model, intrinsic_matrix, project
+from core.camera import Camera, check_model, intrinsic_matrix, project
 
 from .edges import MeshEdges, contour_sign, edge_offsets, edge_pixels, edge_samples, edge_weights
 from .surfaces import Surfaces

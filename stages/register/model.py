@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.camera import Camera, check_model
-from pipeline.capture import Capture
+from core.camera import Camera, check_model
+from core.capture import Capture
 
 
 def reliable_points(recon, min_track: int, max_error_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -98,7 +98,7 @@ class SfmViews:
         """The fraction of the photos that see the object's bounding sphere (centre (3,),
         radius, mesh frame) under the similarity `sim` (SfM -> mesh): its centre in front
         of the camera, further than the radius, and projecting inside the photo."""
-        from pipeline.camera import project
+        from core.camera import project
 
         if len(self.R) == 0:
             return 1.0

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import Camera, intrinsic_matrix
-from pipeline.capture import Capture
-from pipeline.errors import StageError
+from core.camera import Camera, intrinsic_matrix
+from core.capture import Capture
+from core.errors import StageError
 
 from .conf import Conf
 from .edge_fit import edge_fit_refusal, refine_camera_multistart, refine_camera_to_edges

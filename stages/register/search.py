@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import StageError
+from core.errors import StageError
 
 from .conf import Conf
 from .model import SfmViews

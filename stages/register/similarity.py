@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import StageError
+from core.errors import StageError
 
 from .conf import Conf
 from .surfaces import Surfaces

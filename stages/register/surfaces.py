@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.raycast import load_mesh
+from core.raycast import load_mesh
 
 
 @dataclass
@@ -60,7 +60,7 @@ class Surfaces:
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A PLY/OBJ mesh -> vertices (V, 3) float64 and triangles (F, 3) int64, read and
-    checked by pipeline.raycast.load_mesh (the loader gather uses too)."""
+    checked by core.raycast.load_mesh (the loader gather uses too)."""
     mesh = load_mesh(path)
     return mesh.vertices, mesh.faces
 

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import Camera, intrinsic_matrix
-from pipeline.capture import Capture
-from pipeline.errors import CaptureError, StageError
+from core.camera import Camera, intrinsic_matrix
+from core.capture import Capture
+from core.errors import CaptureError, StageError
 
 from .conf import Conf
 from .edges import edge_offsets, edge_photos, edge_pixels, edge_samples, mesh_edges
@@ -63,7 +63,7 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: in
     pixels are left out."""
     import open3d as o3d
 
-    from pipeline.linear import read_luminance
+    from core.linear import read_luminance
 
     parts = []
     for index, img in enumerate(recon.images.values()):
@@ -112,9 +112,9 @@ def photometric_choice(candidates: list[Similarity], px: ObjectPixels, envmap: n
     The object's pixels `px` are in the frame of candidates[0]; candidate k turns the world by
     G_k = R_k R_0^T, so its normals and mirror directions are G_k n and G_k r. Symmetric
     geometry gives every candidate the same pixels; only the light falls differently."""
-    from pipeline.reflect.irradiance import irradiance
-    from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
-    from pipeline.linear import LUMA_709
+    from core.reflect.irradiance import irradiance
+    from core.reflect.sh import sh_evaluate, sh_project_latlong
+    from core.linear import LUMA_709
 
     if len(px.luminance) < 100:
         return [0.0] * len(candidates)
@@ -162,8 +162,8 @@ def view_dependent_choice(candidates: list[Similarity], px: ObjectPixels, envmap
     changes the luminance far more than the light does (bench/README.md, "register's
     options"). The trim depends on the photos alone, so it is the same for every
     candidate. Frames as in `photometric_choice`."""
-    from pipeline.reflect.sh import sh_evaluate, sh_project_latlong
-    from pipeline.linear import LUMA_709
+    from core.reflect.sh import sh_evaluate, sh_project_latlong
+    from core.linear import LUMA_709
 
     n_photos = int(px.photo.max()) + 1 if len(px.photo) else 0
     if len(px.luminance) < 100:
@@ -222,7 +222,7 @@ def sign_test_p(wins: int, trials: int) -> float:
 def known_envmap(capture: Capture, out_dir: Path) -> np.ndarray | None:
     """The capture's known lighting in the world frame and photo units (capture.toml
     [lighting] envmap, or the calib probe's map when it has been made), else None."""
-    from pipeline.reflect.latlong import load_envmap
+    from core.reflect.latlong import load_envmap
 
     light = capture.conf.lighting
     if capture.envmap is not None:

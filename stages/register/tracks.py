@@ -8,7 +8,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.camera import Camera, project
+from core.camera import Camera, project
 
 from .conf import Conf
 
@@ -32,7 +32,7 @@ def held_out_track_px(cameras: list[Camera], tracks: list[tuple[np.ndarray, np.n
     on normalized image coordinates) and projected into the camera. A camera's pose that
     the others' tracks do not confirm shows here even where a joint adjustment, whose
     points follow every camera, hides it. nan for a camera with no such point."""
-    from pipeline.camera import unproject
+    from core.camera import unproject
 
     n = len(cameras)
     if not tracks:

@@ -22,7 +22,7 @@ from .errors import CaptureError
 
 
 def validate_mesh(path: Path, what: str) -> None:
-    """A mesh the stages can ray-cast: triangles read (pipeline.raycast.load_mesh checks
+    """A mesh the stages can ray-cast: triangles read (core.raycast.load_mesh checks
     non-empty, finite vertices and usable normals), every face index naming a vertex,
     and a surface of non-zero area."""
     from .raycast import load_mesh
@@ -48,7 +48,7 @@ def validate_envmap(path: Path, scale: float) -> None:
 
 
 def validate_poses(capture: Capture) -> None:
-    """The [poses] cameras.json: its schema (pipeline.camera.load_cameras) and one camera
+    """The [poses] cameras.json: its schema (core.camera.load_cameras) and one camera
     for every photo of the capture."""
     from .camera import load_cameras
 

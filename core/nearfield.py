@@ -1,6 +1,6 @@
 """Near-field light: what a surface point receives from the scene's own geometry.
 
-A sample's visibility test (pipeline.raycast.visibility) tells which of D directions
+A sample's visibility test (core.raycast.visibility) tells which of D directions
 reach the distant lighting. A direction that does not is blocked by a surface, and that
 surface sends light: a marker card, a support, a turntable, or the object itself (a
 concave part). `trace_occluded` finds, for every blocked direction above a point's tangent
@@ -18,7 +18,7 @@ a diffuse surface it is the photos' noise alone.
 
 Hits on the object itself are not measured: the object's radiance towards the sample is
 view-dependent and depends on the material being estimated, so estimate fills it in from
-its own fit (one bounce, pipeline.inverse.forward.NearField.with_object_radiance); gather
+its own fit (one bounce, core.inverse.forward.NearField.with_object_radiance); gather
 records where they are (position, shading normal, and the hit point's own visibility).
 """
 
@@ -50,12 +50,12 @@ class OccludedHits:
     face: np.ndarray
     """(K,) int64 hit triangle in its mesh."""
     bary: np.ndarray
-    """(K, 2) float64 barycentric coordinates (pipeline.raycast)."""
+    """(K, 2) float64 barycentric coordinates (core.raycast)."""
 
 
 def trace_occluded(scene: Scene, points: np.ndarray, normals: np.ndarray, directions: np.ndarray,
                    offset: float, bits: np.ndarray, chunk_rays: int = 1 << 20) -> OccludedHits:
-    """First hits of the directions that `bits` (pipeline.raycast.visibility's output for the
+    """First hits of the directions that `bits` (core.raycast.visibility's output for the
     same points, normals, directions, offset) mark occluded above the tangent plane.
 
     A ray that the occlusion test found blocked but the hit query misses (float32 rays at a

@@ -1,4 +1,4 @@
-"""The seed's math as the inverse problems use it: pipeline.reflect's SH, lat-long and
+"""The seed's math as the inverse problems use it: core.reflect's SH, lat-long and
 microfacet functions under one roof, plus the few pieces the inverse problems add
 (per-coefficient SH degrees, tangent frames, a Smith G1 of the cosine alone).
 
@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.reflect.irradiance import clamped_cosine_coeffs  # noqa: F401 (re-exported)
-from pipeline.reflect.latlong import (  # noqa: F401
+from core.reflect.irradiance import clamped_cosine_coeffs  # noqa: F401 (re-exported)
+from core.reflect.latlong import (  # noqa: F401
     direction_to_latlong, downsample_latlong, latlong_directions, latlong_lookup, latlong_solid_angles,
 )
-from pipeline.reflect.microfacet import beckmann_d, fresnel_dielectric, smith_g1, specular_lobe  # noqa: F401
-from pipeline.reflect.sh import sh_count, sh_eval  # noqa: F401
+from core.reflect.microfacet import beckmann_d, fresnel_dielectric, smith_g1, specular_lobe  # noqa: F401
+from core.reflect.sh import sh_count, sh_eval  # noqa: F401
 
 
 def sh_orders(order: int) -> np.ndarray:
@@ -25,7 +25,7 @@ def sh_orders(order: int) -> np.ndarray:
 
 
 def smith_g1_beckmann(cos_v: np.ndarray, alpha: float) -> np.ndarray:
-    """Exact Smith G1 for Beckmann from n.v alone (pipeline.reflect.microfacet.smith_g1); 0 for n.v <= 0."""
+    """Exact Smith G1 for Beckmann from n.v alone (core.reflect.microfacet.smith_g1); 0 for n.v <= 0."""
     return smith_g1(cos_v, None, alpha)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CaptureError
+from core.errors import CaptureError
 
 from .forward import NearField, Visibility
 

@@ -156,7 +156,7 @@ def downsample_latlong(image: np.ndarray, height: int, width: int) -> np.ndarray
 def load_envmap(path: str | os.PathLike, scale: float = 1.0, rotation_deg: float = 0.0) -> np.ndarray:
     """Read a lat-long lighting map: (H, W, 3) float32 RGB, world frame, photo units, >= 0.
 
-    Reads with OpenImageIO (pipeline.files.read_exr), takes the R, G, B channels by
+    Reads with OpenImageIO (core.files.read_exr), takes the R, G, B channels by
     name (else the first three; a one-channel map is grey), clamps the small negative
     values of lossy compression to 0, multiplies by `scale` and applies
     `rotation_deg` (rotate_latlong). A map that is not 2:1, has non-finite values or

@@ -235,7 +235,7 @@ def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = No
     """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
     usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
     (same size), on the object and not clipped)."""
-    from pipeline.linear import read_linear
+    from core.linear import read_linear
 
     def load(p: int):
         image = read_linear(Path(linear_dir) / f"{names[p]}.exr")

@@ -118,7 +118,7 @@ def _cell_pixels(vis: "Visibility") -> tuple[np.ndarray, np.ndarray, np.ndarray,
 @dataclass(frozen=True)
 class NearField:
     """The radiance that each sample's occluded visibility directions receive from the surface
-    they hit (gather's near_* keys, pipeline.nearfield): one entry per (sample, direction),
+    they hit (gather's near_* keys, core.nearfield): one entry per (sample, direction),
     grouped by sample. Context entries hold the radiance the photos measured there; object
     entries (concave parts) hold the object's own radiance towards the sample, 0 until
     `with_object_radiance` fills it from a fit (one bounce).
@@ -414,7 +414,7 @@ class MapPyramid:
         return np.concatenate([i0, i1]), np.concatenate([w0 * (1 - t), w1 * t])
 
     def _bilinear(self, theta: np.ndarray, phi: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # As pipeline.reflect.latlong.latlong_lookup, per node on its level's grid.
+        # As core.reflect.latlong.latlong_lookup, per node on its level's grid.
         h = self.heights[level]
         w = 2 * h
         hf = h.astype(np.float32)

@@ -98,7 +98,7 @@ def combine_larger(covs: list) -> np.ndarray:
 
 def normal_groups(normals: np.ndarray, n_groups: int) -> np.ndarray:
     """(N,) int: index of the nearest of `n_groups` Fibonacci-sphere directions to each normal (N, 3)."""
-    from pipeline.reflect.sh import fibonacci_sphere
+    from core.reflect.sh import fibonacci_sphere
 
     return np.argmax(normals @ fibonacci_sphere(n_groups).T, axis=1)
 

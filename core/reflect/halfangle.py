@@ -10,7 +10,7 @@ vector d, which is wi expressed in a frame where h is the pole:
 sec. 3; the same rotations as the MERL database's reference reader, Matusik et al. 2003).
 An isotropic BRDF does not depend on phi_h, and reciprocity makes it unchanged under
 phi_d -> phi_d + pi. The MERL table (pipeline.export.merl) samples these coordinates, and
-the glTF mapping fit (pipeline.reflect.gltf_brdf) integrates over them, because the
+the glTF mapping fit (core.reflect.gltf_brdf) integrates over them, because the
 specular lobe is a function of theta_h alone and needs fine steps only there.
 
 Measure: d(wi) d(wo) = 4 cos(theta_d) sin(theta_h) sin(theta_d) dtheta_h dphi_h dtheta_d dphi_d

@@ -1,6 +1,6 @@
 """Synthetic reflected light fields with known truth, for tests and bench/estimate.py.
 
-Radiance comes from pipeline.reflect.brute.radiance_brute, the brute-force sum over
+Radiance comes from core.reflect.brute.radiance_brute, the brute-force sum over
 every pixel of the lighting map: independent of the forward model in forward.py that
 the fits use. Geometry is a sphere seen by cameras on a ring (distant, orthographic
 views), so normals cover the visible hemisphere of each camera; noise is Gaussian with
@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.reflect.brute import radiance_brute
-from pipeline.reflect.microfacet import Material
+from core.reflect.brute import radiance_brute
+from core.reflect.microfacet import Material
 
 from .basis import downsample_latlong
 from .samples import SampleSet
