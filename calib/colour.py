@@ -75,7 +75,7 @@ BRADFORD = np.array([
 
 
 def _xyz_from_rec709() -> np.ndarray:
-    from stages.linearize import XYZ_FROM_REC709
+    from core.develop.colour import XYZ_FROM_REC709
 
     return XYZ_FROM_REC709
 

@@ -40,7 +40,7 @@ def find_photos(folder: Path, what: str, exclude: Path | None = None, images: Se
 
 
 def linearize(files: Sequence[Path], linearize_conf=None, colour_matrix=None, flatfield=None):
-    """One view (a photo, or a bracket merged to HDR) through stages.linearize, in
+    """One view (a photo, or a bracket merged to HDR) developed by core.develop, in
     photo units: returns its LinearImage (rgb (H, W, 3), mask (H, W), variance, meta).
 
     Calibrations measure in full-sensor pixels, so a downscale asked for in
@@ -48,10 +48,10 @@ def linearize(files: Sequence[Path], linearize_conf=None, colour_matrix=None, fl
     """
     import dataclasses
 
-    from stages import linearize as lin
+    from core.develop import DevelopConf, linearize_view
 
-    conf = lin.Conf() if linearize_conf is None else dataclasses.replace(linearize_conf, max_size=0)
-    return lin.linearize_view(list(files), conf, colour_matrix=colour_matrix, flatfield=flatfield)
+    conf = DevelopConf() if linearize_conf is None else dataclasses.replace(linearize_conf, max_size=0)
+    return linearize_view(list(files), conf, colour_matrix=colour_matrix, flatfield=flatfield)
 
 
 def tone_map_bgr8(rgb: np.ndarray, mask: np.ndarray | None = None, percentile: float = 99.0) -> np.ndarray:

@@ -18,7 +18,7 @@ from calib.colour import (
 )
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from core.errors import CaptureError
-from stages.linearize import linearize_view
+from core.develop import linearize_view
 
 TOL = {
     # Sharma et al. (2005) table 1 gives Delta E 2000 to 4 decimals.

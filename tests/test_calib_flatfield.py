@@ -14,7 +14,8 @@ from calib.flatfield import calibrate, fit_gain, load_gain, vignetting
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from core.errors import CaptureError, StageError
 from core.files import read_exr
-from stages.linearize import camera_to_rec709_matrix, linearize_view
+from core.develop import linearize_view
+from core.develop.colour import camera_to_rec709_matrix
 
 TOL = {
     # Closed forms evaluated two ways: float64 round-off only.

@@ -261,7 +261,7 @@ def test_uses_the_colour_calibration_beside_its_output(bracket, tmp_path):
     conf = Conf(height=32)
     folder = _probe_dir(bracket, tmp_path, _toml(ball=True))
     plain = calibrate(folder, tmp_path / "plain" / "probe.exr", conf)
-    from stages.linearize import camera_to_rec709_matrix
+    from core.develop.colour import camera_to_rec709_matrix
 
     sensor = Sensor()
     m = camera_to_rec709_matrix(np.asarray(sensor.xyz_to_camera), sensor.neutral)

@@ -107,7 +107,8 @@ def test_dngs_match_truth_radiance_within_noise(name):
     against the DNG's raw values read by rawpy; metadata read by linearize.inspect_file."""
     import rawpy
 
-    from stages.linearize import camera_to_rec709_matrix, inspect_file, photo_exposure
+    from core.develop import inspect_file, photo_exposure
+    from core.develop.colour import camera_to_rec709_matrix
 
     truth = _truth(name)
     sensor = truth["noise"]["sensor"]

@@ -12,6 +12,12 @@ from fixtures.rawsim import Exposure, Sensor, photo_to_camera, photo_to_raw, wri
 from core.capture import load_capture
 from core.errors import CaptureError
 from core.linear import read_linear, write_linear
+from core.develop.colour import camera_to_rec709_matrix
+from core.develop.decode import _dng_colour_matrix, decode_raw
+from core.develop.demosaic import DEMOSAIC_FOOTPRINT, DEMOSAIC_METHODS, demosaic_bilinear, interpolation_variance
+from core.develop.downscale import block_variance_factor, downscale_area, downscale_factor
+from core.develop.merge import merge_exposures
+import core.develop as develop
 from stages import linearize as lin
 
 TOL = {
@@ -106,13 +112,13 @@ def bayer(h, w):
     return np.tile(np.array([[0, 1], [1, 2]]), (h // 2, w // 2))
 
 
-@pytest.mark.parametrize("method", list(lin.DEMOSAIC_METHODS))
+@pytest.mark.parametrize("method", list(DEMOSAIC_METHODS))
 def test_demosaic_against_slow_loop(method):
     rng = np.random.default_rng(4)
     cfa = rng.uniform(0, 1, (12, 14)).astype(np.float32)
     var = rng.uniform(0.1, 1, (12, 14)).astype(np.float32)
     colours = bayer(12, 14)
-    rgb, v = lin.DEMOSAIC_METHODS[method](cfa, colours, var)
+    rgb, v = DEMOSAIC_METHODS[method](cfa, colours, var)
     ref, ref_var = slow_demosaic(cfa.astype(np.float64), colours, method, var.astype(np.float64))
     inner = (slice(2, -2), slice(2, -2))
     np.testing.assert_allclose(rgb[inner], ref[inner], rtol=TOL["float32_rel"], atol=TOL["float32_rel"])
@@ -122,13 +128,13 @@ def test_demosaic_against_slow_loop(method):
 def test_bilinear_matches_opencv():
     """OpenCV's bilinear Bayer demosaic (COLOR_BayerRGGB2RGB) as the independent reference."""
     cfa = np.random.default_rng(5).integers(0, 4000, (24, 30)).astype(np.uint16)
-    ours, _ = lin.demosaic_bilinear(cfa.astype(np.float32), bayer(24, 30))
+    ours, _ = demosaic_bilinear(cfa.astype(np.float32), bayer(24, 30))
     ref = cv2.demosaicing(cfa, cv2.COLOR_BayerRGGB2RGB).astype(np.float64)
     # OpenCV's border rows/columns use their own extrapolation.
     assert np.abs(ours[1:-1, 1:-1] - ref[1:-1, 1:-1]).max() <= TOL["opencv_dn"]
 
 
-@pytest.mark.parametrize("method", list(lin.DEMOSAIC_METHODS))
+@pytest.mark.parametrize("method", list(DEMOSAIC_METHODS))
 def test_demosaic_exact_on_grey_ramp_and_linear(method):
     """A grey ramp (all channels equal, linear in x and y) is reproduced exactly by both
     (bilinear interpolation and MHC's zero-sum gradient terms are exact on planes), and
@@ -136,13 +142,13 @@ def test_demosaic_exact_on_grey_ramp_and_linear(method):
     h, w = 16, 20
     y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     ramp = 0.1 + 0.01 * x + 0.02 * y
-    rgb, _ = lin.DEMOSAIC_METHODS[method](ramp.astype(np.float32), bayer(h, w))
+    rgb, _ = DEMOSAIC_METHODS[method](ramp.astype(np.float32), bayer(h, w))
     inner = (slice(2, -2), slice(2, -2))
     np.testing.assert_allclose(rgb[inner], np.repeat(ramp[inner][:, :, None], 3, axis=2), rtol=1e-5)
     cfa = np.random.default_rng(6).uniform(0, 1, (h, w)).astype(np.float32)
-    base, _ = lin.DEMOSAIC_METHODS[method](cfa, bayer(h, w))
+    base, _ = DEMOSAIC_METHODS[method](cfa, bayer(h, w))
     for k in range(13):
-        scaled, _ = lin.DEMOSAIC_METHODS[method](cfa * np.float32(2.0 ** -k), bayer(h, w))
+        scaled, _ = DEMOSAIC_METHODS[method](cfa * np.float32(2.0 ** -k), bayer(h, w))
         np.testing.assert_allclose(scaled * 2.0 ** k, base, rtol=TOL["float32_rel"], atol=1e-6)
 
 
@@ -164,12 +170,12 @@ def test_interpolation_variance_against_slow_loop():
             wd = slow_demosaic(impulse, colours, "bilinear", ones)[0] - slow_demosaic(impulse, colours, "malvar", ones)[0]
             n += wd ** 2 * var[i, j]
     ref = np.maximum(d ** 2 - 3 * n, 0)
-    got = lin.interpolation_variance(cfa.astype(np.float32), colours, var.astype(np.float32))
+    got = interpolation_variance(cfa.astype(np.float32), colours, var.astype(np.float32))
     inner = (slice(2, -2), slice(2, -2))
     np.testing.assert_allclose(got[inner], ref[inner], rtol=1e-4, atol=1e-7)
     # Both demosaics are exact on a plane: no interpolation variance there.
     y, x = np.mgrid[0:h, 0:w]
-    plane = lin.interpolation_variance((0.2 + 0.01 * x + 0.02 * y).astype(np.float32), colours, np.zeros((h, w)))
+    plane = interpolation_variance((0.2 + 0.01 * x + 0.02 * y).astype(np.float32), colours, np.zeros((h, w)))
     assert np.abs(plane[inner]).max() < 1e-10
 
 
@@ -214,7 +220,7 @@ def test_noiseless_accuracy(tmp_path, cfa, method):
     image = lin.linearize_view([shoot(tmp_path, "a", truth, exposure, sensor=sensor, noise=False)],
                                lin.Conf(demosaic=method))
     # The demosaic's rim is masked by design; the rest is valid.
-    r = lin.DEMOSAIC_FOOTPRINT[method]
+    r = DEMOSAIC_FOOTPRINT[method]
     assert image.rgb.shape == truth.shape and image.mask[r:-r, r:-r].all()
     assert not image.mask[0].any() and not image.mask[:, -1].any()
     bright = (truth.min(axis=2) * exposure.value > 0.01) & image.mask
@@ -249,7 +255,7 @@ def test_clipped_pixels_are_masked(tmp_path):
     photo[disc] *= 6.0
     exposure, scale = exposure_for(0.5, smooth_scene(h, w).max())
     truth = photo * scale
-    for method, radius in lin.DEMOSAIC_FOOTPRINT.items():
+    for method, radius in DEMOSAIC_FOOTPRINT.items():
         image = lin.linearize_view([shoot(tmp_path, "c", truth, exposure, seed=8)], lin.Conf(demosaic=method))
         camera = photo_to_camera(truth, SENSOR) * exposure.value
         site = np.take_along_axis(camera, bayer(h, w)[:, :, None], axis=2)[:, :, 0]
@@ -320,7 +326,7 @@ def test_merge_exposures_closed_form():
     values = [rng.uniform(0, 1, (5, 6, 3)).astype(np.float32) for _ in range(3)]
     variances = [rng.uniform(0.1, 1, (5, 6, 3)).astype(np.float32) for _ in range(3)]
     valid = [rng.uniform(0, 1, (5, 6)) > 0.4 for _ in range(3)]
-    merged, var, any_valid = lin.merge_exposures(values, variances, valid, fallback=2)
+    merged, var, any_valid = merge_exposures(values, variances, valid, fallback=2)
     for i in range(5):
         for j in range(6):
             ks = [k for k in range(3) if valid[k][i, j]]
@@ -391,7 +397,7 @@ def test_linearization_table_and_colour_matrix(tmp_path):
     a = lin.linearize_view([encoded], lin.Conf())
     b = lin.linearize_view([plain_file], lin.Conf())
     np.testing.assert_array_equal(a.rgb, b.rgb)
-    m = lin.camera_to_rec709_matrix(np.array(SENSOR.xyz_to_camera), SENSOR.neutral)
+    m = camera_to_rec709_matrix(np.array(SENSOR.xyz_to_camera), SENSOR.neutral)
     c = lin.linearize_view([plain_file], lin.Conf(), colour_matrix=m)
     np.testing.assert_allclose(c.rgb, b.rgb, rtol=1e-5, atol=1e-6)
     ident = lin.linearize_view([plain_file], lin.Conf(), colour_matrix=np.eye(3))
@@ -413,7 +419,7 @@ def test_downscale_area_against_loop():
     var = rng.uniform(0, 1, (10, 13, 3)).astype(np.float32)
     mask = rng.uniform(0, 1, (10, 13)) > 0.1
     f = 3
-    out, out_var, out_mask = lin.downscale_area(rgb, var, mask, f)
+    out, out_var, out_mask = downscale_area(rgb, var, mask, f)
     assert out.shape == (3, 4, 3)
     for i in range(3):
         for j in range(4):
@@ -421,10 +427,10 @@ def test_downscale_area_against_loop():
             np.testing.assert_allclose(out[i, j], rgb[block].mean(axis=(0, 1)), rtol=1e-6)
             np.testing.assert_allclose(out_var[i, j], var[block].sum(axis=(0, 1)) / f ** 4, rtol=1e-6)
             assert out_mask[i, j] == mask[block].all()
-    assert lin.downscale_factor(3000, 4000, 1024) == 4 and lin.downscale_factor(100, 100, 0) == 1
+    assert downscale_factor(3000, 4000, 1024) == 4 and downscale_factor(100, 100, 0) == 1
 
 
-@pytest.mark.parametrize("method", list(lin.DEMOSAIC_METHODS))
+@pytest.mark.parametrize("method", list(DEMOSAIC_METHODS))
 def test_downscaled_variance_predicts_block_noise(tmp_path, method):
     """After downscaling, the variance channels still predict the error: demosaiced
     pixels share sites, and without block_variance_factor the R variance of a 4x4 block
@@ -439,9 +445,9 @@ def test_downscaled_variance_predicts_block_noise(tmp_path, method):
     # correlated Malvar planes (its diagonal approximation over-states the variance).
     low = 0.65 if method == "malvar" else 0.85
     assert np.all((z.std(axis=(0, 1)) > low) & (z.std(axis=(0, 1)) < 1.15))
-    assert lin.block_variance_factor("bilinear", 4)[0] == pytest.approx(4.69, abs=0.01)
+    assert block_variance_factor("bilinear", 4)[0] == pytest.approx(4.69, abs=0.01)
     # Means over many downscaled pixels: the residual correlation kappa(24) / kappa(4).
-    k24, k4 = np.array(lin.block_variance_factor(method, 24)), np.array(lin.block_variance_factor(method, 4))
+    k24, k4 = np.array(block_variance_factor(method, 24)), np.array(block_variance_factor(method, 4))
     np.testing.assert_allclose(image.meta["pipeline:noise_correlation"], k24 / k4, atol=1e-4)
 
 
@@ -451,9 +457,9 @@ def test_block_variance_factor_against_monte_carlo():
     f, n = 4, 256
     colours = bayer(n, n)
     cfa = rng.normal(size=(n, n)).astype(np.float32)
-    rgb, var = lin.demosaic_bilinear(cfa, colours, np.ones((n, n), np.float32))
+    rgb, var = demosaic_bilinear(cfa, colours, np.ones((n, n), np.float32))
     blocks = rgb[4:-4, 4:-4].reshape(62, f, 62, f, 3).mean(axis=(1, 3))
-    predicted = np.array(lin.block_variance_factor("bilinear", f)) * var[4:-4, 4:-4].mean(axis=(0, 1)) / f ** 2
+    predicted = np.array(block_variance_factor("bilinear", f)) * var[4:-4, 4:-4].mean(axis=(0, 1)) / f ** 2
     # 3844 blocks: the sample variance has a relative standard error of ~2.3%.
     np.testing.assert_allclose(blocks.var(axis=(0, 1)), predicted, rtol=0.08)
 
@@ -606,14 +612,14 @@ def test_failure_while_decoding_leaves_no_output(tmp_path, monkeypatch):
     leaves no linear/*.exr and no record, even though other views succeeded."""
     good = (scene(), Exposure(), SENSOR)
     root = make_capture(tmp_path / "cap", {"photos/a.dng": good, "photos/b.dng": good, "photos/c.dng": good})
-    real = lin.decode_raw
+    real = decode_raw
 
     def failing(shot, conf, **kwargs):
         if shot.path.name == "c.dng":
             raise lin.BadFile(shot.path, f"{shot.path}: LibRaw cannot decode the pixels")
         return real(shot, conf, **kwargs)
 
-    monkeypatch.setattr(lin, "decode_raw", failing)
+    monkeypatch.setattr(develop, "decode_raw", failing)
     out = tmp_path / "out"
     with pytest.raises(CaptureError, match="c.dng"):
         lin.run(lin.Conf(workers=1), load_capture(root), out)
@@ -635,11 +641,11 @@ def test_dng_colour_matrix_prefers_d65():
     d65 = [2, 0, 0, 0, 2, 0, 0, 0, 2]
     tags = {"Image Tag 0xC621": Tag(a), "Image Tag 0xC65A": Tag([17]),
             "Image Tag 0xC622": Tag(d65), "Image Tag 0xC65B": Tag([21])}
-    np.testing.assert_array_equal(lin._dng_colour_matrix(tags), np.diag([2.0, 2, 2]))
+    np.testing.assert_array_equal(_dng_colour_matrix(tags), np.diag([2.0, 2, 2]))
     tags = {"Image Tag 0xC621": Tag(d65), "Image Tag 0xC65A": Tag([21]),
             "Image Tag 0xC622": Tag(a), "Image Tag 0xC65B": Tag([17])}
-    np.testing.assert_array_equal(lin._dng_colour_matrix(tags), np.diag([2.0, 2, 2]))
-    assert lin._dng_colour_matrix({}) is None
+    np.testing.assert_array_equal(_dng_colour_matrix(tags), np.diag([2.0, 2, 2]))
+    assert _dng_colour_matrix({}) is None
 
 
 @pytest.mark.parametrize("kwargs,match", [

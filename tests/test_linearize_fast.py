@@ -21,6 +21,8 @@ import pytest
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from core.capture import load_capture
 from core.linear import read_linear
+from core.linear import LinearImage
+from core.develop.demosaic import bayer_phases, demosaic_bilinear, demosaic_bilinear_fast, interpolation_variance, interpolation_variance_fast
 from stages import linearize as lin
 
 KERNEL_ULPS = 4
@@ -44,14 +46,14 @@ def test_fast_kernels_match_reference(name):
     colours = np.tile(np.array(PATTERNS[name], np.int8), (h // 2, w // 2))
     cfa = rng.random((h, w), dtype=np.float32)
     var = rng.random((h, w), dtype=np.float32) * 1e-3
-    ref_rgb, ref_var = lin.demosaic_bilinear(cfa, colours, var)
-    rgb, v = lin.demosaic_bilinear_fast(cfa, colours, var)
+    ref_rgb, ref_var = demosaic_bilinear(cfa, colours, var)
+    rgb, v = demosaic_bilinear_fast(cfa, colours, var)
     assert rgb.shape == ref_rgb.shape and v.shape == ref_var.shape
     # Every pixel, the renormalized rim included.
     assert _ulps(rgb, ref_rgb).max() <= KERNEL_ULPS
     assert _ulps(v, ref_var).max() <= KERNEL_ULPS
-    np.testing.assert_array_equal(lin.interpolation_variance_fast(cfa, colours, var),
-                                  lin.interpolation_variance(cfa, colours, var))
+    np.testing.assert_array_equal(interpolation_variance_fast(cfa, colours, var),
+                                  interpolation_variance(cfa, colours, var))
 
 
 def _assert_close(fast, ref):
@@ -65,8 +67,8 @@ def _assert_close(fast, ref):
 
 
 def test_assert_close_fails_on_a_difference():
-    ref = lin.LinearImage(np.ones((4, 4, 3), np.float32), np.ones((4, 4), bool), np.ones((4, 4, 3), np.float32))
-    off = lin.LinearImage(ref.rgb * (1 + 1e-5), ref.mask, ref.variance)
+    ref = LinearImage(np.ones((4, 4, 3), np.float32), np.ones((4, 4), bool), np.ones((4, 4, 3), np.float32))
+    off = LinearImage(ref.rgb * (1 + 1e-5), ref.mask, ref.variance)
     _assert_close(ref, ref)
     with pytest.raises(AssertionError):
         _assert_close(off, ref)
@@ -81,12 +83,12 @@ def test_ulps_helper_fails_on_a_difference():
 
 def test_bayer_phases_only_for_one_even_pattern():
     rggb = np.tile(np.array([[0, 1], [1, 2]], np.int8), (8, 8))
-    np.testing.assert_array_equal(lin.bayer_phases(rggb), [[0, 1], [1, 2]])
-    assert lin.bayer_phases(rggb[:, :-1]) is None          # odd width: reference path
+    np.testing.assert_array_equal(bayer_phases(rggb), [[0, 1], [1, 2]])
+    assert bayer_phases(rggb[:, :-1]) is None          # odd width: reference path
     broken = rggb.copy()
     broken[5, 6] = 2
-    assert lin.bayer_phases(broken) is None               # not one 2x2 tiling
-    assert lin.bayer_phases(np.zeros((16, 16), np.int8)) is None
+    assert bayer_phases(broken) is None               # not one 2x2 tiling
+    assert bayer_phases(np.zeros((16, 16), np.int8)) is None
 
 
 def _scene(h, w):

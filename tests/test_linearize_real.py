@@ -15,6 +15,8 @@ import pytest
 from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from pipeline.__main__ import main as cli
 from core.errors import CaptureError
+from core.develop.colour import colour_for, colour_matrix_problem
+from core.develop.demosaic import DEMOSAIC_METHODS
 from stages import linearize as lin
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -85,7 +87,7 @@ def test_cut_off_raw_refused_before_demosaic(monkeypatch):
     def no_demosaic(*args, **kwargs):
         raise AssertionError("demosaiced a photo that holds nothing")
 
-    monkeypatch.setitem(lin.DEMOSAIC_METHODS, "bilinear", no_demosaic)
+    monkeypatch.setitem(DEMOSAIC_METHODS, "bilinear", no_demosaic)
     path = RAW / "bad_sony_arw_image_data_cut.arw"
     with pytest.raises(lin.BadFile, match="every raw value is 0.*cut off") as info:
         lin.linearize_view([path], lin.Conf())
@@ -200,16 +202,16 @@ def test_dark_exposure_of_a_bracket_accepted(tmp_path):
 def test_colour_matrix_fallbacks(tmp_path):
     """No usable matrix (LibRaw's zero, or its identity default) -> the stated identity
     fallback with a warning; degenerate matrices are named as such."""
-    assert lin.colour_matrix_problem(np.zeros((3, 3))) == "all zeros"
-    assert lin.colour_matrix_problem(np.ones((3, 3))) == "singular (rank < 3)"
-    assert lin.colour_matrix_problem(np.full((3, 3), np.nan)) == "not a finite 3x3 matrix"
-    assert lin.colour_matrix_problem(np.eye(3)) is None
+    assert colour_matrix_problem(np.zeros((3, 3))) == "all zeros"
+    assert colour_matrix_problem(np.ones((3, 3))) == "singular (rank < 3)"
+    assert colour_matrix_problem(np.full((3, 3), np.nan)) == "not a finite 3x3 matrix"
+    assert colour_matrix_problem(np.eye(3)) is None
     for rgb_cam in (np.zeros((3, 3)), np.eye(3), None):
         shot = lin.Shot(tmp_path / "x.raw", "raw", 4, 4, "", "", None, None, None, None, None, rgb_cam=rgb_cam)
-        m, source = lin._colour_for(shot, None, None)
+        m, source = colour_for(shot, None, None)
         np.testing.assert_array_equal(m, np.eye(3))
         assert source == "identity (no colour matrix known)"
         assert any("no colour matrix" in w and "x.raw" in w for w in shot.warnings)
     with pytest.raises(CaptureError, match="all zeros"):
-        lin._colour_for(lin.Shot(tmp_path / "x.raw", "raw", 4, 4, "", "", None, None, None, None, None),
+        colour_for(lin.Shot(tmp_path / "x.raw", "raw", 4, 4, "", "", None, None, None, None, None),
                         None, np.zeros((3, 3)))

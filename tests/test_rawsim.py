@@ -8,7 +8,8 @@ import pytest
 import rawpy
 
 from fixtures.rawsim import CANON_5D2_XYZ_TO_CAMERA, Exposure, Sensor, photo_to_camera, photo_to_raw, write_dng
-from stages.linearize import XYZ_FROM_REC709, camera_to_rec709_matrix, photo_exposure
+from core.develop.colour import XYZ_FROM_REC709, camera_to_rec709_matrix
+from core.develop.merge import photo_exposure
 
 TOL = {
     # IEC 61966-2-1 prints the sRGB -> XYZ matrix to 4 decimals; the closed form from
