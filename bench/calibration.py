@@ -79,18 +79,21 @@ def recording_uncertainty() -> Iterator[list]:
     import stages.estimate as est
 
     calls: list = []
-    original = est.brdf_uncertainty
+    original = est.known_lighting.brdf_uncertainty
+    users = [m for m in vars(est).values() if getattr(m, "brdf_uncertainty", None) is original]
 
     def wrapper(problem, fit, *args, **kwargs):
         unc = original(problem, fit, *args, **kwargs)
         calls.append((fit.model, problem.n_texels, unc))
         return unc
 
-    est.brdf_uncertainty = wrapper
+    for module in users:
+        module.brdf_uncertainty = wrapper
     try:
         yield calls
     finally:
-        est.brdf_uncertainty = original
+        for module in users:
+            module.brdf_uncertainty = original
 
 
 def gauge_truth(truth: dict, case: Case) -> dict:

@@ -155,7 +155,7 @@ def fixture_rows(quick: bool) -> list[dict]:
         capture = load_capture(cap)
         for stage in (linearize, pose, register, gather):
             stage.run(stage.Conf(), capture, out)
-        image, _ = estimate._known_lighting(capture, out)
+        image, _ = estimate.inputs.read_known_lighting(capture, out)
         samples, _ = load_samples(out / "gather" / "samples.npz")
         sub = samples.subset(stratified_subset(samples, 8000))
         settings = (((6, 8), 2.0), ((6, 8), None)) if quick else (((4, 6), 2.0), ((6, 8), None), ((6, 8), 2.0),
@@ -163,7 +163,7 @@ def fixture_rows(quick: bool) -> list[dict]:
         for (lr, la), pixels in settings:
             fconf = forward.ForwardConf(lobe_radial=lr, lobe_azimuth=la, lobe_footprint_pixels=pixels)
             t0 = time.perf_counter()
-            env = forward.Environment.from_latlong(estimate._fit_height(image, 256), fconf)
+            env = forward.Environment.from_latlong(estimate.inputs.fit_height(image, 256), fconf)
             if sub.vis is not None:
                 env = env.with_visibility(sub.vis)
             fit = fit_brdf(BrdfProblem(env, sub, np.zeros(len(sub), int), 1, fconf, NoiseModel.fit(sub)),

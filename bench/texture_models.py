@@ -2,7 +2,7 @@
 fixtures/textured and on off-grid versions of its texture seen through the same samples.
 
 fixtures/textured from its true cameras through linearize and gather, the estimate stage's
-joint fit, then `estimate._texture_pass` on the 64-per-texel subset it draws, scored as
+joint fit, then `estimate.texels.texture_pass` on the 64-per-texel subset it draws, scored as
 pipeline.score does (`_texture_error`: kd.exr against the truth's area average on kd.exr's
 grid, median per-texel relative error over the measured texels), for
 
@@ -110,13 +110,13 @@ def run(quick: bool = False) -> list[dict]:
         capture = load_capture(cap)
         for stage in (linearize, pose, register, gather):
             stage.run(stage.Conf(), capture, out)
-        image, _ = estimate._known_lighting(capture, out)
+        image, _ = estimate.inputs.read_known_lighting(capture, out)
         samples, photo_names = load_samples(out / "gather" / "samples.npz")
         sub = samples.subset(stratified_subset(samples, conf.max_fit_samples, conf.seed))
-        env = forward.Environment.from_latlong(estimate._fit_height(image, conf.map_height), conf.forward)
+        env = forward.Environment.from_latlong(estimate.inputs.fit_height(image, conf.map_height), conf.forward)
         if sub.vis is not None:
             env = env.with_visibility(sub.vis)
-        key, problem, fit, unc, _ = estimate._known_lighting_fit(conf, capture, env, sub, [])
+        key, problem, fit, unc, _ = estimate.known_lighting.known_lighting_fit(conf, capture, env, sub, [])
         if not key[1]:
             raise RuntimeError("fixtures/textured: the homogeneous model was chosen, no texture pass to measure")
         tex_idx = texture.per_texel_subset(texture.texel_index(samples.uv, conf.texture_size),
@@ -124,7 +124,7 @@ def run(quick: bool = False) -> list[dict]:
         tex = samples.subset(tex_idx)
         tex_problem = BrdfProblem(env, tex, np.zeros(len(tex), int), 1, conf.forward, problem.noise)
         lobe, _ = texture.specular_removed(tex_problem, fit)
-        jacobian = estimate.pixel_jacobians(out / "gather" / "maps", photo_names, tex)  # for footprint_mean
+        jacobian = estimate.texels.pixel_jacobians(out / "gather" / "maps", photo_names, tex)  # for footprint_mean
         rng = np.random.default_rng(0)
         noise = rng.normal(size=tex.radiance.shape) * np.sqrt(tex.variance)
         cases = [("fixture", None)] + [(f"shift {du},{dv}", (du, dv)) for du, dv in (SHIFTS[1:2] if quick else SHIFTS)]
@@ -144,7 +144,7 @@ def run(quick: bool = False) -> list[dict]:
             for label, (models, sizes, footprint) in runs:
                 c = dataclasses.replace(conf, texture_models=models, texture_sizes=sizes, texture_footprint=footprint)
                 t0 = time.perf_counter()
-                f2, u2, counts, size, evidence = estimate._texture_pass(c, env, case_samples, problem, fit, unc,
+                f2, u2, counts, size, evidence = estimate.texels.texture_pass(c, env, case_samples, problem, fit, unc,
                                                                        out / "gather" / "maps", photo_names)
                 seconds = time.perf_counter() - t0
                 kd_image, filled = texture.texture_image(f2.kd, counts, size, c.min_texel_samples, u2.kd_se,
@@ -154,6 +154,6 @@ def run(quick: bool = False) -> list[dict]:
                              "footprint": evidence["chosen_footprint"],
                              "kd_texel_median_%": _score(tmp, kd_image, case_truth),
                              "measured_texels": size * size - filled,
-                             "held_out_rss": evidence["held_out_rss"][estimate._candidate_name(chosen)],
+                             "held_out_rss": evidence["held_out_rss"][estimate.texels.candidate_name(chosen)],
                              "seconds": seconds})
     return rows

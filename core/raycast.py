@@ -239,8 +239,8 @@ def visibility(scene: Scene, points: np.ndarray, normals: np.ndarray, directions
     from below the tangent plane counts is the reflection model's clamped cosine about the
     *shading* normal. (Marked 0, they read as occluders wherever the interpolated shading
     normal and the face normal straddle a direction's horizon: a thin band along a great
-    circle of every faceted sphere lost that direction's whole visibility cell, the dark arc
-    of issue 19.) Everything in the scene (the object and the context) occludes. Returns
+    circle of every faceted sphere lost that direction's whole visibility cell: a dark arc
+    across the re-renderings.) Everything in the scene (the object and the context) occludes. Returns
     (N, ceil(D / 8)) uint8, np.packbits over D (bit order 'big'), 1 = unoccluded.
     """
     import open3d as o3d

@@ -1,4 +1,4 @@
-"""Every input of a capture read and checked before any stage runs (issue 21).
+"""Every input of a capture read and checked before any stage runs.
 
 load_capture checks capture.toml and that the files it names exist; this reads them:
 the meshes, the lighting map and the poses file, each with the reader its stage uses, so

@@ -240,7 +240,7 @@ def test_lobe_narrower_than_the_pixel_footprint_is_flagged(tmp_path):
     np.savez(out / "gather" / "maps" / "a.npz", normal=normal, view=np.broadcast_to(
         np.array([1.0, 0.0, 0.0], np.float32), d.shape).copy(), uv=np.full(d.shape[:2] + (2,), np.nan),
         object=np.isfinite(normal[..., 0]))
-    step = estimate.pixel_normal_step(out / "gather" / "maps", stride=1)
+    step = estimate.inputs.pixel_normal_step(out / "gather" / "maps", stride=1)
     assert abs(step - math.pi / 12) < 0.02  # the grid's 15 deg rows and (at the equator) columns
     estimate.run(estimate.PRESETS["default"], load_capture(data), out)
     m = json.loads((out / "material.json").read_text())
@@ -370,7 +370,7 @@ def test_unknown_lighting_lobe_is_never_confidently_wrong(tmp_path, monkeypatch,
 
 
 def test_registration_systematic_is_the_refit_difference(tmp_path):
-    """estimate.registration_systematic: the fit again on re-read samples, differenced. On the
+    """estimate.known_lighting.registration_systematic: the fit again on re-read samples, differenced. On the
     same samples it is 0 (to the search's tolerance); with one photo's radiance moved as a shift
     would move it (here 3 % brighter on one side of the sphere) the lobe parameters move."""
     from core.inverse import forward
@@ -383,10 +383,10 @@ def test_registration_systematic_is_the_refit_difference(tmp_path):
     conf = estimate.PRESETS["default"]
     problem = BrdfProblem(forward.Environment.from_latlong(env_map), s, np.zeros(len(s), np.int64), 1)
     fit = fit_brdf(problem, "lambert+beckmann", conf.fit)
-    same = estimate.registration_systematic(conf, problem, fit, s)
+    same = estimate.known_lighting.registration_systematic(conf, problem, fit, s)
     assert np.all(same["ks"] < 1e-3 * fit.ks) and same["roughness"] < 1e-3 * fit.roughness
     moved = s.radiance * np.where((s.photo == 0)[:, None] & (s.normal[:, :1] > 0), 1.03, 1.0)
     shifted = SampleSet(s.normal, s.view, moved, s.variance, s.weight, s.photo, s.uv, s.vis)
-    diff = estimate.registration_systematic(conf, problem, fit, shifted)
+    diff = estimate.known_lighting.registration_systematic(conf, problem, fit, shifted)
     assert np.all(diff["ks"] > 10 * same["ks"]) and diff["roughness"] > 0
     assert problem.samples is s  # left as found

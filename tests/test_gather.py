@@ -720,12 +720,12 @@ def test_rerender_uses_the_per_pixel_visibility_of_the_maps(tmp_path):
     stride, d = 2, 64
     run(Conf(visibility_dirs=d, budget=10**6, normal_bands=8, map_visibility_stride=stride), capture, out)
     econf = estimate.Conf()
-    env = forward.Environment.from_latlong(estimate._fit_height(load_envmap(str(LIGHTING / "sunset.exr")),
+    env = forward.Environment.from_latlong(estimate.inputs.fit_height(load_envmap(str(LIGHTING / "sunset.exr")),
                                                                 econf.map_height), econf.forward)
     material = {"model": "lambert+beckmann", "kd": [0.5, 0.4, 0.3], "ks": [0.2, 0.2, 0.2],
                 "roughness": 0.3, "ior": 1.5}
     warnings: list[str] = []
-    estimate._render_views(econf, out, env, material, None, warnings)
+    estimate.render.render_views(econf, out, env, material, None, warnings)
     assert warnings == []
 
     name = "v2"  # from below the equator: the sphere's bottom, which faces the plane, is in view
@@ -760,7 +760,7 @@ def test_rerender_uses_the_per_pixel_visibility_of_the_maps(tmp_path):
     with np.load(out / "gather" / "maps" / f"{name}.npz") as z:
         assert not {"visibility", "vis_index", "vis_dirs"} & set(z.files)
     warnings = []
-    estimate._render_views(econf, out, env, material, None, warnings)
+    estimate.render.render_views(econf, out, env, material, None, warnings)
     assert any("ignore occlusion" in text for text in warnings)
     np.testing.assert_allclose(read_exr(out / "estimate" / "render" / f"{name}.exr")[0][obj], unoccluded,
                                rtol=TOL["render_float32"], atol=1e-6 * unoccluded.max())
@@ -768,7 +768,7 @@ def test_rerender_uses_the_per_pixel_visibility_of_the_maps(tmp_path):
     # A view over render_max_pixels is rendered on every 2nd pixel, each value held over its
     # 2 x 2 block on the object (the report shows views shrunk; 6 MP views took minutes each).
     full = read_exr(out / "estimate" / "render" / f"{name}.exr")[0]
-    estimate._render_views(dataclasses.replace(econf, render_max_pixels=-(-h * w // 4)), out, env, material,
+    estimate.render.render_views(dataclasses.replace(econf, render_max_pixels=-(-h * w // 4)), out, env, material,
                            None, [])
     coarse = read_exr(out / "estimate" / "render" / f"{name}.exr")[0]
     np.testing.assert_array_equal(coarse[::2, ::2], full[::2, ::2] * obj[::2, ::2, None])

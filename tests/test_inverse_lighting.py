@@ -171,6 +171,7 @@ def test_diffuse_fit_with_higher_even_orders_is_unbiased_under_a_sun():
     the fit at order 2 biases kd x L00 (measured 4.9 %); fitting the even orders up to 8
     does not (measured 0.38 %, the remainder is orders > 8). Reference: brute-force
     irradiance over the map, independent of the SH code."""
+    from core.inverse.brdf_fit import BrdfFitConf
     from core.inverse.lighting_fit import fit_diffuse_lighting
     from core.inverse.samples import SampleSet
     from core.reflect.brute import irradiance_brute
@@ -187,8 +188,8 @@ def test_diffuse_fit_with_higher_even_orders_is_unbiased_under_a_sun():
                         np.full((m, 2), np.nan))
     # kd in the gauge: kd_true x (the map's mean radiance), the per-channel scale.
     mean = (light * latlong_solid_angles(*light.shape[:2])[..., None]).sum((0, 1)) / (4 * np.pi)
-    err2 = np.abs(fit_diffuse_lighting(samples, order=2).kd / (kd * mean) - 1).max()
-    err8 = np.abs(fit_diffuse_lighting(samples, order=8).kd / (kd * mean) - 1).max()
+    err2 = np.abs(fit_diffuse_lighting(samples, BrdfFitConf(), order=2).kd / (kd * mean) - 1).max()
+    err8 = np.abs(fit_diffuse_lighting(samples, BrdfFitConf(), order=8).kd / (kd * mean) - 1).max()
     assert err8 < 0.01 and err2 > 3 * err8, (err2, err8)
 
 

@@ -366,7 +366,8 @@ def test_view_dependence_needs_light_that_varies(run):
     # test must find nothing to choose by (R^2 0, no decision), and so must the shading
     # test, rather than pick a turn from noise.
     recon, candidates, images = _symmetric_candidates(run)
-    surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
+    surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context,
+                                      register.Conf().target_samples, 0)
     uniform = np.ones((32, 64, 3))
     px = register.object_pixels(recon, surfaces, images, 2)
     dep = register.view_dependent_choice(candidates, px, uniform)
@@ -402,7 +403,8 @@ def _wrong_basin(monkeypatch, run, turn_deg: float, victims=None, times: int = 1
     the first `times` times each is fitted. Returns the model in the mesh frame, the
     surfaces, the linear photos, the victims, and the list of photos fitted so far."""
     recon, _, _, linear = _model_in_mesh_frame(run)
-    surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context)
+    surfaces = register.load_surfaces(run["capture"].mesh, run["capture"].context,
+                                      register.Conf().target_samples, 0)
     centre = 0.5 * (surfaces.object_bounds[0] + surfaces.object_bounds[1])
     names = sorted(img.name for img in recon.images.values())
     victims = names if victims == "all" else [names[3]]

@@ -139,7 +139,7 @@ def test_distance_grid_against_kdtree():
 
 def test_icp_recovers_a_perturbed_similarity(tmp_path):
     obj, ctx = scene(tmp_path)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     rng = np.random.default_rng(6)
     pts, views = sfm_points(surfaces, rng)
     truth = random_similarity(7)
@@ -166,7 +166,7 @@ def test_icp_step_leaving_the_scale_range_keeps_the_last_good_state(tmp_path):
     # around a start at twice the true scale makes even a step that lowers the cost
     # leave it, which is the branch tested.)
     obj, ctx = scene(tmp_path)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     pts, views = sfm_points(surfaces, np.random.default_rng(6), n=200)
     truth = random_similarity(7)
     sfm, sfm_views = to_sfm(pts, views, truth)
@@ -188,7 +188,7 @@ def test_a_fit_with_no_inliers_is_refused_with_finite_numbers(tmp_path):
     # sphere, icosphere faces at most the sagitta farther): no inlier, so the RMS over the
     # inliers does not exist; the message must say so and give the median distance.
     obj, ctx = scene(tmp_path)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     size = surfaces.object_size
     pts = np.tile([0.0, 0.0, 100.0], (40, 1))
     views = np.tile([0.0, 0.0, 1.0], (40, 1))
@@ -205,7 +205,7 @@ def test_a_fit_with_no_inliers_is_refused_with_finite_numbers(tmp_path):
 
 def test_register_points_without_initial_guess(tmp_path):
     obj, ctx = scene(tmp_path)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     pts, views = sfm_points(surfaces, np.random.default_rng(8))
     truth = random_similarity(9)
     sfm, sfm_views = to_sfm(pts, views, truth)
@@ -235,7 +235,7 @@ def test_register_points_from_the_cards_alone(tmp_path, seed, found):
     # ring still lies on the cards; the photos do not see the object there
     # (SfmViews.object_in_view), and verify_fit says so instead of registering it.
     obj, ctx = scene(tmp_path, sizes=(0.95,) * 6)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     pts, views = sfm_points(surfaces, np.random.default_rng(seed), n=400, object_share=0.0)
     truth = random_similarity(seed + 100)
     sfm, sfm_views = to_sfm(pts, views, truth)
@@ -257,7 +257,7 @@ def test_register_points_from_the_cards_alone(tmp_path, seed, found):
 def test_symmetric_layout_is_reported(tmp_path):
     # Six equal cards around a sphere: turns of 60 degrees about z fit as well.
     obj, ctx = scene(tmp_path, sizes=(0.95,) * 6)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     pts, views = sfm_points(surfaces, np.random.default_rng(10))
     truth = random_similarity(11)
     sfm, sfm_views = to_sfm(pts, views, truth)
@@ -272,11 +272,11 @@ def test_symmetric_layout_is_reported(tmp_path):
 def test_wrong_object_mesh_is_refused(tmp_path):
     # Points from the sphere, registered against an ellipsoid in its place.
     obj, ctx = scene(tmp_path)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     pts, views = sfm_points(surfaces, np.random.default_rng(12), outliers=0.0)
     wrong = tmp_path / "wrong.ply"
     write_ply(wrong, ellipsoid((1.3, 0.8, 0.7), 3))
-    wrong_surfaces = load_surfaces(wrong, (ctx,), samples=20000)
+    wrong_surfaces = load_surfaces(wrong, (ctx,), samples=20000, seed=0)
     size = wrong_surfaces.object_size
     identity = Similarity(1.0, np.eye(3), np.zeros(3))
     fit = fit_residuals(pts, wrong_surfaces, identity, 0.01 * size, 0.1 * size, views)
@@ -306,7 +306,7 @@ def test_points_on_the_context_plane_do_not_refuse_the_right_mesh(tmp_path):
     # wrong. They lie on the context's plane, which explains them; the object's own
     # points still decide: a wrong mesh with the same band is refused.
     obj, ctx = scene(tmp_path)
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     size = surfaces.object_size
     rng = np.random.default_rng(21)
     pts, views = sfm_points(surfaces, rng, outliers=0.0)
@@ -334,7 +334,7 @@ def test_points_on_the_context_plane_do_not_refuse_the_right_mesh(tmp_path):
     # A wrong object mesh is refused with the band present, by the sphere's own points.
     wrong = tmp_path / "wrong.ply"
     write_ply(wrong, ellipsoid((1.3, 0.8, 0.7), 3))
-    wrong_surfaces = load_surfaces(wrong, (ctx,), samples=20000)
+    wrong_surfaces = load_surfaces(wrong, (ctx,), samples=20000, seed=0)
     size = wrong_surfaces.object_size
     wrong_fit = fit_residuals(pts, wrong_surfaces, identity, 0.01 * size, 0.1 * size, views)
     with pytest.raises(StageError, match="do not lie on the object mesh"):
@@ -491,7 +491,7 @@ def test_joint_adjustment_refines_a_self_calibrated_principal_point(tmp_path):
     obj, ctx = tmp_path / "object.ply", tmp_path / "markers.ply"
     write_ply(obj, icosphere(1.0, 4))
     write_ply(ctx, cards_mesh(marker_cards(rng, [0, 40, 110, 165, 250, 300], [0.95] * 6, 1.85, -1.08, texture_px=8)))
-    surfaces = load_surfaces(obj, (ctx,), samples=20000)
+    surfaces = load_surfaces(obj, (ctx,), samples=20000, seed=0)
     edges = mesh_edges([read_mesh(obj), read_mesh(ctx)])
     true_params, start_params = [330.0, 156.0, 117.0, 0.0], [330.0, 160.0, 120.0, 0.0]
     turn = Rotation.from_rotvec([3.0 / 330.0, -4.0 / 330.0, 0.0]).as_matrix()
@@ -710,7 +710,7 @@ def test_a_singular_edge_system_is_a_failed_fit_not_a_traceback():
     truth = json.loads((fixtures / "truth" / "default.json").read_text())
     c = truth["cameras"][0]
     camera = Camera(Path(c["photo"]).stem, c["model"], c["width"], c["height"], c["params"], c["R"], c["t"])
-    surfaces = load_surfaces(capture.mesh, capture.context)
+    surfaces = load_surfaces(capture.mesh, capture.context, register.Conf().target_samples, 0)
     edges = mesh_edges([register.read_mesh(capture.mesh)] + [register.read_mesh(p) for p in capture.context])
     flat = np.full((c["height"], c["width"]), 0.5, np.float32)
     new, info = register.refine_camera_to_edges(camera, flat, edges, surfaces, 12, 10.0, 1.0)

@@ -121,7 +121,8 @@ def factorize(samples: SampleSet, model: str, fconf: ForwardConf = ForwardConf()
               bconf: BrdfFitConf = BrdfFitConf(), conf: FactorizeConf = FactorizeConf()) -> Factorization:
     """Alternate BRDF and lighting fits on homogeneous `samples` (see module docstring)."""
     h = conf.lighting.height
-    diffuse = fit_diffuse_lighting(samples)
+    # The starting lighting: the diffuse fit's order-2 SH (what a Lambertian fit determines).
+    diffuse = fit_diffuse_lighting(samples, bconf, order=2)
     pdirs = latlong_directions(h, 2 * h)
     radiance = np.maximum(sh_eval(pdirs, 2) @ diffuse.sh, 0.0)
     radiance /= mean_radiance(radiance)

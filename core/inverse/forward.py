@@ -10,7 +10,8 @@ The irradiance E(n) is tabulated once on a lat-long grid of normals by direct an
 summation over the (downsampled) remainder plus the point lights, and looked up
 bilinearly per sample; a cosine-convolved map is smooth, so the table is exact to
 interpolation error. (Frequency space, SH to order 2, is what a Lambertian object lets
-one *recover*; rendering to 0.5 % under a sun needs the exact integral, see issue 7.)
+one *recover*; rendering under a sun needs the exact integral: SH to order 2 leaves
+several per cent per normal, bench/README.md "estimate" measures both.)
 
 The specular term integrates the remainder in angular space with a deterministic
 quadrature of the Beckmann lobe: in xi = 1 - exp(-u), u = tan^2(theta_h) / alpha^2, the

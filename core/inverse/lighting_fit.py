@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .basis import clamped_cosine_coeffs, sh_eval, sh_orders
-from .brdf_fit import robust_weights
+from .brdf_fit import BrdfFitConf, robust_weights
 from .samples import NoiseModel, SampleSet
 from .uncertainty import combine_larger, photo_jackknife
 
@@ -89,9 +89,11 @@ def _with_jackknife(cov: np.ndarray, design: np.ndarray, w: np.ndarray, resid: n
     return cov if jk is None else combine_larger([cov, jk])
 
 
-def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k: float = 2.385,
-                         order: int = 2, noise: NoiseModel | None = None) -> DiffuseLightingFit:
-    """Fit kd x lighting to the samples; see the module docstring.
+def fit_diffuse_lighting(samples: SampleSet, bconf: BrdfFitConf, order: int,
+                         noise: NoiseModel | None = None) -> DiffuseLightingFit:
+    """Fit kd x lighting to the samples; see the module docstring. The Cauchy reweighting is
+    the BRDF fit's (`bconf.robust_k`, `bconf.irls_iterations` passes), so that the Lambertian
+    and the specular models are compared on the same robust weights.
 
     Orders above 2 are weakly determined (A_4/A_0 = 4.2 %, A_6/A_0 = 1.6 %), but under a
     sun they still carry several per cent of the irradiance: fitting them (`order` > 2)
@@ -105,18 +107,18 @@ def fit_diffuse_lighting(samples: SampleSet, irls_iterations: int = 2, robust_k:
     w_fit = samples.fit_weights()
     w_info = w_fit / samples.weight[:, None]
     robust = np.ones(len(samples))
-    for it in range(irls_iterations + 1):
+    for it in range(bconf.irls_iterations + 1):
         beta = np.zeros((nk, 3))
         for c in range(3):
             sw = np.sqrt(w_fit[:, c] * robust)
             beta[:, c] = np.linalg.lstsq(x * sw[:, None], samples.radiance[:, c] * sw, rcond=None)[0]
         pred = x @ beta
         resid = samples.radiance - pred
-        if it < irls_iterations:
+        if it < bconf.irls_iterations:
             if noise is not None:
                 w_fit = noise.fit_weights(samples, pred)
                 w_info = w_fit / samples.weight[:, None]
-            robust = robust_weights(resid, w_fit, robust_k)
+            robust = robust_weights(resid, w_fit, bconf.robust_k)
     rss = float(np.sum(w_fit * robust[:, None] * resid ** 2))
     chi2 = float(np.sum(w_info * robust[:, None] * resid ** 2))
     dof = max(3 * len(samples) - 3 * nk, 1)

@@ -86,9 +86,9 @@ def sample_surface(vertices: np.ndarray, triangles: np.ndarray, count: int,
     return points, normals
 
 
-def load_surfaces(object_mesh: Path, context: tuple[Path, ...] = (), samples: int = 20000,
-                  seed: int = 0) -> Surfaces:
-    """Build the ray-casting scene of the object and context meshes, and their samples."""
+def load_surfaces(object_mesh: Path, context: tuple[Path, ...], samples: int, seed: int) -> Surfaces:
+    """Build the ray-casting scene of the object and context meshes, and `samples` points on
+    them drawn with `seed` (register's Conf.target_samples and Conf.seed)."""
     import open3d as o3d
 
     rng = np.random.default_rng(seed)
