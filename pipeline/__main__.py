@@ -1,4 +1,4 @@
-"""The command line: `python -m pipeline <run|stage|report|calib|export|score> ...`.
+"""The command line: `python -m pipeline <run|stage|report|calib|export|score|batch> ...`.
 
 It only parses arguments and calls pipeline.run, pipeline.report, calib.<kind>, pipeline.export and
 pipeline.score (hloc's thin __main__). Stage modules are imported only for the command
@@ -233,6 +233,35 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=cmd_export)
 
+    p = sub.add_parser("batch", formatter_class=_Formatter,
+                       help="many captures on Dask distributed -> a material library (index.html)",
+                       description="Run every capture of CATALOG (TOML or CSV) into LIBRARY/<name>/ as "
+                                   "Dask tasks, on a local cluster or --scheduler's; a failing capture "
+                                   "is recorded and the others go on; started again, what is done is "
+                                   "skipped. Writes LIBRARY/library.json and LIBRARY/index.html.",
+                       epilog=textwrap.dedent("""\
+                           examples:
+                             python -m pipeline batch catalog.toml --out library --workers 2
+                             python -m pipeline batch catalog.csv --out library --scheduler tcp://host:8786
+
+                           catalog.toml:
+                             [defaults]
+                             preset = "fast"
+                             [[capture]]
+                             path = "captures/mug"          # relative to the catalog's folder
+                             set = ["gather.budget=100000"]
+                           catalog.csv: a header row (path,name,preset,set,skip_bad,export), one row
+                           per capture, several set values separated by ';'
+
+                           exit codes: 0 every capture complete, 2 one failed (see index.html),
+                           1 an internal error"""))
+    p.add_argument("catalog", metavar="CATALOG", help="TOML or CSV list of capture directories")
+    p.add_argument("--out", metavar="LIBRARY", required=True, help="library folder: a run directory per capture")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
+    p.add_argument("--workers", type=int, metavar="N", help="local cluster's worker processes (default: one per core)")
+    _common(p)
+    p.set_defaults(func=cmd_batch)
+
     p = sub.add_parser("score", formatter_class=_Formatter, help="errors of a run against a fixture's truth",
                        description="Score a run directory against a truth file: material (relative %), "
                                    "lighting (relative L2 up to order 2), cameras (degrees, fraction of size).",
@@ -333,6 +362,20 @@ def cmd_export(args: argparse.Namespace) -> int:
         print(f"{name}: {out / path}")
     for w in result.warnings:
         print(f"warning: {w}")
+    return 0
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import run_batch, summary_table
+
+    result = run_batch(args.catalog, args.out, args.scheduler, args.workers, command=sys.argv)
+    print(summary_table(result))
+    if result.failed:
+        print(f"error: {len(result.failed)} capture(s) failed: "
+              + "; ".join(f"{r['name']} ({(r['error'] or {}).get('message', r['status'])[:200]})"
+                          for r in result.failed)
+              + f". Fix them and run the same command again: finished stages are skipped.", file=sys.stderr)
+        return 1 if result.internal else 2
     return 0
 
 
