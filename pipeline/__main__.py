@@ -235,14 +235,15 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
 
     p = sub.add_parser("batch", formatter_class=_Formatter,
                        help="many captures on Dask distributed -> a material library (index.html)",
-                       description="Run every capture of CATALOG (TOML or CSV) into LIBRARY/<name>/ as "
-                                   "Dask tasks, on a local cluster or --scheduler's; a failing capture "
-                                   "is recorded and the others go on; started again, what is done is "
-                                   "skipped. Writes LIBRARY/library.json and LIBRARY/index.html.",
+                       description="Run every capture of CATALOG (TOML or CSV) into "
+                                   "LIBRARY/<name>/ as Dask tasks, on a local cluster or "
+                                   "--scheduler's; a failing capture is recorded and the others go "
+                                   "on; started again, what is done is skipped. Writes "
+                                   "LIBRARY/library.json and LIBRARY/index.html.",
                        epilog=textwrap.dedent("""\
                            examples:
                              python -m pipeline batch catalog.toml --out library --workers 2
-                             python -m pipeline batch catalog.csv --out library --scheduler tcp://host:8786
+                             python -m pipeline batch cat.csv --out lib --scheduler tcp://host:8786
 
                            catalog.toml:
                              [defaults]
@@ -256,9 +257,12 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
                            exit codes: 0 every capture complete, 2 one failed (see index.html),
                            1 an internal error"""))
     p.add_argument("catalog", metavar="CATALOG", help="TOML or CSV list of capture directories")
-    p.add_argument("--out", metavar="LIBRARY", required=True, help="library folder: a run directory per capture")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
-    p.add_argument("--workers", type=int, metavar="N", help="local cluster's worker processes (default: one per core)")
+    p.add_argument("--out", metavar="LIBRARY", required=True,
+                   help="library folder: a run directory per capture")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler (default: a local cluster)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="local cluster's worker processes (default: one per core)")
     _common(p)
     p.set_defaults(func=cmd_batch)
 
@@ -374,7 +378,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
         print(f"error: {len(result.failed)} capture(s) failed: "
               + "; ".join(f"{r['name']} ({(r['error'] or {}).get('message', r['status'])[:200]})"
                           for r in result.failed)
-              + f". Fix them and run the same command again: finished stages are skipped.", file=sys.stderr)
+              + ". Fix them and run the same command again: finished stages are skipped.",
+              file=sys.stderr)
         return 1 if result.internal else 2
     return 0
 

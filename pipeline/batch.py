@@ -29,6 +29,8 @@ captures and LIBRARY at the same paths as the client (a shared file system).
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import logging
 import re
 import time
@@ -41,8 +43,8 @@ from typing import Any, Callable, Sequence
 from .errors import CaptureError, StageError
 from .files import read_json
 from .run import (STAGES, Options, RunLog, _export, _measured, _report, check_preset,
-                  load_capture_and_options, parse_sets, resolve_conf, run_calibrations, run_json_path,
-                  run_lock, run_stage, stage_module, validate_inputs)
+                  load_capture_and_options, parse_sets, resolve_conf, run_calibrations,
+                  run_json_path, run_lock, run_stage, stage_module, validate_inputs)
 
 log = logging.getLogger("pipeline.batch")
 
@@ -100,8 +102,8 @@ def read_catalog(path: str | Path) -> list[Entry]:
     """
     path = Path(path)
     if not path.is_file():
-        raise CaptureError(f"{path}: catalog not found; give a .toml or .csv file listing the capture "
-                           f"directories (README.md, \"Batch\")")
+        raise CaptureError(f"{path}: catalog not found; give a .toml or .csv file listing the "
+                           f"capture directories (README.md, \"Batch\")")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -120,8 +122,9 @@ def read_catalog(path: str | Path) -> list[Entry]:
     seen: dict[str, str] = {}
     for e in entries:
         if e.name in seen:
-            raise CaptureError(f"{e.where}: name {e.name!r} is also that of {seen[e.name]}; each capture "
-                               f"needs its own run directory: give one of them another `name`")
+            raise CaptureError(f"{e.where}: name {e.name!r} is also that of {seen[e.name]}; each "
+                               f"capture needs its own run directory: give one of them another "
+                               f"`name`")
         seen[e.name] = e.where
     return entries
 
@@ -165,7 +168,8 @@ def _csv_rows(path: Path, text: str) -> list[tuple[str, dict[str, Any]]]:
             if key in out:
                 value = out[key].lower()
                 if value not in ("true", "false"):
-                    raise CaptureError(f"{path} line {i + 2}: {key} = {out[key]!r}: write true or false")
+                    raise CaptureError(f"{path} line {i + 2}: {key} = {out[key]!r}: write true "
+                                       f"or false")
                 out[key] = value == "true"
         rows.append((f"{path} line {i + 2}", out))
     return rows
@@ -184,8 +188,8 @@ def _entry(catalog: Path, where: str, row: dict[str, Any]) -> Entry:
                            f"(relative paths are relative to the catalog's folder)")
     name = row.get("name", data.name)
     if not isinstance(name, str) or not _NAME.match(name):
-        raise CaptureError(f"{where}: name {name!r}: a run directory's name is letters, digits, '.', '_' "
-                           f"and '-', not starting with a dot")
+        raise CaptureError(f"{where}: name {name!r}: a run directory's name is letters, digits, "
+                           f"'.', '_' and '-', not starting with a dot")
     sets = row.get("set", [])
     if isinstance(sets, str):
         sets = [sets]
@@ -227,22 +231,39 @@ class StageDone:
 
     stages: tuple[str, ...] = ()
     failure: Failure | None = None
+    computed: tuple[str, ...] = ()
+    """The stages whose outputs this batch changed (or wrote anew)."""
+    was_complete: bool = False
+    """run.json said complete before this batch: with nothing computed, its report stands."""
 
 
 def _runlog(entry: Entry, out: Path, command: Sequence[str]):
     """The capture's run.json, kept from the chain's earlier tasks (each task is a new
-    process's view of it): the stages done, their costs, the start time."""
+    process's view of it): the stages done, their costs, the start time; and the file's
+    content as it was."""
     capture, capture_options = load_capture_and_options(entry.data)
-    runlog = RunLog(out, capture, command, keep=True)
-    previous = runlog.data
+    previous: dict[str, Any] = {}
     if run_json_path(out).is_file():
         try:
-            started = read_json(run_json_path(out)).get("started")
+            previous = read_json(run_json_path(out))
         except CaptureError:
-            started = None
-        previous["started"] = started or previous["started"]
+            previous = {}
+    runlog = RunLog(out, capture, command, keep=True)
+    runlog.data["started"] = previous.get("started") or runlog.data["started"]
     runlog.set_options(entry.options())
-    return capture, capture_options, runlog
+    return capture, capture_options, runlog, previous
+
+
+def _digest(out: Path, outputs: Any) -> str | None:
+    """A hash of a stage's output files (StageResult.outputs, relative to OUT); None when
+    one is missing."""
+    h = hashlib.sha256()
+    for rel in sorted(v for v in (outputs or {}).values() if isinstance(v, str)):
+        path = out / rel
+        if not path.is_file():
+            return None
+        h.update(rel.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
 
 
 def _guarded(stage: str, work: Callable[[], None]) -> Failure | None:
@@ -271,13 +292,16 @@ def prepare_task(entry: Entry, library: Path, command: Sequence[str]) -> StageDo
         confs = {n: resolve_conf(n, m, capture_options, options)[0] for n, m in modules.items()}
         out.mkdir(parents=True, exist_ok=True)
         with run_lock(out):
-            capture, _, runlog = _runlog(entry, out, command)
+            capture, _, runlog, previous = _runlog(entry, out, command)
+            was_complete.append(previous.get("status") == "complete")
             runlog.data["status"], runlog.data["errors"] = "running", []
             runlog.write()
-            _measured("calib", runlog, lambda: run_calibrations(capture, out, False, confs["linearize"]))
+            _measured("calib", runlog,
+                      lambda: run_calibrations(capture, out, False, confs["linearize"]))
 
+    was_complete: list[bool] = []
     failure = _guarded("prepare", work)
-    return StageDone((), failure)
+    return StageDone((), failure, was_complete=bool(was_complete and was_complete[0]))
 
 
 def stage_task(entry: Entry, library: Path, command: Sequence[str], stage: str,
@@ -286,17 +310,26 @@ def stage_task(entry: Entry, library: Path, command: Sequence[str], stage: str,
     if before.failure is not None:
         return before
     out = library / entry.name
+    changed: list[bool] = []
 
     def work():
         with run_lock(out):
-            capture, capture_options, runlog = _runlog(entry, out, command)
-            run_stage(stage, capture, out, capture_options, entry.options(), False, runlog)
+            capture, capture_options, runlog, previous = _runlog(entry, out, command)
+            earlier = _digest(out, previous.get("stages", {}).get(stage, {}).get("outputs"))
+            result = run_stage(stage, capture, out, capture_options, entry.options(), False, runlog)
+            # A stage that ran may have rewritten what it had (register copies given poses).
+            changed.append(not result.skipped and (earlier is None
+                                                   or _digest(out, result.outputs) != earlier))
 
     failure = _guarded(stage, work)
-    return StageDone(before.stages + ((stage,) if failure is None else ()), failure)
+    if failure is not None:
+        return dataclasses.replace(before, failure=failure)
+    computed = before.computed + ((stage,) if changed[0] else ())
+    return dataclasses.replace(before, stages=before.stages + (stage,), computed=computed)
 
 
-def finish_task(entry: Entry, library: Path, command: Sequence[str], before: StageDone) -> dict[str, Any]:
+def finish_task(entry: Entry, library: Path, command: Sequence[str],
+                before: StageDone) -> dict[str, Any]:
     """Export (when estimate wrote a material), report.html, the thumbnail and run.json's
     final status; the library's row of the capture."""
     from .library import capture_row, write_thumbnail
@@ -306,7 +339,7 @@ def finish_task(entry: Entry, library: Path, command: Sequence[str], before: Sta
     if run_json_path(out).is_file():
         def work():
             with run_lock(out):
-                capture, _, runlog = _runlog(entry, out, command)
+                capture, _, runlog, _ = _runlog(entry, out, command)
                 ran = set(before.stages) | ({failure.stage} if failure else set())
                 # Entries of stages this batch did not reach are an earlier run's, now stale.
                 for name in [n for n in runlog.data["stages"] if n in STAGES and n not in ran]:
@@ -314,8 +347,10 @@ def finish_task(entry: Entry, library: Path, command: Sequence[str], before: Sta
                 if failure is None and entry.export and (out / "material.json").is_file():
                     _measured("export", runlog, lambda: _export(capture, out, False))
                 runlog.finish("complete" if failure is None else "failed")
-                _report(out, runlog)
-                write_thumbnail(out)
+                unchanged = failure is None and before.was_complete and not before.computed
+                if not (unchanged and (out / "report.html").is_file()):
+                    _report(out, runlog)
+                    write_thumbnail(out)
 
         late = _guarded("finish", work)
         failure = failure or late
@@ -354,6 +389,14 @@ class BatchResult:
         return any((r.get("error") or {}).get("internal") for r in self.rows)
 
 
+def check_cluster_args(scheduler: str | None, workers: int | None) -> None:
+    if scheduler is not None and workers is not None:
+        raise CaptureError("--workers sizes the local cluster; with --scheduler the cluster's "
+                           "own workers run the batch: give one or the other")
+    if workers is not None and workers < 1:
+        raise CaptureError(f"--workers {workers}: give at least 1")
+
+
 def cluster_client(scheduler: str | None, workers: int | None):
     """A Dask client of the scheduler at `scheduler`, else of a new LocalCluster of `workers`
     processes (default: one per core) of one thread each: a stage runs its own threads
@@ -361,22 +404,27 @@ def cluster_client(scheduler: str | None, workers: int | None):
     import dask
     from distributed import Client, LocalCluster
 
+    # The engine's own INFO lines (workers starting, clients connecting) only at -v.
+    if not log.isEnabledFor(logging.DEBUG):
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+    check_cluster_args(scheduler, workers)
     if scheduler is not None:
-        if workers is not None:
-            raise CaptureError("--workers sizes the local cluster; with --scheduler the cluster's own "
-                               "workers run the batch: give one or the other")
         try:
             return Client(scheduler, timeout="30s"), None
         except (OSError, TimeoutError, ValueError) as exc:
-            raise CaptureError(f"--scheduler {scheduler}: cannot connect ({exc}); give the address a "
-                               f"running `dask scheduler` prints, e.g. tcp://host:8786") from None
-    if workers is not None and workers < 1:
-        raise CaptureError(f"--workers {workers}: give at least 1")
+            raise CaptureError(f"--scheduler {scheduler}: cannot connect ({exc}); give the address "
+                               f"a running `dask scheduler` prints, e.g. tcp://host:8786") from None
     # Worker processes that may start processes of their own (linearize's pool, when an
-    # entry asks for one): not daemonic.
-    with dask.config.set({"distributed.worker.daemon": False}):
+    # entry asks for one): not daemonic. Dask's default MALLOC_TRIM_THRESHOLD_ makes glibc
+    # return freed memory at once, so the stages' large arrays come back as fresh,
+    # zero-filled pages (linearize's WORKER_MALLOC_ENV says why that costs): estimate runs
+    # markedly slower under it (bench/README.md, "batch"); the thread caps stay.
+    environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+               if k != "MALLOC_TRIM_THRESHOLD_"}
+    with dask.config.set({"distributed.worker.daemon": False,
+                          "distributed.nanny.pre-spawn-environ": environ}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=":0")
     return Client(cluster), cluster
 
 
@@ -392,6 +440,8 @@ def run_batch(catalog: str | Path, library: str | Path, scheduler: str | None = 
 
     t0 = time.perf_counter()
     entries = read_catalog(catalog)
+    if client is None:
+        check_cluster_args(scheduler, workers)
     library = Path(library).resolve()
     for e in entries:
         if e.data == library or e.data in library.parents:
@@ -427,15 +477,20 @@ def run_batch(catalog: str | Path, library: str | Path, scheduler: str | None = 
     return BatchResult(library, list(rows.values()), time.perf_counter() - t0)
 
 
+def _vec(v: Any) -> str:
+    return "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else str(v)
+
+
 def summary_table(result: BatchResult) -> str:
     """The table printed at the end of `python -m pipeline batch`."""
     lines = [f"{'capture':<20} {'status':<9} {'time':>8}  material"]
     for r in result.rows:
         m = r.get("material") or {}
-        text = f"{m.get('model')} kd={m.get('kd')}" if m else ((r.get("error") or {}).get("message") or "")
+        error = (r.get("error") or {}).get("message") or ""
+        text = f"{m.get('model')} kd={_vec(m.get('kd'))}" if m else error
         wall = r.get("wall_s")
-        lines.append(f"{r['name']:<20} {r['status']:<9} {'-' if wall is None else f'{wall:.1f} s':>8}  "
-                     f"{text[:90]}")
+        wall_text = "-" if wall is None else f"{wall:.1f} s"
+        lines.append(f"{r['name']:<20} {r['status']:<9} {wall_text:>8}  {text[:90]}")
     lines.append(f"{len(result.rows) - len(result.failed)} of {len(result.rows)} complete in "
                  f"{result.wall_s:.1f} s; open {result.library / 'index.html'}")
     return "\n".join(lines)

@@ -150,7 +150,8 @@ def index_html(library: Path, catalog: Path, rows: Sequence[dict[str, Any]], now
     """The index page: one table row per capture (links relative to LIBRARY)."""
     body = []
     for r in rows:
-        thumb = f'<img src="{esc(r["thumbnail"])}" alt="{esc(r["name"])}">' if r.get("thumbnail") else ""
+        thumb = (f'<img src="{esc(r["thumbnail"])}" alt="{esc(r["name"])}">'
+                 if r.get("thumbnail") else "")
         report = f'<a href="{esc(r["report"])}">report</a>' if r.get("report") else ""
         err = r.get("error")
         status = f'<span class="{esc(r["status"])}">{esc(r["status"])}</span>'
@@ -163,7 +164,8 @@ def index_html(library: Path, catalog: Path, rows: Sequence[dict[str, Any]], now
             time_cell += f"<br>({computed:.1f} s computed)"
         body.append(f"<tr><td>{thumb}</td><td><b>{esc(r['name'])}</b><br>{esc(r['data'])}</td>"
                     f"<td class=\"err\">{status}</td><td>{material_cell(r.get('material'))}</td>"
-                    f"<td>{esc(r.get('warnings', 0))}</td><td>{time_cell}</td><td>{report}</td></tr>")
+                    f"<td>{esc(r.get('warnings', 0))}</td><td>{time_cell}</td>"
+                    f"<td>{report}</td></tr>")
     summary = ", ".join(f"{n} {s}" for s, n in counts.items() if n)
     return ("<!DOCTYPE html><html><head><meta charset=\"utf-8\">"
             "<meta http-equiv=\"Content-Security-Policy\" content=\"default-src 'self'; "

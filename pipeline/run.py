@@ -24,6 +24,7 @@ import dataclasses
 import datetime
 import enum
 import fcntl
+import functools
 import importlib
 import importlib.metadata
 import logging
@@ -287,6 +288,13 @@ class Measure:
 def dependency_versions() -> dict[str, str]:
     """Python and the installed version of every package this project depends on,
     directly or through its dependencies (importlib.metadata, extras included)."""
+    return dict(_dependency_versions())
+
+
+@functools.cache
+def _dependency_versions() -> dict[str, str]:
+    # Read once per process: parsing every package's metadata costs more than a skipped
+    # stage, and a batch worker opens run.json once per stage of every capture.
     versions = {"python": platform.python_version(), PROJECT: __version__}
     seen: set[str] = set()
     todo = [PROJECT]
