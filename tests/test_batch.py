@@ -121,7 +121,8 @@ def test_same_detects_a_difference():
 
 def _kill_a_worker_during_estimate(client, library: Path, done: threading.Event) -> dict:
     """Wait for a worker to run the estimate task of a good capture whose gather is done
-    and whose estimate record is not written yet, then SIGKILL that worker's process. What was killed, for the assertions."""
+    and whose estimate record is not written yet, then SIGKILL that worker's process.
+    Returns what was killed, for the assertions."""
     deadline = time.monotonic() + TOL["batch_s"]
     while time.monotonic() < deadline and not done.is_set():
         for addr, keys in client.processing().items():
