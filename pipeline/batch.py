@@ -56,6 +56,9 @@ BATCH_FLAGS = {"linearize": {"workers": 1}}
 are the parallelism, so linearize does not start a process pool of its own inside each
 (the count changes nothing in its output, nor its fingerprint)."""
 
+RESERVED_NAMES = ("library.json", "index.html")
+"""LIBRARY's own files, which no capture's run directory may be named."""
+
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -190,6 +193,9 @@ def _entry(catalog: Path, where: str, row: dict[str, Any]) -> Entry:
     if not isinstance(name, str) or not _NAME.match(name):
         raise CaptureError(f"{where}: name {name!r}: a run directory's name is letters, digits, "
                            f"'.', '_' and '-', not starting with a dot")
+    if name in RESERVED_NAMES:
+        raise CaptureError(f"{where}: name {name!r} is a file of the library itself; give the "
+                           f"capture another `name`")
     sets = row.get("set", [])
     if isinstance(sets, str):
         sets = [sets]

@@ -317,6 +317,8 @@ def test_csv_catalog_equals_toml(tmp_path):
     ('[[capture]]\npath = "a"\nspeed = 3\n', ".toml", r"#1: unknown key\(s\) speed"),
     ('[[capture]]\npath = "a"\n[[capture]]\npath = "a"\n', ".toml", r"#2: name 'a' is also"),
     ('[[capture]]\npath = "a"\nset = ["gather"]\n', ".toml", r"#1: --set 'gather': expected"),
+    ('[[capture]]\npath = "a"\nname = "index.html"\n', ".toml", r"a file of the library itself"),
+    ('[[capture]]\npath = "a"\nname = "../x"\n', ".toml", r"name '../x': a run directory's"),
     ("name\nx\n", ".csv", r"c\.csv: the first row must name the columns, among them `path`"),
     ("path\nnowhere\n", ".csv", r"c\.csv line 2: capture directory .*nowhere does not exist"),
     ("path,export\na,maybe\n", ".csv", r"line 2: export = 'maybe': write true or false"),
