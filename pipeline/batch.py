@@ -435,14 +435,14 @@ def cluster_client(scheduler: str | None, workers: int | None):
 
 
 def run_batch(catalog: str | Path, library: str | Path, scheduler: str | None = None,
-              workers: int | None = None, command: Sequence[str] = (), client=None,
-              on_row: Callable[[dict[str, Any]], None] | None = None) -> BatchResult:
+              workers: int | None = None, command: Sequence[str] = (),
+              client=None) -> BatchResult:
     """Run every capture of `catalog` into LIBRARY/<name>/ on Dask; write library.json and
     index.html after each capture finishes. `client` (a distributed.Client) replaces
     scheduler/workers. Returns the rows; a capture's failure is in its row, not raised."""
     from distributed import as_completed
 
-    from .library import pending_row, write_library
+    from .library import capture_row, pending_row, write_library
 
     t0 = time.perf_counter()
     entries = read_catalog(catalog)
@@ -453,14 +453,15 @@ def run_batch(catalog: str | Path, library: str | Path, scheduler: str | None = 
         if e.data == library or e.data in library.parents:
             raise CaptureError(f"--out {library}: the library lies inside the capture {e.data} "
                                f"({e.where}); put it elsewhere")
-    library.mkdir(parents=True, exist_ok=True)
-    rows = {e.name: pending_row(e, library / e.name) for e in entries}
-    write_library(library, Path(catalog).resolve(), list(rows.values()))
-    own = None
-    if client is None:
-        client, own = cluster_client(scheduler, workers)
+    own_client, cluster = client is None, None
+    if own_client:
+        # Before LIBRARY is written: an unreachable scheduler leaves nothing behind.
+        client, cluster = cluster_client(scheduler, workers)
     token = uuid.uuid4().hex[:8]
     try:
+        library.mkdir(parents=True, exist_ok=True)
+        rows = {e.name: pending_row(e, library / e.name) for e in entries}
+        write_library(library, Path(catalog).resolve(), list(rows.values()))
         futures = {submit_capture(client, e, library, tuple(command), token): e for e in entries}
         for fut in as_completed(futures):
             entry = futures[fut]
@@ -468,18 +469,15 @@ def run_batch(catalog: str | Path, library: str | Path, scheduler: str | None = 
                 row = fut.result()
             except Exception as exc:
                 # The engine gave up on a task (its workers died allowed-failures times).
-                from .library import capture_row
-
                 row = capture_row(entry, library / entry.name,
                                   Failure("batch", type(exc).__name__, str(exc), internal=False))
             rows[entry.name] = row
             write_library(library, Path(catalog).resolve(), list(rows.values()))
-            if on_row is not None:
-                on_row(row)
     finally:
-        if own is not None:
+        if own_client:
             client.close()
-            own.close()
+            if cluster is not None:
+                cluster.close()
     return BatchResult(library, list(rows.values()), time.perf_counter() - t0)
 
 
