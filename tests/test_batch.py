@@ -167,7 +167,8 @@ def batch(tmp_path_factory):
 
         def work():
             try:
-                outcome["first"] = run_batch(catalog, library, client=client)
+                # Through the scheduler's address, as `--scheduler ADDRESS` does.
+                outcome["first"] = run_batch(catalog, library, scheduler=cluster.scheduler_address)
             except BaseException as exc:  # surfaced in the main thread below
                 outcome["error"] = exc
             finally:
