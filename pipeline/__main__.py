@@ -260,9 +260,9 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="LIBRARY", required=True,
                    help="library folder: a run directory per capture")
     p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="a running Dask scheduler (default: a local cluster)")
+                   help="a running Dask scheduler; without it, a local cluster")
     p.add_argument("--workers", type=int, metavar="N",
-                   help="local cluster's worker processes (default: one per core)")
+                   help="the local cluster's worker processes; without it, one per core")
     _common(p)
     p.set_defaults(func=cmd_batch)
 
