@@ -83,9 +83,7 @@ def bench_capture(capture: Path, truth: Path, work: Path) -> list[dict]:
     cap = posed_copy(capture, base / "capture", truth=truth)
     log = base / "log.txt"
     near_out, far_out = base / "near", base / "distant"
-    t0 = time.perf_counter()
     _run(["run", str(cap), "--out", str(near_out)], log)
-    seconds_near = time.perf_counter() - t0
     far_out.mkdir(parents=True)
     for part in ("cameras.json", "linear", "gather"):
         src = near_out / part

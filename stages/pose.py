@@ -221,8 +221,6 @@ def camera_source(capture: Capture, out_dir: Path) -> tuple[str, str | None, lis
 
 def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> StageResult:
     """COLMAP on the capture's photos; see the module docstring for the outputs."""
-    import pycolmap
-
     if conf.matcher not in MATCHERS:
         raise CaptureError(f"pose option matcher: {conf.matcher!r} is not one of {', '.join(MATCHERS)}")
     out_dir = Path(out_dir)

@@ -612,7 +612,7 @@ def test_stage_stratifies_to_budget(tmp_path):
     budget = 2000
     result = run(Conf(visibility_dirs=8, budget=budget, normal_bands=6), capture, out)
     with np.load(out / "gather" / "samples.npz") as z:
-        bins, photo, weight = z["bin"], z["photo"], z["weight"]
+        bins, weight = z["bin"], z["weight"]
     assert full.counts["samples"] > 3 * budget
     assert len(bins) == budget == result.counts["samples"]
     assert result.counts["normal_bins_kept"] == result.counts["normal_bins_gathered"]

@@ -76,7 +76,6 @@ def test_beckmann_d_is_normalized(alpha):
 def test_smith_g1_satisfies_the_masking_identity(alpha, theta_o_deg):
     """int G1(o, h) <o.h>+ D(h) dw_h = cos theta_o (Heitz 2014, eq. 7): true only for the exact Lambda."""
     to = math.radians(theta_o_deg)
-    o = np.array([math.sin(to), 0.0, math.cos(to)])
     g1 = float(mf.smith_g1(math.cos(to), None, alpha))
 
     def over_phi(th):

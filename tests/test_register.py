@@ -2,7 +2,6 @@
 with no initial guess, its failure modes (symmetric layouts, wrong meshes) and the
 kernels it is built from, each against an independent reference named in the test."""
 
-import dataclasses
 import json
 import tempfile
 from pathlib import Path

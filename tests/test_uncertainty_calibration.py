@@ -19,7 +19,6 @@ from fixtures import LIGHTING
 from core.inverse import forward
 from core.inverse.basis import downsample_latlong
 from core.inverse.brdf_fit import BrdfProblem, fit_brdf
-from core.inverse.samples import SampleSet
 from core.inverse.synthetic import SyntheticScene, synthetic_samples
 from core.inverse.uncertainty import brdf_uncertainty
 from core.reflect.latlong import load_envmap
