@@ -24,12 +24,24 @@ VOLATILE = {"timings", "seconds", "wall_s", "total_wall_s", "report_s", "started
             "versions", "command", "cpu_s", "peak_rss_mb", "peak_rss_gb", "pid", "host", "load",
             "fingerprint", "out", "data", "path", "root", "elapsed_s", "time_s"}
 """Keys whose values are per-run bookkeeping, not results."""
+VOLATILE_SUFFIXES = ("_seconds", "_per_second", "_per_s", "_rss_mb", "_s")
+"""Key endings of rates, times and memory (linearize's mpixel_per_s, gather's rays_per_second)."""
+
+
+def _volatile(key: str) -> bool:
+    return key in VOLATILE or key.startswith("seconds") or key.endswith(VOLATILE_SUFFIXES)
+
+
+def _same_path(a: str, b: str) -> bool:
+    """Two absolute paths to the same file in two checkouts (the capture read from each):
+    equal in their last three parts."""
+    return a.startswith("/") and b.startswith("/") and Path(a).parts[-3:] == Path(b).parts[-3:]
 
 
 def _diff(a, b, where: str, out: list[str]) -> None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
-            if k in VOLATILE:
+            if _volatile(k):
                 continue
             if k not in a or k not in b:
                 out.append(f"{where}.{k}: only in {'B' if k not in a else 'A'}")
@@ -41,6 +53,8 @@ def _diff(a, b, where: str, out: list[str]) -> None:
         for i, (x, y) in enumerate(zip(a, b)):
             _diff(x, y, f"{where}[{i}]", out)
     elif isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return
+    elif isinstance(a, str) and isinstance(b, str) and _same_path(a, b):
         return
     elif a != b:
         out.append(f"{where}: {a!r} against {b!r}")
