@@ -95,7 +95,7 @@ def _write_capture(root: Path, cameras: list[Camera], mesh) -> tuple[Path, Path]
         (data / "photos" / f"{name}.dng").write_bytes(b"")
         rgb = rng.uniform(0.05, 1.0, (cam.height, cam.width, 3)).astype(np.float32)
         write_linear(out / "linear" / f"{name}.exr",
-                     LinearImage(rgb, np.ones(rgb.shape[:2], bool), 1e-4 * rgb, {"pipeline:downscale": 1}))
+                     LinearImage(rgb, np.ones(rgb.shape[:2], bool), 1e-4 * rgb, {"pipeline:downscale": 1}), "zip")
     save_cameras(out / "cameras.json", cameras)
     return data, out
 

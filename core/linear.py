@@ -48,9 +48,10 @@ class LinearImage:
         return float(self.meta.get("pipeline:downscale", 1.0))
 
 
-def write_linear(path: str | os.PathLike, image: LinearImage, compression: str = "zip") -> os.PathLike:
+def write_linear(path: str | os.PathLike, image: LinearImage, compression: str) -> os.PathLike:
     """linear/<view>.exr: float32 channels R, G, B, mask, var.R, var.G, var.B, and the
-    metadata (lists and dicts as JSON strings), atomically.
+    metadata (lists and dicts as JSON strings), atomically; `compression` one of
+    core.files.EXR_COMPRESSIONS (the linearize stage's Conf.compression).
 
     The var channels are per-pixel variances. Pixels share CFA sites through the
     demosaic, so a mean over n pixels has about "pipeline:noise_correlation" (per camera

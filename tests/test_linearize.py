@@ -471,7 +471,7 @@ def test_write_read_linear_and_max_size(tmp_path):
     photo = smooth_scene(48, 64) * 20
     image = lin.linearize_view([shoot(tmp_path, "d", photo)], lin.Conf(max_size=32))
     assert image.rgb.shape == (24, 32, 3) and image.meta["pipeline:downscale"] == 2
-    path = write_linear(tmp_path / "linear" / "d.exr", image)
+    path = write_linear(tmp_path / "linear" / "d.exr", image, "zip")
     back = read_linear(path)
     np.testing.assert_array_equal(back.rgb, image.rgb)
     np.testing.assert_array_equal(back.mask, image.mask)
@@ -488,7 +488,7 @@ def test_write_read_linear_and_max_size(tmp_path):
     for bad, why in (("two", "is not a number"), ("0", "must be > 0")):
         image.meta["pipeline:downscale"] = bad
         with pytest.raises(CaptureError, match=why):
-            read_linear(write_linear(tmp_path / "bad.exr", image))
+            read_linear(write_linear(tmp_path / "bad.exr", image, "zip"))
 
 
 def test_linear_tiff_input(tmp_path):
@@ -511,7 +511,7 @@ def test_linear_exr_input_round_trip(tmp_path):
     """linearize's own EXR, fed back as input, comes out unchanged (mask and variance kept)."""
     photo = smooth_scene(32, 40) * 0.4 / (smooth_scene(32, 40).max() * Exposure().value)
     first = lin.linearize_view([shoot(tmp_path, "r", photo)], lin.Conf())
-    path = write_linear(tmp_path / "r.exr", first)
+    path = write_linear(tmp_path / "r.exr", first, "zip")
     again = lin.linearize_view([path], lin.Conf())
     np.testing.assert_array_equal(again.rgb, first.rgb)
     np.testing.assert_array_equal(again.mask, first.mask)

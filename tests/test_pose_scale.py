@@ -88,7 +88,7 @@ def runs(tmp_path_factory):
     big = base / "big"
     (big / "linear").mkdir(parents=True)
     for p in sorted((small / "linear").glob("*.exr")):
-        write_linear(big / "linear" / p.name, upsample_linear_image(read_linear(p), 2))
+        write_linear(big / "linear" / p.name, upsample_linear_image(read_linear(p), 2), "zip")
     result = pose.run(pose.Conf(max_image_size=320), load_capture(cap2), big)
     return small, big, result
 
