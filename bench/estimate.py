@@ -143,7 +143,8 @@ def fixture_rows(quick: bool) -> list[dict]:
 
     from fixtures.posed import posed_copy
     from core.capture import load_capture
-    from core.inverse.samples import NoiseModel, load_samples
+    from core.inverse.samples import NoiseModel
+    from core.samplefile import load_samples
     from stages import estimate, gather, linearize, pose, register
 
     root = Path(__file__).resolve().parents[1] / "fixtures"

@@ -96,7 +96,8 @@ def run(quick: bool = False) -> list[dict]:
     from core.files import read_exr
     from core.inverse import forward, texture
     from core.inverse.brdf_fit import BrdfProblem
-    from core.inverse.samples import load_samples, stratified_subset
+    from core.inverse.samples import stratified_subset
+    from core.samplefile import load_samples
     from stages import estimate, gather, linearize, pose, register
 
     root = Path(__file__).resolve().parents[1] / "fixtures"

@@ -27,7 +27,6 @@ is kept (147 floats a sample); `resample` re-reads each photo once for all sampl
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -231,22 +230,3 @@ def resample(samples, shift: np.ndarray, load: Callable[[int], tuple[np.ndarray,
     return replace(samples, radiance=rad)
 
 
-def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = None):
-    """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
-    usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
-    (same size), on the object and not clipped)."""
-    from core.linear import read_linear
-
-    def load(p: int):
-        image = read_linear(Path(linear_dir) / f"{names[p]}.exr")
-        usable = np.asarray(image.mask, bool).copy()
-        path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
-        if path is not None and path.is_file():
-            with np.load(path) as m:
-                if "object" in m.files and m["object"].shape == usable.shape:
-                    usable &= np.asarray(m["object"], bool)
-                if "clipped" in m.files and m["clipped"].shape == usable.shape:
-                    usable &= ~np.asarray(m["clipped"], bool)
-        return image.rgb, usable
-
-    return load

@@ -47,7 +47,8 @@ from threadpoolctl import threadpool_limits
 
 from core.capture import Capture
 from core.files import write_exr, write_json
-from core.inverse.samples import load_samples, stratified_subset
+from core.inverse.samples import stratified_subset
+from core.samplefile import load_samples
 from core.stage import StageResult, fingerprint, log, up_to_date, write_record
 
 from .conf import PRESETS, Conf

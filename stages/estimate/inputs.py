@@ -1,6 +1,7 @@
 """What a solve starts from: the known lighting map (the capture's, or calib's probe), its
 height for the fit, the candidate models the capture allows, the photos' noise model, and
-the surface's normal step per pixel (from gather's maps)."""
+the surface's normal step per pixel (from gather's maps), and the loader of the linear
+photos that the alignment reads."""
 
 from __future__ import annotations
 
@@ -72,3 +73,24 @@ def noise_model(conf: Conf, samples) -> NoiseModel | None:
     """The photos' noise model for the fit weights, when the SNR is low enough to need it (Conf.model_variance)."""
     rel = np.median(samples.variance / np.maximum(samples.radiance, 1e-12) ** 2)
     return NoiseModel.fit(samples) if conf.model_variance and rel > conf.model_variance_min_rel else None
+
+
+def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = None):
+    """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
+    usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
+    (same size), on the object and not clipped)."""
+    from core.linear import read_linear
+
+    def load(p: int):
+        image = read_linear(Path(linear_dir) / f"{names[p]}.exr")
+        usable = np.asarray(image.mask, bool).copy()
+        path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
+        if path is not None and path.is_file():
+            with np.load(path) as m:
+                if "object" in m.files and m["object"].shape == usable.shape:
+                    usable &= np.asarray(m["object"], bool)
+                if "clipped" in m.files and m["clipped"].shape == usable.shape:
+                    usable &= ~np.asarray(m["clipped"], bool)
+        return image.rgb, usable
+
+    return load

@@ -19,14 +19,14 @@ from core.inverse.uncertainty import brdf_uncertainty, normal_groups
 from core.reflect.sh import sh_project_latlong
 
 from .conf import Conf
-from .inputs import candidates, fit_height, noise_model, pixel_normal_step
+from .inputs import candidates, fit_height, linear_loader, noise_model, pixel_normal_step
 from .records import Solution, Timings, covariance_record, material_json
 from .texels import texture_pass
 
 
 def align_photos(conf: Conf, load, names: list[str], problem: BrdfProblem, fit, warnings: list[str]):
     """Sub-pixel shifts of the photos to the fit (Conf.align_*, core.inverse.align), the
-    photos read by `load` (align.linear_loader): returns (record, alignment), alignment None
+    photos read by `load` (inputs.linear_loader): returns (record, alignment), alignment None
     when the photos are not shifted, else (aligned samples, shifts (P, 2), their nuisance
     columns). Leaves `problem` as it found it."""
     s = problem.samples
@@ -291,7 +291,7 @@ def solve_known_lighting(conf: Conf, capture: Capture, image: np.ndarray, sub, s
     registration = None
     if conf.align_photos and sub.pixel is not None and (out_dir / "linear").is_dir():
         with clock("align"):
-            load = align.linear_loader(out_dir / "linear", photo_names, maps)
+            load = linear_loader(out_dir / "linear", photo_names, maps)
             info["photo_alignment"], aligned = align_photos(conf, load, photo_names, problem, fit, warnings)
             if aligned is not None and not info["photo_alignment"]["applied"]:
                 registration = registration_systematic(conf, problem, fit, aligned[0])

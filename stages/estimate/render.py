@@ -13,7 +13,7 @@ import numpy as np
 from core.errors import CaptureError
 from core.files import write_exr
 from core.inverse import forward, texture
-from core.inverse.samples import read_near_field
+from core.samplefile import read_near_field
 
 from .conf import Conf
 
