@@ -4,8 +4,8 @@ from photos of a uniform target (calib/flatfield/*).
 Each photo is linearized to white-balanced camera RGB, normalized by its median, and the
 photos are averaged; each channel is then fitted by least squares with the radial model
 of DNG's FixVignetteRadial opcode (DNG 1.4 spec, opcode 3): a polynomial in r^2 about a
-fitted optical centre. (A 2-D Legendre polynomial of degree 6-8 was tried first: it
-missed cos^4 falloff by 2-14 % in the corners, which it must extrapolate.) The gain is
+fitted optical centre. (A 2-D Legendre polynomial misses cos^4 falloff in the corners,
+which it must extrapolate: bench/README.md, "calib", measures it.) The gain is
 that fit divided by its value at the image centre, so photo units are unchanged there.
 
 stages.linearize divides camera RGB by the gain before white balance, which is why the

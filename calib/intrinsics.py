@@ -158,9 +158,10 @@ def detect_corners(gray8: np.ndarray, board, detector_params=None, refine: bool 
     a cv2.aruco.DetectorParameters (None: OpenCV's defaults); `refine` False keeps
     CharucoDetector's own corners, as OpenCV's calibration samples do.
 
-    CharucoDetector's own corners are off by 0.15-0.4 px on sharp synthetic boards
-    (measured); a cv2.cornerSubPix pass with a window inside the white margin around the
-    markers brings them to 0.02-0.05 px. A wider window reaches into the markers and
+    CharucoDetector's own corners are off by a few tenths of a pixel on sharp synthetic
+    boards; a cv2.cornerSubPix pass with a window inside the white margin around the
+    markers brings them to a few hundredths (bench/README.md, "calib", measures both). A
+    wider window reaches into the markers and
     biases the saddle point, so its half-size is 12% of the square's size in pixels.
     """
     import cv2

@@ -8,8 +8,8 @@ cone is fitted to rays through the ball's outline (unprojected through the camer
 so lens distortion and off-axis perspective are accounted for). For every map direction d
 (camera frame), the mirror point whose normal n bisects the view ray w and d,
 n = (d - w) / |d - w|, is found by bisection in the plane of the camera, the ball's
-centre and d (a fixed-point iteration on n was tried first: it fails to converge for
-10 % of the sphere, towards the rim), projected into the photo and
+centre and d (a fixed-point iteration on n fails to converge towards the rim:
+bench/README.md, "calib"), projected into the photo and
 sampled bilinearly. The map is divided by the ball's reflectance.
 
 Mask. The region behind the ball is seen at grazing incidence, squeezed into the rim of
@@ -161,7 +161,7 @@ def refine_circle(image: np.ndarray, centre_cv: np.ndarray, radius: float, rays:
 
     image: (H, W) float; centre_cv: (2,) in OpenCV pixels (centres at integers); the edge
     is searched within +-band_px of the circle along each of `rays` radial lines (the
-    Hough circle is good to ~2 px; a wider band catches reflections inside the ball,
+    Hough circle is good to a few pixels; a wider band catches reflections inside the ball,
     whose rim has little contrast against the background it mirrors), located by a
     parabola through the gradient maximum, and a circle is fitted to the edge points by
     algebraic least squares (Kasa), twice, dropping points more than 3 MAD off.

@@ -146,7 +146,8 @@ class Camera:
 
     def world_to_pixel(self, x_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (..., 3) -> pixel coordinates (..., 2) and depth z (...)."""
-        # einsum, not matmul: numpy 2.4's (N,3)@(3,3) is ~10x slower on millions of rows.
+        # einsum, not matmul: numpy's (N,3)@(3,3) is slower on millions of rows (bench/README.md,
+        # "stages").
         x_cam = np.einsum("ij,...j->...i", self.rotation, x_world) + self.translation
         return project(self.model, self.params, x_cam), x_cam[..., 2]
 

@@ -134,8 +134,8 @@ def _inspect_all(views, conf: Conf, skipped: list[dict]) -> tuple[list[tuple[str
 
 
 BYTES_PER_PIXEL_SHOT = 96
-"""Peak working memory of linearize_view per pixel and exposure: tracemalloc measured 84
-bytes on a two-exposure bracket of 3 Mpixel DNGs; bounds the concurrent views."""
+"""Peak working memory of linearize_view per pixel and exposure, with a margin over what
+tracemalloc measures (bench/README.md, "stages"); bounds the concurrent views."""
 
 
 def _bounded_workers(requested: int, views, shots: dict[Path, Shot]) -> int:

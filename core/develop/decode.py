@@ -454,7 +454,8 @@ def decode_raw(shot: Shot, conf: DevelopConf, alone: bool = True) -> CameraFrame
     clipped = _dilate(clipped_sites, radius)
     valid = ~(clipped | _dilate(dead_sites, radius))
     # Where the demosaic's footprint leaves the image it extrapolates, which is biased
-    # on gradients (up to ~2% on smooth scenes): those rim pixels are not measurements.
+    # on gradients (bench/README.md, "linearize: the simulated sensor's noise model"): those
+    # rim pixels are not measurements.
     valid[:radius] = valid[-radius:] = False
     valid[:, :radius] = valid[:, -radius:] = False
     g = wb[1] if wb[1] > 0 else 0.0

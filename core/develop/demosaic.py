@@ -92,7 +92,7 @@ def demosaic_malvar(cfa: np.ndarray, colours: np.ndarray, variance: np.ndarray |
     squared kernels, as for any linear filter of independent sites. Unlike bilinear,
     the three channels of a pixel share sites, so they are positively correlated and
     the per-channel colour-matrix propagation over-estimates the Rec.709 variance
-    (measured: z-score std 0.75-0.9 instead of 1 with the default sensor).
+    (bench/README.md, "linearize: the simulated sensor's noise model", measures it).
     """
     import cv2
 
@@ -160,9 +160,8 @@ def interpolation_variance(cfa: np.ndarray, colours: np.ndarray, site_variance: 
     n = its noise variance (its squared kernel on the site variances), the estimate is
     max(d^2 - threshold n, 0): the squared disagreement at edges, and little where the
     scene is smooth and d is noise (threshold 3 counts only disagreement beyond 1.7
-    sigma). Measured with the default sensor at ISO 100 (camera RGB, bilinear): on a
-    textured scene the z-scores' std drops from 16-21 to 0.9-1.5 (0.7-1.9 after a 4x
-    downscale); on a smooth one it moves from 1.00 to 0.98 (0.92-0.98 downscaled).
+    sigma). It brings the z-scores' std near 1 on textured scenes and leaves it there on
+    smooth ones (bench/README.md, "linearize: the simulated sensor's noise model", measures it).
 
     Args:
         cfa: (H, W) normalized CFA; colours: (H, W) 0 R, 1 G, 2 B; site_variance: (H, W).

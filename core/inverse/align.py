@@ -1,8 +1,7 @@
 """Sub-pixel alignment of each photo to the fitted model: the last step of registration.
 
-Register's poses are good to a few tenths of a pixel (fixtures/default with COLMAP poses:
-0.056 deg median rotation error, 0.1-0.25 px on the object), and that is enough to move
-the ks / ior split by several standard errors: the split rests on how bright the
+Register's poses are good to a few tenths of a pixel (bench/README.md, "pose", measures
+them), and that is enough to move the ks / ior split by several standard errors: the split rests on how bright the
 highlights are from photo to photo, and a highlight read a fraction of a pixel off its
 predicted place loses brightness in the fit. With a fit in hand the photos can be aligned
 to it. Each photo's residual r = data - prediction is, to first order, grad I . d for a
@@ -42,9 +41,9 @@ def alignable(usable: np.ndarray) -> np.ndarray:
     clipped, valid in the linear photo): what a bilinear read touches at shifts under 1 px,
     so that a sample beside a clipped highlight does not read the clipped value, which the
     model does not predict (the background is already 2 px away: gather leaves out pixels
-    whose 3 x 3 crosses the silhouette). Measured on fixtures/default (COLMAP poses): the
-    5 x 5 neighbourhood of the Sobel gradient as well left out the samples that place the
-    shifts best, ks 4.3 -> 4.9 % (and 4.6 -> 5.4 % on a second register run)."""
+    whose 3 x 3 crosses the silhouette). Widening it to the 5 x 5 neighbourhood the Sobel
+    gradient touches leaves out the samples that place the shifts best (bench/README.md,
+    "estimate", photometric alignment, measures it)."""
     import cv2
 
     return cv2.erode(usable.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
@@ -171,13 +170,12 @@ def shift_test(resid: np.ndarray, w: np.ndarray, grad: np.ndarray, photo: np.nda
     gain must be positive. A pose error moves the whole photo, so either half's shift predicts
     the other's; a shift that stands in for a local misfit of the model (a texture's detail
     finer than its texels) does not carry over. Then every photo whose shift exceeds `min_t`
-    standard errors is shifted. Measured on fixtures/textured (truth poses, every true shift
-    0): shifting every significant photo moved ks from 4.4 to 5.1 % and roughness from 0.6
-    to 1.0 % off; its summed gain is negative (-0.09), so it is left alone. Two per-photo
-    rules were rejected: a chi^2 of the halves' shifts refused real pose errors (the shifts'
-    SEs are narrow from the demosaic's pixel correlation; fixtures/default with COLMAP poses
-    kept ks at 5.8 %), and a per-photo gain > 0 flipped on poses 1e-5 apart (v11's gain
-    +0.007 or -0.003: ks 4.5 or 6.0 %); the summed gain and the t's are stable there."""
+    standard errors is shifted. Shifting every significant photo lets a textured object's
+    shifts stand in for the texture's misfit, and its summed gain is negative, so it is left
+    alone. Two per-photo rules are rejected: a chi^2 of the halves' shifts refuses real pose
+    errors (the shifts' SEs are narrow from the demosaic's pixel correlation), and a per-photo
+    gain > 0 flips on poses 1e-5 apart; the summed gain and the t's are stable there
+    (bench/README.md, "estimate", photometric alignment, measures all three)."""
     full = shift_step(resid, w, grad, photo, n_photos)
     ha = shift_step(resid, w * (half == 0)[:, None], grad, photo, n_photos)
     hb = shift_step(resid, w * (half == 1)[:, None], grad, photo, n_photos)

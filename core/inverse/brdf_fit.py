@@ -41,7 +41,7 @@ class BrdfFitConf:
     """Log-spaced roughness values tried before the Brent refinement."""
     roughness_xtol: float = 0.005
     """Refinement tolerance in log(roughness) (0.5 % relative, a fifth of the quadrature's systematic
-    error on fixtures/default)."""
+    error, which bench/README.md, "estimate", measures)."""
     robust_k: float = 2.385
     """Cauchy scale in robust standard deviations of the standardized residual."""
     irls_iterations: int = 2
@@ -53,7 +53,7 @@ class BrdfFitConf:
     """Samples (every k-th) the coarse grid runs on."""
     refine_halfwidth: float = 0.15
     """Half-width in log(roughness) of the full model's search around the coarse minimum
-    (covers the coarse quadrature's bias, measured within 8 %); re-centred once at an edge."""
+    (covers the coarse quadrature's bias, bench/README.md, "estimate"); re-centred once at an edge."""
     resolution_chi2: float = 0.01
     """A roughness search stops once the best roughness's evaluated neighbours on both sides
     are within this many reduced-chi^2 units of it: the data then cannot place the minimum
@@ -281,7 +281,7 @@ def fit_brdf(problem: BrdfProblem, model: str, conf: BrdfFitConf = BrdfFitConf()
     `start` (roughness, ior) restricts the first search to within `start_halfwidth` (in log
     roughness) of that point (used by the factorization's later rounds; 0: no first search,
     only the last reweighting pass's +-0.05, as after the photos' alignment, whose sub-pixel
-    shifts move the roughness by under 1 %); a started fit keeps the problem's current
+    shifts move the roughness little, bench/README.md, "estimate"); a started fit keeps the problem's current
     weights (w0).
     """
     n = len(problem.samples)

@@ -1,7 +1,11 @@
 """Both unknown -> factorization of the reflected light field into BRDF and lighting.
 
-Alternating least squares (RH2001 sec. 6 factor the light field the same way, up to a
-global scale):
+The estimate stage uses `profile_factorize`: the roughness profiled by GCV, the lighting
+shape solved at the best roughness, the gauge fixed, and one known-lighting BRDF fit at
+that roughness under the recovered map (its docstring gives the details).
+
+`factorize` is the alternating least squares the stage does not use (RH2001 sec. 6 factor
+the light field the same way, up to a global scale):
 0. start: the diffuse fit's order-2 lighting (lighting_fit.fit_diffuse_lighting: the
    seed's DC bootstrapping, carried to the 9 terms a Lambertian object determines),
    rendered into the angular basis and clamped to be non-negative;
@@ -47,13 +51,10 @@ class FactorizeConf:
     """The roughness profile's lighting basis merges lat-long pixels along the rows near
     the poles (`pole_merge`), so that each spans about as many radians east-west as
     north-south: 392 unknowns per channel instead of 512 at 16 rows, the same angular
-    resolution. Measured on glossy_unknown from its true cameras: the profile 19.4 -> 15.3
-    s (Gram blocks, eigendecompositions and Cholesky factors all shrink), roughness error
-    1.11 -> 0.90 %, kd 0.41 -> 0.42 %, lower GCV at every roughness (fewer unknowns, the
-    same fit). On synthetic samples (3000, roughness 0.3, sunset and studio at 32 rows,
-    seeds 2-7) the roughness errors move within their spread over seeds (sunset -9.5 to
-    +5.4 % without, -9.5 to +6.9 % with; studio -17.4 to -11.3 %, -18.1 to -9.5 %) at 0.7x
-    the time. (Both are the basis's blockiness, see the stage's min_lobe_over_basis.)"""
+    resolution. Fewer unknowns fit the same: the Gram blocks, eigendecompositions and
+    Cholesky factors all shrink, the GCV is lower at every roughness and the roughness errors
+    stay within their spread over seeds (bench/README.md, "estimate", measures it). The
+    errors that remain are the basis's blockiness, see the stage's min_lobe_over_basis."""
     profile_xtol: float = 0.005
     """Tolerance of the profile's minimum in log roughness (0.5 %). The jackknife's spread is
     a spread of minima, so they must be resolved well below it: Brent's steps from the same
@@ -273,9 +274,8 @@ def _profile_minimum(cached, grid: np.ndarray, xtol: float):
     if 0 < i < len(grid) - 1:
         # Brent's method from the grid's own bracket (its three values are cached): the
         # first steps are parabolic through points already known, where the bounded
-        # search on the bracket's interval started over with golden-section points
-        # (10 evaluations after the grid's 7 on glossy_unknown; each is one design and
-        # three Gram blocks).
+        # search on the bracket's interval started over with golden-section points, each
+        # one design and three Gram blocks (bench/README.md, "estimate", measures it).
         res = minimize_scalar(cached, bracket=(float(grid[i - 1]), float(grid[i]), float(grid[i + 1])),
                               method="brent", options={"xtol": xtol / max(abs(float(grid[i])), 1.0)})
     else:
@@ -343,8 +343,8 @@ def roughness_profile(samples: SampleSet, fconf: ForwardConf, bconf: BrdfFitConf
         if merge is not None:
             ss = ss @ merge
         ss = ss.toarray() / scale
-        # The Gram blocks in float32 (BLAS twice as fast; 1e-7 relative, far below the ridge):
-        # glossy_unknown's profile unchanged to 5 digits of GCV, 1.6 s of 15 saved.
+        # The Gram blocks in float32 (BLAS twice as fast; 1e-7 relative, far below the ridge;
+        # bench/README.md, "estimate", measures the profile with them).
         ss32 = ss.astype(np.float32)
 
         def channel(c: int) -> tuple[float, float, float, float, float]:
@@ -352,8 +352,9 @@ def roughness_profile(samples: SampleSet, fconf: ForwardConf, bconf: BrdfFitConf
             g_ds = (dd32.T @ sw).astype(np.float64)
             g_ss = (ss32.T @ sw).astype(np.float64)
             r_s = ss.T @ (w[:, c] * samples.radiance[:, c])
-            # rho at the diffuse-only ridge, solved to 1e-6 (GCV at rho moves to first order in
-            # rho's error: at 1 % it jittered the profile by as much as +-2 % of roughness moves it).
+            # rho at the diffuse-only ridge, solved to 1e-6: GCV at rho moves to first order in
+            # rho's error, so a looser solve jitters the profile's roughness (bench/README.md,
+            # "estimate").
             u_prev[c] = tikhonov_ratio(g_dd[c], g_ds + g_ds.T, g_ss, r_d[c], r_s, btb[c], lam_d[c], u_prev[c])
             rho = math.exp(u_prev[c])
             g = g_dd[c] + rho * (g_ds + g_ds.T) + rho * rho * g_ss
@@ -380,8 +381,7 @@ def roughness_profile(samples: SampleSet, fconf: ForwardConf, bconf: BrdfFitConf
         return seen[log_alpha]
 
     # The profile's parallelism is its channel threads: OpenBLAS's own threads on these
-    # 392-wide matrices oversubscribe the cores (glossy_unknown's profile: 9.6 s with them,
-    # 7.4 s without, 6.5 s with the channels two at a time).
+    # 392-wide matrices oversubscribe the cores (bench/README.md, "estimate", measures it).
     with threadpool_limits(limits=1, user_api="blas"):
         res = _profile_minimum(cached, grid, conf.profile_xtol)
         best = min(profile, key=lambda p: p.gcv)
@@ -400,7 +400,7 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     objective of alpha; the three Gram blocks D^T W D, D^T W S, S^T W S make every rho
     cheap. The best alpha (log grid, then Brent) fixes the lighting shape; the
     gauge (mean lighting radiance 1 per channel) gives kd, and a final known-lighting
-    BRDF fit under that map refines kd, ks, alpha and ior. Returns the factorization
+    BRDF fit under that map refines kd, ks and ior at the profile's alpha. Returns the factorization
     and the profile (roughness, GCV) for the record.
     """
     best, profile, converged, curv = roughness_profile(samples, fconf, bconf, conf, ior)
@@ -416,7 +416,7 @@ def profile_factorize(samples: SampleSet, fconf: ForwardConf = ForwardConf(), bc
     env = estimated_environment(radiance, conf.env_height, fconf, samples)
     problem = BrdfProblem(env, samples, np.zeros(n, np.int64), 1, fconf)
     # The roughness stays the profile's: refitting it under the pixelized lighting would
-    # trade lobe width against the basis's blockiness (measured: +28 % on a 12-row basis).
+    # trade lobe width against the basis's blockiness (bench/README.md, "estimate").
     fit = fit_at_roughness(problem, best.roughness, bconf)
     _to_gauge(light, radiance, conf.lighting.sh_order)
     history = [{"roughness": p.roughness, "gcv": p.gcv, "ks_over_kd": p.ratio.tolist(), "rss": p.rss, "dof": p.dof}

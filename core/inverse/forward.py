@@ -18,16 +18,16 @@ quadrature of the Beckmann lobe: in xi = 1 - exp(-u), u = tan^2(theta_h) / alpha
 density of D(h) cos(theta_h) d omega_h is uniform, and along each of the uniform azimuths
 the lobe is visible (n.wi > 0) exactly for tan(theta_h) below a closed-form bound; so the
 radial nodes are Gauss-Legendre on [0, xi_max(azimuth)], which integrates the horizon cut
-exactly (fixed nodes in u across it cost 10 % RMS at alpha 0.4, measured against brute
-force). The estimator of S is F G (wo.h) / (n.wo n.h) L(wi) per node, weighted by the
+exactly (fixed nodes in u across it lose accuracy at large alpha: bench/README.md,
+"estimate", measures it against brute force). The estimator of S is F G (wo.h) / (n.wo n.h) L(wi) per node, weighted by the
 node's share of the lobe (Walter et al. 2007, eq. 38-40, with the sampling made
 deterministic).
 
 Each node stands for a cell of incident directions, not a point: its solid angle is
 d omega_i = 4 (wo.h) d omega_h with d omega_h = alpha^2 cos^3(theta_h) / 2 du dphi. A
 point lookup would alias the map's detail finer than the cells (the node pattern scales
-with alpha, so S(alpha) becomes a staircase and the roughness derivative noise: measured
-against brute force, 30-200 % RMS error in d ln S / d ln alpha with 48 nodes). So every
+with alpha, so S(alpha) becomes a staircase and the roughness derivative noise:
+bench/README.md, "estimate", measures it against brute force). So every
 node looks the remainder up in a mip pyramid of it (solid-angle box averages, halving the
 rows per level) at the level whose pixel covers 1 / `lobe_footprint_pixels` of the node's
 cell, blending the two nearest levels (filtered importance sampling: Krivanek & Colbert
@@ -301,8 +301,8 @@ class Visibility:
         With `normals` (broadcastable to dir_index's shape + (3,)), a visibility direction
         below the sample's tangent plane counts as open: its bit records the surface itself,
         which says nothing about the query directions above the horizon that share its cell
-        (the nearest-direction rule otherwise darkens every sample's horizon band: measured
-        -0.8 % against the Mitsuba renders of fixtures/truth/default, +0.3 % with this rule).
+        (the nearest-direction rule otherwise darkens every sample's horizon band;
+        bench/README.md, "estimate", compares both against Mitsuba's renders).
         """
         byte = self.bits[rows, dir_index >> 3]
         bit = (byte >> (7 - (dir_index & 7))) & 1
@@ -358,8 +358,8 @@ class MapPyramid:
         levels around the continuous `level` (...,); None looks up level 0 only. `fractions`:
         the directions' `latlong_fractions`, if already computed."""
         idx, wts = self._taps(latlong_fractions(dirs) if fractions is None else fractions, level)
-        # Channel by channel, a 1-D take of every tap and the weighted sum: 5x faster than
-        # gathering the (T, ..., C) rows of `flat` at once.
+        # Channel by channel, a 1-D take of every tap and the weighted sum: faster than
+        # gathering the (T, ..., C) rows of `flat` at once (bench/README.md, "estimate").
         return np.stack([(np.take(ch, idx) * wts).sum(axis=0) for ch in self._channels], axis=-1)
 
     @functools.cached_property
@@ -375,8 +375,8 @@ class MapPyramid:
         idx, wts = self._taps(latlong_fractions(dirs), level)
         n = dirs.shape[0]
         # Every row holds the same number of taps: build the CSR arrays directly (taps of one
-        # pixel repeated, unsorted, which sparse products and toarray sum), 4x faster than
-        # from (row, column) pairs, whose conversion sorts and merges them.
+        # pixel repeated, unsorted, which sparse products and toarray sum), faster than from
+        # (row, column) pairs, whose conversion sorts and merges them (bench/README.md, "estimate").
         vals = (wts * weight[None].astype(wts.dtype)).astype(np.float64).transpose(1, 0, 2).reshape(n, -1)
         cols = idx.transpose(1, 0, 2).reshape(n, -1)
         return csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, vals.size + 1, max(vals.shape[1], 1))),

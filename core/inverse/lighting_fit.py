@@ -12,9 +12,8 @@ Covariances, here and in the angular fit (fit_lighting): per coefficient the lar
 the Gauss-Newton one (reduced-chi^2 scaled) and the leave-one-photo-out jackknife
 (uncertainty.photo_jackknife, one Gauss-Newton step per photo), as for the BRDF: the
 demosaic correlates neighbouring pixels' noise and registration error is shared by a
-photo's samples, which a per-sample chi^2 cannot see (bench/calibration.py measured the
-unknown-lighting SH SEs 1.25x narrower than their spread over fresh noise with
-Gauss-Newton alone).
+photo's samples, which a per-sample chi^2 cannot see (bench/README.md, "calibration",
+measures the unknown-lighting SH SEs with Gauss-Newton alone against fresh noise).
 """
 
 from __future__ import annotations
@@ -353,11 +352,9 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
         sh_se[unseen, c] = gn_se[unseen, c] = np.inf
     # Which orders the data determine is a property of the design (the seed's criterion: the
     # BRDF's energy at each order, seen through the samples), so it is read off the
-    # information (Gauss-Newton); the jackknife widens the reported SEs, not the orders. On
-    # tests/test_inverse_lighting.py's glossy sphere (6 photos, 1 % noise, 6 seeds) the
-    # order 3-7 errors were 1.4-3.4x Gauss-Newton's SE and 0.4-0.6x the jackknife's (the
-    # delete-one jackknife over-estimates with few photos, Efron & Stein 1981); orders 0-2's
-    # errors 0.9-1.4x the jackknife's (Gauss-Newton: 1.8-5x).
+    # information (Gauss-Newton); the jackknife widens the reported SEs, not the orders: the
+    # delete-one jackknife over-estimates with few photos (Efron & Stein 1981), so it would
+    # refuse orders the data determine (bench/README.md, "calibration", measures both).
     ident = -1
     l00 = np.abs(sh[0])
     for l in range(conf.sh_order + 1):
@@ -377,7 +374,7 @@ def gauge_sh_se(sh: np.ndarray, sh_cov: np.ndarray, sh_se: np.ndarray) -> np.nda
     sh_se (K, 3) (inf kept where the data do not see a coefficient). The delta method through
     J = (GAUGE_L00 / L00) (I - L e0^T / L00) (`_gauged_se`, as fit_diffuse_lighting): L00's SE is 0,
     and the others carry their correlation with L00's uncertainty (dividing the SEs by the mean
-    alone reported L00 with a nonzero SE and the rest ~1.4x too narrow, bench calibration)."""
+    alone reports L00 with a nonzero SE and the rest too narrow; bench/README.md, "calibration")."""
     out = np.zeros_like(sh_se)
     for c in range(3):
         l0 = sh[0, c]

@@ -62,12 +62,11 @@ class NoiseModel:
     Why: linearize computes each pixel's variance from its *measured* value, so a pixel
     whose noise came out high gets a large variance and a small weight. Weighted least
     squares with those weights is biased low by about the relative variance, a few per
-    cent at low SNR (fixtures/low_snr: kd -4 to -5 %). Evaluating the same noise model at
+    cent at low SNR (bench/README.md, "estimate", measures it). Evaluating the same noise model at
     the fit's *prediction* (iteratively reweighted, as for a Poisson likelihood) removes
     the correlation between noise and weight. The linear fit is of the variance's mean
     given the radiance: a pixel's variance comes from its raw sites before demosaicing
-    and the colour matrix, so it scatters about the line (R^2 0.15-0.3 on
-    fixtures/low_snr) while its mean is the line. A photo and channel with too few samples
+    and the colour matrix, so it scatters widely about the line while its mean is the line. A photo and channel with too few samples
     or a non-positive fit, and any sample where the model is not positive, keep the
     measured variances."""
 

@@ -141,9 +141,8 @@ def texel_matrix(uv: np.ndarray, size: int, model: str, jacobian: np.ndarray | N
     is the mean radiance over its square (a box pixel filter), so a pixel on a texel border mixes
     the two albedos. Averaging over a nodes x nodes grid of the square (its cells' centres;
     default `footprint_nodes`) makes such samples consistent with the texels instead of
-    outliers: on fixtures/textured (truth poses, all 135 k samples, 32 x 32 box) the median
-    per-texel error 1.19 % -> 0.83 % and the reduced chi^2 15 -> 6.1 (1 x 1: the centre only;
-    2 x 2 already 0.86 %, 4 x 4 0.83 %)."""
+    outliers, which lowers both the per-texel error and the reduced chi^2 (bench/README.md,
+    "estimate", textures, measures it; 1 x 1 is the centre only)."""
     if jacobian is None:
         return TexelMatrix.from_texels(np.maximum(texel_index(uv, size), 0), size * size,
                                        texel_design(uv, size, model))
@@ -206,8 +205,8 @@ def _normal_equations(x: TexelMatrix, w: np.ndarray, ep: np.ndarray, y: np.ndarr
 MIN_COVERAGE = 1.0
 """Texels covered by less than this many samples' worth of footprint (the sum of their shares)
 are not fitted: they hold the fallback albedo. A texel touched only by the edges of its
-neighbours' pixels would otherwise take a value from slivers (in held-out photos, mostly
-noise: at 64 x 64 with 8 x 8-point footprints the held-out RSS doubled)."""
+neighbours' pixels would otherwise take a value from slivers, in held-out photos mostly noise
+(bench/README.md, "estimate", textures, measures it)."""
 
 
 def coverage(x: TexelMatrix, rows: np.ndarray | None = None) -> np.ndarray:
@@ -259,9 +258,8 @@ INVERSE_PROBE_DISTANCE = 6
 intercepts, are probed: one solve per colour of a colouring whose texels of one colour are
 over this many couplings apart (`texel_colours`), with the sum of their unit vectors; each
 texel's entry then also holds its covariances with the same-coloured ones, which fall off
-with the distance. Against the exact diagonal on fixtures/textured's samples: SEs within 2 %
-at 64 x 64 affine (0.6-0.9 s a channel instead of 8.8 s: 234 colours for 4096 texels),
-0.03 % at 64 box, 1e-7 at 32 box (distance 4: 49 and 10 %; 2: 100 %). Without footprints no
+with the distance, so this distance keeps them close to the exact diagonal at a fraction of
+its cost (bench/README.md, "estimate", textures, measures both). Without footprints no
 two texels couple, one colour holds them all, and the diagonal is exact."""
 
 
@@ -299,8 +297,8 @@ def intercept_variances(lu, used: np.ndarray, k: int, colours: np.ndarray):
 HELD_OUT_FOLDS = 10
 """With more photos than this, held_out_rss leaves out folds of photos (every HELD_OUT_FOLDS-th
 photo in capture order together, so each fold's views spread around the object) instead of
-single photos: its cost, one sparse solve per fold and channel (0.3 s at 64 x 64 affine with
-footprints), is then bounded whatever the photo count."""
+single photos: its cost, one sparse solve per fold and channel, is then bounded whatever the
+photo count."""
 
 
 def held_out_rss(ep: np.ndarray, target: np.ndarray, w: np.ndarray, photo: np.ndarray, x: TexelMatrix,

@@ -22,14 +22,12 @@ nearest of 16 directions), which catches errors shared by every photo of a regio
 jackknife the shared parameters with the albedos profiled out. The reported standard
 error is the larger of the two (`combined_se`).
 
-Measured against fresh noise (bench/calibration.py: 16 repeats of a small
-fixtures/default, Mitsuba renders through linearize and gather): the Gauss-Newton SE
-alone is 1.7x narrower than the estimates' spread (std/SE 1.66-2.28 for kd, roughness and
-ior), because the demosaic correlates neighbouring pixels' noise (0.5 at 1 px, 0.1 at 2
-px) and a per-sample chi^2 cannot see it; a per-sample sandwich covariance does no
-better. The larger of it and the jackknife is 0.65-1.06 of the spread, so the jackknife
-is what makes the error bars honest, not a refinement. tests/test_uncertainty_calibration.py
-checks the Gauss-Newton algebra itself on independent noise (std/SE 0.86-1.49 over 24 fits).
+Against fresh noise the Gauss-Newton SE alone is narrower than the estimates' spread,
+because the demosaic correlates neighbouring pixels' noise and a per-sample chi^2 cannot see
+it; a per-sample sandwich covariance does no better. The larger of it and the jackknife
+matches the spread, so the jackknife is what makes the error bars honest, not a refinement
+(bench/README.md, "calibration", measures both). tests/test_uncertainty_calibration.py
+checks the Gauss-Newton algebra itself on independent noise.
 """
 
 from __future__ import annotations

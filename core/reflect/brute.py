@@ -45,7 +45,7 @@ def irradiance_brute(envmap: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Irradiance (..., C) at unit normals (..., 3) under an (H, W, C) lat-long map.
 
     Cost H W per normal: a 256 x 256 sphere under a 300 x 150 map is 3e9 pairs
-    (about 10-20 s on one core). Memory ~256 MB whatever the sizes.
+    (bench/README.md, "irradiance", times it). Memory ~256 MB whatever the sizes.
     """
     dirs, power = _map_sources(envmap)
     normals = np.asarray(normals, dtype=np.float64)

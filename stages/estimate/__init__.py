@@ -22,8 +22,9 @@ Which inverse problem is solved follows from the capture:
   lighting alone, in the angular basis with GCV (known_material.py), in the material's units;
 - unknown lighting: the Lambertian fit of the albedo and the lighting (even orders to
   `diffuse_order`, orders <= 2 reported; core.inverse.lighting_fit) against the
-  factorization with a Beckmann lobe (core.inverse.factorize: the roughness profile
-  by GCV, then alternating BRDF and lighting fits), chosen by BIC; both up to one scale
+  factorization with a Beckmann lobe (core.inverse.factorize.profile_factorize: the
+  roughness profile by GCV, the lighting at its best roughness, then one BRDF fit at that
+  roughness), chosen by BIC; both up to one scale
   per channel. A texture asked for under unknown lighting is flagged (confounded).
 Fit weights come from the photos' noise model at the prediction when the SNR is low
 (`model_variance`, core.inverse.samples.NoiseModel).

@@ -186,19 +186,18 @@ def object_bounce(conf: Conf, capture: Capture, env: forward.Environment, sample
 
 def quadrature_systematic(conf: Conf, problem: BrdfProblem, fit) -> dict | None:
     """The fit's sensitivity to the lobe quadrature: the same fit with a dense node set
-    (`conf.check_lobe`) on a subsample (`conf.check_samples`), started at the result. On
-    fixtures/default (truth poses) the roughness error is -0.4 % with 48 nodes, +0.4 % with
-    96 and +0.6 % with 160 (before the lookups were prefiltered and the horizon cut
-    integrated exactly: -4.6 %, -1.3 % with 160). The check runs without robust
+    (`conf.check_lobe`) on a subsample (`conf.check_samples`), started at the result
+    (bench/README.md, "estimate", measures the roughness against the node count). The check
+    runs without robust
     reweighting, so the difference holds the quadrature error, the robust weights' effect
     and the subsample's noise (conservative); it is returned per parameter and added in
     quadrature to the statistical standard errors; None for lambert, and for a lobe the
     fit found undetermined (BrdfFit.lobe_determined: its roughness is flagged, and the
     check would only measure the noise it was fitted to). Textured: the subsample is whole
     texels (`whole_texels`) and the difference is against the same subsample's fit with the
-    fit's quadrature: every 8000 / 1200-th sample left ~1 per texel of fixtures/textured's
-    32 x 32, and the difference (kd 10 %, ks 4-19 %, roughness 4 %, while its errors were 0.9,
-    4.4 and 0.6 %) flagged everything."""
+    fit's quadrature: a regular subsample leaves about one sample per texel, so its difference
+    is the subsample's noise with the albedos free and flags everything (bench/README.md,
+    "estimate", the textured fit's identifiability)."""
     if fit.model == "lambert" or conf.check_lobe is None or not fit.lobe_determined:
         return None
     fconf = dataclasses.replace(problem.fconf, lobe_radial=conf.check_lobe[0], lobe_azimuth=conf.check_lobe[1])
@@ -246,9 +245,7 @@ def registration_systematic(conf: Conf, problem: BrdfProblem, fit, shifted) -> d
     not predict across the surface, align.shift_test): the same fit on the samples re-read with
     them (`shifted`, from align_photos), started at the result; the absolute differences of kd
     (mean), ks, roughness and ior, added in quadrature to the error bars like the quadrature
-    check. fixtures/textured through COLMAP (self-calibrated poses, 0.26 / 0.41 deg): ks moved
-    0.012-0.014 (its error 0.027-0.037, SE 0.011-0.012: z 2.3-3.2 without it, 1.5-2.2 with);
-    from its true cameras the difference is under 3e-4."""
+    check (bench/README.md, "estimate", photometric alignment, measures it)."""
     saved = problem.samples, problem.w0
     try:
         problem.samples = shifted

@@ -40,9 +40,9 @@ def material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[st
     lighting-marginalized profile_se). `counts` (T,): the texels' sample counts
     behind fit.kd (default: the problem's own). `level_rel_se` (3,), under unknown lighting: the lighting level's
     relative SE (factorize, before the gauge fixed L00), which the gauge moves into kd and ks,
-    so each of their SEs is at least value x it. The fit's own SEs hold the lighting fixed (bench
-    calibration, 8 fresh-noise repeats: kd's 1.55-1.9x narrower than the spread without it);
-    a floor, not added in quadrature: both measure the same diffuse level."""
+    so each of their SEs is at least value x it. The fit's own SEs hold the lighting fixed, which
+    makes kd's too narrow without it (bench/README.md, "calibration", unknown lighting); a floor,
+    not added in quadrature: both measure the same diffuse level."""
     model, tex = key
     if counts is None:
         counts = np.bincount(problem.texel, minlength=problem.n_texels)
@@ -229,7 +229,7 @@ def roughness_profile_spread(conf: Conf, problem: BrdfProblem, fit, a_se: float)
     """(kd (3,), ks (3,)) largest change of the linear parameters when the roughness moves by
     its standard error either way (ior re-optimized, kd and ks re-solved: the variable-projection
     profile). Carries an ill-determined roughness into kd and ks beyond the linear propagation,
-    which a broad, weak lobe trading against the albedo breaks (fixtures/low_snr)."""
+    which a broad, weak lobe trading against the albedo breaks."""
     counts = np.bincount(problem.texel, minlength=problem.n_texels)
     w = counts / max(counts.sum(), 1)
     # The profile's own albedo at the fit (fit.kd may come from a later texture pass).

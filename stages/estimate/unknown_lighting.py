@@ -173,8 +173,8 @@ def unknown_lobe(conf: Conf, fac, profile, pred_s: np.ndarray, sub, texture_aske
         warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: {why}")
         if material["identifiable"].get("ior"):
             # The ior shapes the lobe's strength over half-angles, measured against the same lobe and
-            # lighting: its SE is conditional on a width that is not determined (fixtures/glossy_unknown:
-            # ior 1.579 +- 0.005 for 1.6, 4 of those SEs off).
+            # lighting: its SE is conditional on a width that is not determined, so it is too narrow
+            # (bench/README.md, "estimate", measures it).
             material["identifiable"]["ior"] = False
             material["uncertainty"]["ior"] = None
             warnings.append("ior is not determined either: the Fresnel factor is read off the same lobe, whose "

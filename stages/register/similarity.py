@@ -163,7 +163,7 @@ def similarity_icp(points: np.ndarray, surfaces: Surfaces, init: Similarity, ite
         # Step control: the linearisation holds only while no point crosses a card's edge
         # (where its residual switches from point-to-plane to point-to-edge), so a full
         # step can overshoot, and undamped steps then cycle without converging (yaw on flat
-        # cards wandered 0.05-0.24 deg over 300-3000 iterations). A step is taken only if
+        # cards wanders: bench/README.md, "register's options"). A step is taken only if
         # it lowers the capped Huber cost at this gate; else it is halved, up to 8 times.
         before = cost(dist, front, 1.0, tau)
         for _ in range(9):
