@@ -141,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         seconds = time.perf_counter() - t0
         print_table(name, rows)
-        results[name] = {"rows": rows, "seconds": seconds, "quick": args.quick, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        results[name] = {"rows": rows, "seconds": seconds, "quick": args.quick,
+                         "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     merge_results(args.out, results)
     print(f"\nwrote {args.out}")
     if failed:

@@ -48,7 +48,8 @@ def main(argv: list[str]) -> None:
             inputs[sock.name] = "linked"
         elif hasattr(sock, "default_value"):
             v = sock.default_value
-            inputs[sock.name] = list(v) if hasattr(v, "__len__") else float(v) if isinstance(v, (int, float)) else str(v)
+            inputs[sock.name] = (list(v) if hasattr(v, "__len__")
+                                 else float(v) if isinstance(v, (int, float)) else str(v))
     result["principled"] = inputs
     for o in list(bpy.context.scene.objects):
         bpy.data.objects.remove(o, do_unlink=True)

@@ -22,7 +22,8 @@ unknown lighting also the order <= 2 lighting coefficients, in the estimate's ga
 | ratio | std / se: 1 when the error bar is the scatter; below 1 too wide, above too narrow |
 | bias_se | (mean - truth) / se |
 | coverage | fraction of repeats with abs(estimate - truth) < 1.96 se (95 % if honest and unbiased) |
-| gn_se, stat_se | mean Gauss-Newton standard error (reduced-chi^2 scaled) alone, and the larger of it and the jackknife's (core.inverse.uncertainty), before the stage's additions |
+| gn_se, stat_se | mean Gauss-Newton SE (reduced-chi^2 scaled) alone; the larger of it and the jackknife's |
+| | (core.inverse.uncertainty); both before the stage's additions |
 | ratio_gn, ratio_stat | std / gn_se, std / stat_se |
 | floor | mean radiometric floor (estimate Conf.radiometric_rel_se x value; kd, ks under known lighting) |
 | quad | mean dense-quadrature difference (estimate.json quadrature_systematic) |
@@ -217,7 +218,8 @@ def summarize(variant: str, case: Case, repeats: list[dict]) -> list[dict]:
 
 
 def run_variant(variant: str, repeats: int, quick: bool, log=None) -> tuple[list[dict], list[dict]]:
-    """Render and estimate `repeats` fresh-noise repeats of variants(quick)[variant]; (summary rows, per-repeat records)."""
+    """Render and estimate `repeats` fresh-noise repeats of variants(quick)[variant]; (summary rows,
+    per-repeat records)."""
     base = variants(quick)[variant]
     root = SCRATCH / ("calibration_quick" if quick else "calibration")
     preset = "fast" if quick else None

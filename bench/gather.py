@@ -139,7 +139,8 @@ def run(quick: bool = False, size: str | None = None) -> list[dict]:
         rows.append({
             "bench": "gather", "image": f"{width}x{height}", "faces": len(mesh.faces), "views": views,
             "open3d_rays_per_s": o3d_rate, "trace_rays_per_s": trace_rate, "trace_ratio": trace_rate / o3d_rate,
-            "ray_grid_seconds": grid_seconds, "stage_seconds": stage_seconds, "samples_gathered": gathered, "samples_kept": result.counts["samples"],
+            "ray_grid_seconds": grid_seconds, "stage_seconds": stage_seconds, "samples_gathered": gathered,
+            "samples_kept": result.counts["samples"],
             "samples_per_s": gathered / stage_seconds,
             "stage_rays_per_s": views * width * height / stage_seconds,
             "stage_ratio": views * width * height / stage_seconds / o3d_rate,

@@ -113,7 +113,8 @@ def score_run(run: Path, truth: dict) -> dict:
     if rot:
         out.update(rot_mean_deg=float(np.mean(rot)), rot_max_deg=float(np.max(rot)),
                    centre_max_pct=100.0 * float(np.max(cen)),
-                   worst_photo=s["per_photo"][int(np.argmax([p.get("rotation_deg", -1) for p in s["per_photo"]]))]["photo"])
+                   worst_photo=s["per_photo"][int(np.argmax([p.get("rotation_deg", -1)
+                                                             for p in s["per_photo"]]))]["photo"])
     return out
 
 
@@ -270,7 +271,8 @@ def markdown(rows: list[dict], title: str, notes: str = "") -> str:
                             for k, v in r.get("register", {}).items())
         lines.append(f"- seed {r['seed']} ({r['split']}, {r['design']}): **{r.get('verdict')}**"
                      + (f", worst {r['worst_photo']}" if r.get("worst_photo") else "")
-                     + f". register.json: {metrics or '(none)'}. stage s: {r.get('stage_s', {})}, render {r.get('render_s')} s. "
+                     + f". register.json: {metrics or '(none)'}. stage s: {r.get('stage_s', {})}, "
+                     f"render {r.get('render_s')} s. "
                      f"capture `{r.get('capture', '')}`, run `{r.get('run', '')}`"
                      + (f". message: `{r['refused']}`" if r.get("refused") else ""))
     if notes:

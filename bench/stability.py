@@ -128,7 +128,8 @@ def hard_cases(quick: bool) -> list[HardCase]:
                  "the top face only at 72-76 deg from its normal",
                  case("grazing_only", shape="ellipsoid", semi_axes=(1.3, 1.3, 0.1), elevations_deg=(14.0, 18.0))),
         HardCase("three_photos", "3 photos over 90 deg of azimuth: one side of the object, few "
-                 "half-vectors", case("three_photos", views=3, azimuth_span_deg=90.0, elevations_deg=(25.0, 30.0, 20.0))),
+                 "half-vectors",
+                 case("three_photos", views=3, azimuth_span_deg=90.0, elevations_deg=(25.0, 30.0, 20.0))),
         HardCase("low_snr", "ISO 6400 at 12 % of the raw range: shot and read noise dominate",
                  case("low_snr", iso=6400.0, highlight_level=0.12)),
         HardCase("clipped_highlights", "exposed so the 99.5th percentile sits at 2.5x the white "

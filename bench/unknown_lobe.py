@@ -86,7 +86,8 @@ def run(quick: bool = False, split: str = "report", maps=MAPS, roughness=ROUGHNE
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| map | roughness | seed | error % | curvature SE % | jackknife SE % | z |", "|---|---|---|---|---|---|---|"]
+    lines = ["| map | roughness | seed | error % | curvature SE % | jackknife SE % | z |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["kind"] == "case":
             lines.append(f"| {r['map']} | {r['roughness']:g} | {r['seed']} | {100 * r['log_error']:+.1f} | "

@@ -280,12 +280,14 @@ def patches_from_corners(corners_uv: np.ndarray, fraction: float = 0.5) -> np.nd
     for k in range(24):
         row, col = divmod(k, 6)
         cx, cy = col + 0.5, row + 0.5
-        square = np.array([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]])
+        square = np.array([[cx - half, cy - half], [cx + half, cy - half],
+                           [cx + half, cy + half], [cx - half, cy + half]])
         out[k] = cv2.perspectiveTransform(square[None].astype(np.float64), h)[0]
     return out
 
 
-def patch_means(rgb: np.ndarray, mask: np.ndarray, polygons: np.ndarray, min_valid: float) -> tuple[np.ndarray, np.ndarray]:
+def patch_means(rgb: np.ndarray, mask: np.ndarray, polygons: np.ndarray,
+                min_valid: float) -> tuple[np.ndarray, np.ndarray]:
     """Mean RGB (24, 3) over the valid pixels inside each polygon (24, 4, 2, OpenCV pixel
     coordinates), and the valid fraction of each (24,). A patch with less than `min_valid`
     of its pixels valid gets NaN."""

@@ -186,7 +186,8 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     worst = float(max(residuals))
     if worst > conf.max_residual:
         raise StageError(f"{in_dir}: the flat-field photos depart from a smooth gain by {100 * worst:.1f} % RMS "
-                         f"(> {100 * conf.max_residual:.0f} %); photograph a uniform, evenly lit target filling the frame")
+                         f"(> {100 * conf.max_residual:.0f} %); photograph a uniform, evenly lit target "
+                         "filling the frame")
     if float(gain.min()) < conf.min_gain:
         raise StageError(f"{in_dir}: fitted gain falls to {gain.min():.3f} (< {conf.min_gain}); the corners are "
                          f"black or the fit extrapolates; lower terms or fill the frame with the target")

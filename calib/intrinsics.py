@@ -335,7 +335,8 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
         "height": size[1],
         "params": params.tolist(),
         "rms_px": rms,
-        "photos": [{"photo": f.name, "rms_px": r, "corners": len(d[1])} for f, r, d in zip(used, per_photo, detections)],
+        "photos": [{"photo": f.name, "rms_px": r, "corners": len(d[1])}
+                   for f, r, d in zip(used, per_photo, detections)],
         "se_px": {"fx": fit.se[0], "fy": fit.se[1], "cx": fit.se[2], "cy": fit.se[3]},
         "inputs": ("display images (JPEG/PNG/8-bit TIFF) read as they are: geometry only, in their pixels"
                    if kinds == {"display"} else "RAW photos, linearized" if kinds == {"raw"}

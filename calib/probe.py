@@ -435,5 +435,6 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
         "ball_half_angle_deg": float(np.degrees(alpha)), "ball_axis_camera": axis.tolist(), "reflectance": reflectance,
         "measured_fraction": float(np.sum(latlong_solid_angles(*mask.shape)[mask]) / (4 * np.pi)),
         "colour": image.meta.get("pipeline:colour_source"),
-        "flatfield": str(flatfield) if flatfield is not None else None, "photos": [f.name for f in files], "warnings": warnings,
+        "flatfield": str(flatfield) if flatfield is not None else None, "photos": [f.name for f in files],
+        "warnings": warnings,
     }

@@ -132,7 +132,8 @@ def _stage_flags(parser: argparse.ArgumentParser, name: str) -> None:
             continue
         g.add_argument(f"--{f.name.replace('_', '-')}", dest=f"opt__{f.name}", metavar="VALUE",
                        default=argparse.SUPPRESS,
-                       help=f"{docs.get(f.name, '')} (default: {getattr(default, f.name)!r})".strip().replace("%", "%%"))
+                       help=f"{docs.get(f.name, '')} (default: {getattr(default, f.name)!r})".strip()
+                       .replace("%", "%%"))
 
 
 def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:

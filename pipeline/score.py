@@ -401,8 +401,10 @@ def summary_lines(scores: Mapping) -> list[str]:
     if c:
         lines.append(f"{'cameras registered':28s} {c['registered']:5d} / {c['total']}")
         if c["registered"]:
-            lines.append(f"{'rotation_deg median / max':28s} {c['rotation_deg_median']:9.4f} / {c['rotation_deg_max']:.4f}")
-            lines.append(f"{'centre_frac median / max':28s} {c['centre_frac_median']:9.5f} / {c['centre_frac_max']:.5f}")
+            lines.append(f"{'rotation_deg median / max':28s} {c['rotation_deg_median']:9.4f} / "
+                         f"{c['rotation_deg_max']:.4f}")
+            lines.append(f"{'centre_frac median / max':28s} {c['centre_frac_median']:9.5f} / "
+                         f"{c['centre_frac_max']:.5f}")
     if scores.get("missing"):
         lines.append("not in the run: " + ", ".join(scores["missing"]))
     return lines

@@ -153,6 +153,7 @@ def test_radiance_matches_slow_loop_with_visibility(monkeypatch):
 
 def test_rejects_bad_shapes():
     with pytest.raises(ValueError, match="visibility"):
-        brute.radiance_brute(np.ones((4, 8, 3)), Material(), sh.fibonacci_sphere(3), sh.fibonacci_sphere(3), np.ones((3, 3)))
+        brute.radiance_brute(np.ones((4, 8, 3)), Material(), sh.fibonacci_sphere(3), sh.fibonacci_sphere(3),
+                             np.ones((3, 3)))
     with pytest.raises(ValueError, match=r"\(H, W, C\)"):
         brute.irradiance_brute(np.ones((4, 8)), sh.fibonacci_sphere(3))

@@ -61,7 +61,8 @@ def test_help_is_fast_and_imports_no_stage(tmp_path):
     code = ("import sys, time; t = time.perf_counter()\n"
             "from pipeline.__main__ import build_parser\n"
             "build_parser(['run'])\n"
-            "heavy = [m for m in ('stages', 'open3d', 'pycolmap', 'matplotlib', 'cv2', 'OpenImageIO') if m in sys.modules]\n"
+            "heavy = [m for m in ('stages', 'open3d', 'pycolmap', 'matplotlib', 'cv2', 'OpenImageIO')"
+            " if m in sys.modules]\n"
             "print(heavy, time.perf_counter() - t)")
     proc = _python("-c", code, cwd=tmp_path)
     heavy, seconds = proc.stdout.rsplit(" ", 1)

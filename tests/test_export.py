@@ -376,7 +376,8 @@ def _textured_run(root: Path) -> Path:
     cap.mkdir(parents=True)
     (cap / "capture.toml").write_text('[object]\nmesh = "object.obj"\n')
     (cap / "object.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
-                                    "vn 0 0 1\nvn 0 0 1\nvn 0 0 1\nvn 0 0 1\nf 1/1/1 2/2/2 3/3/3\nf 1/1/1 3/3/3 4/4/4\n")
+                                    "vn 0 0 1\nvn 0 0 1\nvn 0 0 1\nvn 0 0 1\n"
+                                    "f 1/1/1 2/2/2 3/3/3\nf 1/1/1 3/3/3 4/4/4\n")
     out = root / "run"
     tex = np.zeros((2, 2, 4), np.float32)
     tex[..., 3] = 1
@@ -648,7 +649,8 @@ def test_estimated_scale_is_moved_into_the_lighting(tmp_path):
     wi = np.array([[0.0, 0.6, 0.8]])
     np.testing.assert_allclose(table.lookup(wi, wi * [1, -1, 1]).ravel()[0],
                                brdf_eval(Material(kd=(.8, .8, .8), ks=(.2, .2, .2), roughness=.3, ior=1.45),
-                                         np.array([0, 0, 1.0]), wi, wi * [1, -1, 1])[0, 0], rtol=TOL["merl_one_bin_rel"])
+                                         np.array([0, 0, 1.0]), wi, wi * [1, -1, 1])[0, 0],
+                               rtol=TOL["merl_one_bin_rel"])
 
 
 def test_lambert_run_exports_a_diffuse(tmp_path):

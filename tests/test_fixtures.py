@@ -186,7 +186,8 @@ def _convention(name):
     path = TRUTH / "conventions" / f"{name}.exr"
     # Both are committed: a missing one is a broken checkout, not a reason to skip.
     assert path.is_file(), f"{path} missing (regenerate with python -m fixtures.conventions)"
-    assert (conv.SHARED_LIGHTING / f"{conv.MAP['name']}.exr").is_file(), f"{conv.SHARED_LIGHTING}: lighting maps missing"
+    assert (conv.SHARED_LIGHTING / f"{conv.MAP['name']}.exr").is_file(), \
+        f"{conv.SHARED_LIGHTING}: lighting maps missing"
     return read_exr(path)[0]
 
 
@@ -207,13 +208,15 @@ def test_committed_lambert_sphere_matches_brute_force(record_property):
 
     image = _convention("lambert")
     env = conv.convention_map()
-    ref, mask, normals = conv.lambert_reference(env, conv.MAP["rotation_deg"], conv.LAMBERT_KD, conv.camera(conv.SPHERE_VIEW))
+    ref, mask, normals = conv.lambert_reference(env, conv.MAP["rotation_deg"], conv.LAMBERT_KD,
+                                                conv.camera(conv.SPHERE_VIEW))
     rel = (image - ref)[mask] / ref[mask]
     assert np.median(np.abs(rel)) < TOL["lambert_median"]
     assert abs(np.median(rel)) < TOL["lambert_bias"]
     # Reported, not asserted: the 9-term irradiance against the exact one.
     l9 = sh_project_latlong(env, 2)
-    e9 = np.asarray(conv.LAMBERT_KD) / np.pi * irradiance_quadratic(l9, normals[mask] @ rotation_z(conv.MAP["rotation_deg"]))
+    e9 = np.asarray(conv.LAMBERT_KD) / np.pi * irradiance_quadratic(
+        l9, normals[mask] @ rotation_z(conv.MAP["rotation_deg"]))
     sh_err = np.abs(e9 - ref[mask]) / ref[mask]
     record_property("sh9_irradiance_rel_err_median", float(np.median(sh_err)))
     record_property("sh9_irradiance_rel_err_max", float(sh_err.max()))
@@ -371,7 +374,8 @@ def test_ring_symmetries_finds_the_regular_ring_and_not_an_irregular_one():
     from fixtures.generate import CARD_RING
     from fixtures.meshes import ring_symmetries
 
-    assert ring_symmetries(CARD_RING["azimuths_deg"], CARD_RING["sizes"], 1.0, 0.01) == [60.0, 120.0, 180.0, 240.0, 300.0]
+    assert ring_symmetries(CARD_RING["azimuths_deg"], CARD_RING["sizes"], 1.0, 0.01) == [
+        60.0, 120.0, 180.0, 240.0, 300.0]
     assert ring_symmetries([0, 40, 110, 165, 250, 300], [0.95] * 6, 10.0, 0.02) == []
     assert ring_symmetries([0, 120, 240], [0.95, 0.95, 0.95], 1.0, 0.01) == [120.0, 240.0]
     assert ring_symmetries([0, 120, 240], [0.95, 0.95, 0.8], 1.0, 0.01) == []

@@ -15,7 +15,8 @@ TOL = {
     # roughness 0.1-0.4, views with n.wo >= 0.3, kd 0.5, ks 0.1, default ForwardConf.
     "radiance_rms": 0.005,     # issue 7: forward model within 0.5 % of brute force (measured 0.04-0.25 %)
     "irradiance_rms": 0.001,   # tabulated direct sum, bilinear on a 128-row normal grid (measured < 0.03 %)
-    "occluded_rms": 0.005,     # with visibility (64 directions, nearest-direction rule as in the reference; measured 0.24 %)
+    # with visibility (64 directions, nearest-direction rule as in the reference; measured 0.24 %)
+    "occluded_rms": 0.005,
     # With a near field: the same reference with each occluded pixel given its cell's near
     # radiance. The irradiance sums each cell over the same 32-row pixels as the reference,
     # the lobe nodes read the cell's value exactly; what is left is the lobe quadrature.
@@ -23,7 +24,8 @@ TOL = {
     "near_furnace": 1e-6,      # near field = the uniform map: occlusion changes nothing (float32 lookups)
     "furnace_rms": 2e-3,       # uniform map, alpha 0.1: the lobe quadrature alone, 48 nodes (measured ~1e-3)
     "furnace_max": 0.015,      # its worst sample (lobe cut by the horizon; measured 1.1 %)
-    "fresnel": 2e-4,           # rank-8 Fresnel basis vs the exact formula, ior 1.33-3 (measured 1.6e-4: grid interpolation)
+    # rank-8 Fresnel basis vs the exact formula, ior 1.33-3 (measured 1.6e-4: grid interpolation)
+    "fresnel": 2e-4,
     "fresnel_low": 0.01,       # ior 1.05, near the table's end where F0 is 6e-4 (measured 0.58 %)
     "lobe_weights": 1e-12,     # Gauss-Legendre weights sum to 1 (floating point)
     # The specular term alone (kd 0), alpha 0.3, courtyard and forest at 128 x 256 (the brute
@@ -152,7 +154,8 @@ def test_near_field_furnace():
     dirs = fibonacci_sphere(128)
     open_ = (dirs[:, 2] > -0.2)[None] | (normal @ dirs.T <= 0)
     bits = np.packbits(open_.astype(np.uint8), axis=1)
-    vis = forward.Visibility.build(dirs, bits, near=_near_field_of(bits, normal, dirs, lambda r, c: np.full(len(r), 2.0)))
+    vis = forward.Visibility.build(dirs, bits,
+                                   near=_near_field_of(bits, normal, dirs, lambda r, c: np.full(len(r), 2.0)))
     assert (~open_).any(axis=1).mean() > 0.5
     env = forward.Environment.from_latlong(np.full((64, 128, 3), 2.0))
     occ_env = env.with_visibility(vis)
@@ -187,7 +190,8 @@ def test_near_field_subset_matches_slow_loop():
     want_pos = np.concatenate([near.obj_position[np.cumsum(obj)[ptr[j]:ptr[j + 1]][obj[ptr[j]:ptr[j + 1]]] - 1]
                                for j in index])
     np.testing.assert_array_equal(sub.obj_position, want_pos)
-    np.testing.assert_array_equal(sub.obj_sample, np.repeat(np.arange(30), [obj[ptr[j]:ptr[j + 1]].sum() for j in index]))
+    np.testing.assert_array_equal(sub.obj_sample,
+                                  np.repeat(np.arange(30), [obj[ptr[j]:ptr[j + 1]].sum() for j in index]))
 
 
 def test_white_furnace_lobe_quadrature():

@@ -58,7 +58,8 @@ def hemisphere_irradiance(coeffs, normal, nodes=40):
     c = 0.5 * (x + 1)  # cos(theta') in [0, 1]
     phi = 2 * math.pi * np.arange(2 * nodes) / (2 * nodes)
     s = np.sqrt(1 - c * c)
-    dirs = (c[:, None, None] * normal + (s[:, None] * np.cos(phi))[..., None] * t + (s[:, None] * np.sin(phi))[..., None] * b)
+    dirs = (c[:, None, None] * normal + (s[:, None] * np.cos(phi))[..., None] * t
+            + (s[:, None] * np.sin(phi))[..., None] * b)
     weights = (0.5 * wx * c)[:, None] * (2 * math.pi / (2 * nodes))
     return np.einsum("ij,ijc->c", weights, sh.sh_evaluate(coeffs, dirs))
 

@@ -80,8 +80,10 @@ def slow_demosaic(cfa, colours, method, variance):
     """Per-pixel loop over the published kernels: bilinear = mean of the same-colour
     sites in the 3x3 window; Malvar-He-Cutler = ICASSP 2004 figure 2 (interior only)."""
     g_at_rb = np.array([[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]]) / 8
-    at_g_row = np.array([[0, 0, .5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1], [0, -1, 0, -1, 0], [0, 0, .5, 0, 0]]) / 8
-    rb_at_br = np.array([[0, 0, -1.5, 0, 0], [0, 2, 0, 2, 0], [-1.5, 0, 6, 0, -1.5], [0, 2, 0, 2, 0], [0, 0, -1.5, 0, 0]]) / 8
+    at_g_row = np.array([[0, 0, .5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1], [0, -1, 0, -1, 0],
+                         [0, 0, .5, 0, 0]]) / 8
+    rb_at_br = np.array([[0, 0, -1.5, 0, 0], [0, 2, 0, 2, 0], [-1.5, 0, 6, 0, -1.5], [0, 2, 0, 2, 0],
+                         [0, 0, -1.5, 0, 0]]) / 8
     h, w = cfa.shape
     out = np.full((h, w, 3), np.nan)
     var = np.full((h, w, 3), np.nan)
@@ -167,7 +169,8 @@ def test_interpolation_variance_against_slow_loop():
         for j in range(w):
             impulse = np.zeros((h, w))
             impulse[i, j] = 1.0
-            wd = slow_demosaic(impulse, colours, "bilinear", ones)[0] - slow_demosaic(impulse, colours, "malvar", ones)[0]
+            wd = (slow_demosaic(impulse, colours, "bilinear", ones)[0]
+                  - slow_demosaic(impulse, colours, "malvar", ones)[0])
             n += wd ** 2 * var[i, j]
     ref = np.maximum(d ** 2 - 3 * n, 0)
     got = interpolation_variance(cfa.astype(np.float32), colours, var.astype(np.float32))

@@ -22,7 +22,8 @@ from fixtures.rawsim import Exposure, Sensor, photo_to_raw, write_dng
 from core.capture import load_capture
 from core.linear import read_linear
 from core.linear import LinearImage
-from core.develop.demosaic import bayer_phases, demosaic_bilinear, demosaic_bilinear_fast, interpolation_variance, interpolation_variance_fast
+from core.develop.demosaic import (bayer_phases, demosaic_bilinear, demosaic_bilinear_fast, interpolation_variance,
+                                   interpolation_variance_fast)
 from stages import linearize as lin
 
 KERNEL_ULPS = 4

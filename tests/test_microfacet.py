@@ -153,7 +153,8 @@ def directional_albedo(material, theta_o, nodes=200):
         h = _sphere_dirs(theta_h, phi)
         oh = h @ wo
         wi = 2 * oh[..., None] * h - wo
-        spec = mf.brdf_eval(mf.Material(kd=(0, 0, 0), ks=material.ks, roughness=material.roughness, ior=material.ior), n, wi, wo)
+        spec = mf.brdf_eval(mf.Material(kd=(0, 0, 0), ks=material.ks, roughness=material.roughness, ior=material.ior),
+                            n, wi, wo)
         weight = (w_h * np.sin(theta_h))[:, None] * dphi * 4 * np.maximum(oh, 0) * np.maximum(wi[..., 2], 0)
         total = total + np.einsum("ij,ijc->c", weight, spec)
     return total

@@ -63,7 +63,8 @@ def test_rotation_errors_sees_a_turned_camera():
     q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     q *= np.sign(np.linalg.det(q))
     model = {k: v @ q.T for k, v in truth.items()}
-    assert max(rotation_errors(model, truth).values()) < 1e-4       # a common rotation is free (arccos near 1: ~1e-6 deg)
+    # a common rotation is free (arccos near 1: ~1e-6 deg)
+    assert max(rotation_errors(model, truth).values()) < 1e-4
     c, s = np.cos(np.radians(3)), np.sin(np.radians(3))
     model["v2"] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ model["v2"]
     assert rotation_errors(model, truth)["v2"] > 2.0

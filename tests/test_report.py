@@ -227,7 +227,8 @@ def _chromium() -> str | None:
     return None
 
 
-@pytest.mark.skipif(_chromium() is None, reason="Debian chromium is not installed and could not be (make setup-browser tries apt-get install chromium)")
+@pytest.mark.skipif(_chromium() is None, reason="Debian chromium is not installed and could not be "
+                    "(make setup-browser tries apt-get install chromium)")
 def test_report_in_headless_chromium(tmp_path):
     run = make_run(tmp_path / "run")
     page = write_report(run)

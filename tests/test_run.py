@@ -203,7 +203,8 @@ def test_option_layers(tmp_path, fake_stages):
 
 
 @pytest.mark.parametrize("toml,flags,preset,match", [
-    ("[stages.gather]\ngian = 2\n", [], None, r"capture.toml \[stages.gather\]: unknown option\(s\) gian; valid options are gain"),
+    ("[stages.gather]\ngian = 2\n", [], None,
+     r"capture.toml \[stages.gather\]: unknown option\(s\) gian; valid options are gain"),
     ("[stages.gather]\npasses = 2.5\n", [], None, r"\[stages.gather\].passes: expected an integer, got 2.5"),
     ("[stages.gatherer]\ngain = 2\n", [], None, r"\[stages.gatherer\]: unknown stage 'gatherer'"),
     ("[stages]\ngather = 3\n", [], None, r"\[stages.gather\]: expected a table"),
@@ -252,8 +253,10 @@ def test_check_options_types():
     out = check_options(C, {"budget": 1e5, "xyz": [1, 2, 3], "maybe": None, "inner": {"n": 3}}, "w")
     assert out == {"budget": 100000, "xyz": (1.0, 2.0, 3.0), "maybe": None, "inner": {"n": 3}}
     assert type(out["budget"]) is int
-    for data, match in (({"budget": 1.5}, "w.budget: expected an integer"), ({"xyz": [1, 2]}, "expected 3 values"),
-                        ({"inner": {"m": 1}}, r"w.inner: unknown option\(s\) m"), ({"maybe": "x"}, "expected a number")):
+    for data, match in (({"budget": 1.5}, "w.budget: expected an integer"),
+                        ({"xyz": [1, 2]}, "expected 3 values"),
+                        ({"inner": {"m": 1}}, r"w.inner: unknown option\(s\) m"),
+                        ({"maybe": "x"}, "expected a number")):
         with pytest.raises(CaptureError, match=match):
             check_options(C, data, "w")
     # Nested tables merge per key across layers.
@@ -291,8 +294,8 @@ def test_failed_stage_is_recorded(tmp_path, fake_stages):
     assert "gather: residual 3.2 px exceeds 1 px" in (out / "report.html").read_text(), "a failed run is reported"
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and run["stages"]["gather"]["status"] == "failed"
-    assert run["errors"] == [{"stage": "gather", "type": "StageError", "message": "gather: residual 3.2 px exceeds 1 px",
-                              "internal": False}]
+    assert run["errors"] == [{"stage": "gather", "type": "StageError",
+                              "message": "gather: residual 3.2 px exceeds 1 px", "internal": False}]
     assert "estimate" not in run["stages"]
     with pytest.raises(RuntimeError):
         run_pipeline(data, out, Options(flags={"gather": {"mode": "bug"}}), report=False)

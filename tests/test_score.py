@@ -15,8 +15,8 @@ from pipeline.score import ACCURACY_TARGETS, best_channel_scale, failures, main,
 TOL = {
     "exact": 1e-9,       # exact answers: float64 rounding of the error formulas
     "rotation_deg": 1e-9,  # atan2(sin, cos) of the relative rotation: float64 rounding
-    "texture_pct": 0.5,
-    "texture_exact_pct": 1e-3,  # the same texels through a float32 EXR (measured 1e-5 %)  # bilinear lookups of two textures at different resolutions of the same linear ramp
+    "texture_pct": 0.5,  # bilinear lookups of two textures at different resolutions of the same linear ramp
+    "texture_exact_pct": 1e-3,  # the same texels through a float32 EXR (measured 1e-5 %)
 }
 
 
@@ -253,7 +253,8 @@ def test_estimated_lighting_scored_in_the_truths_frame(tmp_path):
     assert np.allclose(frame_rotation(cams, truth["cameras"]), turn, atol=1e-9)
     true_sh = np.asarray(truth["lighting"]["sh"])[:9]
     run_sh = sh_rotation(turn, 2) @ true_sh  # L_run(d) = L_truth(turn^T d)
-    assert np.allclose(sh_rotation(turn.T, 2) @ run_sh, true_sh, atol=1e-9)  # exact: a least-squares fit within the band
+    # exact: a least-squares fit within the band
+    assert np.allclose(sh_rotation(turn.T, 2) @ run_sh, true_sh, atol=1e-9)
     assert np.linalg.norm(run_sh - true_sh) > 0.5 * np.linalg.norm(true_sh[1:])  # the turn matters
     s = score(_run(tmp_path, truth, sh=run_sh, cameras=cams, estimated=True), path)
     assert s["lighting"]["rel_l2"] < 1e-5

@@ -76,7 +76,8 @@ def test_order2_closed_forms():
     c0, c1 = 0.5 / math.sqrt(math.pi), math.sqrt(3 / (4 * math.pi))
     c2, c20, c22 = 0.5 * math.sqrt(15 / math.pi), 0.25 * math.sqrt(5 / math.pi), 0.25 * math.sqrt(15 / math.pi)
     expected = np.stack(
-        [np.full_like(x, c0), c1 * y, c1 * z, c1 * x, c2 * x * y, c2 * y * z, c20 * (3 * z * z - 1), c2 * x * z, c22 * (x * x - y * y)],
+        [np.full_like(x, c0), c1 * y, c1 * z, c1 * x, c2 * x * y, c2 * y * z, c20 * (3 * z * z - 1), c2 * x * z,
+         c22 * (x * x - y * y)],
         axis=1,
     )
     assert np.max(np.abs(sh.sh_eval(d, 2) - expected)) < TOL["closed_form"]
@@ -179,7 +180,8 @@ def test_fit_recovers_coefficients_and_matches_lstsq():
     assert np.max(np.abs(fitted - ref)) < TOL["fit"]
     s = np.linalg.svd(a, compute_uv=False)
     assert abs(info["cond"] / (s[0] / s[-1]) - 1) < TOL["fit"]
-    assert np.max(np.abs(info["covariance"] - np.linalg.inv(a.T @ a))) < TOL["fit"] * np.max(np.abs(np.linalg.inv(a.T @ a)))
+    assert (np.max(np.abs(info["covariance"] - np.linalg.inv(a.T @ a)))
+            < TOL["fit"] * np.max(np.abs(np.linalg.inv(a.T @ a))))
     resid = np.sqrt(np.sum(w[:, None] * (sh.sh_eval(dirs[:500], order) @ ref - noisy) ** 2, axis=0) / w.sum())
     assert np.max(np.abs(info["residual_rms"] - resid)) < TOL["fit"]
 

@@ -66,7 +66,8 @@ def _load_flatfield(flatfield, height: int, width: int) -> np.ndarray | None:
     return ff.astype(np.float32)
 
 
-def linearize_view(files: Sequence[Path], conf: DevelopConf = DevelopConf(), colour_matrix=None, flatfield=None) -> LinearImage:
+def linearize_view(files: Sequence[Path], conf: DevelopConf = DevelopConf(), colour_matrix=None,
+                   flatfield=None) -> LinearImage:
     """One view (a photo, or an exposure bracket of one camera position) -> LinearImage.
 
     Args:

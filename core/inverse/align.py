@@ -97,8 +97,10 @@ class Patches:
     def gradient(self, d: np.ndarray) -> np.ndarray:
         """(N, 3, 2) d I / d (row, col) at pixel + d: the 3x3 Sobel (/8) of the patch, read bilinearly."""
         v = self.values
-        dy = ((v[:, 2:, :-2] + 2 * v[:, 2:, 1:-1] + v[:, 2:, 2:]) - (v[:, :-2, :-2] + 2 * v[:, :-2, 1:-1] + v[:, :-2, 2:])) / 8
-        dx = ((v[:, :-2, 2:] + 2 * v[:, 1:-1, 2:] + v[:, 2:, 2:]) - (v[:, :-2, :-2] + 2 * v[:, 1:-1, :-2] + v[:, 2:, :-2])) / 8
+        dy = ((v[:, 2:, :-2] + 2 * v[:, 2:, 1:-1] + v[:, 2:, 2:])
+              - (v[:, :-2, :-2] + 2 * v[:, :-2, 1:-1] + v[:, :-2, 2:])) / 8
+        dx = ((v[:, :-2, 2:] + 2 * v[:, 1:-1, 2:] + v[:, 2:, 2:])
+              - (v[:, :-2, :-2] + 2 * v[:, 1:-1, :-2] + v[:, 2:, :-2])) / 8
         d = np.clip(d, -1.0, 1.0)
         return np.stack([self._bilinear(dy, d, PATCH - 1), self._bilinear(dx, d, PATCH - 1)], axis=-1)
 

@@ -7,9 +7,10 @@ normal equations, then ks; a negative coefficient is clamped to 0 and the other
 re-solved). The weighted residual of that solution is minimized over mu (inner,
 bounded Brent, cheap: mu only changes the Fresnel factor of precomputed lobe nodes)
 and alpha (outer: a log-spaced grid on a cheap forward model (fewer lobe nodes, a
-subsample), then bounded Brent on log alpha with the full model around its minimum). Weights are 1/variance times the gathered sample weight, times robust
-Huber weights from an IRLS loop (Holland & Welsch 1977) so that clipped or
-misregistered samples do not pull the fit.
+subsample), then bounded Brent on log alpha with the full model around its minimum).
+Weights are 1/variance times the gathered sample weight, times robust Huber weights from
+an IRLS loop (Holland & Welsch 1977) so that clipped or misregistered samples do not
+pull the fit.
 """
 
 from __future__ import annotations

@@ -19,9 +19,9 @@ density of D(h) cos(theta_h) d omega_h is uniform, and along each of the uniform
 the lobe is visible (n.wi > 0) exactly for tan(theta_h) below a closed-form bound; so the
 radial nodes are Gauss-Legendre on [0, xi_max(azimuth)], which integrates the horizon cut
 exactly (fixed nodes in u across it lose accuracy at large alpha: bench/README.md,
-"estimate", measures it against brute force). The estimator of S is F G (wo.h) / (n.wo n.h) L(wi) per node, weighted by the
-node's share of the lobe (Walter et al. 2007, eq. 38-40, with the sampling made
-deterministic).
+"estimate", measures it against brute force). The estimator of S is
+F G (wo.h) / (n.wo n.h) L(wi) per node, weighted by the node's share of the lobe (Walter
+et al. 2007, eq. 38-40, with the sampling made deterministic).
 
 Each node stands for a cell of incident directions, not a point: its solid angle is
 d omega_i = 4 (wo.h) d omega_h with d omega_h = alpha^2 cos^3(theta_h) / 2 du dphi. A

@@ -66,9 +66,9 @@ class NoiseModel:
     the fit's *prediction* (iteratively reweighted, as for a Poisson likelihood) removes
     the correlation between noise and weight. The linear fit is of the variance's mean
     given the radiance: a pixel's variance comes from its raw sites before demosaicing
-    and the colour matrix, so it scatters widely about the line while its mean is the line. A photo and channel with too few samples
-    or a non-positive fit, and any sample where the model is not positive, keep the
-    measured variances."""
+    and the colour matrix, so it scatters widely about the line while its mean is the
+    line. A photo and channel with too few samples or a non-positive fit, and any sample
+    where the model is not positive, keep the measured variances."""
 
     coef: np.ndarray
     """(P, 3, 4) per photo index and channel."""
@@ -138,7 +138,8 @@ def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     cos_o = np.sum(normal * view, axis=1)
     good = (np.all(np.isfinite(normal), 1) & np.all(np.isfinite(view), 1) & np.all(np.isfinite(radiance), 1)
             & np.all(np.isfinite(variance), 1) & (cos_o > 1e-3) & np.isfinite(weight) & (weight > 0))
-    pixel = np.asarray(data["pixel"], dtype=np.int64) if "pixel" in data.files and data["pixel"].shape == (n, 2) else None
+    pixel = (np.asarray(data["pixel"], dtype=np.int64)
+             if "pixel" in data.files and data["pixel"].shape == (n, 2) else None)
     s = SampleSet(normal, view, radiance, variance, weight, photo, uv, vis, pixel)
     if not good.all():
         s = s.subset(np.nonzero(good)[0])

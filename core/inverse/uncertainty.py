@@ -234,7 +234,8 @@ def brdf_uncertainty(problem: BrdfProblem, fit: BrdfFit, step: float = 2e-3, reg
     if jac is not None:
         # Leave out photos (registration, exposure) and, separately, surface regions (visibility,
         # geometry and model mismatch shared by every photo of a region).
-        covs = [c for c in (photo_jackknife(jac, wf, resid, g) for g in (s.photo, normal_groups(s.normal, region_groups)))
+        covs = [c for c in (photo_jackknife(jac, wf, resid, g)
+                            for g in (s.photo, normal_groups(s.normal, region_groups)))
                 if c is not None]
         if covs:
             jk = combine_larger(covs)

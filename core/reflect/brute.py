@@ -22,7 +22,8 @@ import numpy as np
 from .latlong import latlong_directions, latlong_solid_angles
 from .microfacet import Material, brdf_model, specular_lobe
 
-# float64 bytes per (point, pixel) pair per temporary array; the specular lobe makes ~24 (n, P) equivalents (several (n, P, 3) temporaries).
+# float64 bytes per (point, pixel) pair per temporary array; the specular lobe makes ~24 (n, P)
+# equivalents (several (n, P, 3) temporaries).
 _CHUNK_BYTES = 256 * 2**20
 
 
@@ -104,7 +105,8 @@ def radiance_brute(
             per_point = vis.reshape(count, pixels)
             vis_fn = lambda index, _dirs: per_point[index]  # noqa: E731
         else:
-            raise ValueError(f"visibility must be (H, W) = {(height, width)} or {lead + (height, width)}, got {vis.shape}")
+            raise ValueError(f"visibility must be (H, W) = {(height, width)} or {lead + (height, width)}, "
+                             f"got {vis.shape}")
 
     kd = np.asarray(material.kd)[None, :] / np.pi
     ks = np.asarray(material.ks)[None, :]

@@ -143,7 +143,8 @@ def downsample_latlong(image: np.ndarray, height: int, width: int) -> np.ndarray
         image = image[:, :, None]
     src_h, src_w, _ = image.shape
     # Rows overlap in the measure -cos(theta) (solid angle per unit azimuth), columns in phi.
-    rows = _overlap_matrix(-np.cos(np.pi * np.arange(src_h + 1) / src_h), -np.cos(np.pi * np.arange(height + 1) / height))
+    rows = _overlap_matrix(-np.cos(np.pi * np.arange(src_h + 1) / src_h),
+                           -np.cos(np.pi * np.arange(height + 1) / height))
     cols = _overlap_matrix(np.arange(src_w + 1) / src_w, np.arange(width + 1) / width)
     # Two matrix products (rows, then columns): milliseconds, where one three-operand
     # einsum took minutes on a 1024 x 512 map.

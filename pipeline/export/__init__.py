@@ -97,7 +97,8 @@ def load_run(run_dir: str | Path, data: str | Path | None = None, require_comple
             failed = [e for e in run.get("errors", []) if isinstance(e, dict)]
             why = f": stage {failed[-1].get('stage')} failed: {failed[-1].get('message')}" if failed else ""
             raise CaptureError(f"{run_json}: the run's status is {status!r}, not complete{why}; finish it with "
-                               f"`python -m pipeline run {run.get('capture', 'DATA')} --out {run_dir}` before exporting")
+                               f"`python -m pipeline run {run.get('capture', 'DATA')} --out {run_dir}` "
+                               "before exporting")
     needed = ["material.json", "lighting.json", "lighting.exr", "cameras.json"]
     missing = [n for n in needed if not (run_dir / n).is_file()]
     if missing:

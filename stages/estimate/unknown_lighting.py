@@ -19,7 +19,8 @@ from core.reflect.sh import sh_render_latlong
 
 from .conf import Conf, LIGHTING_EXR_HEIGHT
 from .inputs import candidates, noise_model
-from .records import Solution, covariance_record, estimated_lighting, hold_ior, material_json, order_warning, texture_confounded
+from .records import (Solution, covariance_record, estimated_lighting, hold_ior, material_json, order_warning,
+                      texture_confounded)
 
 
 def solve_unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str]):
@@ -95,7 +96,8 @@ def unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[s
     name, scores = select.choose(cands, 3 * len(sub))
     info = {"selection": {"chosen": name, "criterion": "BIC (unknown noise scale); lighting parameters counted "
                           "as 3 (identifiable order + 1)^2", "bic": scores,
-                          "rss": {k: v[0] for k, v in cands.items()}, "parameters": {k: v[1] for k, v in cands.items()}}}
+                          "rss": {k: v[0] for k, v in cands.items()},
+                          "parameters": {k: v[1] for k, v in cands.items()}}}
     if name == "lambert+beckmann":
         lobe_warnings: list[str] = []
         lobe = unknown_lobe(conf, fac, profile, pred_s, sub, texture_asked, lobe_warnings, info)
@@ -112,11 +114,12 @@ def unknown_lighting_distant(conf: Conf, capture: Capture, sub, warnings: list[s
         # without a lobe is reported, with the evidence.
         info["selection"]["chosen"] = "lambert"
         info["selection"]["overruled"] = {
-            "model": "lambert+beckmann", "ks": lobe.material["ks"], "roughness": lobe.material["roughness"], "lobe_t": t.tolist(),
+            "model": "lambert+beckmann", "ks": lobe.material["ks"], "roughness": lobe.material["roughness"],
+            "lobe_t": t.tolist(),
             "why": f"ks under {conf.fit.lobe_min_t:g} standard errors in some channel, and neither ks nor roughness "
                    "determined (relative standard errors above estimate.max_rel_se)"}
-        warnings.append("a specular lobe improved the fit (BIC) but is missing from some colour channel and neither its "
-                        "strength nor its width is determined: lambert reported (estimate.json selection.overruled "
+        warnings.append("a specular lobe improved the fit (BIC) but is missing from some colour channel and neither "
+                        "its strength nor its width is determined: lambert reported (estimate.json selection.overruled "
                         "has the lobe)")
     if name == "lambert" or "overruled" in info["selection"]:
         rel_se = dl.sh_se[1:9] / GAUGE_L00

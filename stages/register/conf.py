@@ -221,6 +221,7 @@ def check_choices(conf: Conf) -> None:
         raise CaptureError(f"register option pose_refinement: {conf.pose_refinement!r} is not one of "
                            f"{', '.join(POSE_REFINEMENTS)}")
     if conf.on_ambiguity not in ON_AMBIGUITY:
-        raise CaptureError(f"register option on_ambiguity: {conf.on_ambiguity!r} is not one of {', '.join(ON_AMBIGUITY)}")
+        raise CaptureError(f"register option on_ambiguity: {conf.on_ambiguity!r} is not one of "
+                           f"{', '.join(ON_AMBIGUITY)}")
     if conf.on_failure not in ON_FAILURE:
         raise CaptureError(f"register option on_failure: {conf.on_failure!r} is not one of {', '.join(ON_FAILURE)}")

@@ -88,7 +88,8 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
     depth = np.maximum(np.linalg.norm(0.5 * (a + b) - c, axis=-1), 1e-9)
     n_steps = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=-1) * fx / depth / spacing_px)).astype(int)
     seg = np.repeat(np.arange(len(a)), n_steps)
-    frac = (np.arange(n_steps.sum()) - np.repeat(np.cumsum(n_steps) - n_steps, n_steps) + 0.5) / np.repeat(n_steps, n_steps)
+    frac = ((np.arange(n_steps.sum()) - np.repeat(np.cumsum(n_steps) - n_steps, n_steps) + 0.5)
+            / np.repeat(n_steps, n_steps))
     pts = a[seg] + frac[:, None] * (b - a)[seg]
     direction = (b - a)[seg] / np.linalg.norm((b - a)[seg], axis=-1, keepdims=True)
     uv, z = camera.world_to_pixel(pts)

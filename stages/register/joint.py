@@ -316,7 +316,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         re = sol.fun[:n_e] * edge_sigma_px / np.maximum(e_w, 1e-12)
         info.update(rounds=rnd + 1, edge_samples=int(n_e), feature_observations=int(n_o),
                     edge_rms_px=float(np.sqrt(np.mean(re ** 2))) if n_e else float("nan"),
-                    feature_rms_px=float(np.sqrt(np.mean((sol.fun[n_e:] * feature_sigma_px) ** 2))) if n_o else float("nan"),
+                    feature_rms_px=(float(np.sqrt(np.mean((sol.fun[n_e:] * feature_sigma_px) ** 2)))
+                                    if n_o else float("nan")),
                     cost_before=float(np.sum(r_start ** 2)), cost_after=float(np.sum(sol.fun ** 2)))
     R, t = poses(x)
     params = intrinsics(x).tolist()

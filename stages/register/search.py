@@ -131,9 +131,10 @@ def grid_hypotheses(points: np.ndarray, surfaces: Surfaces, conf: Conf,
     """Initial similarities from an exhaustive search: uniformly random rotations (a fixed
     seed; `grid_rotations` of them) at each scale factor,
     translations from the robust centres, then `grid_steps` least-squares similarity
-    steps (scale, turn and shift) per start towards the nearest surface, scored by the truncated mean squared distance in SfM units (so that
-    shrinking the cloud is not rewarded), looked up on a `DistanceGrid`. The `grid_keep`
-    best, at least 20 degrees apart at a given scale, are returned for ICP. Unlike FPFH
+    steps (scale, turn and shift) per start towards the nearest surface, scored by the
+    truncated mean squared distance in SfM units (so that shrinking the cloud is not
+    rewarded), looked up on a `DistanceGrid`. The `grid_keep` best, at least 20 degrees
+    apart at a given scale, are returned for ICP. Unlike FPFH
     it needs no local geometry around each point, so it works on the sparse, noisy
     clouds of small photos. With `views` (see `fit_residuals`) a point whose nearest
     surface turns its back to the point's cameras costs as much as a far one."""
@@ -300,8 +301,9 @@ def symmetric_alternatives(points: np.ndarray, surfaces: Surfaces, best: Similar
     """Other registrations that fit about as well as `best`: the best one turned by
     2 pi k / n (n in SYMMETRY_ORDERS) about each principal axis of the surface samples
     and each axis of the mesh frame, through the samples' centroid (a symmetric
-    layout's axes are principal axes through the centroid), each refined by ICP. Returns those with at least (1 - ambiguity_margin)
-    of the best inlier fraction and a rotation more than 5 degrees away: when the list is
+    layout's axes are principal axes through the centroid), each refined by ICP. Returns
+    those with at least (1 - ambiguity_margin) of the best inlier fraction and a rotation
+    more than 5 degrees away: when the list is
     not empty the geometry cannot tell these poses apart."""
     from scipy.spatial.transform import Rotation
 
