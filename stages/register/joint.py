@@ -306,9 +306,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         worst = max(float(np.sqrt(np.mean(moved[e_cam == k] ** 2))) for k in np.unique(e_cam))
         # Per-sample targets from the round after every camera's edges moved less than
         # fine_px / 2 (see refine_camera_to_edges), but not while the shared intrinsics are
-        # refined: on the textured case
-        # (self-calibrated), per-sample targets let the principal point run off (cy 121.3
-        # px against the truth's 117.0; with line targets 117.7).
+        # refined: there per-sample targets let the principal point run off (bench/README.md,
+        # "register's options", measures it).
         settled = settled or (worst < 0.5 * fine_px and not n_par)
         if settled and "settled_round" not in info:
             info["settled_round"] = rnd + 1
