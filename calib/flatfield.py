@@ -4,8 +4,8 @@ from photos of a uniform target (calib/flatfield/*).
 Each photo is linearized to white-balanced camera RGB, normalized by its median, and the
 photos are averaged; each channel is then fitted by least squares with the radial model
 of DNG's FixVignetteRadial opcode (DNG 1.4 spec, opcode 3): a polynomial in r^2 about a
-fitted optical centre. (A 2-D Legendre polynomial of degree 6-8 was tried first: it
-missed cos^4 falloff by 2-14 % in the corners, which it must extrapolate.) The gain is
+fitted optical centre. (A 2-D Legendre polynomial misses cos^4 falloff in the corners,
+which it must extrapolate: bench/README.md, "calib", measures it.) The gain is
 that fit divided by its value at the image centre, so photo units are unchanged there.
 
 stages.linearize divides camera RGB by the gain before white balance, which is why the
@@ -186,7 +186,8 @@ def calibrate(in_dir: Path, out_path: Path, conf: Conf = Conf(), linearize_conf=
     worst = float(max(residuals))
     if worst > conf.max_residual:
         raise StageError(f"{in_dir}: the flat-field photos depart from a smooth gain by {100 * worst:.1f} % RMS "
-                         f"(> {100 * conf.max_residual:.0f} %); photograph a uniform, evenly lit target filling the frame")
+                         f"(> {100 * conf.max_residual:.0f} %); photograph a uniform, evenly lit target "
+                         "filling the frame")
     if float(gain.min()) < conf.min_gain:
         raise StageError(f"{in_dir}: fitted gain falls to {gain.min():.3f} (< {conf.min_gain}); the corners are "
                          f"black or the fit extrapolates; lower terms or fill the frame with the target")

@@ -48,7 +48,8 @@ def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
     cos_o = np.sum(normal * view, axis=1)
     good = (np.all(np.isfinite(normal), 1) & np.all(np.isfinite(view), 1) & np.all(np.isfinite(radiance), 1)
             & np.all(np.isfinite(variance), 1) & (cos_o > 1e-3) & np.isfinite(weight) & (weight > 0))
-    pixel = np.asarray(data["pixel"], dtype=np.int64) if "pixel" in data.files and data["pixel"].shape == (n, 2) else None
+    pixel = (np.asarray(data["pixel"], dtype=np.int64)
+             if "pixel" in data.files and data["pixel"].shape == (n, 2) else None)
     s = SampleSet(normal, view, radiance, variance, weight, photo, uv, vis, pixel)
     if not good.all():
         s = s.subset(np.nonzero(good)[0])

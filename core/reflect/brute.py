@@ -22,7 +22,8 @@ import numpy as np
 from .latlong import latlong_directions, latlong_solid_angles
 from .microfacet import Material, brdf_model, specular_lobe
 
-# float64 bytes per (point, pixel) pair per temporary array; the specular lobe makes ~24 (n, P) equivalents (several (n, P, 3) temporaries).
+# float64 bytes per (point, pixel) pair per temporary array; the specular lobe makes ~24 (n, P)
+# equivalents (several (n, P, 3) temporaries).
 _CHUNK_BYTES = 256 * 2**20
 
 
@@ -45,7 +46,7 @@ def irradiance_brute(envmap: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Irradiance (..., C) at unit normals (..., 3) under an (H, W, C) lat-long map.
 
     Cost H W per normal: a 256 x 256 sphere under a 300 x 150 map is 3e9 pairs
-    (about 10-20 s on one core). Memory ~256 MB whatever the sizes.
+    (bench/README.md, "irradiance", times it). Memory ~256 MB whatever the sizes.
     """
     dirs, power = _map_sources(envmap)
     normals = np.asarray(normals, dtype=np.float64)
@@ -104,7 +105,8 @@ def radiance_brute(
             per_point = vis.reshape(count, pixels)
             vis_fn = lambda index, _dirs: per_point[index]  # noqa: E731
         else:
-            raise ValueError(f"visibility must be (H, W) = {(height, width)} or {lead + (height, width)}, got {vis.shape}")
+            raise ValueError(f"visibility must be (H, W) = {(height, width)} or {lead + (height, width)}, "
+                             f"got {vis.shape}")
 
     kd = np.asarray(material.kd)[None, :] / np.pi
     ks = np.asarray(material.ks)[None, :]

@@ -306,9 +306,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         worst = max(float(np.sqrt(np.mean(moved[e_cam == k] ** 2))) for k in np.unique(e_cam))
         # Per-sample targets from the round after every camera's edges moved less than
         # fine_px / 2 (see refine_camera_to_edges), but not while the shared intrinsics are
-        # refined: on the textured case
-        # (self-calibrated), per-sample targets let the principal point run off (cy 121.3
-        # px against the truth's 117.0; with line targets 117.7).
+        # refined: there per-sample targets let the principal point run off (bench/README.md,
+        # "register's options", measures it).
         settled = settled or (worst < 0.5 * fine_px and not n_par)
         if settled and "settled_round" not in info:
             info["settled_round"] = rnd + 1
@@ -316,7 +315,8 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
         re = sol.fun[:n_e] * edge_sigma_px / np.maximum(e_w, 1e-12)
         info.update(rounds=rnd + 1, edge_samples=int(n_e), feature_observations=int(n_o),
                     edge_rms_px=float(np.sqrt(np.mean(re ** 2))) if n_e else float("nan"),
-                    feature_rms_px=float(np.sqrt(np.mean((sol.fun[n_e:] * feature_sigma_px) ** 2))) if n_o else float("nan"),
+                    feature_rms_px=(float(np.sqrt(np.mean((sol.fun[n_e:] * feature_sigma_px) ** 2)))
+                                    if n_o else float("nan")),
                     cost_before=float(np.sum(r_start ** 2)), cost_after=float(np.sum(sol.fun ** 2)))
     R, t = poses(x)
     params = intrinsics(x).tolist()
