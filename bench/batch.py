@@ -44,22 +44,9 @@ NOOP_TASKS = 200
 
 def posed_subset(fixture: str, views: tuple[str, ...], dst: Path) -> Path:
     """Copy `views` of a fixture capture to `dst`, with the truth's cameras as given poses."""
-    from fixtures.posed import give_poses
+    from fixtures.posed import posed_views
 
-    src = FIXTURES / "captures" / fixture
-    if dst.exists():
-        shutil.rmtree(dst)
-    dst.mkdir(parents=True)
-    for item in ("object.ply", "context", "lighting"):
-        if (src / item).exists():
-            (shutil.copytree if (src / item).is_dir() else shutil.copy)(src / item, dst / item)
-    (dst / "photos").mkdir()
-    for v in views:
-        shutil.copy(src / "photos" / f"{v}.dng", dst / "photos" / f"{v}.dng")
-    (dst / "capture.toml").write_text((src / "capture.toml").read_text())
-    cams = [c for c in json.loads((FIXTURES / "truth" / f"{fixture}.json").read_text())["cameras"]
-            if Path(c["photo"]).stem in views]
-    return give_poses(dst, cams)
+    return posed_views(fixture, views, dst)
 
 
 def _catalog(root: Path, count: int) -> tuple[Path, list[Path]]:

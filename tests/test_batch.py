@@ -50,20 +50,9 @@ TOL = {
 
 
 def _posed_subset(name: str, fixture: str, views: tuple[str, ...], root: Path) -> Path:
-    from fixtures.posed import give_poses
+    from fixtures.posed import posed_views
 
-    src, dst = CAPTURES / fixture, root / name
-    dst.mkdir(parents=True)
-    for item in ("object.ply", "context", "lighting"):
-        if (src / item).exists():
-            (shutil.copytree if (src / item).is_dir() else shutil.copy)(src / item, dst / item)
-    (dst / "photos").mkdir()
-    for v in views:
-        shutil.copy(src / "photos" / f"{v}.dng", dst / "photos" / f"{v}.dng")
-    (dst / "capture.toml").write_text((src / "capture.toml").read_text())
-    cams = [c for c in json.loads((TRUTH / f"{fixture}.json").read_text())["cameras"]
-            if Path(c["photo"]).stem in views]
-    return give_poses(dst, cams)
+    return posed_views(fixture, views, root / name)
 
 
 def _catalog(root: Path) -> Path:
