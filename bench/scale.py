@@ -167,6 +167,8 @@ def measure_row(size: str, factor: int, count: int, timeout_s: float = 3600.0,
                  date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), commit=_commit())
         if stage in ("linearize", "pose") and r["status"] == "ran":
             r["mpixel_per_s"] = round(count * w * h / 1e6 / r["wall_s"], 3)
+        if stage == "pose" and r["status"] == "ran":
+            r["sfm_errors"] = sfm_errors(out / "pose" / "sparse", source_capture()[1])
         record = out / RECORDS[stage]
         if record.is_file():
             result = json.loads(record.read_text()).get("result", {})
@@ -181,6 +183,43 @@ def measure_row(size: str, factor: int, count: int, timeout_s: float = 3600.0,
         # 24 MP linear photos are 0.7 GB each: the disk holds one run at a time.
         shutil.rmtree(out, ignore_errors=True)
     return rows
+
+
+def sfm_errors(sparse: Path, truth_path: Path) -> dict:
+    """COLMAP's model against the truth cameras, before register: per registered photo the
+    rotation error (deg) after the one world rotation that fits all best (orthogonal
+    Procrustes), and the camera-centre error (% of the object size) after the similarity
+    that fits the centres best (Umeyama); RMS and largest of each."""
+    import numpy as np
+    import pycolmap
+
+    truth = json.loads(Path(truth_path).read_text())
+    ref = {Path(c["photo"]).stem: (np.asarray(c["R"]), np.asarray(c["t"]))
+           for c in truth["cameras"]}
+    rec = pycolmap.Reconstruction(str(sparse))
+    est = {}
+    for im in rec.images.values():
+        if im.has_pose and Path(im.name).stem in ref:
+            pose = im.cam_from_world()
+            est[Path(im.name).stem] = (pose.rotation.matrix(), np.asarray(pose.translation))
+    names = sorted(est)
+    u, _, vt = np.linalg.svd(sum(est[n][0].T @ ref[n][0] for n in names))
+    q = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    rot = [np.degrees(np.arccos(np.clip((np.trace((est[n][0] @ q).T @ ref[n][0]) - 1) / 2, -1, 1)))
+           for n in names]
+    a = np.array([-est[n][0].T @ est[n][1] for n in names])
+    b = np.array([-ref[n][0].T @ ref[n][1] for n in names])
+    am, bm = a - a.mean(0), b - b.mean(0)
+    u, s, vt = np.linalg.svd(bm.T @ am)
+    d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
+    r = u @ d @ vt
+    scale = np.trace(np.diag(s) @ d) / np.sum(am ** 2)
+    centre = 100 * np.linalg.norm(scale * am @ r.T - bm, axis=1) / truth["object_size"]
+    return {"registered": len(names),
+            "rot_rms_deg": round(float(np.sqrt(np.mean(np.square(rot)))), 4),
+            "rot_max_deg": round(float(np.max(rot)), 4),
+            "centre_rms_pct": round(float(np.sqrt(np.mean(centre ** 2))), 4),
+            "centre_max_pct": round(float(np.max(centre)), 4)}
 
 
 def _commit() -> str:

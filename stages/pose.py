@@ -8,10 +8,10 @@ every photo and SIFT's matches do not depend on exposure. Photos whose long side
 exceeds `Conf.max_image_size` are first reduced by the smallest integer factor f that
 brings them under it (means of f x f blocks of linear luminance, COLMAP's own
 `max_image_size` practice: SIFT's features and the poses they give need no more), one
-photo at a time, so only the reduced copies are held. Then: SIFT extraction, matching (exhaustive up to
-`exhaustive_max` photos, sequential beyond), incremental mapping. The camera is one
-shared camera: from OUT/calib/intrinsics.json, else capture.toml [camera], held fixed
-unless [camera] refine = true; otherwise self-calibrated by COLMAP.
+photo at a time, so only the reduced copies are held. Then: SIFT extraction, matching
+(exhaustive up to `exhaustive_max` photos, ranked beyond: see below), incremental mapping.
+The camera is one shared camera: from OUT/calib/intrinsics.json, else capture.toml
+[camera], held fixed unless [camera] refine = true; otherwise self-calibrated by COLMAP.
 
 Outputs: OUT/pose/images/<view>.png (the reduced copies), OUT/pose/database.db (their
 features, in the copies' pixels), OUT/pose/sparse/ (COLMAP binary model of the largest
@@ -31,6 +31,16 @@ reprojection errors are recomputed in linear pixels. pose.json's camera gives f
 (`colmap_scale`) and the copies' size. Given intrinsics go the other way, divided by
 linearize's downscale times f. Pixel thresholds handed to COLMAP (abs_pose_max_error_px,
 its matching and mapping errors) are in the copies' pixels.
+
+Ranked matching. Exhaustive matching costs N (N - 1) / 2 pairs, each of them the more the
+more features the photos hold; a capture's order is not guaranteed (a ring, an orbit at
+several heights, photos renamed), so sequential pairs can miss neighbours. The ranked
+matcher matches every pair on each photo's `rank_features` largest-scale features only
+(the ones SIFT finds again at other distances and the ones COLMAP keeps first when
+`max_features` truncates), in a scratch database, and ranks a photo's partners by their
+verified inliers there; then the full features are matched on each photo's
+`rank_partners` best partners (the union: a pair is matched once). The first pass is still
+over all pairs, at a small fraction of a full pair's cost; the second grows as N.
 """
 
 from __future__ import annotations
@@ -60,8 +70,9 @@ log = logging.getLogger("pipeline.pose")
 TONE_CURVES = ("gamma", "log")
 """Curves of the global tone map for COLMAP's 8-bit images."""
 
-MATCHERS = ("auto", "exhaustive", "sequential")
-"""Feature matching choices: auto is exhaustive up to Conf.exhaustive_max photos, then sequential."""
+MATCHERS = ("auto", "exhaustive", "sequential", "ranked")
+"""Feature matching choices: auto is exhaustive up to Conf.exhaustive_max photos, then ranked
+(module docstring); sequential matches photos that follow each other in name order."""
 
 
 
@@ -70,13 +81,23 @@ class Conf:
     """Options of the pose stage."""
 
     matcher: str = "auto"
-    """auto | exhaustive | sequential (see MATCHERS)."""
-    exhaustive_max: int = 100
-    """With matcher auto, the largest photo count matched exhaustively (all pairs)."""
+    """auto | exhaustive | sequential | ranked (see MATCHERS)."""
+    exhaustive_max: int = 20
+    """With matcher auto, the largest photo count matched exhaustively (all pairs); beyond it,
+    ranked. At this count the ranked matcher's pairs (about rank_partners per photo) are
+    as many as all pairs, so exhaustive costs no more."""
+    rank_features: int = 1024
+    """With ranked matching, the largest-scale features of each photo that rank its partners."""
+    rank_partners: int = 8
+    """With ranked matching, each photo is matched in full to this many best-ranked partners:
+    a ring of 50 photos (7.2 degrees apart) has 8 within 30 degrees of each photo, about as far
+    apart as photos still share features (see _ADVICE)."""
     sequential_overlap: int = 10
     """With sequential matching, each photo is matched to this many following ones (in name order)."""
-    max_features: int = 8192
-    """SIFT features per photo at most."""
+    max_features: int = 4096
+    """SIFT features per photo at most (COLMAP keeps the largest scales). A pair's matching
+    grows faster than the square of this; small photos (the fixtures) hold fewer, and SIFT's
+    threshold fills it on copies of about 1000 px and more."""
     self_calibration_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model self-calibrated when neither calib/ nor capture.toml gives intrinsics."""
     tone_curve: str = "gamma"
@@ -292,6 +313,11 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         result = _colmap(conf, work, names, model, params, refine, downscale * factor, (copy_w, copy_h), warnings,
                          model_scale, (width, height))
         rec, timings = result
+        db = pycolmap.Database.open(str(work / "database.db"))
+        try:
+            matched_pairs = db.num_matched_image_pairs()
+        finally:
+            db.close()
         # Publish: images, database, sparse, then the record last.
         for sub in ("images", "sparse"):
             if (pose_dir / sub).exists():
@@ -325,7 +351,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         outputs={"database": "pose/database.db", "sparse": "pose/sparse", "images": "pose/images",
                  "record": "pose/pose.json"},
         counts={"photos": n_all, "registered": n_reg, "points": rec.num_points3D(), "colmap_scale": factor,
-                "observations": rec.compute_num_observations()},
+                "observations": rec.compute_num_observations(), "matched_pairs": matched_pairs},
         metrics={"reprojection_px": float(rec.compute_mean_reprojection_error()),
                  "mean_track_length": float(rec.compute_mean_track_length()),
                  "seconds": total, "seconds_per_photo": total / n_all, **{f"seconds_{k}": v for k, v in timings.items()}},
@@ -338,7 +364,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
 
 def _matcher(conf: Conf, n: int) -> str:
     if conf.matcher == "auto":
-        return "exhaustive" if n <= conf.exhaustive_max else "sequential"
+        return "exhaustive" if n <= conf.exhaustive_max else "ranked"
     return conf.matcher
 
 
@@ -381,9 +407,21 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf.seed
     t = time.perf_counter()
-    if _matcher(conf, len(names)) == "exhaustive":
+    matcher = _matcher(conf, len(names))
+    if matcher == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
                                   device=pycolmap.Device.cpu)
+    elif matcher == "ranked":
+        pairs, alone = rank_pairs(db, work / "rank.db", conf, verification)
+        timings["rank"] = time.perf_counter() - t
+        if alone:
+            warnings.append(f"ranked matching: {', '.join(alone)} matched no photo on its "
+                            f"{conf.rank_features} largest features: not matched in full")
+        (work / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = work / "pairs.txt"
+        pycolmap.match_image_pairs(db, matching_options=matching, pairing_options=pairing,
+                                   verification_options=verification, device=pycolmap.Device.cpu)
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = conf.sequential_overlap
@@ -425,6 +463,91 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     (work / "sparse").mkdir()
     rec.write(work / "sparse")
     return rec, timings
+
+
+def largest_features(keypoints: np.ndarray, count: int) -> np.ndarray:
+    """Indices (ascending) of the `count` largest-scale rows of COLMAP keypoints (M, 6)
+    (x, y, a11, a12, a21, a22: scale sqrt |det A|) or (M, 4) (x, y, scale, orientation);
+    all rows when there are no more. Ties go to the earlier row (a stable order)."""
+    kp = np.asarray(keypoints, dtype=np.float64)
+    if len(kp) <= count:
+        return np.arange(len(kp))
+    if kp.shape[1] >= 6:
+        scale = np.sqrt(np.abs(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4]))
+    else:
+        scale = kp[:, 2]
+    return np.sort(np.argsort(-scale, kind="stable")[:count])
+
+
+def best_partners(n: int, scores: dict[tuple[int, int], tuple[float, ...]],
+                  partners: int) -> list[tuple[int, int]]:
+    """The pairs (i < j, sorted) of `n` photos (0 .. n-1) made of each photo's `partners`
+    partners of highest score (`scores` of pairs (i, j), i < j, compared as tuples; a pair
+    not in it, or whose score is all 0, is never chosen); ties go to the lower index."""
+    if partners < 1:
+        raise CaptureError(f"pose option rank_partners: {partners} must be at least 1")
+    ranked: dict[int, list[tuple[float, int, int]]] = {i: [] for i in range(n)}
+    for (i, j), s in scores.items():
+        if any(v > 0 for v in s):
+            key = tuple(-v for v in s)
+            ranked[i].append((key, j))
+            ranked[j].append((key, i))
+    chosen = set()
+    for i, cands in ranked.items():
+        for _, j in sorted(cands)[:partners]:
+            chosen.add((min(i, j), max(i, j)))
+    return sorted(chosen)
+
+
+def rank_pairs(db_path: Path, rank_db: Path, conf: Conf,
+               verification) -> tuple[list[tuple[str, str]], list[str]]:
+    """The photo pairs of ranked matching (module docstring), as image names, and the photos
+    in none of them (no verified match on their largest features): a copy of the
+    database at `rank_db` keeps each photo's conf.rank_features largest-scale features, is
+    matched exhaustively (no guided matching: the ranking needs counts, not every match)
+    and each photo's conf.rank_partners partners with the most verified inliers there are
+    chosen (`best_partners`); among pairs of equal inliers (none, for a photo that verifies
+    with no other on so few features), the one with more raw matches."""
+    import pycolmap
+
+    if conf.rank_features < 1:
+        raise CaptureError(f"pose option rank_features: {conf.rank_features} must be at least 1")
+    shutil.copyfile(db_path, rank_db)
+    db = pycolmap.Database.open(str(rank_db))
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.name)
+        kept = {}
+        for im in progress(images, "pose: ranking features", unit="photo"):
+            kp = db.read_keypoints(im.image_id)
+            desc = db.read_descriptors(im.image_id)
+            keep = largest_features(kp, conf.rank_features)
+            kept[im.image_id] = (kp[keep], pycolmap.FeatureDescriptors(desc.type, desc.data[keep]))
+        db.clear_keypoints()
+        db.clear_descriptors()
+        for image_id, (kp, desc) in kept.items():
+            db.write_keypoints(image_id, kp)
+            db.write_descriptors(image_id, desc)
+        del kept
+    finally:
+        db.close()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = conf.match_threads
+    pycolmap.match_exhaustive(rank_db, matching_options=matching, verification_options=verification,
+                              device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(str(rank_db))
+    try:
+        counts = [dict(zip(*db.read_two_view_geometry_num_inliers())), dict(zip(*db.read_num_matches()))]
+    finally:
+        db.close()
+    index = {im.image_id: k for k, im in enumerate(images)}
+    scores = {}
+    for pair_id in counts[1]:
+        a, b = (index[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
+        scores[(min(a, b), max(a, b))] = tuple(float(c.get(pair_id, 0)) for c in counts)
+    pairs = best_partners(len(images), scores, conf.rank_partners)
+    paired = {i for pair in pairs for i in pair}
+    alone = [images[i].name for i in range(len(images)) if i not in paired]
+    return [(images[i].name, images[j].name) for i, j in pairs], alone
 
 
 FOCAL_AND_CENTRE = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 3, "RADIAL": 3, "OPENCV": 4,

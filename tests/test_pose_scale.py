@@ -7,7 +7,8 @@ intrinsics doubled, exactly, in COLMAP's pixel convention) is posed with
 max_image_size 320, so COLMAP works on 2x2 block means of the upsampled photos and the
 model is scaled back to 640 x 480. The original is posed at its own size. Both are
 compared with the truth cameras after the best common rotation (the SfM frame is
-arbitrary).
+arbitrary). Ranked matching (each photo matched to its best partners, ranked on few
+features) is compared with exhaustive matching on the original the same way.
 
 Tolerances, with reasons:
 - INTRINSICS_REL: the given intrinsics pass through a division and a multiplication by
@@ -16,12 +17,14 @@ Tolerances, with reasons:
   off the truth by up to ~1 degree per camera after the common rotation (the 320 x 240
   photos hold a few hundred features each); 2.5 degrees fails a broken scale (a wrong
   principal point or focal length turns every camera by several degrees).
-- SCALED_NOT_WORSE_DEG: the reduced-copy path may differ from the full-size one by SfM
-  noise, not by more: its RMS error stays within this of the full-size path's.
+- SCALED_NOT_WORSE_DEG: the reduced-copy path (and ranked matching) may differ from the
+  full-size exhaustive one by SfM noise, not by more: its RMS error stays within this of
+  the full-size path's.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -137,3 +140,51 @@ def test_reduced_copies_give_the_same_poses(runs):
     rms = {k: float(np.sqrt(np.mean(np.square(list(e.values()))))) for k, e in (("full", e_full),
                                                                                ("reduced", e_reduced))}
     assert rms["reduced"] <= rms["full"] + SCALED_NOT_WORSE_DEG, rms
+
+
+def test_largest_features_keeps_the_largest_scales():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(50, 2, 2))
+    kp = np.concatenate([rng.uniform(0, 100, (50, 2)), a.reshape(50, 4)], axis=1)
+    keep = pose.largest_features(kp, 10)
+    # Reference: the scale sqrt |det A| of each row by a per-row loop, the ten largest.
+    scales = [abs(np.linalg.det(kp[i, 2:].reshape(2, 2))) ** 0.5 for i in range(50)]
+    assert list(keep) == sorted(np.argsort(scales)[-10:])
+    kp4 = np.stack([kp[:, 0], kp[:, 1], np.asarray(scales), np.zeros(50)], axis=1)
+    assert list(pose.largest_features(kp4, 10)) == list(keep)
+    assert list(pose.largest_features(kp[:5], 10)) == [0, 1, 2, 3, 4]
+
+
+def test_best_partners_follows_the_scores_not_the_order():
+    # Eight photos on a ring, named out of order: a pair's score falls with its distance
+    # on the ring, so each photo's two best partners are its ring neighbours.
+    ring = [3, 7, 0, 5, 1, 6, 2, 4]
+    at = {photo: k for k, photo in enumerate(ring)}
+    scores = {}
+    for i, j in itertools.combinations(range(8), 2):
+        d = min(abs(at[i] - at[j]), 8 - abs(at[i] - at[j]))
+        scores[(i, j)] = (float(max(0, 3 - d)), 1.0)
+    neighbours = sorted(tuple(sorted((ring[k], ring[(k + 1) % 8]))) for k in range(8))
+    assert pose.best_partners(8, scores, 2) == neighbours
+    # A pair of no score is never chosen, however few partners a photo has.
+    scores = {(0, 1): (5.0, 9.0), (1, 2): (0.0, 0.0), (2, 3): (0.0, 4.0)}
+    assert pose.best_partners(4, scores, 3) == [(0, 1), (2, 3)]
+    # Equal scores: the lower index (photo 0 takes 1, not 2; 1 and 2 take each other).
+    assert pose.best_partners(3, {(0, 1): (1.0,), (0, 2): (1.0,), (1, 2): (5.0,)}, 1) == [(0, 1), (1, 2)]
+
+
+def test_ranked_matching_poses_the_fixture(runs, tmp_path):
+    small, _, _ = runs
+    out = tmp_path / "ranked"
+    shutil.copytree(small / "linear", out / "linear")
+    # Four partners of twelve photos: fewer pairs than all 66.
+    conf = pose.Conf(matcher="ranked", rank_partners=4)
+    result = pose.run(conf, load_capture(DEFAULT), out)
+    assert result.counts["registered"] == 12
+    assert result.counts["matched_pairs"] < 66
+    truth = {Path(c["photo"]).stem: np.array(c["R"]) for c in json.loads(TRUTH.read_text())["cameras"]}
+    e_full, e_ranked = rotation_errors(_rotations(small), truth), rotation_errors(_rotations(out), truth)
+    assert max(e_ranked.values()) < SFM_MAX_DEG
+    rms = {k: float(np.sqrt(np.mean(np.square(list(e.values()))))) for k, e in (("full", e_full),
+                                                                               ("ranked", e_ranked))}
+    assert rms["ranked"] <= rms["full"] + SCALED_NOT_WORSE_DEG, rms
