@@ -512,7 +512,14 @@ def rank_pairs(db_path: Path, rank_db: Path, conf: Conf,
 
     if conf.rank_features < 1:
         raise CaptureError(f"pose option rank_features: {conf.rank_features} must be at least 1")
-    shutil.copyfile(db_path, rank_db)
+    import sqlite3
+
+    # SQLite's backup, not a file copy: it includes what is still in the write-ahead log.
+    src, dst = sqlite3.connect(str(db_path)), sqlite3.connect(str(rank_db))
+    try:
+        src.backup(dst)
+    finally:
+        src.close(), dst.close()
     db = pycolmap.Database.open(str(rank_db))
     try:
         images = sorted(db.read_all_images(), key=lambda im: im.name)
