@@ -84,8 +84,9 @@ class Conf:
     """auto | exhaustive | sequential | ranked (see MATCHERS)."""
     exhaustive_max: int = 20
     """With matcher auto, the largest photo count matched exhaustively (all pairs); beyond it,
-    ranked. At this count the ranked matcher's pairs (about rank_partners per photo) are
-    as many as all pairs, so exhaustive costs no more."""
+    ranked. Up to here the ranked pairs (at most rank_partners per photo) are most of all
+    pairs anyway, and the ranking on few features loses weak pairs that small captures need
+    (bench/README.md "scale")."""
     rank_features: int = 1024
     """With ranked matching, the largest-scale features of each photo that rank its partners."""
     rank_partners: int = 8
@@ -95,9 +96,10 @@ class Conf:
     sequential_overlap: int = 10
     """With sequential matching, each photo is matched to this many following ones (in name order)."""
     max_features: int = 4096
-    """SIFT features per photo at most (COLMAP keeps the largest scales). A pair's matching
-    grows faster than the square of this; small photos (the fixtures) hold fewer, and SIFT's
-    threshold fills it on copies of about 1000 px and more."""
+    """SIFT features COLMAP keeps per photo, the largest scales (each may carry two
+    orientations, so a photo can hold up to twice as many descriptors). A pair's matching
+    grows faster than the square of the features; the fixtures' small photos hold fewer, and
+    SIFT's threshold fills it on copies of 1000 px and more (bench/README.md "scale")."""
     self_calibration_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model self-calibrated when neither calib/ nor capture.toml gives intrinsics."""
     tone_curve: str = "gamma"
