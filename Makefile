@@ -8,7 +8,7 @@ OUT     ?= runs/$(notdir $(patsubst %/,%,$(DATA)))
 LLVM19  := /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
 export DRJIT_LIBLLVM_PATH ?= $(LLVM19)
 
-.PHONY: setup setup-fixtures setup-browser setup-gltf-validator setup-blender run test bench fixtures clean
+.PHONY: setup setup-fixtures setup-browser setup-gltf-validator setup-blender run test lint bench fixtures clean
 
 setup: $(STAMP)
 
@@ -78,7 +78,11 @@ run: $(STAMP)
 	$(BIN)/python -m pipeline run $(DATA) --out $(OUT)
 
 test: $(STAMP) $(VENV)/.browser $(GLTF_VALIDATOR)/.installed
+	$(BIN)/python -m ruff check .
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/python -m ruff check .
 
 # The whole bench takes about an hour on 2 cores; `make bench BENCH="--quick"` is a smoke run,
 # `make bench BENCH="irradiance estimate"` runs named modules.

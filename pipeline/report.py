@@ -232,7 +232,8 @@ def _digest_view(out_dir: Path, name: str, conf: ReportConf) -> _ViewDigest:
         return digest
     render, rmask = read_rgb_mask(path)
     if render.shape != rgb.shape:
-        digest.problem = f"re-rendering of {name} is {render.shape[1]}x{render.shape[0]}, the photo {rgb.shape[1]}x{rgb.shape[0]}"
+        digest.problem = (f"re-rendering of {name} is {render.shape[1]}x{render.shape[0]}, "
+                          f"the photo {rgb.shape[1]}x{rgb.shape[0]}")
         return digest
     # The re-rendering is 0 off the object (DESIGN.md) unless it carries its own mask.
     valid = pvalid & (rmask if rmask is not None else np.any(render > 0, axis=-1))
@@ -527,7 +528,8 @@ td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left;vertical-align:to
 th{background:#f0f0f0}.row{display:flex;flex-wrap:wrap;gap:.8em}
 figure{margin:0}figcaption{font-size:.8em;color:#555}img{display:block;max-width:100%}
 .missing{color:#a33}.bar{display:flex;align-items:center;gap:.5em;font-size:.8em}
-img.px{width:360px;max-width:30vw;image-rendering:pixelated}img.map{width:512px;max-width:45vw}.view h3{margin:.8em 0 .3em}
+img.px{width:360px;max-width:30vw;image-rendering:pixelated}img.map{width:512px;max-width:45vw}
+.view h3{margin:.8em 0 .3em}
 """
 
 

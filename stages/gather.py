@@ -60,7 +60,8 @@ hit triangle's plane, one entry per (sample, direction), grouped by sample (K en
     near_ptr       (N + 1,) int64   the entries of sample i are near_ptr[i]:near_ptr[i+1]
     near_dir       (K,) int16       index into vis_dirs
     near_object    (K,) bool        the direction hits the object itself (else context)
-    near_radiance  (K, 3)           context: the radiance the photos measure over the cell (mean of near_rays_per_cell rays)
+    near_radiance  (K, 3)           context: the radiance the photos measure over the cell (mean of
+                                    near_rays_per_cell rays)
                                     (diffuse assumption, core.nearfield); object: NaN
     near_obj_position (K_o, 3)      the object hits (near_object order): position,
     near_obj_normal   (K_o, 3)      shading normal,
