@@ -174,10 +174,9 @@ class Conf:
     beyond this fraction the near field is more assumed than read from the photos."""
     map_visibility_stride: int = 2
     """Per-pixel visibility in maps/<view>.npz (for occlusion-aware re-renders) is cast on
-    the grid of every s-th pixel of the object (module docstring); 0 leaves it out. On the
-    12 views of fixtures/captures/default, 2 adds 0.96 s of shadow rays (gather 5.9 -> 7.6 s
-    wall, 1 -> 9.3 s) and takes the re-renders' RMS relative residual on normals n_z < -0.5
-    from 0.073 (unoccluded) to 0.045 (0.042 at 1)."""
+    the grid of every s-th pixel of the object (module docstring); 0 leaves it out. 2 keeps
+    most of the re-renders' gain on occluded normals at a fraction of the shadow rays of
+    every pixel (bench/README.md, "stages", measures both)."""
 
     def __post_init__(self) -> None:
         check_conf(self)

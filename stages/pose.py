@@ -109,8 +109,9 @@ class Conf:
     sift_peak_threshold: float = 0.001
     """SIFT's difference-of-Gaussians threshold (COLMAP's 0.0067 finds too few features in small photos)."""
     affine_shape: bool = True
-    """Estimate affine feature shapes and match guided by the two-view geometry: four times
-    the inlier matches between views 30 degrees apart (bench/pose.py)."""
+    """Estimate affine feature shapes and match guided by the two-view geometry: together they
+    keep many more inlier matches between widely separated views (bench/README.md, "pose",
+    measures it; bench/pose.py)."""
     init_min_inliers: int = 30
     """Inlier matches the mapper's initial pair needs (COLMAP's 100 suits 24 MP photos,
     not the few hundred features of a 320x240 one)."""
@@ -119,10 +120,9 @@ class Conf:
     abs_pose_max_error_px: float = 4.0
     """RANSAC threshold of a photo's absolute pose (pixels of the linear photos). COLMAP's
     12 px suits multi-megapixel photos; on a 320 px wide one it is 4 % of the frame and
-    admits the mirrored pose of coplanar marker cards (the planar pose ambiguity): on
-    fixtures/captures/default, re-rendered with the asymmetric cards, photo v10 was
-    registered 106 degrees off with 86 such "inliers" at 12 px, and within 1 degree at
-    4 or 2 px. 4 px is COLMAP's own init_max_error and filter_max_reproj_error."""
+    admits the mirrored pose of coplanar marker cards (the planar pose ambiguity), which a
+    tighter threshold rejects (bench/README.md, "pose", measures it). 4 px is COLMAP's own
+    init_max_error and filter_max_reproj_error."""
     min_registered: int = 3
     """Fewer registered photos than this is a StageError (no trustworthy model)."""
     seed: int = 0
@@ -130,12 +130,10 @@ class Conf:
     threads: int = 1
     """Threads of COLMAP's feature extraction (-1: all cores). Each photo's features are the
     same on any number of threads, but the database numbers the photos in the order their
-    extraction finishes, and matching and mapping follow those numbers: on two threads
-    fixtures/captures/glossy_unknown got 3 different models in 8 runs (photos numbered
-    v01, v00, v03, ... or v00, ..., v08, v07, ...), and in 1 of 12 test runs the self-
-    calibrated principal point 2.3 px off instead of 0.25. On one thread the numbering
-    follows the names; extraction takes about twice as long (1.3 -> 2.4 s on that
-    capture). The "fast" preset keeps all cores."""
+    extraction finishes, and matching and mapping follow those numbers, so on more than one
+    thread the model changes between runs. On one thread the numbering follows the names, at
+    about twice the extraction time (bench/README.md, "pose", measures both). The "fast"
+    preset keeps all cores."""
     max_image_size: int = 2000
     """COLMAP works on copies whose longer side is at most this many pixels, reduced from the
     linear photos by the smallest integer factor that fits (block means; see the module
@@ -143,11 +141,9 @@ class Conf:
     default (SiftExtraction.max_image_size 3200) and practice (1600-2000 px for SfM)."""
     match_threads: int = 1
     """Threads of COLMAP's matching and two-view verification. On more than one, the
-    verification's RANSAC draws depend on the threads' scheduling: fixtures/captures/default
-    with both cores busy gave 553 instead of 557 points and a camera 0.12 (rotation-matrix
-    units) off in 1 of 3 runs, and make run's poses differed by up to 0.2 deg between runs.
-    On one thread, 5 of 5 loaded runs were identical; matching takes about twice as long
-    (2.1 -> 5.4 s on that capture). -1 (all cores) trades reproducibility for speed."""
+    verification's RANSAC draws depend on the threads' scheduling, so points and poses change
+    between runs. On one thread runs are identical, at about twice the matching time
+    (bench/README.md, "pose", measures both). -1 (all cores) trades reproducibility for speed."""
 
 
 PRESETS: dict[str, Conf] = {
