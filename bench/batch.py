@@ -196,7 +196,7 @@ def _gather_parts(data: Path, out: Path) -> list[dict]:
     from core.camera import load_cameras
     from core.capture import load_capture
     from core.raycast import load_scene
-    from stages.gather import match_views, trace_view
+    from stages.gather import Conf, match_views, trace_view
 
     capture = load_capture(data)
     t0 = time.perf_counter()
@@ -205,7 +205,7 @@ def _gather_parts(data: Path, out: Path) -> list[dict]:
     pairs, _ = match_views(capture, load_cameras(data / "cameras.json"))
     t0 = time.perf_counter()
     for _, cam in pairs:
-        trace_view(cam, scene)
+        trace_view(cam, scene, Conf())
     trace_s = (time.perf_counter() - t0) / len(pairs)
     return [{"measure": "split", "mode": "gather: scene build (per task)", "workers": "-",
              "views": len(pairs), "wall_s": round(scene_s, 3)},

@@ -31,7 +31,7 @@ from core.camera import Camera, save_cameras
 from core.files import read_json
 from core.raycast import TriMesh, build_scene
 from core.stage import StageResult
-from stages.gather import camera_ray_grid, trace_view
+from stages.gather import Conf as GatherConf, camera_ray_grid, trace_view
 from core.linear import LinearImage, write_linear
 
 _CHILD = ("import sys\nfrom stages.gather import main\nrc = main(sys.argv[1:])\n"
@@ -120,7 +120,7 @@ def run(quick: bool = False, size: str | None = None) -> list[dict]:
         grid = camera_ray_grid(cameras[0])
         grid_seconds = time.perf_counter() - t0
         t0 = time.perf_counter()
-        tr = trace_view(cameras[0], scene, ray_grid=grid)  # the stage's regime: one grid per camera
+        tr = trace_view(cameras[0], scene, GatherConf(), ray_grid=grid)  # the stage's regime: one grid per camera
         trace_rate = width * height / (time.perf_counter() - t0)
         error = _normal_error_deg(cameras[0], tr)
         del tr, grid

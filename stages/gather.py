@@ -343,8 +343,8 @@ def camera_ray_grid(camera: Camera, stride: int = 1) -> np.ndarray:
     return out
 
 
-def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: float = 8.0,
-               chunk_rays: int = 1 << 20, ray_grid: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def trace_view(camera: Camera, scene: Scene, conf: Conf, stride: int = 1,
+               ray_grid: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-pixel geometry of one view: one ray per pixel centre (every stride-th pixel).
 
     camera: its width/height/params must be those of the image the pixels index.
@@ -377,7 +377,7 @@ def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: f
     if ray_grid.shape != (h, w, 3):
         raise ValueError(f"ray_grid has shape {ray_grid.shape}, expected {(h, w, 3)} for this camera and stride")
     origin, rotation = camera.centre, camera.rotation.astype(np.float32)
-    rows_per_chunk = max(1, chunk_rays // max(w, 1))
+    rows_per_chunk = max(1, conf.ray_chunk // max(w, 1))
     for r0 in range(0, h, rows_per_chunk):
         rr = rows[r0:r0 + rows_per_chunk]
         # x_world = R^T x_cam, i.e. row vectors times R; einsum, as (N,3)@(3,3) is slow in numpy.
@@ -400,7 +400,7 @@ def trace_view(camera: Camera, scene: Scene, stride: int = 1, edge_depth_jump: f
         out["front"][sub_r, sub_c] = np.einsum("ij,ij->i", attrs["geometric"], -dirs[on]) > 0
         out["face"][sub_r, sub_c] = hits["face"][on]
     focal = float(np.mean(np.diag(intrinsic_matrix(camera.model, camera.params))[:2]))
-    out["edge"] = boundary_pixels(out["object"], out["depth"], edge_depth_jump * stride / focal)
+    out["edge"] = boundary_pixels(out["object"], out["depth"], conf.edge_depth_jump * stride / focal)
     out["rows"], out["cols"] = rows, cols
     return out
 
@@ -589,7 +589,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         intrinsics = (view_cam.model, tuple(view_cam.params), view_cam.width, view_cam.height)
         if intrinsics not in ray_grids:
             ray_grids = {intrinsics: camera_ray_grid(view_cam)}  # keep one: photos are usually sorted by camera
-        tr = trace_view(view_cam, scene, 1, conf.edge_depth_jump, conf.ray_chunk, ray_grids[intrinsics])
+        tr = trace_view(view_cam, scene, conf, 1, ray_grids[intrinsics])
         trace_seconds += time.perf_counter() - t0
         masks = _view_masks(tr, lin, conf.min_cos_view)
         n_candidates = _add_view(reservoir, p, tr, lin, masks["valid"], conf.stride, nbins, conf.ray_chunk)

@@ -193,7 +193,7 @@ def test_reference_helpers_detect_misses_and_small_angles():
 def test_sphere_normals_match_analytic():
     scene = sphere_scene()
     cam = make_camera((3.0, -2.0, 1.5))
-    tr = trace_view(cam, scene)
+    tr = trace_view(cam, scene, Conf())
     rows, cols = np.meshgrid(tr["rows"], tr["cols"], indexing="ij")
     origin, dirs = cam.pixel_rays(np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 2))
     t = sphere_hit(origin, dirs).reshape(rows.shape)
@@ -237,7 +237,7 @@ def test_vectorized_equals_slow_loop():
     pv, pf = plane()
     scene = build_scene(TriMesh(v, f, v.copy()), [TriMesh(pv, pf)])
     cam = make_camera((2.6, 1.1, 0.4), width=16, height=12, focal=16.0, distortion=(-0.2, 0.05, 0.002, -0.001))
-    tr = trace_view(cam, scene)
+    tr = trace_view(cam, scene, Conf())
     tris = np.concatenate([v[f], pv[pf]])
     checked = 0
     for i in range(cam.height):
@@ -272,10 +272,10 @@ def test_geometric_normal_when_mesh_has_none_and_outward_orientation():
     plain = build_scene(TriMesh(v, f[:, ::-1].copy()))  # no vertex normals
     cam = make_camera((0.0, -3.0, 0.5))
     for scene in (inward, plain):
-        tr = trace_view(cam, scene)
+        tr = trace_view(cam, scene, Conf())
         on = tr["object"]
         assert (np.sum(tr["normal"][on] * tr["position"][on], -1) > 0).all()
-    tr = trace_view(cam, plain)
+    tr = trace_view(cam, plain, Conf())
     on = tr["object"]
     assert np.allclose(tr["normal"][on], plain.mesh.face_normals[tr["face"][on]], atol=1e-7)
 
@@ -283,7 +283,7 @@ def test_geometric_normal_when_mesh_has_none_and_outward_orientation():
 def test_silhouette_edge_pixels():
     scene = sphere_scene()
     cam = make_camera((0.0, 3.5, 0.0), distortion=(0, 0, 0, 0))
-    tr = trace_view(cam, scene)
+    tr = trace_view(cam, scene, Conf())
     obj = tr["object"]
     # Every object pixel with a non-object 8-neighbour is an edge pixel (brute-force neighbourhood).
     h, w = obj.shape
@@ -305,7 +305,7 @@ def test_self_occlusion_depth_jump_is_an_edge():
     vb, fb = icosphere(4, (0, -1.8, 0.3), 0.4)
     scene = build_scene(TriMesh(np.r_[va, vb], np.r_[fa, fb + len(va)], np.r_[va, (vb - [0, -1.8, 0.3]) / 0.4]))
     cam = make_camera((0.0, -4.0, 0.0), distortion=(0, 0, 0, 0))
-    tr = trace_view(cam, scene)
+    tr = trace_view(cam, scene, Conf())
     small = tr["object"] & (tr["face"] >= len(fa))
     big = tr["object"] & (tr["face"] < len(fa)) & (tr["face"] >= 0)
     # Brute force: an object pixel whose 8-neighbourhood holds pixels of both spheres.
@@ -337,7 +337,7 @@ def test_obj_uvs_are_interpolated(tmp_path):
     (tmp_path / "grid.obj").write_text("\n".join(lines) + "\n")
     scene = load_scene(tmp_path / "grid.obj")
     cam = make_camera((0.3, 0.2, 3.0))
-    tr = trace_view(cam, scene)
+    tr = trace_view(cam, scene, Conf())
     on = tr["object"]
     p = tr["position"][on].astype(float)
     expect = np.stack([0.25 + 0.3 * p[:, 0] - 0.1 * p[:, 1], 0.5 + 0.2 * p[:, 1]], -1)
