@@ -1,5 +1,5 @@
-"""gather/samples.npz (docs/DESIGN.md "samples.npz"): its one reader, checked, into the
-fits' SampleSet, with the near field when gather wrote one."""
+"""gather/samples.npz (docs/DESIGN.md "samples.npz"): its one writer (gather's) and its one
+reader, checked, into the fits' SampleSet, with the near field when gather wrote one."""
 
 from __future__ import annotations
 
@@ -8,11 +8,23 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import CaptureError
+from core.files import atomic_path
 from core.inverse.forward import NearField, Visibility
 from core.inverse.samples import SampleSet
 
 REQUIRED = ("normal", "view", "radiance", "variance", "photo")
 """The keys every samples.npz holds."""
+
+
+def write_samples(path: Path, columns: dict[str, np.ndarray], **extra: np.ndarray) -> Path:
+    """samples.npz, compressed and atomically: the per-sample `columns` (floating point stored
+    as float32, integers as int32) and the `extra` arrays as given (vis_dirs, visibility,
+    photos, nbins, the near field's near_* keys)."""
+    with atomic_path(path) as tmp:
+        np.savez_compressed(
+            tmp, **{k: v.astype(np.float32) if v.dtype.kind == "f" else v.astype(np.int32) for k, v in columns.items()},
+            **extra)
+    return Path(path)
 
 
 def load_samples(path: Path) -> tuple[SampleSet, list[str]]:
@@ -74,3 +86,16 @@ def read_near_field(data, n: int, path: Path) -> NearField | None:
         raise CaptureError(f"{path}: near_ptr is not a valid index of {n} samples' near field; re-run gather")
     return NearField.build(ptr, data["near_dir"], data["near_radiance"], data["near_object"],
                            data["near_obj_position"], data["near_obj_normal"], data["near_obj_visibility"])
+
+
+def read_positions(path: Path) -> tuple[np.ndarray, NearField | None] | None:
+    """Every gathered row's position (N, 3) and near field as written (load_samples drops the
+    rows the fits cannot use; the re-renders look up their nearest neighbour among all), None
+    when samples.npz holds no positions."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as data:
+        if "position" not in data.files:
+            return None
+        position = np.asarray(data["position"], np.float64)
+        return position, read_near_field(data, len(position), path)
+

@@ -97,9 +97,10 @@ import numpy as np
 from core.camera import Camera, intrinsic_matrix, load_cameras, unproject
 from core.capture import Capture
 from core.errors import CaptureError, StageError
-from core.files import atomic_path
 from core.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
 from core.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
+from core.samplefile import write_samples
+from core.viewmap import write_view_map
 from core.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
 from core.linear import LinearImage, read_linear
 
@@ -492,8 +493,6 @@ def match_views(capture: Capture, cameras: list[Camera]) -> tuple[list[tuple[str
 
 # --- the stage ---------------------------------------------------------------------------------
 
-MAP_KEYS = ("position", "normal", "view", "uv", "face", "hit", "object", "edge")
-"""What maps/<view>.npz keeps of trace_view's output (with clipped, grazing, valid, downscale)."""
 _SAMPLE_KEYS = ("position", "normal", "view", "radiance", "variance", "uv", "photo", "pixel", "face", "bin",
                 "weight")
 
@@ -602,10 +601,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             map_vis_seconds += time.perf_counter() - t0
             vis_keys = {"vis_dirs": dirs.astype(np.float32), "visibility": bits, "vis_index": index}
         map_path = gather_dir / "maps" / f"{name}.npz"
-        with atomic_path(map_path) as tmp:
-            np.savez_compressed(tmp, **{k: tr[k] for k in MAP_KEYS}, **vis_keys,
-                                clipped=masks["clipped"], grazing=masks["grazing"], valid=masks["valid"],
-                                downscale=np.float64(downscale))
+        write_view_map(map_path, tr, vis_keys, masks["clipped"], masks["grazing"], masks["valid"], downscale)
         outputs[f"maps/{name}"] = str(map_path.relative_to(out_dir))
         counts = {"pixels": int(tr["object"].size), "object": int(tr["object"].sum()),
                   "clipped": int(masks["clipped"].sum()), "grazing": int(masks["grazing"].sum()),
@@ -635,12 +631,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                                               dirs, offset, vis, pairs, linear_paths, warnings)
         near_metrics["near_field_seconds"] = time.perf_counter() - t0
     samples_path = gather_dir / "samples.npz"
-    with atomic_path(samples_path) as tmp:
-        np.savez_compressed(
-            tmp, **{k: samples[k].astype(np.float32) if samples[k].dtype.kind == "f" else
-                    samples[k].astype(np.int32) for k in _SAMPLE_KEYS},
-            vis_dirs=dirs.astype(np.float32), visibility=vis, photos=np.array(names, dtype=str),
-            nbins=np.array(nbins), **near_keys)
+    write_samples(samples_path, {k: samples[k] for k in _SAMPLE_KEYS}, vis_dirs=dirs.astype(np.float32),
+                  visibility=vis, photos=np.array(names, dtype=str), nbins=np.array(nbins), **near_keys)
     outputs["samples"] = str(samples_path.relative_to(out_dir))
 
     free = np.unpackbits(vis, axis=1, count=conf.visibility_dirs).astype(bool)

@@ -14,6 +14,7 @@ from core.errors import CaptureError
 from core.inverse.basis import downsample_latlong
 from core.inverse.samples import NoiseModel
 from core.reflect.latlong import load_envmap
+from core.viewmap import read_view_map, view_maps
 
 from .conf import Conf
 
@@ -53,8 +54,8 @@ def pixel_normal_step(maps_dir: Path, stride: int = 2) -> float | None:
     """Median angle (rad) between the normals of horizontally or vertically adjacent object
     pixels over every view of gather/maps (every `stride`-th row and column), None without maps."""
     steps = []
-    for path in sorted(Path(maps_dir).glob("*.npz")):
-        with np.load(path) as m:
+    for path in view_maps(maps_dir):
+        with read_view_map(path) as m:
             if "normal" not in m.files:
                 continue
             n = np.asarray(m["normal"][::stride, ::stride], dtype=np.float64)
@@ -86,7 +87,7 @@ def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = No
         usable = np.asarray(image.mask, bool).copy()
         path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
         if path is not None and path.is_file():
-            with np.load(path) as m:
+            with read_view_map(path) as m:
                 if "object" in m.files and m["object"].shape == usable.shape:
                     usable &= np.asarray(m["object"], bool)
                 if "clipped" in m.files and m["clipped"].shape == usable.shape:

@@ -13,7 +13,8 @@ import numpy as np
 from core.errors import CaptureError
 from core.files import write_exr
 from core.inverse import forward, texture
-from core.samplefile import read_near_field
+from core.samplefile import read_positions
+from core.viewmap import object_mask, read_view_map, view_maps
 
 from .conf import Conf
 
@@ -40,12 +41,10 @@ class NearSource:
             return None
         from scipy.spatial import cKDTree
 
-        # Every gathered row, as written (load_samples drops rows it cannot use).
-        with np.load(samples_path) as z:
-            if "position" not in z.files:
-                return None
-            position = np.asarray(z["position"], np.float64)
-            near = read_near_field(z, len(position), samples_path)
+        rows = read_positions(samples_path)
+        if rows is None:
+            return None
+        position, near = rows
         vis = dataclasses.replace(samples.vis, bits=np.zeros((len(position), samples.vis.bits.shape[1]), np.uint8),
                                   near=near)
         return cls(cKDTree(position), vis, material, env, conf.forward,
@@ -82,10 +81,13 @@ def render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warni
     unoccluded = []
     tables: dict[bytes, forward.Visibility] = {}  # the nearest-direction table, per set of vis_dirs
     def render_one(path: Path) -> tuple[str, str]:
-        m = np.load(path)
+        with read_view_map(path) as m:
+            return render_map(path, m)
+
+    def render_map(path: Path, m) -> tuple[str, str]:
         normal = np.asarray(m["normal"], dtype=np.float64)
         h, w = normal.shape[:2]
-        mask = np.asarray(m["object"] if "object" in m.files else m["hit"], bool) & np.all(np.isfinite(normal), -1)
+        mask = object_mask(m) & np.all(np.isfinite(normal), -1)
         stride = max(1, math.ceil(math.sqrt(h * w / max(conf.render_max_pixels, 1))))
         block = np.zeros((h, w), bool)
         block[::stride, ::stride] = True
@@ -121,7 +123,7 @@ def render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warni
     # The views are independent and mostly numpy, which releases the GIL in its loops.
     from concurrent.futures import ThreadPoolExecutor
 
-    paths = sorted(maps_dir.glob("*.npz"))
+    paths = view_maps(maps_dir)
     if conf.render_threads <= 1:
         outputs.update(map(render_one, paths))
     else:

@@ -13,6 +13,7 @@ from core.errors import CaptureError
 from core.inverse import forward, texture
 from core.inverse.brdf_fit import BrdfProblem
 from core.inverse.uncertainty import combine_larger
+from core.viewmap import object_mask, read_view_map
 
 from .conf import Conf
 
@@ -31,9 +32,9 @@ def pixel_jacobians(maps_dir: Path, names: list[str], samples) -> np.ndarray | N
             continue
         if not path.is_file():
             return None
-        with np.load(path) as m:
+        with read_view_map(path) as m:
             uv = np.asarray(m["uv"], np.float64)
-            on = np.asarray(m["object"] if "object" in m.files else m["hit"], bool) & np.all(np.isfinite(uv), -1)
+            on = object_mask(m) & np.all(np.isfinite(uv), -1)
         jac[sel] = texture.uv_jacobian(uv, on, samples.pixel[sel])
     return jac
 
