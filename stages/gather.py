@@ -67,21 +67,24 @@ hit triangle's plane, one entry per (sample, direction), grouped by sample (K en
     near_obj_normal   (K_o, 3)      shading normal,
     near_obj_visibility (K_o, ceil(D/8)) uint8  and their own visibility, packed as above
 
-OUT/gather/maps/<view>.npz: per-pixel geometry of the view at linear resolution (H, W):
-position, normal (H, W, 3) float32, NaN off the object; view (H, W, 3) float32, unit,
-towards the camera, everywhere; uv (H, W, 2) float32, NaN off the object or without
-UVs; face (H, W) int32, -1 off the object; bool masks hit (any mesh), object (the
-object is the first hit), edge, clipped, grazing, valid (a sample candidate: object and
-none of the three); downscale () float64, linear's factor. With `Conf.map_visibility_stride`
-s > 0 also the per-pixel visibility for the re-renders: vis_dirs (D, 3) float32 (the same
-directions as samples.npz), visibility (M, ceil(D/8)) uint8 packed as in samples.npz, and
-vis_index (H, W) int32, the row of `visibility` of each object pixel (-1 off the object).
-Visibility is cast once per anchor: the node of the s-pixel grid (rows and columns 0, s,
-2s, ...) nearest the pixel when that node is on the object, else the pixel itself (the
-object's outline keeps its own rays), so an object pixel's point is at most s/sqrt(2)
-pixel footprints from where its visibility was cast; s = 0 writes none of the three keys.
+OUT/gather/maps/<view>.npz (core.viewmap writes and reads it): per-pixel geometry of the
+view on its traced grid (h, w), every t-th row and column of the linear photo (H, W) from 0
+(`Conf.trace_max_pixels`; t = 1 up to that size); stride () int64 t, size (2,) int64 (H, W);
+on the grid: position, normal (h, w, 3) float32, NaN off the object; view (h, w, 3) float32,
+unit, towards the camera, everywhere; uv (h, w, 2) float32, NaN off the object or without
+UVs; face (h, w) int32, -1 off the object; bool masks hit (any mesh), object (the object is
+the first hit), edge, clipped, grazing, valid (a sample candidate: object and none of the
+three); downscale () float64, linear's factor. With `Conf.map_visibility_stride` s > 0 also
+the per-pixel visibility for the re-renders: vis_dirs (D, 3) float32 (the same directions as
+samples.npz), visibility (M, ceil(D/8)) uint8 packed as in samples.npz, and vis_index (h, w)
+int32, the row of `visibility` of each object pixel (-1 off the object). Visibility is cast
+once per anchor: the node of the grid's every s-th row and column (0, s, 2s, ...) nearest
+the pixel when that node is on the object, else the pixel itself (the object's outline keeps
+its own rays), so an object pixel's point is at most s/sqrt(2) grid steps from where its
+visibility was cast; s = 0 writes none of the three keys.
 
-OUT/gather/gather.json: the stage record with counts per mask, totals and per view.
+OUT/gather/gather.json: the stage record with counts per mask (of the traced grid's pixels),
+totals and per view (with its trace_stride).
 """
 
 from __future__ import annotations
@@ -112,6 +115,8 @@ def check_conf(conf: "Conf") -> None:
     where = "gather options"
     if conf.stride < 1:
         raise CaptureError(f"{where}: stride must be >= 1, got {conf.stride}")
+    if conf.trace_max_pixels < 1:
+        raise CaptureError(f"{where}: trace_max_pixels must be >= 1, got {conf.trace_max_pixels}")
     if not -1.0 <= conf.min_cos_view < 1.0:
         raise CaptureError(f"{where}: min_cos_view must lie in [-1, 1), got {conf.min_cos_view}")
     if conf.edge_depth_jump <= 0:
@@ -140,7 +145,15 @@ class Conf:
     """Options of the gather stage."""
 
     stride: int = 1
-    """Take every stride-th pixel in rows and columns as a sample candidate (maps stay full size)."""
+    """Take every stride-th pixel in rows and columns as a sample candidate (maps stay at the
+    traced grid's size); on a view traced at stride t (trace_max_pixels), every ceil(stride / t)-th
+    node of its grid."""
+    trace_max_pixels: int = 4_000_000
+    """A view of more pixels is traced on every t-th pixel in rows and columns, t the least
+    integer bringing it to at most this many: its masks, sample candidates and maps are on that
+    grid, and each sample keeps its full-resolution pixel and reads the photo there. The sample
+    budget is met many times over at this size, and a 24 MP photo's per-pixel geometry at full
+    size is over a gigabyte per view."""
     min_cos_view: float = 0.2
     """Grazing mask: samples with shading n.v below this (0.2 = 78.5 deg from the normal) are dropped."""
     edge_depth_jump: float = 8.0
@@ -327,6 +340,14 @@ class SampleReservoir:
 
 # --- tracing ---------------------------------------------------------------------------------
 
+def trace_stride(height: int, width: int, max_pixels: int) -> int:
+    """The least t >= 1 with ceil(height / t) * ceil(width / t) <= max_pixels."""
+    t = max(1, int(np.ceil(np.sqrt(height * width / max_pixels))) - 1)
+    while -(-height // t) * -(-width // t) > max_pixels:
+        t += 1
+    return t
+
+
 def camera_ray_grid(camera: Camera, stride: int = 1) -> np.ndarray:
     """Camera-frame unit ray directions (h, w, 3) float32 through the centres of every
     stride-th pixel (rows and columns from 0), through the camera model's distortion.
@@ -450,7 +471,7 @@ def map_visibility(scene: Scene, tr: dict[str, np.ndarray], dirs: np.ndarray, of
                    chunk_rays: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
     """Visibility of a view's object pixels over `dirs` (D, 3), cast at `visibility_anchors`.
 
-    tr: trace_view's output at stride 1 (position, face, object). offset: shadow-ray start
+    tr: trace_view's output (position, face, object), on its grid. offset: shadow-ray start
     along the geometric normal, mesh units. Returns packed bits (M, ceil(D/8)) uint8 (as
     `core.raycast.visibility`) for the M distinct anchors, and index (h, w) int32: each
     object pixel's row of them, -1 off the object.
@@ -508,9 +529,17 @@ def _view_masks(tr: dict[str, np.ndarray], lin: LinearImage, min_cos_view: float
     return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~tr["front"]}
 
 
+def _on_grid(lin: LinearImage, t: int) -> LinearImage:
+    """The photo at the traced grid's nodes (every t-th pixel; views, not copies)."""
+    if t == 1:
+        return lin
+    return dataclasses.replace(lin, rgb=lin.rgb[::t, ::t], mask=lin.mask[::t, ::t], variance=lin.variance[::t, ::t])
+
+
 def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray], lin: LinearImage,
               valid: np.ndarray, stride: int, nbins: int, chunk: int) -> int:
-    """Offer one photo's valid pixels (every stride-th) to the reservoir; return how many."""
+    """Offer one photo's valid grid nodes (every stride-th; `lin` and `valid` on trace_view's
+    grid) to the reservoir, each with its full-resolution pixel; return how many."""
     candidates = valid.copy()
     if stride > 1:
         grid = np.zeros_like(candidates)
@@ -518,6 +547,7 @@ def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray],
         candidates &= grid
     flat = np.flatnonzero(candidates)
     width = candidates.shape[1]
+    rows, cols = tr["rows"], tr["cols"]
 
     def fetch(index: np.ndarray) -> dict[str, np.ndarray]:
         fi = flat[index]
@@ -525,7 +555,7 @@ def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray],
             ("position", tr["position"]), ("normal", tr["normal"]), ("view", tr["view"]),
             ("radiance", lin.rgb), ("variance", lin.variance), ("uv", tr["uv"]))}
         picked["face"] = tr["face"].ravel()[fi]
-        picked["pixel"] = np.stack([fi // width, fi % width], -1).astype(np.int32)
+        picked["pixel"] = np.stack([rows[fi // width], cols[fi % width]], -1).astype(np.int32)
         return picked
 
     normals = tr["normal"].reshape(-1, 3)
@@ -585,15 +615,18 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                 f"{cam.width}x{cam.height} for {cam.photo} (downscale {lin.downscale:g} -> "
                 f"{view_cam.width}x{view_cam.height}); re-run linearize or fix cameras.json")
         t0 = time.perf_counter()
-        intrinsics = (view_cam.model, tuple(view_cam.params), view_cam.width, view_cam.height)
+        t = trace_stride(view_cam.height, view_cam.width, conf.trace_max_pixels)
+        intrinsics = (view_cam.model, tuple(view_cam.params), view_cam.width, view_cam.height, t)
         if intrinsics not in ray_grids:
-            ray_grids = {intrinsics: camera_ray_grid(view_cam)}  # keep one: photos are usually sorted by camera
-        tr = trace_view(view_cam, scene, conf, 1, ray_grids[intrinsics])
+            ray_grids = {intrinsics: camera_ray_grid(view_cam, t)}  # keep one: photos are usually sorted by camera
+        tr = trace_view(view_cam, scene, conf, t, ray_grids[intrinsics])
         trace_seconds += time.perf_counter() - t0
-        masks = _view_masks(tr, lin, conf.min_cos_view)
-        n_candidates = _add_view(reservoir, p, tr, lin, masks["valid"], conf.stride, nbins, conf.ray_chunk)
-        downscale = lin.downscale
-        del lin  # before the maps are compressed: the peak holds one photo, not two
+        grid_lin = _on_grid(lin, t)
+        masks = _view_masks(tr, grid_lin, conf.min_cos_view)
+        n_candidates = _add_view(reservoir, p, tr, grid_lin, masks["valid"], -(-conf.stride // t), nbins,
+                                 conf.ray_chunk)
+        downscale, size = lin.downscale, lin.rgb.shape[:2]
+        del lin, grid_lin  # before the maps are compressed: the peak holds one photo, not two
         vis_keys = {}
         if conf.map_visibility_stride > 0:
             t0 = time.perf_counter()
@@ -601,7 +634,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             map_vis_seconds += time.perf_counter() - t0
             vis_keys = {"vis_dirs": dirs.astype(np.float32), "visibility": bits, "vis_index": index}
         map_path = gather_dir / "maps" / f"{name}.npz"
-        write_view_map(map_path, tr, vis_keys, masks["clipped"], masks["grazing"], masks["valid"], downscale)
+        write_view_map(map_path, tr, vis_keys, masks["clipped"], masks["grazing"], masks["valid"], downscale,
+                       stride=t, size=size)
         outputs[f"maps/{name}"] = str(map_path.relative_to(out_dir))
         counts = {"pixels": int(tr["object"].size), "object": int(tr["object"].sum()),
                   "clipped": int(masks["clipped"].sum()), "grazing": int(masks["grazing"].sum()),
@@ -609,7 +643,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                   "backfacing": int(masks["backfacing"].sum())}
         for k in totals:
             totals[k] += counts[k]
-        per_view.append({"view": name, "photo": cam.photo, "downscale": downscale, **counts})
+        per_view.append({"view": name, "photo": cam.photo, "downscale": downscale, "trace_stride": t, **counts})
         del tr, masks
 
     samples = reservoir.result()

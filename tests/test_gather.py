@@ -23,7 +23,7 @@ from core.errors import CaptureError
 from core.files import read_exr, write_exr
 from core.raycast import TriMesh, build_scene, fibonacci_sphere, load_mesh, load_scene, visibility
 from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run,
-                           stratified_allocation, trace_view, water_fill)
+                           stratified_allocation, trace_stride, trace_view, water_fill)
 
 TOL = {
     # Interpolated vertex normals of a sphere mesh are exactly p/|p| at the flat-triangle hit;
@@ -622,6 +622,67 @@ def test_stage_stratifies_to_budget(tmp_path):
         assert (z["pixel"] % 2 == 0).all() and np.all(z["weight"] == 1)
     assert strided.counts["valid"] == full.counts["valid"]
     assert abs(strided.counts["samples"] / full.counts["samples"] - 0.25) < 0.02  # one pixel in four
+
+
+def test_trace_stride_is_the_least_that_fits():
+    assert trace_stride(240, 320, 4_000_000) == 1 and trace_stride(240, 320, 240 * 320) == 1
+    assert trace_stride(240, 320, 240 * 320 - 1) == 2
+    assert trace_stride(4000, 6000, 4_000_000) == 3  # 24 MP: 1334 x 2000 nodes (2 gives 6 M)
+    for h, w, m in ((4000, 6000, 4_000_000), (120, 160, 2160), (1333, 2000, 10_000), (7, 5, 1)):
+        t = trace_stride(h, w, m)
+        assert -(-h // t) * -(-w // t) <= m and (t == 1 or -(-h // (t - 1)) * -(-w // (t - 1)) > m)
+
+
+def test_a_large_view_is_traced_on_a_grid_with_its_samples_at_full_resolution(tmp_path):
+    """A view over trace_max_pixels: its maps are on every t-th pixel (t = 3 does not divide
+    160 x 120: the last partial row and column are kept), equal to the full trace at those
+    nodes; its samples sit on the nodes and read the photo at their full-resolution pixels;
+    the estimate's readers give the photo's size back."""
+    from core.viewmap import map_stride, photo_size, read_view_map, to_photo
+    from stages.estimate.inputs import linear_loader, pixel_normal_step
+
+    capture, out, truth = write_capture(tmp_path, four_cameras(), clip_fraction=0.02)
+    base = Conf(visibility_dirs=16, budget=10**6, normal_bands=6, near_field=False)
+    run(base, capture, out)
+    full = {n: dict(np.load(out / "gather" / "maps" / f"{n}.npz")) for n in truth}
+    step_full = pixel_normal_step(out / "gather" / "maps", stride=3)
+    result = run(dataclasses.replace(base, trace_max_pixels=54 * 40), capture, out)
+    with np.load(out / "gather" / "samples.npz") as z:
+        s = {k: z[k] for k in z.files}
+    record = json.loads((out / "gather" / "gather.json").read_text())
+    assert [v["trace_stride"] for v in record["views"]] == [3] * 4
+    for i, name in enumerate(s["photos"]):
+        rgb, mask, var = truth[name]
+        with read_view_map(out / "gather" / "maps" / f"{name}.npz") as m:
+            grid = {k: m[k] for k in m.files}
+            assert map_stride(m) == 3 and photo_size(m) == (120, 160)
+        assert grid["object"].shape == (40, 54)
+        assert np.array_equal(grid["object"], full[name]["object"][::3, ::3])
+        on = grid["object"]
+        for key in ("position", "normal", "uv"):
+            np.testing.assert_allclose(grid[key][on], full[name][key][::3, ::3][on], atol=1e-6)
+        np.testing.assert_array_equal(grid["clipped"], full[name]["clipped"][::3, ::3])
+        sel = s["photo"] == i
+        r, c = s["pixel"][sel, 0], s["pixel"][sel, 1]
+        assert np.all(r % 3 == 0) and np.all(c % 3 == 0)
+        assert np.array_equal(s["radiance"][sel], rgb[r, c]) and np.array_equal(s["variance"][sel], var[r, c])
+        valid_r, valid_c = np.nonzero(grid["valid"])  # a budget that fits all: every valid node
+        assert np.array_equal(np.sort(r * 160 + c), np.sort(valid_r * 3 * 160 + valid_c * 3))
+        image, usable = linear_loader(out / "linear", list(s["photos"]), out / "gather" / "maps")(i)
+        assert usable.shape == image.shape[:2] == (120, 160)
+        assert np.array_equal(usable, mask & to_photo(grid["object"] & ~grid["clipped"], 3, (120, 160)))
+    assert result.counts["samples"] == len(s["bin"])
+    # The normals' step per photo pixel: the grid's step over its 3 pixels (a sphere's is smooth).
+    step = pixel_normal_step(out / "gather" / "maps", stride=1)
+    assert abs(step / step_full - 1) < 0.05, (step, step_full)
+
+
+def test_to_photo_repeats_each_node_over_its_pixels():
+    from core.viewmap import to_photo
+
+    grid = np.arange(6).reshape(2, 3)
+    assert np.array_equal(to_photo(grid, 3, (5, 7)), np.repeat(np.repeat(grid, 3, 0), 3, 1)[:5, :7])
+    assert to_photo(grid, 3, (5, 7))[4, 6] == 5 and to_photo(grid, 1, (2, 3)) is grid
 
 
 def test_stage_refuses_bad_inputs(tmp_path):

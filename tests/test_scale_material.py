@@ -5,6 +5,8 @@ fixtures/captures/few_views (3 photos of 320 x 240, known lighting) and its copy
 COLMAP's pixel convention, simulated again as DNGs with fresh sensor noise) are each run end
 to end (`python -m pipeline run`) from the truth cameras, scaled with the photos (pose is
 skipped; stages.pose's reduced copies are compared with the full size in test_pose_scale).
+The large copy is run twice: gather tracing every pixel, and tracing every second pixel
+(gather.trace_max_pixels, as it does for photos of more than 4 MP), each against the small.
 
 Tolerances, with reasons:
 - Z_MAX: kd and ks x F0(ior) (per channel; the lobe's height, determined whether or not
@@ -27,25 +29,13 @@ import numpy as np
 import pytest
 
 from fixtures.posed import give_poses, posed_copy
-from fixtures.upsample import upsample_capture_raw
+from fixtures.upsample import scaled_cameras, upsample_capture_raw
 
 ROOT = Path(__file__).resolve().parents[1]
 FEW_VIEWS = ROOT / "fixtures" / "captures" / "few_views"
 TRUTH = ROOT / "fixtures" / "truth" / "few_views.json"
 FACTOR = 2
 Z_MAX = 3.0
-
-
-def scaled_cameras(cameras: list[dict], factor: int) -> list[dict]:
-    """cameras.json entries for the photos upsampled by `factor`: size, focal lengths and
-    principal point times the factor (PINHOLE), the poses unchanged."""
-    out = []
-    for cam in cameras:
-        if cam["model"] != "PINHOLE":
-            raise ValueError(f"scaled_cameras: {cam['model']} is not PINHOLE")
-        out.append({**cam, "width": cam["width"] * factor, "height": cam["height"] * factor,
-                    "params": [p * factor for p in cam["params"]]})
-    return out
 
 
 def test_scaled_cameras_doubles_the_pixels_only():
@@ -59,19 +49,15 @@ def test_scaled_cameras_doubles_the_pixels_only():
         scaled_cameras([{**cam, "model": "OPENCV"}], 2)
 
 
-def _run(cap: Path, out: Path) -> dict:
-    done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out)],
+def _run(cap: Path, out: Path, *options: str) -> dict:
+    done = subprocess.run([sys.executable, "-m", "pipeline", "run", str(cap), "--out", str(out), *options],
                           cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
     return json.loads((out / "material.json").read_text())
 
 
-def test_full_size_and_quarter_size_give_the_same_material(tmp_path):
-    cameras = json.loads(TRUTH.read_text())["cameras"]
-    small_cap = posed_copy(FEW_VIEWS, tmp_path / "small_cap", cameras=cameras)
-    big_cap = upsample_capture_raw(FEW_VIEWS, tmp_path / "big_cap", FACTOR, seed=1)
-    give_poses(big_cap, scaled_cameras(cameras, FACTOR))
-    small, big = _run(small_cap, tmp_path / "small"), _run(big_cap, tmp_path / "big")
+def _agree(small: dict, big: dict) -> list[str]:
+    """The keys compared (module docstring: within Z_MAX combined standard errors)."""
     assert small["model"] == big["model"] == "lambert+beckmann"
     compared = []
     for key in ("kd", "ks_f0", "ks", "roughness", "ior"):
@@ -82,4 +68,19 @@ def test_full_size_and_quarter_size_give_the_same_material(tmp_path):
         se = np.hypot(np.asarray(se_small, float), np.asarray(se_big, float))
         assert np.all(np.abs(a - b) < Z_MAX * se), (key, a, b, se)
         compared.append(key)
-    assert compared[:2] == ["kd", "ks_f0"]
+    return compared
+
+
+def test_full_size_and_quarter_size_give_the_same_material(tmp_path):
+    cameras = json.loads(TRUTH.read_text())["cameras"]
+    small_cap = posed_copy(FEW_VIEWS, tmp_path / "small_cap", cameras=cameras)
+    big_cap = upsample_capture_raw(FEW_VIEWS, tmp_path / "big_cap", FACTOR, seed=1)
+    give_poses(big_cap, scaled_cameras(cameras, FACTOR))
+    small, big = _run(small_cap, tmp_path / "small"), _run(big_cap, tmp_path / "big")
+    assert _agree(small, big)[:2] == ["kd", "ks_f0"]
+    # The large copy again, gather tracing it on every second pixel (gather.trace_max_pixels):
+    # its geometry, masks and samples on the 320 x 240 grid, the photos read at full size.
+    grid = _run(big_cap, tmp_path / "grid", f"--set=gather.trace_max_pixels={320 * 240}")
+    views = json.loads((tmp_path / "grid" / "gather" / "gather.json").read_text())["views"]
+    assert {v["trace_stride"] for v in views} == {2}
+    assert _agree(small, grid)[:2] == ["kd", "ks_f0"]

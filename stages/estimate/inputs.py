@@ -14,7 +14,7 @@ from core.errors import CaptureError
 from core.inverse.basis import downsample_latlong
 from core.inverse.samples import NoiseModel
 from core.reflect.latlong import load_envmap
-from core.viewmap import read_view_map, view_maps
+from core.viewmap import map_stride, photo_size, read_view_map, to_photo, view_maps
 
 from .conf import Conf
 
@@ -52,7 +52,8 @@ def candidates(capture: Capture, samples) -> tuple[list[str], list[bool]]:
 
 def pixel_normal_step(maps_dir: Path, stride: int = 2) -> float | None:
     """Median angle (rad) between the normals of horizontally or vertically adjacent object
-    pixels over every view of gather/maps (every `stride`-th row and column), None without maps."""
+    pixels of the photos over every view of gather/maps (every `stride`-th row and column of
+    each map's grid), None without maps."""
     steps = []
     for path in view_maps(maps_dir):
         with read_view_map(path) as m:
@@ -61,10 +62,11 @@ def pixel_normal_step(maps_dir: Path, stride: int = 2) -> float | None:
             n = np.asarray(m["normal"][::stride, ::stride], dtype=np.float64)
             ok = np.all(np.isfinite(n), axis=-1) & (np.asarray(m["object"][::stride, ::stride]) if "object" in m.files
                                                      else True)
+            pixels = stride * map_stride(m)  # photo pixels between the compared normals
         for a, b, va, vb in ((n[:, :-1], n[:, 1:], ok[:, :-1], ok[:, 1:]), (n[:-1], n[1:], ok[:-1], ok[1:])):
             both = va & vb
             cos = np.clip(np.sum(a[both] * b[both], axis=-1), -1.0, 1.0)
-            steps.append(np.arccos(cos) / stride)
+            steps.append(np.arccos(cos) / pixels)
     if not steps or not sum(len(x) for x in steps):
         return None
     return float(np.median(np.concatenate(steps)))
@@ -79,7 +81,7 @@ def noise_model(conf: Conf, samples) -> NoiseModel | None:
 def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = None):
     """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
     usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
-    (same size), on the object and not clipped)."""
+    (a map of this photo's size), on the object and not clipped, each pixel as its grid node)."""
     from core.linear import read_linear
 
     def load(p: int):
@@ -88,10 +90,12 @@ def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = No
         path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
         if path is not None and path.is_file():
             with read_view_map(path) as m:
-                if "object" in m.files and m["object"].shape == usable.shape:
-                    usable &= np.asarray(m["object"], bool)
-                if "clipped" in m.files and m["clipped"].shape == usable.shape:
-                    usable &= ~np.asarray(m["clipped"], bool)
+                if photo_size(m) == usable.shape:
+                    t, size = map_stride(m), usable.shape
+                    if "object" in m.files:
+                        usable &= to_photo(np.asarray(m["object"], bool), t, size)
+                    if "clipped" in m.files:
+                        usable &= ~to_photo(np.asarray(m["clipped"], bool), t, size)
         return image.rgb, usable
 
     return load

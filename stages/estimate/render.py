@@ -14,7 +14,7 @@ from core.errors import CaptureError
 from core.files import write_exr
 from core.inverse import forward, texture
 from core.samplefile import read_positions
-from core.viewmap import object_mask, read_view_map, view_maps
+from core.viewmap import map_stride, object_mask, photo_size, read_view_map, to_photo, view_maps
 
 from .conf import Conf
 
@@ -116,6 +116,7 @@ def render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warni
             # Each rendered pixel over its block, on the object only (a block whose corner pixel
             # is off the object stays 0: an edge band under `stride` pixels wide).
             img = np.repeat(np.repeat(img[::stride, ::stride], stride, 0), stride, 1)[:h, :w] * mask[..., None]
+        img = to_photo(img, map_stride(m), photo_size(m))  # the map's grid over the photo's pixels
         out = out_dir / "estimate" / "render" / f"{path.stem}.exr"
         write_exr(out, np.ascontiguousarray(img, dtype=np.float32))
         return f"render/{path.stem}", str(out.relative_to(out_dir))

@@ -13,7 +13,7 @@ from core.errors import CaptureError
 from core.inverse import forward, texture
 from core.inverse.brdf_fit import BrdfProblem
 from core.inverse.uncertainty import combine_larger
-from core.viewmap import object_mask, read_view_map
+from core.viewmap import map_stride, object_mask, read_view_map
 
 from .conf import Conf
 
@@ -35,7 +35,9 @@ def pixel_jacobians(maps_dir: Path, names: list[str], samples) -> np.ndarray | N
         with read_view_map(path) as m:
             uv = np.asarray(m["uv"], np.float64)
             on = object_mask(m) & np.all(np.isfinite(uv), -1)
-        jac[sel] = texture.uv_jacobian(uv, on, samples.pixel[sel])
+            t = map_stride(m)
+        # The samples sit on the grid's nodes; a grid step is t pixels.
+        jac[sel] = texture.uv_jacobian(uv, on, samples.pixel[sel] // t) / t
     return jac
 
 
