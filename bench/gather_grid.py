@@ -1,0 +1,104 @@
+"""gather on a grid against every pixel, at a size where it matters (issue 20).
+
+The default fixture's 12 photos upsampled by FACTOR (fixtures.upsample: 2560 x 1920, 4.9 MP
+at 8, fresh sensor noise) with the truth cameras scaled with them as given poses. linearize
+and register run once; then gather and estimate twice on the same linear photos: tracing
+every pixel (gather.trace_max_pixels above the photos' size) and every second pixel
+(trace_max_pixels a quarter of the photo's: what the default 4 MP gives 4.9 MP photos).
+Each stage is a `python -m pipeline <stage>` child (bench.scale.run_stage: wall time, peak
+memory of its process tree); the material is scored against the truth (`pipeline.score`),
+and the maps' size on disk is summed.
+
+    python -m bench.gather_grid [--factor 8] [--markdown]   (`python -m bench --quick`: factor 2)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+from bench.scale import run_stage
+from bench.stability import SCRATCH
+from fixtures.posed import give_poses
+from fixtures.upsample import scaled_cameras, upsample_capture_raw
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURE = ROOT / "fixtures" / "captures" / "default"
+TRUTH = ROOT / "fixtures" / "truth" / "default.json"
+WORK = SCRATCH / "gather_grid"
+FIXTURE_SIZE = (240, 320)
+
+
+def capture(factor: int) -> Path:
+    """The upsampled copy with the truth cameras as given poses (cached under WORK)."""
+    cap = WORK / f"default_x{factor}"
+    if not (cap / "cameras.json").is_file():
+        if cap.exists():
+            shutil.rmtree(cap)
+        upsample_capture_raw(FIXTURE, cap, factor, seed=1)
+        give_poses(cap, scaled_cameras(json.loads(TRUTH.read_text())["cameras"], factor))
+    return cap
+
+
+def run(quick: bool = False, factor: int = 8, log=print) -> list[dict]:
+    from core.files import read_json
+    from pipeline.score import score
+
+    factor = 2 if quick else factor
+    cap = capture(factor)
+    quarter = (FIXTURE_SIZE[0] * factor // 2) * (FIXTURE_SIZE[1] * factor // 2)
+    modes = {"every pixel": ["--set", "gather.trace_max_pixels=1000000000"],
+             "every 2nd pixel": ["--set", f"gather.trace_max_pixels={quarter}"]}
+    base = WORK / f"run_x{factor}"
+    for stage in ("linearize", "register"):
+        log(run_stage(stage, cap, base, 3600, []))
+    rows = []
+    for mode, options in modes.items():
+        out = WORK / f"run_x{factor}_{mode.replace(' ', '_')}"
+        if out.exists():
+            shutil.rmtree(out)
+        out.mkdir(parents=True)
+        (out / "linear").symlink_to(base / "linear")
+        shutil.copy(base / "cameras.json", out / "cameras.json")
+        gather = run_stage("gather", cap, out, 3600, options)
+        estimate = run_stage("estimate", cap, out, 3600, options)
+        views = read_json(out / "gather" / "gather.json")["views"]
+        maps_mb = sum(p.stat().st_size for p in (out / "gather" / "maps").glob("*.npz")) / 2 ** 20
+        scores = score(out, TRUTH).get("material", {}) if estimate["status"] == "ran" else {}
+        rows.append({"mode": mode, "trace_stride": sorted({v["trace_stride"] for v in views}),
+                     "gather": gather, "estimate": estimate, "maps_mb": round(maps_mb),
+                     "scores": scores})
+        log(rows[-1])
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| gather traces | stride | gather | maps on disk | estimate | kd % | ks % | roughness % | ior % |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        s = r["scores"]
+        cells = [f"{s[k]:.3g}" if isinstance(s.get(k), (int, float)) else str(s.get(k, "-"))
+                 for k in ("kd_rel_pct", "ks_rel_pct", "roughness_rel_pct", "ior_rel_pct")]
+        lines.append(f"| {r['mode']} | {r['trace_stride']} | {r['gather']['wall_s']:.0f} s, "
+                     f"{r['gather']['peak_rss_mb'] / 1024:.1f} GB | {r['maps_mb']} MB | "
+                     f"{r['estimate']['wall_s']:.0f} s, {r['estimate']['peak_rss_mb'] / 1024:.1f} GB | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.gather_grid", description=__doc__.splitlines()[0])
+    parser.add_argument("--factor", type=int, default=8, help="upsampling factor of the 320 x 240 fixture")
+    parser.add_argument("--markdown", action="store_true", help="print the rows as a markdown table")
+    args = parser.parse_args(argv)
+    rows = run(factor=args.factor)
+    (WORK / f"rows_x{args.factor}.json").write_text(json.dumps(rows, indent=1))
+    if args.markdown:
+        print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
