@@ -44,31 +44,39 @@ def _run(args: list[str], log: Path) -> None:
 
 
 def lower_half_residual(out: Path) -> dict:
-    """Residual statistics of the re-renderings on the lower half of the object (module docstring)."""
+    """Residual statistics of the re-renderings on the lower half of the object (module
+    docstring), and upper_z_rms, the same z RMS over the upper half (the level the lower half
+    reaches when the light from below is modelled)."""
     from core.files import read_exr
     from core.linear import read_linear
+    from core.viewmap import map_stride, photo_size, read_view_map, to_photo, view_maps
 
-    res, var, photo = [], [], []
+    maps = view_maps(out / "gather" / "maps")
     zs = []
-    maps = sorted((out / "gather" / "maps").glob("*.npz"))
     for m in maps:
-        with np.load(m) as z:
+        with read_view_map(m) as z:
             zs.append(np.asarray(z["position"])[np.asarray(z["object"])][:, 2])
     z_all = np.concatenate(zs)
     mid = 0.5 * (float(z_all.min()) + float(z_all.max()))
+    parts = {"lower": ([], [], []), "upper": ([], [], [])}
     for m in maps:
-        with np.load(m) as z:
-            obj = np.asarray(z["valid"]) & (np.asarray(z["position"])[..., 2] < mid)
+        with read_view_map(m) as z:
+            t, size = map_stride(z), photo_size(z)
+            valid = to_photo(np.asarray(z["valid"]), t, size)
+            low = to_photo(np.asarray(z["position"])[..., 2] < mid, t, size)
         lin = read_linear(out / "linear" / f"{m.stem}.exr")
         render = read_exr(out / "estimate" / "render" / f"{m.stem}.exr")[0][..., :3]
-        obj &= lin.mask
-        res.append((lin.rgb - render)[obj])
-        var.append(lin.variance[obj])
-        photo.append(lin.rgb[obj])
-    r, v, p = np.concatenate(res), np.concatenate(var), np.concatenate(photo)
+        for half, sel in (("lower", valid & low & lin.mask), ("upper", valid & ~low & lin.mask)):
+            res, var, photo = parts[half]
+            res.append((lin.rgb - render)[sel])
+            var.append(lin.variance[sel])
+            photo.append(lin.rgb[sel])
+    r, v, p = (np.concatenate(x) for x in parts["lower"])
+    ru, vu, _ = (np.concatenate(x) for x in parts["upper"])
     return {"lower_rel_rms": float(np.sqrt(np.mean(r ** 2)) / np.sqrt(np.mean(p ** 2))),
             "lower_z_rms": float(np.sqrt(np.mean(r ** 2 / np.maximum(v, 1e-30)))),
-            "lower_mean_rel": float(r.mean() / p.mean()), "lower_pixels": int(len(r))}
+            "lower_mean_rel": float(r.mean() / p.mean()), "lower_pixels": int(len(r)),
+            "upper_z_rms": float(np.sqrt(np.mean(ru ** 2 / np.maximum(vu, 1e-30))))}
 
 
 def bench_capture(capture: Path, truth: Path, work: Path) -> list[dict]:
