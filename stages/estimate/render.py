@@ -14,6 +14,7 @@ from core.errors import CaptureError
 from core.files import write_exr
 from core.inverse import forward, texture
 from core.samplefile import read_positions
+from core.stage import progress
 from core.viewmap import map_stride, object_mask, photo_size, read_view_map, to_photo, view_maps
 
 from .conf import Conf
@@ -126,10 +127,10 @@ def render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warni
 
     paths = view_maps(maps_dir)
     if conf.render_threads <= 1:
-        outputs.update(map(render_one, paths))
+        outputs.update(progress(map(render_one, paths), "estimate: re-renders", len(paths), "view"))
     else:
         with ThreadPoolExecutor(conf.render_threads) as pool:
-            outputs.update(pool.map(render_one, paths))
+            outputs.update(progress(pool.map(render_one, paths), "estimate: re-renders", len(paths), "view"))
     if unoccluded:
         # Sorted: the views finish in any order on the threads.
         warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(sorted(unoccluded))} "

@@ -14,6 +14,7 @@ import numpy as np
 from core.camera import Camera, intrinsic_matrix
 from core.capture import Capture
 from core.errors import StageError
+from core.stage import progress
 
 from .conf import Conf
 from .edge_fit import edge_fit_refusal, refine_camera_multistart, refine_camera_to_edges
@@ -130,7 +131,8 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     fits: list[CameraFit] = []
     before, after, warnings, agreement, edge_turns = [], [], [], [], []
     restarted = 0
-    for img in sorted((i for i in recon.images.values() if i.has_pose), key=lambda i: i.name):
+    posed = sorted((i for i in recon.images.values() if i.has_pose), key=lambda i: i.name)
+    for img in progress(posed, "register: edge fits", unit="photo"):
         image, coarse = edge_photos(images[img.name], conf.edge_blur_px, conf.edge_coarse_blur_px)
         cam = recon.cameras[img.camera_id]
         pose = img.cam_from_world()
