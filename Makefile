@@ -79,7 +79,7 @@ run: $(STAMP)
 
 test: $(STAMP) $(VENV)/.browser $(GLTF_VALIDATOR)/.installed
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .
