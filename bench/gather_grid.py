@@ -4,12 +4,15 @@ The default fixture's 12 photos upsampled by FACTOR (fixtures.upsample: 2560 x 1
 at 8, fresh sensor noise) with the truth cameras scaled with them as given poses. linearize
 and register run once; then gather and estimate twice on the same linear photos: tracing
 every pixel (gather.trace_max_pixels above the photos' size) and every second pixel
-(trace_max_pixels a quarter of the photo's: what the default 4 MP gives 4.9 MP photos).
+(trace_max_pixels a quarter of the photo's: what the default 4 MP gives 4.9 MP photos); and
+the same run on the capture at a quarter of the pixels (upsampled by FACTOR / 2), whose
+material should agree with the full size's within their standard errors (issue 20's "same
+answers": the largest z over kd, ks, roughness and ior, per channel).
 Each stage is a `python -m pipeline <stage>` child (bench.scale.run_stage: wall time, peak
 memory of its process tree); the material is scored against the truth (`pipeline.score`),
 and the maps' size on disk is summed.
 
-    python -m bench.gather_grid [--factor 8] [--markdown]   (`python -m bench --quick`: factor 2)
+    python -m bench.gather_grid [--factor 8] [--markdown]   (`python -m bench --quick`: factor 4)
 """
 
 from __future__ import annotations
@@ -42,49 +45,74 @@ def capture(factor: int) -> Path:
     return cap
 
 
-def run(quick: bool = False, factor: int = 8, log=print) -> list[dict]:
+def _measure(cap: Path, factor: int, mode: str, options: list[str], log) -> dict:
+    """gather and estimate of one mode on the linear photos of `cap` (linearized once)."""
     from core.files import read_json
     from pipeline.score import score
 
-    factor = 2 if quick else factor
+    base = WORK / f"run_x{factor}"
+    if not (base / "cameras.json").is_file():
+        for stage in ("linearize", "register"):
+            log(run_stage(stage, cap, base, 3600, []))
+    out = WORK / f"run_x{factor}_{mode.replace(' ', '_')}"
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    (out / "linear").symlink_to(base / "linear")
+    shutil.copy(base / "cameras.json", out / "cameras.json")
+    gather = run_stage("gather", cap, out, 3600, options)
+    estimate = run_stage("estimate", cap, out, 3600, options)
+    views = read_json(out / "gather" / "gather.json")["views"]
+    maps_mb = sum(p.stat().st_size for p in (out / "gather" / "maps").glob("*.npz")) / 2 ** 20
+    ran = estimate["status"] == "ran"
+    material = read_json(out / "material.json") if ran else {}
+    return {"mode": mode, "size": f"{FIXTURE_SIZE[1] * factor} x {FIXTURE_SIZE[0] * factor}",
+            "trace_stride": sorted({v["trace_stride"] for v in views}), "gather": gather, "estimate": estimate,
+            "maps_mb": round(maps_mb), "scores": score(out, TRUTH).get("material", {}) if ran else {},
+            "material": {k: material.get(k) for k in ("kd", "ks", "roughness", "ior", "uncertainty")}}
+
+
+def max_z(a: dict, b: dict) -> float | None:
+    """The largest |a - b| / sqrt(se_a^2 + se_b^2) over kd, ks, roughness and ior (per channel)."""
+    import numpy as np
+
+    zs = []
+    for key in ("kd", "ks", "roughness", "ior"):
+        sa, sb = a["uncertainty"].get(key), b["uncertainty"].get(key)
+        if sa is None or sb is None:
+            continue
+        d = np.abs(np.asarray(a[key], float) - np.asarray(b[key], float))
+        zs.append(float(np.max(d / np.hypot(np.asarray(sa, float), np.asarray(sb, float)))))
+    return max(zs) if zs else None
+
+
+def run(quick: bool = False, factor: int = 8, log=print) -> list[dict]:
+    factor = 4 if quick else factor
     cap = capture(factor)
     quarter = (FIXTURE_SIZE[0] * factor // 2) * (FIXTURE_SIZE[1] * factor // 2)
-    modes = {"every pixel": ["--set", "gather.trace_max_pixels=1000000000"],
-             "every 2nd pixel": ["--set", f"gather.trace_max_pixels={quarter}"]}
-    base = WORK / f"run_x{factor}"
-    for stage in ("linearize", "register"):
-        log(run_stage(stage, cap, base, 3600, []))
-    rows = []
-    for mode, options in modes.items():
-        out = WORK / f"run_x{factor}_{mode.replace(' ', '_')}"
-        if out.exists():
-            shutil.rmtree(out)
-        out.mkdir(parents=True)
-        (out / "linear").symlink_to(base / "linear")
-        shutil.copy(base / "cameras.json", out / "cameras.json")
-        gather = run_stage("gather", cap, out, 3600, options)
-        estimate = run_stage("estimate", cap, out, 3600, options)
-        views = read_json(out / "gather" / "gather.json")["views"]
-        maps_mb = sum(p.stat().st_size for p in (out / "gather" / "maps").glob("*.npz")) / 2 ** 20
-        scores = score(out, TRUTH).get("material", {}) if estimate["status"] == "ran" else {}
-        rows.append({"mode": mode, "trace_stride": sorted({v["trace_stride"] for v in views}),
-                     "gather": gather, "estimate": estimate, "maps_mb": round(maps_mb),
-                     "scores": scores})
-        log(rows[-1])
+    rows = [_measure(cap, factor, "every pixel", ["--set", "gather.trace_max_pixels=1000000000"], log),
+            _measure(cap, factor, "every 2nd pixel", ["--set", f"gather.trace_max_pixels={quarter}"], log),
+            # The same capture at a quarter of the pixels (its own upsampled copy): the same answers?
+            _measure(capture(factor // 2), factor // 2, "quarter size", [], log)]
+    for row in rows:
+        row["z_max"] = max_z(rows[0]["material"], row["material"]) if row["material"].get("kd") else None
+        log({k: v for k, v in row.items() if k != "material"})
     return rows
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| gather traces | stride | gather | maps on disk | estimate | kd % | ks % | roughness % | ior % |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| photos | gather traces | stride | gather | maps on disk | estimate | kd % | ks % | roughness % | "
+             "ior % | max z against the first row |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         s = r["scores"]
         cells = [f"{s[k]:.3g}" if isinstance(s.get(k), (int, float)) else str(s.get(k, "-"))
                  for k in ("kd_rel_pct", "ks_rel_pct", "roughness_rel_pct", "ior_rel_pct")]
-        lines.append(f"| {r['mode']} | {r['trace_stride']} | {r['gather']['wall_s']:.0f} s, "
+        z = "-" if r["z_max"] is None else f"{r['z_max']:.2f}"
+        lines.append(f"| {r['size']} | {r['mode']} | {r['trace_stride']} | {r['gather']['wall_s']:.0f} s, "
                      f"{r['gather']['peak_rss_mb'] / 1024:.1f} GB | {r['maps_mb']} MB | "
                      f"{r['estimate']['wall_s']:.0f} s, {r['estimate']['peak_rss_mb'] / 1024:.1f} GB | "
-                     + " | ".join(cells) + " |")
+                     + " | ".join(cells) + f" | {z} |")
     return "\n".join(lines)
 
 
