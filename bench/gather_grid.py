@@ -3,8 +3,8 @@
 The default fixture's 12 photos upsampled by FACTOR (fixtures.upsample: 2560 x 1920, 4.9 MP
 at 8, fresh sensor noise) with the truth cameras scaled with them as given poses. linearize
 and register run once; then gather and estimate twice on the same linear photos: tracing
-every pixel (gather.trace_max_pixels above the photos' size) and every second pixel
-(trace_max_pixels a quarter of the photo's: what the default 4 MP gives 4.9 MP photos); and
+every pixel, every second pixel (what the defaults give 4.9 MP photos) and every fourth
+(gather.trace_max_pixels set to the grid's size, trace_oversample off); and
 the same run on the capture at a quarter of the pixels (upsampled by FACTOR / 2), whose
 material should agree with the full size's within their standard errors (issue 20's "same
 answers": the largest z over kd, ks, roughness and ior, per channel).
@@ -89,9 +89,13 @@ def max_z(a: dict, b: dict) -> float | None:
 def run(quick: bool = False, factor: int = 8, log=print) -> list[dict]:
     factor = 4 if quick else factor
     cap = capture(factor)
-    quarter = (FIXTURE_SIZE[0] * factor // 2) * (FIXTURE_SIZE[1] * factor // 2)
-    rows = [_measure(cap, factor, "every pixel", ["--set", "gather.trace_max_pixels=1000000000"], log),
-            _measure(cap, factor, "every 2nd pixel", ["--set", f"gather.trace_max_pixels={quarter}"], log),
+    def every(t: int) -> list[str]:
+        pixels = -(-FIXTURE_SIZE[0] * factor // t) * -(-FIXTURE_SIZE[1] * factor // t)
+        return ["--set", f"gather.trace_max_pixels={pixels}", "--set", "gather.trace_oversample=0"]
+
+    rows = [_measure(cap, factor, "every pixel", every(1), log),
+            _measure(cap, factor, "every 2nd pixel", every(2), log),
+            _measure(cap, factor, "every 4th pixel", every(4), log),
             # The same capture at a quarter of the pixels (its own upsampled copy): the same answers?
             _measure(capture(factor // 2), factor // 2, "quarter size", [], log)]
     for row in rows:

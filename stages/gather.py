@@ -69,7 +69,7 @@ hit triangle's plane, one entry per (sample, direction), grouped by sample (K en
 
 OUT/gather/maps/<view>.npz (core.viewmap writes and reads it): per-pixel geometry of the
 view on its traced grid (h, w), every t-th row and column of the linear photo (H, W) from 0
-(`Conf.trace_max_pixels`; t = 1 up to that size); stride () int64 t, size (2,) int64 (H, W);
+(`Conf.trace_max_pixels`, `Conf.trace_oversample`); stride () int64 t, size (2,) int64 (H, W);
 on the grid: position, normal (h, w, 3) float32, NaN off the object; view (h, w, 3) float32,
 unit, towards the camera, everywhere; uv (h, w, 2) float32, NaN off the object or without
 UVs; face (h, w) int32, -1 off the object; bool masks hit (any mesh), object (the object is
@@ -117,6 +117,8 @@ def check_conf(conf: "Conf") -> None:
         raise CaptureError(f"{where}: stride must be >= 1, got {conf.stride}")
     if conf.trace_max_pixels < 1:
         raise CaptureError(f"{where}: trace_max_pixels must be >= 1, got {conf.trace_max_pixels}")
+    if conf.trace_oversample < 0:
+        raise CaptureError(f"{where}: trace_oversample must be >= 0 (0 = off), got {conf.trace_oversample}")
     if not -1.0 <= conf.min_cos_view < 1.0:
         raise CaptureError(f"{where}: min_cos_view must lie in [-1, 1), got {conf.min_cos_view}")
     if conf.edge_depth_jump <= 0:
@@ -154,6 +156,12 @@ class Conf:
     grid, and each sample keeps its full-resolution pixel and reads the photo there. The sample
     budget is met many times over at this size, and a 24 MP photo's per-pixel geometry at full
     size is over a gigabyte per view."""
+    trace_oversample: float = 8.0
+    """And a view is traced no finer than its share of the sample budget needs: t is raised
+    to the largest stride at which the view still offers this many times budget / views
+    object pixels (counted on a TRACE_PROBE-pixel grid first), so that the traced pixels
+    follow the budget, not the photo's size (bench/README.md "gather_grid" measures the
+    answers against the stride). 0: trace_max_pixels alone decides."""
     min_cos_view: float = 0.2
     """Grazing mask: samples with shading n.v below this (0.2 = 78.5 deg from the normal) are dropped."""
     edge_depth_jump: float = 8.0
@@ -340,12 +348,34 @@ class SampleReservoir:
 
 # --- tracing ---------------------------------------------------------------------------------
 
+TRACE_PROBE = 16
+"""The grid step (pixels) of the trace that counts a view's object pixels for trace_oversample."""
+
+
 def trace_stride(height: int, width: int, max_pixels: int) -> int:
     """The least t >= 1 with ceil(height / t) * ceil(width / t) <= max_pixels."""
     t = max(1, int(np.ceil(np.sqrt(height * width / max_pixels))) - 1)
     while -(-height // t) * -(-width // t) > max_pixels:
         t += 1
     return t
+
+
+def budget_stride(object_pixels: float, wanted: float) -> int:
+    """The largest t >= 1 at which `object_pixels` (at stride 1) still number `wanted`:
+    floor(sqrt(object_pixels / wanted)); 1 when wanted <= 0."""
+    if wanted <= 0 or object_pixels <= wanted:
+        return 1
+    return max(1, int(np.floor(np.sqrt(object_pixels / wanted))))
+
+
+def view_stride(camera: Camera, scene: Scene, conf: Conf, views: int) -> int:
+    """The traced grid's step for one view: trace_max_pixels's, raised by trace_oversample's."""
+    t = trace_stride(camera.height, camera.width, conf.trace_max_pixels)
+    wanted = conf.trace_oversample * conf.budget / max(views, 1)
+    if wanted <= 0 or camera.height * camera.width <= wanted:
+        return t
+    probe = trace_view(camera, scene, conf, TRACE_PROBE)
+    return max(t, budget_stride(float(probe["object"].sum()) * TRACE_PROBE ** 2, wanted))
 
 
 def camera_ray_grid(camera: Camera, stride: int = 1) -> np.ndarray:
@@ -615,7 +645,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
                 f"{cam.width}x{cam.height} for {cam.photo} (downscale {lin.downscale:g} -> "
                 f"{view_cam.width}x{view_cam.height}); re-run linearize or fix cameras.json")
         t0 = time.perf_counter()
-        t = trace_stride(view_cam.height, view_cam.width, conf.trace_max_pixels)
+        t = view_stride(view_cam, scene, conf, len(pairs))
         intrinsics = (view_cam.model, tuple(view_cam.params), view_cam.width, view_cam.height, t)
         if intrinsics not in ray_grids:
             ray_grids = {intrinsics: camera_ray_grid(view_cam, t)}  # keep one: photos are usually sorted by camera

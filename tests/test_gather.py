@@ -22,7 +22,7 @@ from core.capture import load_capture
 from core.errors import CaptureError
 from core.files import read_exr, write_exr
 from core.raycast import TriMesh, build_scene, fibonacci_sphere, load_mesh, load_scene, visibility
-from stages.gather import (Conf, SampleReservoir, bin_centres, boundary_pixels, normal_bin, run,
+from stages.gather import (Conf, SampleReservoir, bin_centres, budget_stride, boundary_pixels, normal_bin, run,
                            stratified_allocation, trace_stride, trace_view, water_fill)
 
 TOL = {
@@ -675,6 +675,30 @@ def test_a_large_view_is_traced_on_a_grid_with_its_samples_at_full_resolution(tm
     # The normals' step per photo pixel: the grid's step over its 3 pixels (a sphere's is smooth).
     step = pixel_normal_step(out / "gather" / "maps", stride=1)
     assert abs(step / step_full - 1) < 0.05, (step, step_full)
+
+
+def test_budget_stride_is_the_largest_that_keeps_the_wanted_pixels():
+    assert budget_stride(7850, 400) == 4 and budget_stride(100, 400) == 1 and budget_stride(5e6, 0) == 1
+    for pixels, wanted in ((7850.0, 400.0), (4.4e6, 32e3), (1e6, 1.33e5)):
+        t = budget_stride(pixels, wanted)
+        assert pixels / t ** 2 >= wanted > pixels / (t + 1) ** 2
+
+
+def test_a_small_budget_traces_a_coarser_grid(tmp_path):
+    """trace_oversample: four views of a sphere ~100 px across, a budget of 200 samples: each
+    view is traced on the coarsest grid that still offers 8 x 200 / 4 object pixels."""
+    capture, out, _ = write_capture(tmp_path, four_cameras(), clip_fraction=0.0)
+    result = run(Conf(visibility_dirs=8, budget=200, normal_bands=6, near_field=False), capture, out)
+    views = json.loads((out / "gather" / "gather.json").read_text())["views"]
+    strides = [v["trace_stride"] for v in views]
+    assert min(strides) >= 2, strides
+    for v in views:
+        assert v["object"] >= 8 * 200 / 4 * 0.8  # the probe's count is good to its 16-pixel grid
+    assert result.counts["samples"] == 200
+    every = run(Conf(visibility_dirs=8, budget=200, normal_bands=6, near_field=False, trace_oversample=0),
+                capture, out)
+    assert [v["trace_stride"] for v in json.loads((out / "gather" / "gather.json").read_text())["views"]] == [1] * 4
+    assert every.counts["object"] > 3 * result.counts["object"]
 
 
 def test_to_photo_repeats_each_node_over_its_pixels():

@@ -29,6 +29,10 @@ TOL = {
     # as not determined, lobe < 1.5 basis pixels); kd and order <= 2 lighting are
     # unaffected (measured 0.3 % and 1 %).
     "roughness_coarse_basis": 0.35,
+    # The joint near-field scale against 1 / c (the gauge's), per channel: the 16-row basis's
+    # pixels straddle the floor's edge, where the distant lighting and the floor trade; the
+    # data are noise-free, so this is the basis's share alone.
+    "near_joint": 0.03,
 }
 MAP_H = 16
 
@@ -251,3 +255,58 @@ def test_roughness_jackknife_covers_what_the_floor_misses():
     case = one_case("forest", 0.3, 3)
     assert abs(case["log_error"]) > 2 * 0.085 and abs(case["log_error"]) > 10 * case["curvature_se"]
     assert case["jackknife_se"] > 0.085 and abs(case["z"]) < 2, case
+
+
+def test_joint_near_scale_finds_what_the_distant_lighting_would_take():
+    """Unknown lighting with a measured near field: a matte object over a floor that hides
+    every direction more than 12 deg below the horizon, the floor's radiance measured (in
+    photo units) as the near field. The material is known only in the lighting's gauge (kd
+    times the map's mean radiance c), so the near field enters times 1 / c. The photos are the
+    brute-force sum over a 32-row map (each pixel's visibility) plus the near field over the
+    hidden pixels, independent of the fit's 16-row basis. Tolerances: NEAR_JOINT for the joint
+    scale (TOL); the fit to a distant-only fit's residual finds under a fifth of it, the
+    failure it replaces (the distant map takes the floor's light first)."""
+    from core.inverse.forward import Environment, NearField, Visibility, render
+    from core.inverse.lighting_fit import joint_near_scale, near_share
+    from core.inverse.samples import SampleSet
+    from core.reflect.brute import radiance_brute
+    from core.reflect.latlong import latlong_directions
+    from core.reflect.sh import fibonacci_sphere
+
+    light = downsample_latlong(load_envmap(LIGHTING / "forest.exr"), 32, 64)
+    rng = np.random.default_rng(11)
+    normal = rng.normal(size=(2000, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    dirs = fibonacci_sphere(128)
+    below = normal @ dirs.T <= 0  # gather's rule: under the surface's own plane counts as open
+    open_ = (dirs[:, 2] > -0.2)[None] | below
+    occluded = ~open_
+    rows, cols = np.nonzero(occluded)
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(normal)))])
+    floor = np.array([0.9, 0.7, 0.5]) * float(light.mean())  # the floor's radiance, photo units
+    near = NearField.build(ptr, cols, np.tile(floor, (len(rows), 1)), np.zeros(len(rows), bool),
+                           np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 16), np.uint8))
+    vis = Visibility.build(dirs, np.packbits(open_.astype(np.uint8), axis=1), near=near)
+    nearest = vis.nearest(latlong_directions(32, 64).reshape(-1, 3))
+    mat = Material(kd=(0.6, 0.5, 0.4), ks=(0.0, 0.0, 0.0), model="lambert")
+    pix_open = open_[:, nearest].reshape(len(normal), 32, 64).astype(float)
+    photos = (radiance_brute(light, mat, normal, normal, visibility=pix_open)
+              + radiance_brute(np.broadcast_to(floor, (32, 64, 3)).copy(), mat, normal, normal,
+                               visibility=1.0 - pix_open))
+    n = len(normal)
+    samples = SampleSet(normal, normal, photos, np.full_like(photos, 1e-8), np.ones(n), np.zeros(n, int),
+                        np.full((n, 2), np.nan), vis)
+    c = (light * latlong_solid_angles(32, 64)[..., None]).sum((0, 1)) / (4 * np.pi)
+    kd_gauge = np.broadcast_to(np.asarray(mat.kd) * c, (n, 3))
+    unit = near_share(samples, kd_gauge, np.zeros(3), None, None, ForwardConf())
+    joint = joint_near_scale(samples, kd_gauge, np.zeros(3), None, None, unit, np.ones(n))
+    assert np.all(np.abs(joint * c - 1) < TOL["near_joint"]), joint * c
+    # What the distant-only fit leaves over (its lighting free below the floor's edge).
+    distant = SampleSet(normal, normal, photos, samples.variance, samples.weight, samples.photo, samples.uv,
+                        vis.without_near())
+    fit = fit_lighting(distant, kd_gauge, np.zeros(3), None, None, np.ones(n))
+    dark = distant.vis
+    env = Environment.from_latlong(fit.radiance).with_visibility(dark)
+    resid = photos - render(env, normal, normal, kd_gauge, np.zeros(3), 0.5, 1.5, ForwardConf(), dark)
+    leftover = np.sum(resid * unit, axis=0) / np.sum(unit * unit, axis=0)
+    assert np.all(leftover * c < 0.2), leftover * c

@@ -368,6 +368,69 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
                               sh_cov)
 
 
+def joint_near_scale(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
+                     unit: np.ndarray, robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None,
+                     env_height: int | None = None) -> np.ndarray:
+    """(3,) the scale s_c that carries the samples' measured near field (photo units) into the
+    gauge of a material fitted under unknown lighting (kd, ks, roughness, ior in that gauge),
+    solved jointly with the distant lighting: per channel the distant map (the angular basis
+    and ridge of `fit_lighting`, the ridge chosen by GCV with the near column projected out)
+    and s_c >= 0 unpenalized, times `unit` (N, 3), the near field's radiance under the
+    material (`near_share`), fit the photos together by non-negative least squares. Fitting s_c to
+    what a distant-only fit leaves over instead finds little: the distant map has taken up
+    most of the near light first."""
+    from scipy.optimize import nnls
+
+    from .basis import latlong_directions, latlong_solid_angles
+    from .forward import ForwardConf
+
+    fconf = fconf or ForwardConf()
+    h = conf.height
+    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
+    pom = latlong_solid_angles(h, 2 * h).ravel()
+    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(len(samples))) / math.pi
+    spec = None
+    if roughness is not None and np.any(ks > 0):
+        spec = _specular_design(samples, roughness, ior, fconf, h, env_height)
+    w_fit = samples.fit_weights() * robust[:, None]
+    scale = np.sqrt(pom)
+    m = len(pdirs)
+    out = np.zeros(3)
+    for c in range(3):
+        a = dd * kd[:, c:c + 1]
+        if spec is not None:
+            a = a + (spec * ks[c]).toarray()
+        b, u, w = samples.radiance[:, c], unit[:, c], w_fit[:, c]
+        uwu = float(np.sum(w * u * u))
+        if uwu <= 0:
+            continue
+        aw = (a / scale) * w[:, None]
+        gs = (a / scale).T @ aw
+        rs = aw.T @ b
+        gu = aw.T @ u
+        uwb = float(np.sum(w * u * b))
+        # GCV of the ridge with the near column projected out (a rank-one downdate).
+        gp = gs - np.outer(gu, gu) / uwu
+        rp = rs - gu * uwb / uwu
+        btb = float(np.sum(w * b * b)) - uwb * uwb / uwu
+        ev, vec = np.linalg.eigh(gp)
+        ev = np.maximum(ev, 0.0)
+        z = vec.T @ rp
+        top = max(ev[-1], 1e-300)
+        lams = top * np.logspace(-9, 0, conf.lambdas)
+        scores = [max(btb - 2 * np.sum(z * z / (ev + lam)) + np.sum(ev * z * z / (ev + lam) ** 2), 0.0)
+                  / (len(samples) - 1 - np.sum(ev / (ev + lam))) ** 2 for lam in lams]
+        lam = float(lams[int(np.argmin(scores))])
+        # The near column's own term nudged by 1e-12 so that a column the basis nearly spans
+        # still factors (its scale is then whatever the NNLS gives it, and small).
+        g_aug = np.block([[gs + lam * np.eye(m), gu[:, None]], [gu[None, :], np.array([[uwu * (1 + 1e-12)]])]])
+        r_aug = np.concatenate([rs, [uwb]])
+        chol = np.linalg.cholesky(g_aug)
+        x, _ = nnls(chol.T, np.linalg.solve(chol, r_aug), maxiter=50 * (m + 1))
+        out[c] = x[m]
+    return out
+
+
 def gauge_sh_se(sh: np.ndarray, sh_cov: np.ndarray, sh_se: np.ndarray) -> np.ndarray:
     """(K, 3) standard errors of the coefficients in the gauge L00 = GAUGE_L00 (g = GAUGE_L00 L / L00),
     from the unscaled coefficients sh (K, 3), their covariance sh_cov (3, K, K) and standard errors

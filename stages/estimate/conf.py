@@ -138,6 +138,11 @@ class Conf:
     """Unknown lighting: rounds of the near field's scale into the lighting's gauge (the
     measured near field is in photo units, the estimated lighting in its gauge), each a
     factorization of the photos less the near field's share at the last round's scale."""
+    near_scale_joint: bool = True
+    """Unknown lighting: each round's scale is solved jointly with the distant lighting
+    (core.inverse.lighting_fit.joint_near_scale); false fits it to what the distant-only fit
+    leaves over, which the distant lighting has mostly taken up (bench/README.md
+    "nearfield" compares them)."""
     render: bool = True
     """Re-render every view from gather/maps for the report."""
     check_lobe: tuple[int, int] | None = (10, 16)

@@ -13,7 +13,7 @@ from core.capture import Capture
 from core.inverse import forward, select
 from core.inverse.brdf_fit import lobe_t_statistic
 from core.inverse.factorize import FactorizeConf, profile_factorize
-from core.inverse.lighting_fit import GAUGE_L00, fit_diffuse_lighting, near_share
+from core.inverse.lighting_fit import GAUGE_L00, fit_diffuse_lighting, joint_near_scale, near_share
 from core.inverse.uncertainty import brdf_uncertainty
 from core.reflect.sh import sh_render_latlong
 
@@ -27,9 +27,10 @@ def solve_unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str
     """Unknown lighting with a near field: the measured near field is in photo units, the
     estimated lighting (and so the material) in the gauge of mean radiance 1, and their ratio
     per channel is unknown. So the photos less the near field's share (at the last round's
-    ratio) are factorized under the distant-only model, and the ratio is then the weighted
-    least-squares scale of the near-field prediction of that fit against what the distant
-    lighting leaves unexplained; `conf.near_rounds` rounds, from ratio 0 (the distant-only
+    ratio) are factorized under the distant-only model, and the ratio is then solved with
+    that fit's material jointly with the distant lighting (`conf.near_scale_joint`; else the
+    weighted least-squares scale of the near-field prediction against what the distant
+    lighting leaves unexplained); `conf.near_rounds` rounds, from ratio 0 (the distant-only
     fit). Object hits stay dark here (no one-bounce term under unknown lighting yet). Returns
     what unknown_lighting_distant returns, the prediction including the near field, and
     info["near_field_scale"]."""
@@ -49,11 +50,17 @@ def solve_unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str
         if rnd == conf.near_rounds:
             break
         spec = material["model"] != "lambert"
-        unit = near_share(sub, np.broadcast_to(np.asarray(material["kd"], float), sub.radiance.shape),
-                          np.asarray(material["ks"], float), material["roughness"] if spec else None,
-                          material["ior"] if spec else None, conf.forward)
-        resid = sub.radiance - pred
-        scale = np.maximum(np.sum(w * resid * unit, axis=0) / np.maximum(np.sum(w * unit * unit, axis=0), 1e-300), 0.0)
+        kd = np.broadcast_to(np.asarray(material["kd"], float), sub.radiance.shape)
+        ks = np.asarray(material["ks"], float)
+        rough, ior = (material["roughness"], material["ior"]) if spec else (None, None)
+        unit = near_share(sub, kd, ks, rough, ior, conf.forward)
+        if conf.near_scale_joint:
+            scale = joint_near_scale(sub, kd, ks, rough, ior, unit, np.ones(len(sub)), conf.lighting, conf.forward,
+                                     FactorizeConf().env_height)
+        else:
+            resid = sub.radiance - pred
+            scale = np.maximum(np.sum(w * resid * unit, axis=0) / np.maximum(np.sum(w * unit * unit, axis=0),
+                                                                            1e-300), 0.0)
         share = unit * scale
         history.append(scale.tolist())
     warnings.extend(round_warnings)
