@@ -299,7 +299,7 @@ def test_joint_near_scale_finds_what_the_distant_lighting_would_take():
     c = (light * latlong_solid_angles(32, 64)[..., None]).sum((0, 1)) / (4 * np.pi)
     kd_gauge = np.broadcast_to(np.asarray(mat.kd) * c, (n, 3))
     unit = near_share(samples, kd_gauge, np.zeros(3), None, None, ForwardConf())
-    joint = joint_near_scale(samples, kd_gauge, np.zeros(3), None, None, unit, np.ones(n))
+    joint = joint_near_scale(samples, kd_gauge, np.zeros(3), None, None, unit)
     assert np.all(np.abs(joint * c - 1) < TOL["near_joint"]), joint * c
     # What the distant-only fit leaves over (its lighting free below the floor's edge).
     distant = SampleSet(normal, normal, photos, samples.variance, samples.weight, samples.photo, samples.uv,

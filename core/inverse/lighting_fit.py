@@ -251,6 +251,47 @@ def near_share(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: fl
     return out
 
 
+def _angular_designs(samples: SampleSet, ks: np.ndarray, roughness: float | None, ior: float | None,
+                     conf: LightingFitConf, fconf, env_height: int | None):
+    """The angular basis of `conf`: its directions (M, 3), pixel solid angles (M,), the
+    clamped-cosine design over pi (N, M), and the lobe design (sparse (N, M); None for lambert
+    or ks 0)."""
+    from .basis import latlong_directions, latlong_solid_angles
+
+    h = conf.height
+    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
+    pom = latlong_solid_angles(h, 2 * h).ravel()
+    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(len(samples))) / math.pi
+    spec = None
+    if roughness is not None and np.any(ks > 0):
+        spec = _specular_design(samples, roughness, ior, fconf, h, env_height)
+    return pdirs, pom, dd, spec
+
+
+def _channel_design(dd: np.ndarray, spec, kd: np.ndarray, ks: np.ndarray, c: int) -> np.ndarray:
+    """(N, M) the radiance of channel c per unit of each basis pixel: kd_c D / pi + ks_c S."""
+    a = dd * kd[:, c:c + 1]
+    if spec is not None:
+        a = a + (spec * ks[c]).toarray()
+    return a
+
+
+def _gcv_lambda(gs: np.ndarray, rs: np.ndarray, btb: float, n_eff: float, lambdas: int):
+    """The ridge of Gram `gs`, moment `rs` and b^T W b `btb` chosen by GCV over `lambdas`
+    values log-spaced over the spectrum: (lambda, the values, their GCV scores)."""
+    ev, vec = np.linalg.eigh(gs)
+    ev = np.maximum(ev, 0.0)
+    z = vec.T @ rs
+    top = max(ev[-1], 1e-300)
+    lams = top * np.logspace(-9, 0, lambdas)
+    scores = []
+    for lam in lams:
+        f = ev / (ev + lam)
+        rss = btb - 2 * np.sum(z * z / (ev + lam)) + np.sum(ev * z * z / (ev + lam) ** 2)
+        scores.append(max(rss, 0.0) / (n_eff - np.sum(f)) ** 2)
+    return float(lams[int(np.argmin(scores))]), lams, scores
+
+
 def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
                  robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None,
                  env_height: int | None = None) -> AngularLightingFit:
@@ -265,18 +306,11 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     """
     from scipy.optimize import nnls
 
-    from .basis import latlong_directions, latlong_solid_angles
     from .forward import ForwardConf
 
     fconf = fconf or ForwardConf()
     h = conf.height
-    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
-    pom = latlong_solid_angles(h, 2 * h).ravel()
-    rows = np.arange(len(samples))
-    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, rows) / math.pi
-    spec = None
-    if roughness is not None and np.any(ks > 0):
-        spec = _specular_design(samples, roughness, ior, fconf, h, env_height)
+    pdirs, pom, dd, spec = _angular_designs(samples, ks, roughness, ior, conf, fconf, env_height)
     w_fit = samples.fit_weights() * robust[:, None]
     w_info = w_fit / samples.weight[:, None]
     m = len(pdirs)
@@ -292,29 +326,15 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     grams = []
     rss_total = 0.0
     for c in range(3):
-        a = dd * kd[:, c:c + 1]
-        if spec is not None:
-            a = a + (spec * ks[c]).toarray()
+        a = _channel_design(dd, spec, kd, ks, c)
         aw = a * w_fit[:, c:c + 1]
         g = a.T @ aw
         r = aw.T @ radiance[:, c]
         grams.append((a.T @ (a * w_info[:, c:c + 1]), a))
         gs = g / np.outer(scale, scale)
         rs = r / scale
-        ev, vec = np.linalg.eigh(gs)
-        ev = np.maximum(ev, 0.0)
-        z = vec.T @ rs
         btb = float(np.sum(w_fit[:, c] * radiance[:, c] ** 2))
-        n_eff = len(samples)
-        top = max(ev[-1], 1e-300)
-        lams = top * np.logspace(-9, 0, conf.lambdas)
-        scores = []
-        for lam in lams:
-            f = ev / (ev + lam)
-            rss = btb - 2 * np.sum(z * z / (ev + lam)) + np.sum(ev * z * z / (ev + lam) ** 2)
-            scores.append(max(rss, 0.0) / (n_eff - np.sum(f)) ** 2)
-        best = int(np.argmin(scores))
-        lam = float(lams[best])
+        lam, lams, scores = _gcv_lambda(gs, rs, btb, len(samples), conf.lambdas)
         gcv_curves.append({"lambda": lams.tolist(), "gcv": scores})
         chol = np.linalg.cholesky(gs + lam * np.eye(m))
         rhs = np.linalg.solve(chol, rs)
@@ -369,7 +389,7 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
 
 
 def joint_near_scale(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
-                     unit: np.ndarray, robust: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None,
+                     unit: np.ndarray, conf: LightingFitConf = LightingFitConf(), fconf=None,
                      env_height: int | None = None) -> np.ndarray:
     """(3,) the scale s_c that carries the samples' measured near field (photo units) into the
     gauge of a material fitted under unknown lighting (kd, ks, roughness, ior in that gauge),
@@ -381,25 +401,16 @@ def joint_near_scale(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughne
     most of the near light first."""
     from scipy.optimize import nnls
 
-    from .basis import latlong_directions, latlong_solid_angles
     from .forward import ForwardConf
 
     fconf = fconf or ForwardConf()
-    h = conf.height
-    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
-    pom = latlong_solid_angles(h, 2 * h).ravel()
-    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(len(samples))) / math.pi
-    spec = None
-    if roughness is not None and np.any(ks > 0):
-        spec = _specular_design(samples, roughness, ior, fconf, h, env_height)
-    w_fit = samples.fit_weights() * robust[:, None]
+    pdirs, pom, dd, spec = _angular_designs(samples, ks, roughness, ior, conf, fconf, env_height)
+    w_fit = samples.fit_weights()
     scale = np.sqrt(pom)
     m = len(pdirs)
     out = np.zeros(3)
     for c in range(3):
-        a = dd * kd[:, c:c + 1]
-        if spec is not None:
-            a = a + (spec * ks[c]).toarray()
+        a = _channel_design(dd, spec, kd, ks, c)
         b, u, w = samples.radiance[:, c], unit[:, c], w_fit[:, c]
         uwu = float(np.sum(w * u * u))
         if uwu <= 0:
@@ -413,14 +424,7 @@ def joint_near_scale(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughne
         gp = gs - np.outer(gu, gu) / uwu
         rp = rs - gu * uwb / uwu
         btb = float(np.sum(w * b * b)) - uwb * uwb / uwu
-        ev, vec = np.linalg.eigh(gp)
-        ev = np.maximum(ev, 0.0)
-        z = vec.T @ rp
-        top = max(ev[-1], 1e-300)
-        lams = top * np.logspace(-9, 0, conf.lambdas)
-        scores = [max(btb - 2 * np.sum(z * z / (ev + lam)) + np.sum(ev * z * z / (ev + lam) ** 2), 0.0)
-                  / (len(samples) - 1 - np.sum(ev / (ev + lam))) ** 2 for lam in lams]
-        lam = float(lams[int(np.argmin(scores))])
+        lam = _gcv_lambda(gp, rp, btb, len(samples) - 1, conf.lambdas)[0]  # one more unknown: the scale
         # The near column's own term nudged by 1e-12 so that a column the basis nearly spans
         # still factors (its scale is then whatever the NNLS gives it, and small).
         g_aug = np.block([[gs + lam * np.eye(m), gu[:, None]], [gu[None, :], np.array([[uwu * (1 + 1e-12)]])]])

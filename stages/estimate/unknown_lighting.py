@@ -55,7 +55,7 @@ def solve_unknown_lighting(conf: Conf, capture: Capture, sub, warnings: list[str
         rough, ior = (material["roughness"], material["ior"]) if spec else (None, None)
         unit = near_share(sub, kd, ks, rough, ior, conf.forward)
         if conf.near_scale_joint:
-            scale = joint_near_scale(sub, kd, ks, rough, ior, unit, np.ones(len(sub)), conf.lighting, conf.forward,
+            scale = joint_near_scale(sub, kd, ks, rough, ior, unit, conf.lighting, conf.forward,
                                      FactorizeConf().env_height)
         else:
             resid = sub.radiance - pred
