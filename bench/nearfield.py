@@ -51,21 +51,22 @@ def lower_half_residual(out: Path) -> dict:
     from core.linear import read_linear
     from core.viewmap import map_stride, photo_size, read_view_map, to_photo, view_maps
 
-    maps = view_maps(out / "gather" / "maps")
-    zs = []
-    for m in maps:
-        with read_view_map(m) as z:
-            zs.append(np.asarray(z["position"])[np.asarray(z["object"])][:, 2])
-    z_all = np.concatenate(zs)
-    mid = 0.5 * (float(z_all.min()) + float(z_all.max()))
-    parts = {"lower": ([], [], []), "upper": ([], [], [])}
-    for m in maps:
+    # Each map read once: its valid pixels and their height, over the photo's pixels.
+    per_map = []
+    for m in view_maps(out / "gather" / "maps"):
         with read_view_map(m) as z:
             t, size = map_stride(z), photo_size(z)
             valid = to_photo(np.asarray(z["valid"]), t, size)
-            low = to_photo(np.asarray(z["position"])[..., 2] < mid, t, size)
-        lin = read_linear(out / "linear" / f"{m.stem}.exr")
-        render = read_exr(out / "estimate" / "render" / f"{m.stem}.exr")[0][..., :3]
+            height = to_photo(np.asarray(z["position"])[..., 2], t, size)
+            on_object = np.asarray(z["position"])[np.asarray(z["object"])][:, 2]
+        per_map.append((m.stem, valid, height, on_object))
+    z_all = np.concatenate([z for *_, z in per_map])
+    mid = 0.5 * (float(z_all.min()) + float(z_all.max()))
+    parts = {"lower": ([], [], []), "upper": ([], [], [])}
+    for name, valid, height, _ in per_map:
+        lin = read_linear(out / "linear" / f"{name}.exr")
+        render = read_exr(out / "estimate" / "render" / f"{name}.exr")[0][..., :3]
+        low = height < mid
         for half, sel in (("lower", valid & low & lin.mask), ("upper", valid & ~low & lin.mask)):
             res, var, photo = parts[half]
             res.append((lin.rgb - render)[sel])
