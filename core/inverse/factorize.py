@@ -313,14 +313,13 @@ def roughness_profile(samples: SampleSet, fconf: ForwardConf, bconf: BrdfFitConf
                       curvature: bool = True) -> tuple[ProfilePoint, list, bool, dict | None]:
     """The roughness profile (see profile_factorize): its best point, every point evaluated,
     whether Brent converged, and the curvature's standard error (`profile_curvature`)."""
-    from .lighting_fit import _diffuse_design, _specular_design
+    from .lighting_fit import _specular_design, diffuse_basis_design
 
     h = conf.lighting.height
-    pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
     pom = latlong_solid_angles(h, 2 * h).ravel()
     n = len(samples)
     w = samples.fit_weights()
-    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(n)) / math.pi
+    dd = diffuse_basis_design(samples, h, conf.lighting.diffuse_quadrature)
     merge = pole_merge(h) if conf.profile_pole_merge else None
     if merge is not None:
         dd = np.asarray(dd @ merge)

@@ -163,6 +163,12 @@ class LightingFitConf:
     """Regularization values tried by GCV (log-spaced over the Gram matrix's spectrum)."""
     max_rel_se: float = 0.1
     """An SH order is identifiable when its coefficients' RMS standard error is below this fraction of L00."""
+    diffuse_quadrature: int = 2
+    """Sub-pixels per basis pixel side over which the clamped-cosine design integrates
+    (`diffuse_basis_design`). A pixel's centre alone puts its whole solid angle on one side
+    of a sample's horizon and of its occluders' edges, half a pixel wrong at worst; the
+    profile then trades that error against the lobe width (bench/README.md "unknown_lobe",
+    "The diffuse design's quadrature")."""
 
 
 @dataclass
@@ -193,6 +199,29 @@ def _diffuse_design(normals: np.ndarray, pdirs: np.ndarray, pom: np.ndarray, vis
         near = vis.nearest(pdirs)
         d *= vis.visible(rows[:, None], near[None, :], normals[:, None, :])
     return d
+
+
+def diffuse_basis_design(samples: SampleSet, height: int, quadrature: int, chunk: int = 4096) -> np.ndarray:
+    """(N, 2 h^2) the clamped-cosine design over pi of the `height`-row basis, each pixel's
+    cosine (and visibility) integrated over its quadrature x quadrature sub-pixels: the
+    irradiance of each sample from each basis pixel at unit radiance, divided by pi. In
+    chunks of samples, so the sub-pixel design is never held whole."""
+    from scipy.sparse import csr_matrix
+
+    from .basis import latlong_directions, latlong_solid_angles
+
+    hq = height * quadrature
+    qdirs = latlong_directions(hq, 2 * hq).reshape(-1, 3)
+    qom = latlong_solid_angles(hq, 2 * hq).ravel()
+    r, c = np.divmod(np.arange(2 * hq * hq), 2 * hq)
+    to_basis = csr_matrix((np.ones(len(r)), (np.arange(len(r)), (r // quadrature) * 2 * height + c // quadrature)),
+                          shape=(len(r), 2 * height * height))
+    n = len(samples)
+    out = np.empty((n, 2 * height * height))
+    for lo in range(0, n, chunk):
+        rows = np.arange(lo, min(lo + chunk, n))
+        out[rows] = np.asarray(to_basis.T @ _diffuse_design(samples.normal[rows], qdirs, qom, samples.vis, rows).T).T
+    return out / math.pi
 
 
 def _specular_design(samples, alpha: float, ior: float, fconf, height: int, env_height: int | None = None):
@@ -261,7 +290,7 @@ def _angular_designs(samples: SampleSet, ks: np.ndarray, roughness: float | None
     h = conf.height
     pdirs = latlong_directions(h, 2 * h).reshape(-1, 3)
     pom = latlong_solid_angles(h, 2 * h).ravel()
-    dd = _diffuse_design(samples.normal, pdirs, pom, samples.vis, np.arange(len(samples))) / math.pi
+    dd = diffuse_basis_design(samples, h, conf.diffuse_quadrature)
     spec = None
     if roughness is not None and np.any(ks > 0):
         spec = _specular_design(samples, roughness, ior, fconf, h, env_height)
@@ -300,9 +329,9 @@ def fit_lighting(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: 
     (Golub, Heath & Wahba 1979), the penalty sum_j Omega_j L_j^2 (the L2 norm on the sphere).
 
     kd: (N, 3) albedo per sample; ks (3,); roughness None for lambert.
-    The diffuse rows are the exact clamped cosine of each pixel centre (frequency content
-    to all orders the pixels carry), the specular rows the lobe quadrature of forward.py
-    with each node falling into its pixel.
+    The diffuse rows are the clamped cosine integrated over each pixel's sub-pixels
+    (`diffuse_basis_design`: frequency content to all orders the pixels carry), the specular
+    rows the lobe quadrature of forward.py with each node falling into its pixel.
     """
     from scipy.optimize import nnls
 
