@@ -146,7 +146,7 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
     estimate's near field models; default, the glossy sphere over cards, misses the roughness
     target under the distant-only model (bench/README.md "nearfield"). few_views: 3 photos,
     known lighting. glossy_unknown: unknown lighting, scored after the best per-channel
-    scale; its roughness is flagged, the lobe being under 1.5 lighting-basis pixels.
+    scale; its roughness determined by its lighting-marginalized SE, its ior held.
     matte_unknown: a Lambertian sphere under unknown lighting over cards, where a lobe
     improves the fit (BIC) by absorbing the cards' light, in one colour channel only, and
     neither its ks nor its width is determined: lambert is reported, the lobe kept as
@@ -192,9 +192,14 @@ def test_fixture_from_truth_poses_meets_targets(tmp_path, name):
         assert metrics["selection"]["chosen"] == "lambert" and (over is None or over["model"] == "lambert+beckmann")
     else:
         assert not m["scale_known"] and "lighting_rel_l2" in targets, targets
-        # Its roughness is flagged (the lobe under 1.5 basis pixels), and with it the ior, whose
-        # conditional SE was 4x narrower than its error (1.579 +- 0.005 for 1.6).
-        assert not m["identifiable"]["roughness"] and not m["identifiable"]["ior"] and m["uncertainty"]["ior"] is None
+        # Its roughness (the lobe under 1.5 basis pixels) is judged by its lighting-marginalized
+        # SE, which determines it here and covers its error (3 sigma); the ior is not determined
+        # under unknown lighting: its SE holds the lighting fixed, and was 4x narrower than its
+        # error (1.579 +- 0.005 for 1.6).
+        t = json.loads(truth.read_text())["material"]
+        assert m["identifiable"]["roughness"], m["warnings"] if "warnings" in m else m
+        assert abs(m["roughness"] - t["roughness"]) < 3 * m["uncertainty"]["roughness"]
+        assert not m["identifiable"]["ior"] and m["uncertainty"]["ior"] is None and m["ior_held"]
         # The lobe carries the lighting above order 2; where the run says those orders are
         # determined, its SEs (after the per-channel scale) cover the truth's: RMS z per order
         # 0.5-1.6 measured over orders 3-8, each band 2-20 % off.

@@ -26,8 +26,8 @@ TOL = {
     # The fast factorization (forest, 16-row map, 8-row lighting basis of 22.5 deg pixels,
     # 1200 samples, lobe 4x6): the basis is as coarse as a roughness-0.3 lobe, which moves
     # the profile's minimum (measured +30 %, -19 % before the prefiltered lookups: the bias
-    # depends on how the blocky basis is integrated, and the stage flags such a roughness
-    # as not determined, lobe < 1.5 basis pixels); kd and order <= 2 lighting are
+    # depends on how the blocky basis is integrated; the stage's roughness SE, the profile's
+    # jackknife over photo groups, carries such a trade); kd and order <= 2 lighting are
     # unaffected (measured 0.3 % and 1 %).
     "roughness_coarse_basis": 0.35,
     # The joint near-field scale against 1 / c (the gauge's), per channel: the 16-row basis's
@@ -98,8 +98,7 @@ def test_factorization_fast_coarse_basis():
 @pytest.fixture(scope="module")
 def sunset_factorization():
     # A 32-row map, the default 16-row lighting basis (0.196 rad pixels) and roughness 0.3,
-    # just above the 1.5 basis pixels below which the stage reports roughness as not
-    # determined. About 10 s (once 4 minutes, before the profile's faster Gram blocks).
+    # 1.5 basis pixels. About 10 s (once 4 minutes, before the profile's faster Gram blocks).
     sunset32 = downsample_latlong(load_envmap(str(LIGHTING / "sunset.exr")), 32, 64)
     mat = Material(kd=(0.6, 0.45, 0.3), ks=(0.08, 0.08, 0.08), roughness=0.3, ior=1.6)
     s, _ = synthetic_samples(sunset32, mat, SyntheticScene(n_samples=3000, map_height=32, noise=0.01, seed=2))

@@ -54,7 +54,8 @@ class FactorizeConf:
     resolution. Fewer unknowns fit the same: the Gram blocks, eigendecompositions and
     Cholesky factors all shrink, the GCV is lower at every roughness and the roughness errors
     stay within their spread over seeds (bench/README.md, "estimate", measures it). The
-    errors that remain are the basis's blockiness, see the stage's min_lobe_over_basis."""
+    errors that remain are the lobe width's trade with the basis, which the stage's roughness SE
+    carries (estimate.unknown_roughness_rel_se and `profile_se`)."""
     profile_xtol: float = 0.005
     """Tolerance of the profile's minimum in log roughness (0.5 %). The jackknife's spread is
     a spread of minima, so they must be resolved well below it: Brent's steps from the same

@@ -148,8 +148,6 @@ class Conf:
     check_lobe: tuple[int, int] | None = (10, 16)
     """Lobe nodes of the second quadrature whose fit's difference is the systematic error term
     (see `quadrature_systematic`); None skips it."""
-    min_lobe_over_basis: float = 1.5
-    """Unknown lighting: roughness (radians of slope) below this many lighting-basis pixels is flagged."""
     unknown_roughness_rel_se: float = 0.085
     """Unknown lighting: the least relative standard error of roughness, a systematic floor
     for the lobe width's trade with the lighting basis's blockiness (the RMS error of the
@@ -157,10 +155,13 @@ class Conf:
     "Unknown lighting over more maps and roughnesses"). The reported SE is the larger of it and
     the factorization's lighting-marginalized SE (profile_se: the profile's curvature and its
     jackknife over photo groups), which exceeds it where the capture's views move the lobe
-    width more (bench/README.md "unknown_lobe"); added in quadrature to the fit's own SE."""
+    width more (bench/README.md "unknown_lobe"); added in quadrature to the fit's own SE.
+    Lobes narrower than 1.5 basis pixels are judged by this SE too: over roughness 0.15-0.25
+    it covers the truth as it does over wider lobes (bench/README.md "unknown_lobe", "Narrow
+    lobes")."""
     max_unknown_reduced_chi2: float = 2.0
-    """Unknown lighting: a factorization whose reduced chi^2 exceeds this leaves roughness (and
-    ior) not determined: the lighting basis does not hold the light, and the lobe width absorbs
+    """Unknown lighting: a factorization whose reduced chi^2 exceeds this leaves roughness
+    not determined: the lighting basis does not hold the light, and the lobe width absorbs
     the misfit. The threshold separates the synthetic spheres above under studio's
     sharp-edged area lights, whose roughness is far off, from those under smoother maps and
     from fixtures/glossy_unknown (bench/README.md, "estimate", "Unknown lighting over more

@@ -5,7 +5,6 @@ photo-unit-to-gauge scale, and the lobe's uncertainty with the lighting marginal
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
@@ -160,7 +159,7 @@ def unknown_lobe(conf: Conf, fac, profile, pred_s: np.ndarray, sub, texture_aske
     unc = brdf_uncertainty(fac.problem, fit)
     marginal = fac.profile_se["rel_se"]
     lobe_rel = max(conf.unknown_roughness_rel_se, marginal)
-    cond_warn = ("standard errors of ior are conditional on the recovered lighting; roughness's include "
+    cond_warn = ("roughness's standard error includes "
                  f"{100 * lobe_rel:.2g} % for the lighting's trade with the lobe width (the larger of the systematic "
                  f"floor estimate.unknown_roughness_rel_se and this capture's lighting-marginalized "
                  f"{100 * marginal:.2g} %: the roughness profile's curvature and its jackknife over photo groups); "
@@ -168,30 +167,27 @@ def unknown_lobe(conf: Conf, fac, profile, pred_s: np.ndarray, sub, texture_aske
                  "lighting.json sh_se)")
     material = material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
                               scale_known=False, level_rel_se=light.l00_rel_se, roughness_floor=lobe_rel)
-    pixel = math.pi / conf.lighting.height
-    why = None
-    if fit.roughness < conf.min_lobe_over_basis * pixel:
-        why = (f"the lobe is narrower than {conf.min_lobe_over_basis:g} x the lighting basis pixel ({pixel:.3g} "
-               "rad), whose blockiness trades against the lobe width")
-    elif unc.reduced_chi2 > conf.max_unknown_reduced_chi2:
-        why = (f"the recovered lighting does not explain the photos (reduced chi^2 {unc.reduced_chi2:.2f} > "
-               f"{conf.max_unknown_reduced_chi2:g}: light the basis cannot hold, e.g. sharp-edged area lights), and "
-               "the lobe width absorbs the misfit")
-    if material["identifiable"].get("roughness") and why is not None:
+    if material["identifiable"].get("roughness") and unc.reduced_chi2 > conf.max_unknown_reduced_chi2:
         material["identifiable"]["roughness"] = False
         material["uncertainty"]["roughness"] = None
-        warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: {why}")
-        if material["identifiable"].get("ior"):
-            # The ior shapes the lobe's strength over half-angles, measured against the same lobe and
-            # lighting: its SE is conditional on a width that is not determined, so it is too narrow
-            # (bench/README.md, "estimate", measures it).
-            material["identifiable"]["ior"] = False
-            material["uncertainty"]["ior"] = None
-            warnings.append("ior is not determined either: the Fresnel factor is read off the same lobe, whose "
-                            "width the recovered lighting does not fix")
-            ks_se = hold_ior(conf, material, np.asarray(material["uncertainty"]["ks_f0"]), False, warnings)
-            if material["uncertainty"]["ks"] is not None:
-                material["uncertainty"]["ks"] = ks_se.tolist()
+        warnings.append(f"roughness {fit.roughness:.3g} is not determined under unknown lighting: the recovered "
+                        f"lighting does not explain the photos (reduced chi^2 {unc.reduced_chi2:.2f} > "
+                        f"{conf.max_unknown_reduced_chi2:g}: light the basis cannot hold, e.g. sharp-edged area "
+                        "lights), and the lobe width absorbs the misfit")
+    if material["identifiable"].get("ior"):
+        # The ior shapes the lobe's strength over half-angles, and its standard error holds the
+        # recovered lighting fixed (only roughness's is marginalized over it): on glossy_unknown
+        # it was a quarter of the error (bench/README.md, "estimate", measures it).
+        material["identifiable"]["ior"] = False
+        material["uncertainty"]["ior"] = None
+        warnings.append("ior is not determined under unknown lighting: the Fresnel factor is read off the lobe "
+                        "against the recovered lighting, whose trade with it its standard error does not include")
+        ks_f0, ks_f0_se = np.asarray(material["ks_f0"]), np.asarray(material["uncertainty"]["ks_f0"])
+        ks_se = hold_ior(conf, material, ks_f0_se, False, warnings)
+        if material["uncertainty"]["ks"] is not None:
+            material["uncertainty"]["ks"] = ks_se.tolist()
+        # Only ks x F0 is measured: ks is determined as far as that product is (as material_json).
+        material["identifiable"]["ks"] = bool(np.all(ks_f0_se <= conf.max_rel_se * np.maximum(ks_f0, 1e-12)))
     lw = [SCALE_WARNING]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(order_warning(light.identifiable_order))
