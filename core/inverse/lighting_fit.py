@@ -206,22 +206,36 @@ def diffuse_basis_design(samples: SampleSet, height: int, quadrature: int, chunk
     cosine (and visibility) integrated over its quadrature x quadrature sub-pixels: the
     irradiance of each sample from each basis pixel at unit radiance, divided by pi. In
     chunks of samples, so the sub-pixel design is never held whole."""
-    from scipy.sparse import csr_matrix
-
-    from .basis import latlong_directions, latlong_solid_angles
-
-    hq = height * quadrature
-    qdirs = latlong_directions(hq, 2 * hq).reshape(-1, 3)
-    qom = latlong_solid_angles(hq, 2 * hq).ravel()
-    r, c = np.divmod(np.arange(2 * hq * hq), 2 * hq)
-    to_basis = csr_matrix((np.ones(len(r)), (np.arange(len(r)), (r // quadrature) * 2 * height + c // quadrature)),
-                          shape=(len(r), 2 * height * height))
+    qdirs, qom, to_basis = _sub_pixels(height, quadrature)
     n = len(samples)
     out = np.empty((n, 2 * height * height))
     for lo in range(0, n, chunk):
         rows = np.arange(lo, min(lo + chunk, n))
-        out[rows] = np.asarray(to_basis.T @ _diffuse_design(samples.normal[rows], qdirs, qom, samples.vis, rows).T).T
+        out[rows] = _diffuse_design(samples.normal[rows], qdirs, qom, samples.vis, rows) @ to_basis
     return out / math.pi
+
+
+@functools.lru_cache(maxsize=4)
+def _sub_pixels(height: int, quadrature: int):
+    """The sub-pixels of `diffuse_basis_design`: their directions (M', 3), solid angles (M',)
+    and the sparse map from them to the `height`-row basis pixels (`block_map`)."""
+    from .basis import latlong_directions, latlong_solid_angles
+
+    hq = height * quadrature
+    return (latlong_directions(hq, 2 * hq).reshape(-1, 3), latlong_solid_angles(hq, 2 * hq).ravel(),
+            block_map(hq, height))
+
+
+def block_map(fine_height: int, height: int):
+    """Sparse (2 H^2, 2 h^2) 0/1 map from the pixels of a `fine_height`-row lat-long map (H) to
+    the `height`-row one (h) whose pixel holds each of them: fine pixel (r, c) lies in pixel
+    (r // f, c // f), f = H // h (reflect.latlong.upsample_latlong repeats a pixel so)."""
+    from scipy.sparse import csr_matrix
+
+    r, c = np.divmod(np.arange(2 * fine_height * fine_height), 2 * fine_height)
+    f = fine_height // height
+    return csr_matrix((np.ones(len(r)), (np.arange(len(r)), (r // f) * 2 * height + c // f)),
+                      shape=(len(r), 2 * height * height))
 
 
 def _specular_design(samples, alpha: float, ior: float, fconf, height: int, env_height: int | None = None):
@@ -251,16 +265,10 @@ def _design_geometry(env_height: int, height: int):
     levels' pixels to the `height`-row basis pixels: each level pixel is a solid-angle mean
     of env pixels (MapPyramid.expansion), and env pixel (r, c) repeats basis pixel
     (r // f, c // f) (reflect.latlong.upsample_latlong). Shared by every roughness of a profile."""
-    from scipy.sparse import csr_matrix
-
     from .forward import MapPyramid
 
     pyr = MapPyramid.build(np.zeros((env_height, 2 * env_height, 1)))
-    r, c = np.divmod(np.arange(2 * env_height * env_height), 2 * env_height)
-    g = env_height // height
-    up = csr_matrix((np.ones(len(r)), (np.arange(len(r)), (r // g) * 2 * height + c // g)),
-                    shape=(len(r), 2 * height * height))
-    return pyr, (pyr.expansion @ up).tocsr()
+    return pyr, (pyr.expansion @ block_map(env_height, height)).tocsr()
 
 
 def near_share(samples: SampleSet, kd: np.ndarray, ks: np.ndarray, roughness: float | None, ior: float | None,
