@@ -33,8 +33,11 @@ def covariance_record(unc) -> dict:
 def material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[str], scale_known: bool,
                    systematic: dict | None = None, normal_step: float | None = None,
                    counts: np.ndarray | None = None, level_rel_se: np.ndarray | None = None,
-                   roughness_floor: float = 0.0) -> dict:
-    """material.json's record; `roughness_floor`: a systematic relative SE of the roughness
+                   roughness_floor: float = 0.0, ior_conditional: bool = False) -> dict:
+    """material.json's record; `ior_conditional` (unknown lighting): the ior's SE holds the
+    recovered lighting fixed, so the ior is never reported as determined (on glossy_unknown
+    that SE was a quarter of the error; bench/README.md, "estimate"), and ks is judged by
+    ks x F0 at the held ior. `roughness_floor`: a systematic relative SE of the roughness
     added in quadrature before it is carried into kd and ks (roughness_profile_spread; under
     unknown lighting, the larger of Conf.unknown_roughness_rel_se and the factorization's
     lighting-marginalized profile_se). `counts` (T,): the texels' sample counts
@@ -113,7 +116,11 @@ def material_json(conf: Conf, key, problem, fit, unc, samples, warnings: list[st
         elif not ident["roughness"]:
             warnings.append(f"roughness is ill-conditioned (standard error {a_se:.3g} for {fit.roughness:.3g}): "
                             "soft lighting or weak highlights do not constrain the lobe width")
-        if grazing < conf.min_grazing_deg:
+        if ior_conditional:
+            ident["ior"] = False
+            warnings.append("ior is not determined under unknown lighting: the Fresnel factor is read off the lobe "
+                            "against the recovered lighting, whose trade with it its standard error does not include")
+        elif grazing < conf.min_grazing_deg:
             warnings.append(f"ior is not determined: no grazing views (largest view angle from the normal "
                             f"{grazing:.0f} deg < {conf.min_grazing_deg:.0f}); ks and ior trade off, only "
                             "ks x F0(ior) is measured")

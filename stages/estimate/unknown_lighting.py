@@ -18,7 +18,7 @@ from core.reflect.sh import sh_render_latlong
 
 from .conf import Conf, LIGHTING_EXR_HEIGHT
 from .inputs import candidates, noise_model
-from .records import (Solution, covariance_record, estimated_lighting, hold_ior, material_json, order_warning,
+from .records import (Solution, covariance_record, estimated_lighting, material_json, order_warning,
                       texture_confounded)
 
 
@@ -166,7 +166,8 @@ def unknown_lobe(conf: Conf, fac, profile, pred_s: np.ndarray, sub, texture_aske
                  "those of kd and ks include the lighting's overall level (the lighting's own uncertainty is in "
                  "lighting.json sh_se)")
     material = material_json(conf, ("lambert+beckmann", False), fac.problem, fit, unc, sub, warnings,
-                              scale_known=False, level_rel_se=light.l00_rel_se, roughness_floor=lobe_rel)
+                              scale_known=False, level_rel_se=light.l00_rel_se, roughness_floor=lobe_rel,
+                              ior_conditional=True)
     if material["identifiable"].get("roughness") and unc.reduced_chi2 > conf.max_unknown_reduced_chi2:
         material["identifiable"]["roughness"] = False
         material["uncertainty"]["roughness"] = None
@@ -174,20 +175,6 @@ def unknown_lobe(conf: Conf, fac, profile, pred_s: np.ndarray, sub, texture_aske
                         f"lighting does not explain the photos (reduced chi^2 {unc.reduced_chi2:.2f} > "
                         f"{conf.max_unknown_reduced_chi2:g}: light the basis cannot hold, e.g. sharp-edged area "
                         "lights), and the lobe width absorbs the misfit")
-    if material["identifiable"].get("ior"):
-        # The ior shapes the lobe's strength over half-angles, and its standard error holds the
-        # recovered lighting fixed (only roughness's is marginalized over it): on glossy_unknown
-        # it was a quarter of the error (bench/README.md, "estimate", measures it).
-        material["identifiable"]["ior"] = False
-        material["uncertainty"]["ior"] = None
-        warnings.append("ior is not determined under unknown lighting: the Fresnel factor is read off the lobe "
-                        "against the recovered lighting, whose trade with it its standard error does not include")
-        ks_f0, ks_f0_se = np.asarray(material["ks_f0"]), np.asarray(material["uncertainty"]["ks_f0"])
-        ks_se = hold_ior(conf, material, ks_f0_se, False, warnings)
-        if material["uncertainty"]["ks"] is not None:
-            material["uncertainty"]["ks"] = ks_se.tolist()
-        # Only ks x F0 is measured: ks is determined as far as that product is (as material_json).
-        material["identifiable"]["ks"] = bool(np.all(ks_f0_se <= conf.max_rel_se * np.maximum(ks_f0, 1e-12)))
     lw = [SCALE_WARNING]
     if light.identifiable_order < conf.lighting.sh_order:
         lw.append(order_warning(light.identifiable_order))
