@@ -127,30 +127,28 @@ class Conf:
     """Fewer registered photos than this is a StageError (no trustworthy model)."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper (deterministic runs)."""
-    threads: int = 1
+    threads: int = -1
     """Threads of COLMAP's feature extraction (-1: all cores). Each photo's features are the
-    same on any number of threads, but the database numbers the photos in the order their
-    extraction finishes, and matching and mapping follow those numbers, so on more than one
-    thread the model changes between runs. On one thread the numbering follows the names, at
-    about twice the extraction time (bench/README.md, "pose", measures both). The "fast"
-    preset keeps all cores."""
+    same on any number of threads; the database numbers the photos in the order their
+    extraction finishes, so on more than one thread the database is renumbered in name
+    order afterwards (`number_by_name`), and matching and mapping, which follow those
+    numbers, see the same database as on one thread (bench/README.md, "pose", measures it)."""
     max_image_size: int = 2000
     """COLMAP works on copies whose longer side is at most this many pixels, reduced from the
     linear photos by the smallest integer factor that fits (block means; see the module
     docstring for the exact pixel scale back); 0 keeps the linear photos' size. COLMAP's own
     default (SiftExtraction.max_image_size 3200) and practice (1600-2000 px for SfM)."""
-    match_threads: int = 1
-    """Threads of COLMAP's matching and two-view verification. On more than one, the
-    verification's RANSAC draws depend on the threads' scheduling, so points and poses change
-    between runs. On one thread runs are identical, at about twice the matching time
-    (bench/README.md, "pose", measures both). -1 (all cores) trades reproducibility for speed."""
-
+    match_threads: int = -1
+    """Threads of COLMAP's matching and two-view verification (-1: all cores). The
+    verification's RANSAC is seeded for each pair (`seed`), so a pair's matches and geometry
+    do not depend on the threads or on the order of the pairs (bench/README.md, "pose",
+    measures it)."""
 
 PRESETS: dict[str, Conf] = {
     "default": Conf(),
     "exhaustive": Conf(matcher="exhaustive"),
     "sequential": Conf(matcher="sequential"),
-    "fast": Conf(max_features=2048, threads=-1, match_threads=-1),
+    "fast": Conf(max_features=2048),
 }
 
 
@@ -398,6 +396,8 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     t = time.perf_counter()
     pycolmap.extract_features(db, work / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    if conf.threads != 1:
+        number_by_name(db)
     timings["extract"] = time.perf_counter() - t
 
     matching = pycolmap.FeatureMatchingOptions()
@@ -462,6 +462,43 @@ def _colmap(conf: Conf, work: Path, names: list[str], model: str | None, params:
     (work / "sparse").mkdir()
     rec.write(work / "sparse")
     return rec, timings
+
+
+def number_by_name(db_path: Path) -> None:
+    """Renumber a database of extracted features (one camera, one image per frame) so its
+    images, and their frames, are numbered 1, 2, ... in name order, as one extraction
+    thread numbers them; the cameras, rigs, keypoints and descriptors are copied as they
+    are. Replaces the file at `db_path` (a new database, then a rename)."""
+    import pycolmap
+
+    db_path = Path(db_path)
+    tmp = db_path.with_name(f".{db_path.name}.renumbered")
+    tmp.unlink(missing_ok=True)
+    src, dst = pycolmap.Database.open(str(db_path)), pycolmap.Database.open(str(tmp))
+    try:
+        for camera in src.read_all_cameras():
+            dst.write_camera(camera, use_camera_id=True)
+        for rig in src.read_all_rigs():
+            dst.write_rig(rig, use_rig_id=True)
+        frames = {f.frame_id: f for f in src.read_all_frames()}
+        for new_id, image in enumerate(sorted(src.read_all_images(), key=lambda im: im.name), start=1):
+            old = frames[image.frame_id]
+            if [d.id for d in old.data_ids] != [image.image_id]:
+                raise StageError(f"pose: {db_path}: frame {old.frame_id} does not hold image {image.name} alone; "
+                                 f"cannot renumber it (run pose with threads = 1)")
+            frame = pycolmap.Frame()
+            frame.frame_id, frame.rig_id = new_id, old.rig_id
+            for d in old.data_ids:
+                frame.add_data_id(pycolmap.data_t(d.sensor_id, new_id))
+            copy = pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=new_id)
+            copy.frame_id = new_id
+            dst.write_frame(frame, use_frame_id=True)
+            dst.write_image(copy, use_image_id=True)
+            dst.write_keypoints(new_id, src.read_keypoints(image.image_id))
+            dst.write_descriptors(new_id, src.read_descriptors(image.image_id))
+    finally:
+        src.close(), dst.close()
+    os.replace(tmp, db_path)
 
 
 def largest_features(keypoints: np.ndarray, count: int) -> np.ndarray:

@@ -250,6 +250,43 @@ def test_the_same_photos_give_the_same_cameras(run, tmp_path):
     assert again == first
 
 
+def _database_contents(path: Path) -> tuple[list, list]:
+    import pycolmap
+
+    with pycolmap.Database.open(str(path)) as db:
+        images = [(im.image_id, im.name, im.camera_id, im.frame_id, db.read_keypoints(im.image_id).tobytes(),
+                   db.read_descriptors(im.image_id).data.tobytes()) for im in db.read_all_images()]
+        frames = [(f.frame_id, f.rig_id, [(str(d.sensor_id), d.id) for d in f.data_ids]) for f in db.read_all_frames()]
+    return sorted(images), sorted(frames)
+
+
+def test_extraction_on_two_threads_gives_the_one_thread_database(run, tmp_path):
+    # On two threads COLMAP numbers the photos as their extraction finishes; number_by_name
+    # gives back the one-thread database exactly (features, numbers, frames), so matching and
+    # mapping see the same input whatever the thread count.
+    import pycolmap
+
+    if run["name"] != "default":
+        pytest.skip("one capture is enough")
+    images = run["out"] / "pose" / "images"
+    names = sorted(p.name for p in images.glob("*.png"))
+    contents = []
+    for threads in (1, 2):
+        db = tmp_path / f"threads{threads}.db"
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = threads
+        extraction.sift.max_num_features = pose.Conf().max_features
+        extraction.sift.peak_threshold = pose.Conf().sift_peak_threshold
+        extraction.sift.estimate_affine_shape = pose.Conf().affine_shape
+        pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        if threads > 1:
+            pose.number_by_name(db)
+        contents.append(_database_contents(db))
+    assert [im[1] for im in contents[0][0]] == names
+    assert contents[1] == contents[0]
+
+
 def test_wrong_mesh_is_refused(run, tmp_path):
     _need_registration(run)
     # The same photos and COLMAP model, with an ellipsoid in place of the object's mesh.
