@@ -129,10 +129,15 @@ def write_exr(
     return path
 
 
-def read_exr(path: str | os.PathLike) -> tuple[np.ndarray, list[str], dict[str, Any]]:
+def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None
+             ) -> tuple[np.ndarray, list[str], dict[str, Any]]:
     """Read a float image with OpenImageIO: (H, W, C) float32, channel names, metadata.
 
-    A missing or unreadable file is a `CaptureError` naming it.
+    With `channels`, only the file's contiguous run of channels from the first of them it
+    has to the last is read (C and the names are that run's; every channel when it has
+    none of them), so a reader that needs a few of many channels does not decode the rest;
+    the caller checks that what it needs came. A missing or unreadable file is a
+    `CaptureError` naming it.
     """
     import OpenImageIO as oiio
 
@@ -144,11 +149,16 @@ def read_exr(path: str | os.PathLike) -> tuple[np.ndarray, list[str], dict[str, 
         raise CaptureError(f"{path}: cannot read as an image ({oiio.geterror()}); is it a valid EXR/TIFF?")
     try:
         spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        names = list(spec.channelnames)
+        begin, end = 0, spec.nchannels
+        idx = [names.index(c) for c in channels or () if c in names]
+        if idx:
+            begin, end = min(idx), max(idx) + 1
+        pixels = inp.read_image(0, 0, begin, end, oiio.FLOAT)
         if pixels is None:
             raise CaptureError(f"{path}: truncated or corrupt image ({inp.geterror()})")
-        image = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+        image = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, end - begin)
         meta = {a.name: a.value for a in spec.extra_attribs}
-        return image, list(spec.channelnames), meta
+        return image, names[begin:end], meta
     finally:
         inp.close()

@@ -65,12 +65,7 @@ def write_linear(path: str | os.PathLike, image: LinearImage, compression: str) 
 def read_linear(path: str | os.PathLike) -> LinearImage:
     """Read a linear/<view>.exr written by write_linear; a CaptureError naming the file when
     it was not (channels missing) or its downscale is not a positive number."""
-    image, channels, meta = read_exr(path)
-    missing = [c for c in LINEAR_CHANNELS if c not in channels]
-    if missing:
-        raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
-                           f"it was not written by linearize: re-run `python -m pipeline linearize`")
-    idx = [channels.index(c) for c in LINEAR_CHANNELS]
+    image, channels, meta = _read_linear_channels(path, LINEAR_CHANNELS)
     decoded = {}
     for k, v in meta.items():
         if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
@@ -79,14 +74,7 @@ def read_linear(path: str | os.PathLike) -> LinearImage:
             except json.JSONDecodeError:
                 pass
         decoded[k] = v
-    value = decoded.get("pipeline:downscale", 1)
-    try:
-        downscale = float(value)
-    except (TypeError, ValueError):
-        raise CaptureError(f"{path}: metadata pipeline:downscale = {value!r} is not a number; "
-                           f"re-run the linearize stage") from None
-    if not downscale > 0:
-        raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
+    idx = [channels.index(c) for c in LINEAR_CHANNELS]
     return LinearImage(
         rgb=np.ascontiguousarray(image[:, :, idx[:3]]),
         mask=image[:, :, idx[3]] > 0.5,
@@ -95,8 +83,33 @@ def read_linear(path: str | os.PathLike) -> LinearImage:
     )
 
 
+def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...]
+                          ) -> tuple[np.ndarray, list[str], dict]:
+    """`read_exr` of the `wanted` channels of a linear/<view>.exr, checked: a CaptureError
+    naming the file when one is missing (not written by linearize) or its downscale is not
+    a positive number."""
+    image, channels, meta = read_exr(path, channels=wanted)
+    missing = [c for c in wanted if c not in channels]
+    if missing:
+        raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
+                           f"it was not written by linearize: re-run `python -m pipeline linearize`")
+    value = meta.get("pipeline:downscale", 1)
+    try:
+        downscale = float(value)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {value!r} is not a number; "
+                           f"re-run the linearize stage") from None
+    if not downscale > 0:
+        raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
+    return image, channels, meta
+
+
 def read_luminance(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
     """A linear/<view>.exr as luminance (H, W), its valid pixels (H, W: the mask, and R, G, B
-    finite) and its downscale: what the geometric stages (pose, register) look at."""
-    image = read_linear(path)
-    return luminance(image.rgb), image.mask & np.all(np.isfinite(image.rgb), axis=-1), image.downscale
+    finite) and its downscale: what the geometric stages (pose, register) look at. Reads
+    R, G, B and mask only (about half of the file)."""
+    wanted = LINEAR_CHANNELS[:4]
+    image, channels, meta = _read_linear_channels(path, wanted)
+    rgb = np.ascontiguousarray(image[:, :, [channels.index(c) for c in wanted[:3]]])
+    mask = image[:, :, channels.index("mask")] > 0.5
+    return luminance(rgb), mask & np.all(np.isfinite(rgb), axis=-1), float(meta.get("pipeline:downscale", 1))
