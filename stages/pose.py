@@ -60,6 +60,7 @@ from core.camera import Camera, check_model
 from core.capture import Capture, View
 from core.errors import CaptureError, StageError
 from core.files import read_json
+from core.copies import reduce_view, reduction_factor, rescale_reconstruction
 from core.linear import luminance, read_luminance
 from core.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
@@ -591,63 +592,6 @@ def rank_pairs(db_path: Path, rank_db: Path, conf: Conf,
     paired = {i for pair in pairs for i in pair}
     alone = [images[i].name for i in range(len(images)) if i not in paired]
     return [(images[i].name, images[j].name) for i, j in pairs], alone
-
-
-FOCAL_AND_CENTRE = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 3, "RADIAL": 3, "OPENCV": 4,
-                    "FULL_OPENCV": 4, "SIMPLE_RADIAL_FISHEYE": 3, "RADIAL_FISHEYE": 3, "OPENCV_FISHEYE": 4}
-"""COLMAP camera model -> how many leading parameters are pixel lengths (focal lengths and
-principal point); the rest act on normalized coordinates."""
-
-
-def rescale_reconstruction(rec, factor: int, size: tuple[int, int]) -> None:
-    """Express a COLMAP reconstruction of images reduced by `factor` (f x f block means) in
-    pixels of the unreduced images of `size` (width, height), in place.
-
-    In COLMAP's convention (origin at the top-left corner, pixel centres at +0.5) reduced
-    pixel j covers [f j, f j + f) and u = f u_reduced exactly: focal lengths, principal
-    point and every feature position scale by f, with no half-pixel term; distortion
-    parameters and the poses and 3D points are unchanged; the points' reprojection errors
-    are recomputed in the new pixels."""
-    for cam in rec.cameras.values():
-        name = cam.model.name
-        if name not in FOCAL_AND_CENTRE:
-            raise StageError(f"pose: cannot rescale COLMAP camera model {name}")
-        p = np.asarray(cam.params, dtype=np.float64).copy()
-        p[:FOCAL_AND_CENTRE[name]] *= factor
-        cam.params = p
-        cam.width, cam.height = int(size[0]), int(size[1])
-    for img in rec.images.values():
-        # Point2DList holds references: the positions change in the reconstruction itself.
-        for pt in img.points2D:
-            pt.xy = np.asarray(pt.xy, dtype=np.float64) * factor
-    rec.update_point_3d_errors()
-
-
-def reduction_factor(height: int, width: int, max_size: int) -> int:
-    """The smallest integer f with max(height, width) / f <= max_size (1 when max_size is 0
-    or the image already fits)."""
-    if max_size <= 0 or max(height, width) <= max_size:
-        return 1
-    return int(-(-max(height, width) // max_size))
-
-
-def reduce_view(lum: np.ndarray, mask: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    """Luminance (H, W) and mask (H, W) -> their f x f block means (H // f, W // f) float32
-    and the blocks whose pixels are all valid; trailing rows and columns that fill no
-    block are dropped (so reduced pixel j covers [f j, f j + f)). NaN counts as 0 in a
-    block; factor 1 returns the inputs as they are (the tone map then sees exactly what it
-    saw before reduced copies existed)."""
-    if factor == 1:
-        return lum, mask
-    import cv2
-
-    lum = np.nan_to_num(np.asarray(lum, dtype=np.float32), nan=0.0)
-
-    h, w = (lum.shape[0] // factor) * factor, (lum.shape[1] // factor) * factor
-    # INTER_AREA at an integer factor is exactly the f x f block mean.
-    small = cv2.resize(lum[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-    valid = cv2.resize(mask[:h, :w].astype(np.float32), (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-    return small, valid >= 1.0 - 1e-6
 
 
 def tracks_in_three_photos(matches: dict[tuple[int, int], np.ndarray]) -> tuple[dict, dict]:

@@ -20,6 +20,10 @@ Tolerances, with reasons:
 - SCALED_NOT_WORSE_DEG: the reduced-copy path (and ranked matching) may differ from the
   full-size exhaustive one by SfM noise, not by more: its RMS error stays within this of
   the full-size path's.
+- REGISTERED: register on the 2x photos works on their 2x2 block means (the original
+  photos, blurred by the bilinear upsampling and the block mean) and is held to
+  tests/test_pose.py's bounds for this fixture at its own size (the issue's 0.1 deg mean,
+  0.15 deg for the worst photo, camera centres within 0.5 % of the object's size).
 """
 
 from __future__ import annotations
@@ -33,9 +37,10 @@ import numpy as np
 import pytest
 
 from fixtures.upsample import copy_capture_layout, upsample_linear_image
+from core.camera import load_cameras
 from core.capture import load_capture
 from core.linear import read_linear, write_linear
-from stages import linearize, pose
+from stages import linearize, pose, register
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "fixtures" / "captures" / "default"
@@ -43,6 +48,7 @@ TRUTH = ROOT / "fixtures" / "truth" / "default.json"
 INTRINSICS_REL = 1e-12
 SFM_MAX_DEG = 2.5
 SCALED_NOT_WORSE_DEG = 0.5
+REGISTERED = {"rot_mean_deg": 0.1, "rot_max_deg": 0.15, "centre_max_pct": 0.5}
 
 
 def _angle(a, b) -> float:
@@ -189,3 +195,21 @@ def test_ranked_matching_poses_the_fixture(runs, tmp_path):
     rms = {k: float(np.sqrt(np.mean(np.square(list(e.values()))))) for k, e in (("full", e_full),
                                                                                ("ranked", e_ranked))}
     assert rms["ranked"] <= rms["full"] + SCALED_NOT_WORSE_DEG, rms
+
+
+def test_register_works_at_the_copies_scale(runs):
+    # The 2x photos were posed on 2x2 block means (colmap_scale 2): register reduces the
+    # photos and the model alike, fits the edges at 320 x 240 and writes cameras.json in
+    # the 640 x 480 photos' pixels.
+    from bench.pose import pose_errors
+
+    _, big, _ = runs
+    result = register.run(register.Conf(), load_capture(big.parent / "cap2"), big)
+    assert result.counts["photo_reduction"] == 2
+    assert result.counts["registered"] == 12
+    given = np.array([330.0, 330.0, 160.900759, 116.125604])
+    for cam in load_cameras(big / "cameras.json"):
+        assert (cam.width, cam.height) == (640, 480)
+        np.testing.assert_allclose(cam.params, 2 * given, rtol=INTRINSICS_REL)
+    errors = pose_errors(big / "cameras.json", json.loads(TRUTH.read_text()))
+    assert all(errors[k] < bound for k, bound in REGISTERED.items()), errors

@@ -19,6 +19,12 @@ every camera refined against the mesh.
    poses bundle-adjusted with the surface-snapped points held fixed.
 5. OUT/cameras.json (every view, full-sensor pixels) and OUT/register/register.json.
 
+Register works at the scale of COLMAP's copies (pose's max_image_size): the photos are
+reduced by pose's factor f (block means) and the model taken to those pixels exactly
+(core.copies), and back to the linear photos' pixels for cameras.json; its pixel options
+and register.json's pixel numbers are in the copies' pixels (the linear photos' when
+f = 1, as on photos up to max_image_size).
+
 Given poses (capture.toml [poses] path) skip all of this: they are validated and
 copied to OUT/cameras.json. Reading the COLMAP model, and its cameras as cameras.json
 entries, is model.py's; the options are conf.py's."""
@@ -31,13 +37,14 @@ import time
 from pathlib import Path
 
 from core.camera import load_cameras, save_cameras
+from core.copies import rescale_reconstruction
 from core.capture import Capture
 from core.errors import CaptureError, StageError
 from core.files import read_json
 from core.stage import StageResult, fingerprint, up_to_date, write_record
 
 from .conf import PRESETS, Conf, check_choices  # noqa: F401 (PRESETS: the stage interface, docs/DESIGN.md)
-from .model import SfmViews, cameras_from_reconstruction, reliable_points  # noqa: F401 (SfmViews: tests)
+from .model import SfmViews, cameras_from_reconstruction, copy_scale, reliable_points  # noqa: F401 (SfmViews: tests)
 from .refine import refine_poses, self_calibration_warning
 from .search import register_points
 from .similarity import fit_numbers, object_check_warnings, verify_fit
@@ -83,6 +90,11 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     t0 = time.perf_counter()
     pose = read_json(pose_json)
     recon = pycolmap.Reconstruction(str(sparse))
+    # Register works in the pixels of COLMAP's copies (core.copies): its pixel options and
+    # the SfM points' errors then mean what they mean on photos of that size.
+    scale = copy_scale(pose)
+    if scale != 1:
+        rescale_reconstruction(recon, 1.0 / scale, (pose["camera"]["colmap_width"], pose["camera"]["colmap_height"]))
     points, views = reliable_points(recon, conf.min_track_length, conf.max_point_error_px)
     if len(points) < 10:
         raise StageError(f"{sparse}: only {len(points)} sparse points; too few to register to the mesh")
@@ -130,13 +142,15 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         warnings.append(self_calibration_warning(metrics))
 
     # 5. cameras.json and the record.
+    if scale != 1:
+        rescale_reconstruction(recon, scale, (pose["camera"]["width"], pose["camera"]["height"]))
     cameras = cameras_from_reconstruction(recon, pose, capture)
     save_cameras(out_dir / "cameras.json", cameras)
     registered = sum(c.registered for c in cameras)
     result = StageResult(
         "register", outputs={"cameras": "cameras.json", "record": "register/register.json"},
         counts={"photos": len(cameras), "registered": registered, "points": len(points),
-                "hypotheses": len(reg.hypotheses)},
+                "hypotheses": len(reg.hypotheses), "photo_reduction": scale},
         metrics={**metrics, "seconds": time.perf_counter() - t0, "seconds_global_and_icp": t_global,
                  "seconds_symmetry": t_symmetry},
         warnings=warnings,

@@ -113,7 +113,7 @@ class Conf:
     edge_iterations: int = 12
     """Gauss-Newton iterations of the edge refinement per camera."""
     edge_blur_px: float = 0.6
-    """Gaussian blur (sigma, pixels) of the linear photos before the edge searches. A
+    """Gaussian blur (sigma, pixels of the photos register works on) before the edge searches. A
     wider blur merges each step with the texture and outlines beside it and moves its
     steepest point; a narrower one leaves the search the photos' noise
     (bench/README.md, "register's options")."""
@@ -130,7 +130,7 @@ class Conf:
     texture step holds the search, and a camera can settle degrees off at a fine RMS
     (bench/README.md, "register's options")."""
     edge_radius_px: float = 10.0
-    """Initial search radius of the edge refinement, pixels of the linear photos."""
+    """Initial search radius of the edge refinement, pixels of the photos register works on (COLMAP's copies' scale)."""
     joint_adjustment: bool = True
     """After the per-camera edge fits, adjust all poses and sparse points together (edges
     and COLMAP's feature tracks; see joint_edge_adjustment)."""

@@ -234,19 +234,46 @@ def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_p
     return offset, np.where(strength > floor, strength, 0.0)
 
 
-def edge_photos(path: Path, *blur_px: float) -> list[np.ndarray]:
+@dataclass(frozen=True)
+class Photo:
+    """One photo as register reads it: linear/<view>.exr's luminance reduced by `factor`
+    (f x f block means, core.copies.reduce_view: the model is in those pixels), or pose's
+    8-bit PNG copy (already at COLMAP's scale; factor 1)."""
+
+    path: Path
+    factor: int = 1
+
+    def luminance(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) luminance (linear, or 8-bit grey as float) and (H, W) valid pixels."""
+        import cv2
+
+        from core.copies import reduce_view
+        from core.linear import read_luminance
+
+        if self.path.suffix == ".exr":
+            lum, mask, _ = read_luminance(self.path)
+            return reduce_view(lum, mask, self.factor)
+        grey = cv2.imread(str(self.path), cv2.IMREAD_GRAYSCALE)
+        if grey is None:
+            raise CaptureError(f"{self.path}: missing; re-run the pose stage")
+        return grey.astype(np.float32), np.ones(grey.shape, dtype=bool)
+
+
+def register_photos(out_dir: Path, pose: dict, factor: int) -> tuple[dict[str, Photo], bool]:
+    """COLMAP image name -> `Photo` of every view in pose.json, and whether they are the
+    linear photos: linear/<view>.exr reduced by `factor`, or pose's PNG copies when
+    linearize has not run (the model is then in their pixels)."""
+    linear = {v["image"]: Path(out_dir) / "linear" / f"{v['view']}.exr" for v in pose["views"]}
+    if all(p.is_file() for p in linear.values()):
+        return {name: Photo(p, factor) for name, p in linear.items()}, True
+    return {v["image"]: Photo(Path(out_dir) / "pose" / "images" / v["image"]) for v in pose["views"]}, False
+
+
+def edge_photos(photo: Photo, *blur_px: float) -> list[np.ndarray]:
     """A photo for the edge searches, read once and blurred by each of blur_px (Gaussian
-    sigmas): linear/<view>.exr's luminance, clipped or invalid pixels keeping their (capped)
-    value (an edge is still an edge), or pose's 8-bit PNG."""
+    sigmas): its luminance (`Photo`), clipped or invalid pixels keeping their (capped)
+    value (an edge is still an edge)."""
     import cv2
 
-    from core.linear import read_luminance
-
-    if path.suffix == ".exr":
-        grey = np.nan_to_num(read_luminance(path)[0], nan=0.0)
-    else:
-        grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if grey is None:
-            raise CaptureError(f"{path}: missing; re-run the pose stage")
-    grey = grey.astype(np.float32)
+    grey = np.nan_to_num(photo.luminance()[0], nan=0.0).astype(np.float32)
     return [cv2.GaussianBlur(grey, (0, 0), sigma) for sigma in blur_px]

@@ -1,5 +1,6 @@
 """Reading the pose stage's COLMAP model (the sparse points that register, each image's
-feature tracks) and writing its cameras into cameras.json entries."""
+feature tracks, the scale register works at) and writing its cameras into cameras.json
+entries."""
 
 from __future__ import annotations
 
@@ -9,6 +10,17 @@ import numpy as np
 
 from core.camera import Camera, check_model
 from core.capture import Capture
+
+
+def copy_scale(pose: dict) -> int:
+    """The factor f by which register reduces the photos and the model, read from
+    pose.json: COLMAP's copies' (`colmap_scale`, core.copies) where pose wrote its model in
+    the linear photos' pixels, else 1 (a model in the PNG copies' own pixels, or photos
+    that were not reduced). Register then fits its edges at the resolution SfM matched
+    on, whatever the camera's size."""
+    cam = pose.get("camera", {})
+    f = int(cam.get("colmap_scale", 1))
+    return f if f > 1 and int(cam.get("width", 0)) != int(cam.get("colmap_width", 0)) else 1
 
 
 def reliable_points(recon, min_track: int, max_error_px: float) -> tuple[np.ndarray, np.ndarray]:

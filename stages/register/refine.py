@@ -18,9 +18,9 @@ from core.stage import progress
 
 from .conf import Conf
 from .edge_fit import edge_fit_refusal, refine_camera_multistart, refine_camera_to_edges
-from .edges import MeshEdges, edge_photos, mesh_edges
+from .edges import MeshEdges, Photo, edge_photos, mesh_edges, register_photos
 from .joint import PRINCIPAL_POINT, joint_edge_adjustment
-from .model import camera_tracks, camera_tracks_of
+from .model import camera_tracks, camera_tracks_of, copy_scale
 from .similarity import rotation_angle_deg
 from .surfaces import Surfaces, read_mesh
 from .tracks import feature_outliers, held_out_track_px, track_px
@@ -39,10 +39,8 @@ def refine_poses(recon, surfaces: Surfaces, capture: Capture, pose: dict, out_di
     if conf.pose_refinement == "surface":
         return refine_with_surface(recon, surfaces, inlier_distance, refine_intrinsics), []
     if conf.pose_refinement == "edges":
-        linear = {v["image"]: out_dir / "linear" / f"{v['view']}.exr" for v in pose["views"]}
-        if not all(p.is_file() for p in linear.values()):
-            linear = {v["image"]: out_dir / "pose" / "images" / v["image"] for v in pose["views"]}
-        return refine_with_edges(recon, surfaces, capture, linear, conf, refine_intrinsics)
+        photos, _ = register_photos(out_dir, pose, copy_scale(pose))
+        return refine_with_edges(recon, surfaces, capture, photos, conf, refine_intrinsics)
     return {}, []
 
 
@@ -98,15 +96,15 @@ class CameraFit:
     """Why its first edge fit was not used, if it was not."""
 
 
-def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[str, Path],
+def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[str, Photo],
                       conf: Conf, refine_intrinsics: bool = False) -> tuple[dict, list[str]]:
     """`refine_camera_to_edges` for every registered image of a reconstruction already in
     the mesh frame, then the joint adjustment, each step kept for a camera only where
     the camera's own feature tracks (the SfM model: independent of the edges) agree.
-    `images` maps COLMAP image names to photos: linear/<view>.exr (linear luminance,
-    where a pixel-integrated step has its steepest point on the edge itself) or pose's
-    8-bit PNGs when linearize has not run; blurred by conf.edge_blur_px so the step
-    search sees a smooth profile.
+    `images` maps COLMAP image names to photos (`register_photos`): linear/<view>.exr
+    (linear luminance, where a pixel-integrated step has its steepest point on the edge
+    itself; reduced to the model's pixels) or pose's 8-bit PNGs when linearize has not
+    run; blurred by conf.edge_blur_px so the step search sees a smooth profile.
 
     - A camera whose edge fit fails or is refused (`edge_fit_refusal`) keeps its SfM
       pose and joins the joint adjustment with its feature tracks alone, with a warning.
@@ -183,7 +181,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     return metrics, warnings
 
 
-def adjust_jointly(fits: list[CameraFit], recon, edges: MeshEdges, surfaces: Surfaces, images: dict[str, Path],
+def adjust_jointly(fits: list[CameraFit], recon, edges: MeshEdges, surfaces: Surfaces, images: dict[str, Photo],
                    conf: Conf, refine_intrinsics: bool) -> tuple[dict, list[str]]:
     """The joint adjustment of `refine_with_edges` (see there for the checks): updates each
     fit's pose and edge flag, deregisters the cameras that end in disagreement with their

@@ -17,7 +17,8 @@ from core.capture import Capture
 from core.errors import CaptureError, StageError
 
 from .conf import Conf
-from .edges import edge_offsets, edge_photos, edge_pixels, edge_samples, mesh_edges
+from .edges import Photo, edge_offsets, edge_photos, edge_pixels, edge_samples, mesh_edges, register_photos
+from .model import copy_scale
 from .search import Registration
 from .similarity import Similarity, fit_residuals, similarity_icp
 from .surfaces import Surfaces, read_mesh
@@ -57,13 +58,11 @@ class ObjectPixels(NamedTuple):
     spacing: np.ndarray
 
 
-def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: int) -> ObjectPixels:
+def object_pixels(recon, surfaces: Surfaces, images: dict[str, Photo], stride: int) -> ObjectPixels:
     """`ObjectPixels` of every registered view where the first hit is the object.
-    `images` maps COLMAP image names to linear/<view>.exr paths; invalid (masked)
-    pixels are left out."""
+    `images` maps COLMAP image names to the linear photos (`register_photos`); invalid
+    (masked) pixels are left out."""
     import open3d as o3d
-
-    from core.linear import read_luminance
 
     parts = []
     for index, img in enumerate(recon.images.values()):
@@ -73,9 +72,9 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Path], stride: in
         pose = img.cam_from_world()
         camera = Camera("", cam.model.name, cam.width, cam.height, list(cam.params),
                         pose.rotation.matrix().tolist(), np.asarray(pose.translation).tolist())
-        lum, mask, _ = read_luminance(images[img.name])
+        lum, mask = images[img.name].luminance()
         if lum.shape != (cam.height, cam.width):
-            raise CaptureError(f"{images[img.name]}: {lum.shape[1]}x{lum.shape[0]} but COLMAP's camera is "
+            raise CaptureError(f"{images[img.name].path}: {lum.shape[1]}x{lum.shape[0]} but COLMAP's camera is "
                                f"{cam.width}x{cam.height}; re-run pose after linearize")
         rows, cols = np.mgrid[0:cam.height:stride, 0:cam.width:stride]
         origin, dirs = camera.pixel_rays(np.stack([cols + 0.5, rows + 0.5], axis=-1).reshape(-1, 2))
@@ -234,7 +233,7 @@ def known_envmap(capture: Capture, out_dir: Path) -> np.ndarray | None:
 
 
 def silhouette_scores(candidates: list[Similarity], recon, surfaces: Surfaces, object_mesh: Path,
-                      images: dict[str, Path], max_views: int = 6, radius_px: float = 3.0) -> list[float]:
+                      images: dict[str, Photo], max_views: int = 6, radius_px: float = 3.0) -> list[float]:
     """For each candidate registration, the fraction of the object's contour samples
     (`edge_samples`) that find a clear intensity step within radius_px of where the
     candidate puts them, over up to `max_views` registered photos (linear luminance,
@@ -350,8 +349,7 @@ def resolve_symmetry(reg: Registration, recon, surfaces: Surfaces, pose: dict, c
             f"well (inlier fractions {np.round(record['inlier_fractions'], 3).tolist()}): the object and context "
             f"are symmetric")
     envmap = known_envmap(capture, out_dir)
-    images = {v["image"]: Path(out_dir) / "linear" / f"{v['view']}.exr" for v in pose["views"]}
-    have_linear = all(p.is_file() for p in images.values())
+    images, have_linear = register_photos(out_dir, pose, copy_scale(pose))
     # Refined alike, the candidates may no longer fit equally: those clearly worse go.
     keep = [k for k in range(len(candidates)) if inliers[k] >= (1 - conf.ambiguity_margin) * max(inliers)]
     if have_linear and len(keep) > 1:
