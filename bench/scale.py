@@ -169,6 +169,15 @@ def measure_row(size: str, factor: int, count: int, timeout_s: float = 3600.0,
             r["mpixel_per_s"] = round(count * w * h / 1e6 / r["wall_s"], 3)
         if stage == "pose" and r["status"] == "ran":
             r["sfm_errors"] = sfm_errors(out / "pose" / "sparse", source_capture()[1])
+        if stage == "register" and r["status"] == "ran":
+            from bench.pose import pose_errors
+
+            r["camera_errors"] = pose_errors(out / "cameras.json", json.loads(source_capture()[1].read_text()))
+        if stage == "estimate" and r["status"] == "ran":
+            from pipeline.score import score
+
+            scored = score(out, source_capture()[1])
+            r["material_errors"] = scored.get("material")
         record = out / RECORDS[stage]
         if record.is_file():
             result = json.loads(record.read_text()).get("result", {})

@@ -104,12 +104,17 @@ def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...]
     return image, channels, meta
 
 
-def read_luminance(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
-    """A linear/<view>.exr as luminance (H, W), its valid pixels (H, W: the mask, and R, G, B
-    finite) and its downscale: what the geometric stages (pose, register) look at. Reads
-    R, G, B and mask only (about half of the file)."""
+def read_rgb(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
+    """A linear/<view>.exr's R, G, B (H, W, 3) float32, its mask (H, W) and its downscale,
+    without the variances (about half of the file): for readers of the radiance alone."""
     wanted = LINEAR_CHANNELS[:4]
     image, channels, meta = _read_linear_channels(path, wanted)
     rgb = np.ascontiguousarray(image[:, :, [channels.index(c) for c in wanted[:3]]])
-    mask = image[:, :, channels.index("mask")] > 0.5
-    return luminance(rgb), mask & np.all(np.isfinite(rgb), axis=-1), float(meta.get("pipeline:downscale", 1))
+    return rgb, image[:, :, channels.index("mask")] > 0.5, float(meta.get("pipeline:downscale", 1))
+
+
+def read_luminance(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
+    """A linear/<view>.exr as luminance (H, W), its valid pixels (H, W: the mask, and R, G, B
+    finite) and its downscale: what the geometric stages (pose, register) look at."""
+    rgb, mask, downscale = read_rgb(path)
+    return luminance(rgb), mask & np.all(np.isfinite(rgb), axis=-1), downscale

@@ -136,10 +136,12 @@ def _channels(image: np.ndarray, names: Sequence[str], wanted: Sequence[str]) ->
 
 
 def read_rgb_mask(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """An EXR's R, G, B channels (H, W, 3) and its mask channel (any of mask, A) as bool, or None."""
-    image, names, _ = read_exr(path)
+    """An EXR's R, G, B channels (H, W, 3) and its mask channel (any of mask, A) as bool, or None.
+    Only the channels from R to the mask are read (a linear photo's variances are not)."""
+    image, names, _ = read_exr(path, channels=("R", "G", "B", "mask", "A"))
     rgb = _channels(image, names, ("R", "G", "B"))
     if rgb is None:
+        image, names, _ = read_exr(path)
         rgb = image[..., :3] if image.shape[2] >= 3 else np.repeat(image[..., :1], 3, axis=2)
     mask = None
     for name in ("mask", "A"):

@@ -82,11 +82,10 @@ def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = No
     """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
     usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
     (a map of this photo's size), on the object and not clipped, each pixel as its grid node)."""
-    from core.linear import read_linear
+    from core.linear import read_rgb
 
     def load(p: int):
-        image = read_linear(Path(linear_dir) / f"{names[p]}.exr")
-        usable = np.asarray(image.mask, bool).copy()
+        rgb, usable, _ = read_rgb(Path(linear_dir) / f"{names[p]}.exr")
         path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
         if path is not None and path.is_file():
             with read_view_map(path) as m:
@@ -96,6 +95,6 @@ def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = No
                         usable &= to_photo(np.asarray(m["object"], bool), t, size)
                     if "clipped" in m.files:
                         usable &= ~to_photo(np.asarray(m["clipped"], bool), t, size)
-        return image.rgb, usable
+        return rgb, usable
 
     return load
