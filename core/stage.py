@@ -14,6 +14,7 @@ import hashlib
 import json
 import logging
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, TypeVar
@@ -48,10 +49,30 @@ class StageResult:
         return cls(**{k: v for k, v in data.items() if k in names})
 
 
+_DIGESTS: dict[tuple, bytes] = {}
+"""Content digests of the files this process has hashed, by (path, device, inode, size,
+mtime in ns): the stages of one `pipeline run` fingerprint the same linear photos (0.7 GB
+each at 24 MP) and read each once. A file rewritten gets a new mtime, hence a new key."""
+
+_SETTLED_NS = 2_000_000_000
+"""Only a file last modified this long before it is hashed is remembered: the kernel's
+file clock ticks in milliseconds, so a file rewritten within a tick of its hashing could
+keep its size and mtime (git's "racily clean" entries)."""
+
+
 def _hash_file(h: "hashlib._Hash", path: Path) -> None:
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 22):
-            h.update(chunk)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    digest = _DIGESTS.get(key)
+    if digest is None:
+        d = hashlib.blake2b(digest_size=16)
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 22):
+                d.update(chunk)
+        digest = d.digest()
+        if time.time_ns() - st.st_mtime_ns > _SETTLED_NS:
+            _DIGESTS[key] = digest
+    h.update(digest)
 
 
 def fingerprint(conf: Any, inputs: Iterable[str | Path], extra: Any = None) -> str:

@@ -594,3 +594,22 @@ def test_stage_tables_leave_the_capture_unchanged(tmp_path):
             load_capture_and_options(staged)
         with pytest.raises(CaptureError, match=match):
             load_capture(plain)
+
+
+def test_fingerprint_follows_file_contents(tmp_path):
+    # The stages of one run fingerprint the same large files, so a settled file's digest is
+    # remembered by its size and mtime; a file changed since is hashed again, and a file
+    # modified within the file clock's tick (same size and mtime) is never remembered.
+    settled, fresh = tmp_path / "settled.bin", tmp_path / "fresh.bin"
+    settled.write_bytes(b"a" * 64)
+    old = time.time_ns() - 10 * 10 ** 9
+    os.utime(settled, ns=(old, old))
+    first = fingerprint({}, [settled])
+    assert fingerprint({}, [settled]) == first
+    settled.write_bytes(b"b" * 64)
+    assert fingerprint({}, [settled]) != first
+    fresh.write_bytes(b"c" * 64)
+    before, mtime = fingerprint({}, [fresh]), fresh.stat().st_mtime_ns
+    fresh.write_bytes(b"d" * 64)
+    os.utime(fresh, ns=(mtime, mtime))
+    assert fingerprint({}, [fresh]) != before
