@@ -98,6 +98,11 @@ class Conf:
     """The view-dependent test decides when its best candidate fits better than the next
     in so many photos that a one-sided sign test gives at most this p: 9 of 10 photos,
     10 of 12, 6 of 6 (bench/README.md, "register's options")."""
+    photometric_pixels: int = 19200
+    """The lighting tests read each photo on every s-th pixel, s the smallest of at least 2
+    that leaves at most this many pixels of a photo (a 320 x 240 photo's at s = 2, where the
+    tests' thresholds were measured): they compare means over surface cells, which need no
+    more, and on every second pixel of a 2000 px copy they cost minutes."""
     min_view_r2: float = 0.05
     """... and explains at least this much of the view-dependent variation: a matte
     object's photos vary with the view only by noise, exposure and registration errors,

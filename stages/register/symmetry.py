@@ -97,6 +97,15 @@ def object_pixels(recon, surfaces: Surfaces, images: dict[str, Photo], stride: i
     return ObjectPixels(*(np.concatenate(column) for column in zip(*parts)))
 
 
+def pixel_stride(pixels: int, budget: int) -> int:
+    """The smallest stride s >= 2 whose grid of a photo of `pixels` pixels holds at most
+    `budget` of them (about pixels / s^2)."""
+    s = 2
+    while pixels / (s * s) > budget:
+        s += 1
+    return s
+
+
 def photometric_choice(candidates: list[Similarity], px: ObjectPixels, envmap: np.ndarray,
                        diffuse_order: int = 4, specular_order: int = 6) -> list[float]:
     """How well the known lighting explains the object's observed luminance, for each
@@ -378,7 +387,9 @@ def resolve_symmetry(reg: Registration, recon, surfaces: Surfaces, pose: dict, c
         view = pycolmap.Reconstruction(recon)
         view.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
         # Both tests read the same pixels: every photo read and ray-cast once.
-        px = object_pixels(view, surfaces, images, stride=2)
+        cam = next(iter(view.cameras.values()))
+        px = object_pixels(view, surfaces, images, stride=pixel_stride(cam.width * cam.height,
+                                                                        conf.photometric_pixels))
         chosen_k, evidence = photometric_decision(candidates, keep, px, envmap, capture, conf)
         record.update(evidence)
         if chosen_k is None:
