@@ -105,7 +105,7 @@ from core.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface
 from core.samplefile import write_samples
 from core.viewmap import write_view_map
 from core.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
-from core.linear import LinearImage, read_linear
+from core.linear import LinearImage, read_linear, read_rgb
 
 STAGE = "gather"
 
@@ -750,11 +750,11 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
         meas = ContextRadiance(np.concatenate([hits.position[ctx], sub_pos]),
                                np.concatenate([hits.geometry[ctx], sub["geometry"][sub_ctx]]))
         tol = conf.near_tolerance * scene.mesh.diagonal
-        for (name, cam), path in zip(pairs, linear_paths):
-            lin = read_linear(path)
-            view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
-            meas.add_view(scene, view_cam, lin.rgb, lin.mask, tol, conf.ray_chunk)
-            del lin
+        for (name, cam), path in progress(zip(pairs, linear_paths), "gather: near field", len(pairs), "view"):
+            rgb, mask, downscale = read_rgb(path)
+            view_cam = cam if downscale == 1 else cam.scaled(downscale)
+            meas.add_view(scene, view_cam, rgb, mask, tol, conf.ray_chunk)
+            del rgb, mask
         filled, seen = meas.filled()
         total = np.zeros((len(entry), 3))
         np.add.at(total, owner, filled)
