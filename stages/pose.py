@@ -13,10 +13,12 @@ photo at a time, so only the reduced copies are held. Then: SIFT extraction, mat
 The camera is one shared camera: from OUT/calib/intrinsics.json, else capture.toml
 [camera], held fixed unless [camera] refine = true; otherwise self-calibrated by COLMAP.
 
-Outputs: OUT/pose/images/<view>.png (the reduced copies), OUT/pose/database.db (their
-features, in the copies' pixels), OUT/pose/sparse/ (COLMAP binary model of the largest
-reconstruction) and OUT/pose/pose.json (record, views with registered true/false, the
-intrinsics used at the linear images' size).
+Outputs: OUT/pose/images/<view>.png (the reduced copies), OUT/pose/luminance/<view>.exr
+(where the photos were reduced: their linear luminance and valid blocks at the copies'
+size, which register reads), OUT/pose/database.db (their features, in the copies'
+pixels), OUT/pose/sparse/ (COLMAP binary model of the largest reconstruction) and
+OUT/pose/pose.json (record, views with registered true/false, the intrinsics used at the
+linear images' size).
 
 Pixel scale. The sparse model is written in pixels of the images register reads: the
 linear photos (OUT/linear/<view>.exr), or the PNG copies when linearize has not run.
@@ -59,12 +61,16 @@ import numpy as np
 from core.camera import Camera, check_model
 from core.capture import Capture, View
 from core.errors import CaptureError, StageError
-from core.files import read_json
+from core.files import read_json, write_exr
 from core.copies import reduce_view, reduction_factor, rescale_reconstruction
 from core.linear import luminance, read_luminance
 from core.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
 log = logging.getLogger("pipeline.pose")
+
+LUMINANCE_CHANNELS = ("Y", "mask")
+"""Channels of OUT/pose/luminance/<view>.exr: the linear luminance reduced to COLMAP's copies
+(block means) and its valid blocks (1 or 0)."""
 
 TONE_CURVES = ("gamma", "log")
 """Curves of the global tone map for COLMAP's 8-bit images."""
@@ -301,11 +307,20 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         images = work / "images"
         images.mkdir()
         names = []
-        for view, lum in progress(list(zip(capture.views, lums)), "pose: COLMAP's copies", unit="photo"):
+        # The reduced linear luminance too, where the model goes to the linear photos' pixels
+        # from copies of another size: register fits its edges on exactly these.
+        keep_luminance = have_linear and factor > 1
+        if keep_luminance:
+            (work / "luminance").mkdir()
+        for view, lum, mask in progress(list(zip(capture.views, lums, masks)), "pose: COLMAP's copies",
+                                        unit="photo"):
             name = f"{view.name}.png"
             if not cv2.imwrite(str(images / name), tone_map(lum, conf.tone_curve, lo, hi)):
                 raise OSError(f"{images / name}: cannot write PNG")
             names.append(name)
+            if keep_luminance:
+                write_exr(work / "luminance" / f"{view.name}.exr", np.stack([lum, mask.astype(np.float32)], axis=-1),
+                          channels=LUMINANCE_CHANNELS, metadata={"pipeline:reduction": factor}, compression="none")
         del lums, masks
         result = _colmap(conf, work, names, model, params, refine, downscale * factor, (copy_w, copy_h), warnings,
                          model_scale, (width, height))
@@ -316,10 +331,11 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         finally:
             db.close()
         # Publish: images, database, sparse, then the record last.
-        for sub in ("images", "sparse"):
+        for sub in ("images", "sparse", "luminance"):
             if (pose_dir / sub).exists():
                 shutil.rmtree(pose_dir / sub)
-            os.replace(work / sub, pose_dir / sub)
+            if (work / sub).exists():
+                os.replace(work / sub, pose_dir / sub)
         os.replace(work / "database.db", pose_dir / "database.db")
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -346,7 +362,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     stage = StageResult(
         "pose",
         outputs={"database": "pose/database.db", "sparse": "pose/sparse", "images": "pose/images",
-                 "record": "pose/pose.json"},
+                 "record": "pose/pose.json", **({"luminance": "pose/luminance"} if keep_luminance else {})},
         counts={"photos": n_all, "registered": n_reg, "points": rec.num_points3D(), "colmap_scale": factor,
                 "observations": rec.compute_num_observations(), "matched_pairs": matched_pairs},
         metrics={"reprojection_px": float(rec.compute_mean_reprojection_error()),

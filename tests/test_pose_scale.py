@@ -203,7 +203,14 @@ def test_register_works_at_the_copies_scale(runs):
     # the 640 x 480 photos' pixels.
     from bench.pose import pose_errors
 
+    from stages.register.edges import Photo
+
     _, big, _ = runs
+    # register reads pose's reduced luminance, the very numbers it would make from the photo.
+    copy = Photo(big / "pose" / "luminance" / "v03.exr").luminance()
+    made = Photo(big / "linear" / "v03.exr", 2).luminance()
+    assert copy[0].shape == (240, 320)
+    assert np.array_equal(copy[0], made[0]) and np.array_equal(copy[1], made[1])
     result = register.run(register.Conf(), load_capture(big.parent / "cap2"), big)
     assert result.counts["photo_reduction"] == 2
     assert result.counts["registered"] == 12

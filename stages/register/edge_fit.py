@@ -74,7 +74,7 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
     settled = False
     for it in range(iterations):
         cam = Camera(camera.photo, camera.model, camera.width, camera.height, camera.params, R.tolist(), t.tolist())
-        pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=radius_px + 2)
+        pts, direction, group, outward = edge_samples(edges, cam, surfaces, margin_px=radius_px + 2)
         if len(pts) < 30:
             failed = f"only {len(pts)} visible edge samples"
             break
@@ -142,7 +142,7 @@ def refine_camera_to_edges(camera: Camera, image: np.ndarray, edges: MeshEdges, 
         # The whole fit's reach: the start's edge samples moved by more than the first
         # search radius were pulled by something the search could not have seen from the
         # start, so the fit is not evidence for its pose.
-        pts, _, _, _ = edge_samples(edges, camera, surfaces, spacing_px=1.5, margin_px=radius_px + 2)
+        pts, _, _, _ = edge_samples(edges, camera, surfaces, margin_px=radius_px + 2)
         moved = edge_motion_px(camera, out, pts)
         if moved > 1.5 * radius_px:
             failed = (f"the fit moved the edges by {moved:.1f} px (RMS), beyond its search radius "
@@ -171,7 +171,7 @@ def edge_cost(camera: Camera, image: np.ndarray, edges: MeshEdges, surfaces: Sur
     and misses counting the full rho, c^2 / 6. The per-camera refinement's own RMS is
     over the samples it keeps, so two poses that keep different samples cannot be
     ranked by it."""
-    pts, direction, _, _ = edge_samples(edges, camera, surfaces, spacing_px=1.5, margin_px=4.0)
+    pts, direction, _, _ = edge_samples(edges, camera, surfaces, margin_px=4.0)
     if len(pts) < 30:
         return float("inf")
     uv, _, normal = edge_pixels(camera, pts, direction)

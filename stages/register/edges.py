@@ -31,6 +31,23 @@ class MeshEdges:
     """(E, 3) normal of the second adjacent face; NaN for a boundary edge."""
 
 
+EDGE_SPACING_PX = 1.5
+"""Pixels between the edge samples along a projected edge, on photos up to
+EDGE_SPACING_REFERENCE_PX on their long side (`edge_spacing_px`)."""
+
+EDGE_SPACING_REFERENCE_PX = 480
+"""Beyond this long side the spacing grows with the photo, so an edge gets as many samples
+as on a photo this size: the edge fits' precision was measured on 320 x 240 photos, and on
+a 2000 px copy samples 1.5 px apart made the joint adjustment's cost several times its
+need (bench/README.md, "scale")."""
+
+
+def edge_spacing_px(camera: Camera) -> float:
+    """The pixels between edge samples on `camera`'s photo (EDGE_SPACING_PX, scaled beyond
+    EDGE_SPACING_REFERENCE_PX)."""
+    return EDGE_SPACING_PX * max(1.0, max(camera.width, camera.height) / EDGE_SPACING_REFERENCE_PX)
+
+
 EDGE_CLEARANCE_PX = 3.0
 """Edge samples need this much room (pixels) from a parallel edge beside them
 (`crowded_edges`). Two steps closer than a few blur widths (sigma about 1.1 px: the 1 px
@@ -61,11 +78,11 @@ def mesh_edges(meshes: list[tuple[np.ndarray, np.ndarray]]) -> MeshEdges:
     return MeshEdges(np.concatenate(out_a), np.concatenate(out_b), np.concatenate(out_n1), np.concatenate(out_n2))
 
 
-def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_px: float,
-                 margin_px: float, clearance_px: float = EDGE_CLEARANCE_PX
+def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_px: float | None = None,
+                 margin_px: float = 4.0, clearance_px: float = EDGE_CLEARANCE_PX
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """3-D points (M, 3) along the edges that show in `camera`'s photo, at about
-    `spacing_px` apart in the image, visible (the first hit of the ray to the point is
+    `spacing_px` apart in the image (None: `edge_spacing_px`), visible (the first hit of the ray to the point is
     the point) and at least `margin_px` inside the frame, the unit direction (M, 3) of
     their edge in the world, and their group (M,): the index of their boundary edge (a
     straight outline, one line in the image), or -1 on the object's contour, and on the
@@ -73,6 +90,9 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
     (zero on outlines). Samples with another edge within clearance_px in the image are
     left out (`crowded_edges`)."""
     import open3d as o3d
+
+    if spacing_px is None:
+        spacing_px = edge_spacing_px(camera)
 
     c = camera.centre
     mid = 0.5 * (edges.a + edges.b)
@@ -237,8 +257,10 @@ def edge_offsets(image: np.ndarray, uv: np.ndarray, normal: np.ndarray, radius_p
 @dataclass(frozen=True)
 class Photo:
     """One photo as register reads it: linear/<view>.exr's luminance reduced by `factor`
-    (f x f block means, core.copies.reduce_view: the model is in those pixels), or pose's
-    8-bit PNG copy (already at COLMAP's scale; factor 1)."""
+    (f x f block means, core.copies.reduce_view: the model is in those pixels), pose's
+    copy of that reduction (OUT/pose/luminance/<view>.exr, channels Y and mask: the same
+    numbers, without reading the photo), or pose's 8-bit PNG copy (already at COLMAP's
+    scale; factor 1)."""
 
     path: Path
     factor: int = 1
@@ -248,8 +270,14 @@ class Photo:
         import cv2
 
         from core.copies import reduce_view
+        from core.files import read_exr
         from core.linear import read_luminance
 
+        if self.path.parent.name == "luminance":
+            image, names, _ = read_exr(self.path, channels=("Y", "mask"))
+            if names != ["Y", "mask"]:
+                raise CaptureError(f"{self.path}: channels {names}, not Y and mask; re-run the pose stage")
+            return np.ascontiguousarray(image[:, :, 0]), image[:, :, 1] > 0.5
         if self.path.suffix == ".exr":
             lum, mask, _ = read_luminance(self.path)
             return reduce_view(lum, mask, self.factor)
@@ -261,10 +289,14 @@ class Photo:
 
 def register_photos(out_dir: Path, pose: dict, factor: int) -> tuple[dict[str, Photo], bool]:
     """COLMAP image name -> `Photo` of every view in pose.json, and whether they are the
-    linear photos: linear/<view>.exr reduced by `factor`, or pose's PNG copies when
-    linearize has not run (the model is then in their pixels)."""
+    linear photos: linear/<view>.exr reduced by `factor` (pose's luminance copies of that
+    where it wrote them), or pose's PNG copies when linearize has not run (the model is
+    then in their pixels)."""
     linear = {v["image"]: Path(out_dir) / "linear" / f"{v['view']}.exr" for v in pose["views"]}
     if all(p.is_file() for p in linear.values()):
+        copies = {v["image"]: Path(out_dir) / "pose" / "luminance" / f"{v['view']}.exr" for v in pose["views"]}
+        if factor > 1 and all(p.is_file() for p in copies.values()):
+            return {name: Photo(p) for name, p in copies.items()}, True
         return {name: Photo(p, factor) for name, p in linear.items()}, True
     return {v["image"]: Photo(Path(out_dir) / "pose" / "images" / v["image"]) for v in pose["views"]}, False
 

@@ -242,7 +242,7 @@ def joint_edge_adjustment(cameras: list[Camera], images: list[np.ndarray], edges
             if edge_cameras is not None and not edge_cameras[k]:
                 continue
             cam = Camera("", model, cameras[k].width, cameras[k].height, params, R[k].tolist(), t[k].tolist())
-            pts, direction, group, outward = edge_samples(edges, cam, surfaces, spacing_px=1.5, margin_px=4.0)
+            pts, direction, group, outward = edge_samples(edges, cam, surfaces, margin_px=4.0)
             if len(pts) == 0:
                 continue
             uv, tangent, normal = edge_pixels(cam, pts, direction)
