@@ -77,9 +77,11 @@ setup-blender: $(BLENDER_VENV)/.installed
 run: $(STAMP)
 	$(BIN)/python -m pipeline run $(DATA) --out $(OUT)
 
+# The test files run on every core (pytest-xdist), each file's tests in one worker so that a
+# module's shared fixture run is made once; a test's outcome does not depend on the worker.
 test: $(STAMP) $(VENV)/.browser $(GLTF_VALIDATOR)/.installed
 	$(BIN)/python -m ruff check .
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q --durations=15 -n auto --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .
