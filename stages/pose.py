@@ -61,8 +61,8 @@ import numpy as np
 from core.camera import Camera, check_model
 from core.capture import Capture, View
 from core.errors import CaptureError, StageError
-from core.files import read_json, write_exr
 from core.copies import reduce_view, reduction_factor, rescale_reconstruction
+from core.files import read_json, write_exr
 from core.linear import luminance, read_luminance
 from core.stage import StageResult, fingerprint, progress, up_to_date, write_record
 
@@ -150,6 +150,7 @@ class Conf:
     verification's RANSAC is seeded for each pair (`seed`), so a pair's matches and geometry
     do not depend on the threads or on the order of the pairs (bench/README.md, "pose",
     measures it)."""
+
 
 PRESETS: dict[str, Conf] = {
     "default": Conf(),

@@ -38,8 +38,8 @@ EDGE_SPACING_REFERENCE_PX on their long side (`edge_spacing_px`)."""
 EDGE_SPACING_REFERENCE_PX = 480
 """Beyond this long side the spacing grows with the photo, so an edge gets as many samples
 as on a photo this size: the edge fits' precision was measured on 320 x 240 photos, and on
-a 2000 px copy samples 1.5 px apart made the joint adjustment's cost several times its
-need (bench/README.md, "scale")."""
+a 2000 px copy samples 1.5 px apart gave the joint adjustment many times the samples for no
+better poses (bench/README.md, "scale")."""
 
 
 def edge_spacing_px(camera: Camera) -> float:
@@ -82,8 +82,8 @@ def edge_samples(edges: MeshEdges, camera: Camera, surfaces: Surfaces, spacing_p
                  margin_px: float = 4.0, clearance_px: float = EDGE_CLEARANCE_PX
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """3-D points (M, 3) along the edges that show in `camera`'s photo, at about
-    `spacing_px` apart in the image (None: `edge_spacing_px`), visible (the first hit of the ray to the point is
-    the point) and at least `margin_px` inside the frame, the unit direction (M, 3) of
+    `spacing_px` apart in the image (None: `edge_spacing_px`), visible (the first hit of
+    the ray to the point is the point) and at least `margin_px` inside the frame, the unit direction (M, 3) of
     their edge in the world, and their group (M,): the index of their boundary edge (a
     straight outline, one line in the image), or -1 on the object's contour, and on the
     contour the sum of the two faces' normals (M, 3), pointing out of the silhouette
