@@ -18,6 +18,8 @@ from core.capture import load_capture
 from core.errors import StageError
 from stages import linearize, pose, register
 from stages.pose import tone_map, tone_map_range
+from stages.register.edges import register_photos
+from stages.register.model import copy_scale
 
 ROOT = Path(__file__).resolve().parents[1] / "fixtures"
 
@@ -376,8 +378,8 @@ def _model_in_mesh_frame(run):
     best = register.Similarity(sim["scale"], np.array(sim["R"]), np.array(sim["t"]))
     recon = pycolmap.Reconstruction(str(run["out"] / "pose" / "sparse"))
     recon.transform(pycolmap.Sim3d(best.scale, pycolmap.Rotation3d(best.R), best.t))
-    images = {v["image"]: run["out"] / "linear" / f"{v['view']}.exr"
-              for v in json.loads((run["out"] / "pose" / "pose.json").read_text())["views"]}
+    pose_record = json.loads((run["out"] / "pose" / "pose.json").read_text())
+    images, _ = register_photos(run["out"], pose_record, copy_scale(pose_record))
     return recon, best, record, images
 
 
