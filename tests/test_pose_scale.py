@@ -207,7 +207,7 @@ def test_register_works_at_the_copies_scale(runs):
 
     _, big, _ = runs
     # register reads pose's reduced luminance, the very numbers it would make from the photo.
-    copy = Photo(big / "pose" / "luminance" / "v03.exr").luminance()
+    copy = Photo(big / "pose" / "luminance" / "v03.exr", reduced=True).luminance()
     made = Photo(big / "linear" / "v03.exr", 2).luminance()
     assert copy[0].shape == (240, 320)
     assert np.array_equal(copy[0], made[0]) and np.array_equal(copy[1], made[1])

@@ -44,6 +44,7 @@ from core.files import read_json
 from core.stage import StageResult, fingerprint, up_to_date, write_record
 
 from .conf import PRESETS, Conf, check_choices  # noqa: F401 (PRESETS: the stage interface, docs/DESIGN.md)
+from .edges import register_photos
 from .model import SfmViews, cameras_from_reconstruction, copy_scale, reliable_points  # noqa: F401 (SfmViews: tests)
 from .refine import refine_poses, self_calibration_warning
 from .search import register_points
@@ -95,6 +96,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     scale = copy_scale(pose)
     if scale != 1:
         rescale_reconstruction(recon, 1.0 / scale, (pose["camera"]["colmap_width"], pose["camera"]["colmap_height"]))
+    photos, have_linear = register_photos(out_dir, pose, scale)
     points, views = reliable_points(recon, conf.min_track_length, conf.max_point_error_px)
     if len(points) < 10:
         raise StageError(f"{sparse}: only {len(points)} sparse points; too few to register to the mesh")
@@ -115,7 +117,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     # 3. Symmetric registrations told apart.
     ambiguity = None
     if reg.alternatives:
-        reg, ambiguity, more = resolve_symmetry(reg, recon, surfaces, pose, capture, out_dir, conf, points, views)
+        reg, ambiguity, more = resolve_symmetry(reg, recon, surfaces, photos, have_linear, capture, out_dir, conf,
+                                                points, views)
         warnings += more
     t_symmetry = time.perf_counter() - t0 - t_global
     sim, fit = reg.similarity, reg.fit
@@ -134,7 +137,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
 
     # 4. The poses refined in the mesh frame, and what no step could check.
     recon.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-    refined, more = refine_poses(recon, surfaces, capture, pose, out_dir, conf, tau)
+    refined, more = refine_poses(recon, surfaces, capture, pose, photos, conf, tau)
     metrics.update(refined)
     warnings += more
     warnings += object_check_warnings(object_points, metrics.get("contour_agreement", float("nan")), conf)

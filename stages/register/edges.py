@@ -264,6 +264,8 @@ class Photo:
 
     path: Path
     factor: int = 1
+    reduced: bool = False
+    """True for pose's reduced copy (channels Y and mask), which is read as it is."""
 
     def luminance(self) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) luminance (linear, or 8-bit grey as float) and (H, W) valid pixels."""
@@ -273,7 +275,7 @@ class Photo:
         from core.files import read_exr
         from core.linear import read_luminance
 
-        if self.path.parent.name == "luminance":
+        if self.reduced:
             image, names, _ = read_exr(self.path, channels=("Y", "mask"))
             if names != ["Y", "mask"]:
                 raise CaptureError(f"{self.path}: channels {names}, not Y and mask; re-run the pose stage")
@@ -296,7 +298,7 @@ def register_photos(out_dir: Path, pose: dict, factor: int) -> tuple[dict[str, P
     if all(p.is_file() for p in linear.values()):
         copies = {v["image"]: Path(out_dir) / "pose" / "luminance" / f"{v['view']}.exr" for v in pose["views"]}
         if factor > 1 and all(p.is_file() for p in copies.values()):
-            return {name: Photo(p) for name, p in copies.items()}, True
+            return {name: Photo(p, reduced=True) for name, p in copies.items()}, True
         return {name: Photo(p, factor) for name, p in linear.items()}, True
     return {v["image"]: Photo(Path(out_dir) / "pose" / "images" / v["image"]) for v in pose["views"]}, False
 

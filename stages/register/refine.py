@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -18,9 +17,9 @@ from core.stage import progress
 
 from .conf import Conf
 from .edge_fit import edge_fit_refusal, refine_camera_multistart, refine_camera_to_edges
-from .edges import MeshEdges, Photo, edge_photos, mesh_edges, register_photos
+from .edges import MeshEdges, Photo, edge_photos, mesh_edges
 from .joint import PRINCIPAL_POINT, joint_edge_adjustment
-from .model import camera_tracks, camera_tracks_of, copy_scale
+from .model import camera_tracks, camera_tracks_of
 from .similarity import rotation_angle_deg
 from .surfaces import Surfaces, read_mesh
 from .tracks import feature_outliers, held_out_track_px, track_px
@@ -28,18 +27,16 @@ from .tracks import feature_outliers, held_out_track_px, track_px
 log = logging.getLogger("pipeline.register")
 
 
-def refine_poses(recon, surfaces: Surfaces, capture: Capture, pose: dict, out_dir: Path, conf: Conf,
+def refine_poses(recon, surfaces: Surfaces, capture: Capture, pose: dict, photos: dict[str, Photo], conf: Conf,
                  inlier_distance: float) -> tuple[dict, list[str]]:
     """Step 3 on a reconstruction already in the mesh frame, as conf.pose_refinement says:
-    `refine_with_edges` on the linear photos (pose's 8-bit PNGs when linearize has not
-    run), `refine_with_surface`, or nothing. The shared intrinsics are refined too where
-    pose.json says pose did not hold them. Returns the metrics and warnings; modifies
-    `recon` in place."""
+    `refine_with_edges` on `photos` (`register_photos`), `refine_with_surface`, or nothing.
+    The shared intrinsics are refined too where pose.json says pose did not hold them.
+    Returns the metrics and warnings; modifies `recon` in place."""
     refine_intrinsics = bool(pose.get("camera", {}).get("refine", False))
     if conf.pose_refinement == "surface":
         return refine_with_surface(recon, surfaces, inlier_distance, refine_intrinsics), []
     if conf.pose_refinement == "edges":
-        photos, _ = register_photos(out_dir, pose, copy_scale(pose))
         return refine_with_edges(recon, surfaces, capture, photos, conf, refine_intrinsics)
     return {}, []
 
@@ -155,7 +152,7 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
             f"{np.round(agreement, 2).tolist()}). Is it the mesh of the object photographed?")
     joint = {}
     if conf.joint_adjustment and len(fits) >= 2 and any(f.edges for f in fits):
-        joint, more = adjust_jointly(fits, recon, edges, surfaces, images, conf,
+        joint, more = adjust_jointly(fits, recon, edges, surfaces, conf,
                                      refine_intrinsics and conf.joint_intrinsics)
         warnings += more
     for f in fits:
@@ -181,8 +178,8 @@ def refine_with_edges(recon, surfaces: Surfaces, capture: Capture, images: dict[
     return metrics, warnings
 
 
-def adjust_jointly(fits: list[CameraFit], recon, edges: MeshEdges, surfaces: Surfaces, images: dict[str, Photo],
-                   conf: Conf, refine_intrinsics: bool) -> tuple[dict, list[str]]:
+def adjust_jointly(fits: list[CameraFit], recon, edges: MeshEdges, surfaces: Surfaces, conf: Conf,
+                   refine_intrinsics: bool) -> tuple[dict, list[str]]:
     """The joint adjustment of `refine_with_edges` (see there for the checks): updates each
     fit's pose and edge flag, deregisters the cameras that end in disagreement with their
     own tracks, and sets the shared intrinsics in `recon` when they were refined and kept.

@@ -17,8 +17,7 @@ from core.capture import Capture
 from core.errors import CaptureError, StageError
 
 from .conf import Conf
-from .edges import Photo, edge_offsets, edge_photos, edge_pixels, edge_samples, mesh_edges, register_photos
-from .model import copy_scale
+from .edges import Photo, edge_offsets, edge_photos, edge_pixels, edge_samples, mesh_edges
 from .search import Registration
 from .similarity import Similarity, fit_residuals, similarity_icp
 from .surfaces import Surfaces, read_mesh
@@ -329,14 +328,15 @@ def photometric_decision(candidates: list[Similarity], keep: list[int], px: Obje
     return picks[0], evidence
 
 
-def resolve_symmetry(reg: Registration, recon, surfaces: Surfaces, pose: dict, capture: Capture,
-                     out_dir: Path, conf: Conf, points: np.ndarray,
+def resolve_symmetry(reg: Registration, recon, surfaces: Surfaces, images: dict[str, Photo], have_linear: bool,
+                     capture: Capture, out_dir: Path, conf: Conf, points: np.ndarray,
                      views: np.ndarray) -> tuple[Registration, dict, list[str]]:
     """When symmetric alternatives fit the sparse points as well as `reg`'s similarity, pick one: first
     by the object's silhouette in the photos (`silhouette_scores`: those within
     conf.silhouette_margin of the best stay), then by the known lighting
     (`photometric_decision`); without known lighting (or linear photos), keep one and warn
-    that the turn about the symmetry axis is not determined. Returns the registration
+    that the turn about the symmetry axis is not determined. `images` are
+    `register_photos`'s (`have_linear`: the linear photos). Returns the registration
     with the chosen similarity and its fit, the ambiguity record and warnings; StageError when the lighting
     cannot separate the candidates either (or conf.on_ambiguity is "error")."""
     import pycolmap
@@ -358,7 +358,6 @@ def resolve_symmetry(reg: Registration, recon, surfaces: Surfaces, pose: dict, c
             f"well (inlier fractions {np.round(record['inlier_fractions'], 3).tolist()}): the object and context "
             f"are symmetric")
     envmap = known_envmap(capture, out_dir)
-    images, have_linear = register_photos(out_dir, pose, copy_scale(pose))
     # Refined alike, the candidates may no longer fit equally: those clearly worse go.
     keep = [k for k in range(len(candidates)) if inliers[k] >= (1 - conf.ambiguity_margin) * max(inliers)]
     if have_linear and len(keep) > 1:
