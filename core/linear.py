@@ -65,7 +65,7 @@ def write_linear(path: str | os.PathLike, image: LinearImage, compression: str) 
 def read_linear(path: str | os.PathLike) -> LinearImage:
     """Read a linear/<view>.exr written by write_linear; a CaptureError naming the file when
     it was not (channels missing) or its downscale is not a positive number."""
-    image, channels, meta = _read_linear_channels(path, LINEAR_CHANNELS)
+    image, channels, meta, _ = _read_linear_channels(path, LINEAR_CHANNELS)
     decoded = {}
     for k, v in meta.items():
         if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
@@ -84,10 +84,10 @@ def read_linear(path: str | os.PathLike) -> LinearImage:
 
 
 def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...]
-                          ) -> tuple[np.ndarray, list[str], dict]:
-    """`read_exr` of the `wanted` channels of a linear/<view>.exr, checked: a CaptureError
-    naming the file when one is missing (not written by linearize) or its downscale is not
-    a positive number."""
+                          ) -> tuple[np.ndarray, list[str], dict, float]:
+    """`read_exr` of the `wanted` channels of a linear/<view>.exr, and its downscale,
+    checked: a CaptureError naming the file when a channel is missing (not written by
+    linearize) or the downscale is not a positive number."""
     image, channels, meta = read_exr(path, channels=wanted)
     missing = [c for c in wanted if c not in channels]
     if missing:
@@ -101,16 +101,16 @@ def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...]
                            f"re-run the linearize stage") from None
     if not downscale > 0:
         raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
-    return image, channels, meta
+    return image, channels, meta, downscale
 
 
 def read_rgb(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
     """A linear/<view>.exr's R, G, B (H, W, 3) float32, its mask (H, W) and its downscale,
     without the variances (about half of the file): for readers of the radiance alone."""
     wanted = LINEAR_CHANNELS[:4]
-    image, channels, meta = _read_linear_channels(path, wanted)
+    image, channels, _, downscale = _read_linear_channels(path, wanted)
     rgb = np.ascontiguousarray(image[:, :, [channels.index(c) for c in wanted[:3]]])
-    return rgb, image[:, :, channels.index("mask")] > 0.5, float(meta.get("pipeline:downscale", 1))
+    return rgb, image[:, :, channels.index("mask")] > 0.5, downscale
 
 
 def read_luminance(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
