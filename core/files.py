@@ -129,15 +129,33 @@ def write_exr(
     return path
 
 
-def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None
+def read_exr_header(path: str | os.PathLike) -> tuple[int, int, dict[str, Any]]:
+    """An EXR's width, height and metadata (as read_exr gives it), without its pixels."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: file not found")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise CaptureError(f"{path}: cannot read as an image ({oiio.geterror()}); is it a valid EXR/TIFF?")
+    try:
+        spec = inp.spec()
+        return spec.width, spec.height, {a.name: a.value for a in spec.extra_attribs}
+    finally:
+        inp.close()
+
+
+def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None, row_step: int = 1
              ) -> tuple[np.ndarray, list[str], dict[str, Any]]:
     """Read a float image with OpenImageIO: (H, W, C) float32, channel names, metadata.
 
     With `channels`, only the file's contiguous run of channels from the first of them it
     has to the last is read (C and the names are that run's; every channel when it has
     none of them), so a reader that needs a few of many channels does not decode the rest;
-    the caller checks that what it needs came. A missing or unreadable file is a
-    `CaptureError` naming it.
+    the caller checks that what it needs came. With `row_step` s > 1 only rows 0, s, 2s, ...
+    are read (ceil(H / s) of them): an uncompressed scanline file reads each alone, a
+    fraction of the file. A missing or unreadable file is a `CaptureError` naming it.
     """
     import OpenImageIO as oiio
 
@@ -154,10 +172,15 @@ def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None
         idx = [names.index(c) for c in channels or () if c in names]
         if idx:
             begin, end = min(idx), max(idx) + 1
-        pixels = inp.read_image(0, 0, begin, end, oiio.FLOAT)
+        if row_step > 1:
+            rows = [inp.read_scanlines(0, 0, y, y + 1, 0, begin, end, oiio.FLOAT)
+                    for y in range(spec.y, spec.y + spec.height, row_step)]
+            pixels = None if any(r is None for r in rows) else np.concatenate(rows, axis=0)
+        else:
+            pixels = inp.read_image(0, 0, begin, end, oiio.FLOAT)
         if pixels is None:
             raise CaptureError(f"{path}: truncated or corrupt image ({inp.geterror()})")
-        image = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, end - begin)
+        image = np.asarray(pixels, dtype=np.float32).reshape(-1, spec.width, end - begin)
         meta = {a.name: a.value for a in spec.extra_attribs}
         return image, names[begin:end], meta
     finally:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import CaptureError
-from .files import read_exr, write_exr
+from .files import read_exr, read_exr_header, write_exr
 
 LINEAR_CHANNELS = ("R", "G", "B", "mask", "var.R", "var.G", "var.B")
 
@@ -62,10 +62,11 @@ def write_linear(path: str | os.PathLike, image: LinearImage, compression: str) 
     return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta, compression=compression)
 
 
-def read_linear(path: str | os.PathLike) -> LinearImage:
-    """Read a linear/<view>.exr written by write_linear; a CaptureError naming the file when
-    it was not (channels missing) or its downscale is not a positive number."""
-    image, channels, meta, _ = _read_linear_channels(path, LINEAR_CHANNELS)
+def read_linear(path: str | os.PathLike, row_step: int = 1) -> LinearImage:
+    """Read a linear/<view>.exr written by write_linear (with `row_step` s > 1 its rows 0, s,
+    2s, ... only: core.files.read_exr); a CaptureError naming the file when it was not
+    (channels missing) or its downscale is not a positive number."""
+    image, channels, meta, _ = _read_linear_channels(path, LINEAR_CHANNELS, row_step)
     decoded = {}
     for k, v in meta.items():
         if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
@@ -83,16 +84,28 @@ def read_linear(path: str | os.PathLike) -> LinearImage:
     )
 
 
-def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...]
+def linear_header(path: str | os.PathLike) -> tuple[int, int, float]:
+    """A linear/<view>.exr's width, height and downscale, from its header alone (checked as
+    read_linear checks them)."""
+    width, height, meta = read_exr_header(path)
+    return width, height, _downscale(path, meta)
+
+
+def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...], row_step: int = 1
                           ) -> tuple[np.ndarray, list[str], dict, float]:
     """`read_exr` of the `wanted` channels of a linear/<view>.exr, and its downscale,
     checked: a CaptureError naming the file when a channel is missing (not written by
     linearize) or the downscale is not a positive number."""
-    image, channels, meta = read_exr(path, channels=wanted)
+    image, channels, meta = read_exr(path, channels=wanted, row_step=row_step)
     missing = [c for c in wanted if c not in channels]
     if missing:
         raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
                            f"it was not written by linearize: re-run `python -m pipeline linearize`")
+    return image, channels, meta, _downscale(path, meta)
+
+
+def _downscale(path: str | os.PathLike, meta: dict) -> float:
+    """A linear photo's metadata pipeline:downscale (1 when absent), checked."""
     value = meta.get("pipeline:downscale", 1)
     try:
         downscale = float(value)
@@ -101,7 +114,7 @@ def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...]
                            f"re-run the linearize stage") from None
     if not downscale > 0:
         raise CaptureError(f"{path}: metadata pipeline:downscale = {downscale} must be > 0; re-run linearize")
-    return image, channels, meta, downscale
+    return downscale
 
 
 def read_rgb(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:

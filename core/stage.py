@@ -9,6 +9,7 @@ that stage, and nothing else.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -60,6 +61,49 @@ file clock ticks in milliseconds, so a file rewritten within a tick of its hashi
 keep its size and mtime (git's "racily clean" entries)."""
 
 
+DIGESTS_FILE = Path(".cache") / "digests.json"
+"""Under OUT: the digests of the settled files a stage hashed, by the same key as _DIGESTS,
+so that the stages run one command at a time (`python -m pipeline <stage>`) do not each
+hash the linear photos again; only speed follows from it, as from git's index."""
+
+
+@contextlib.contextmanager
+def remembered_digests(out_dir: str | Path) -> Iterator[None]:
+    """Within the block, fingerprint uses and adds to the digests kept in OUT/DIGESTS_FILE;
+    on leaving, the entries whose files still have their key are written back (atomically;
+    an unreadable file is ignored, a cache)."""
+    path = Path(out_dir) / DIGESTS_FILE
+    mine: set[tuple] = set()
+    try:
+        for *key, digest in read_json(path):
+            _DIGESTS.setdefault(tuple(key), bytes.fromhex(digest))
+            mine.add(tuple(key))
+    except Exception:  # absent, or not what this function writes: start again
+        pass
+    _USED.append(mine)
+    try:
+        yield
+    finally:
+        _USED.remove(mine)
+        kept = [[*key, _DIGESTS[key].hex()] for key in sorted(mine) if key in _DIGESTS and _still(key)]
+        if kept:
+            with contextlib.suppress(OSError):
+                write_json(path, kept)
+
+
+_USED: list[set[tuple]] = []
+"""The keys each open remembered_digests block has read or hashed (its run's files only)."""
+
+
+def _still(key: tuple) -> bool:
+    """Whether the file of a _DIGESTS key is there with the same device, inode, size, mtime."""
+    try:
+        st = Path(key[0]).stat()
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns) == tuple(key[1:])
+
+
 def _hash_file(h: "hashlib._Hash", path: Path) -> None:
     st = path.stat()
     key = (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
@@ -72,6 +116,8 @@ def _hash_file(h: "hashlib._Hash", path: Path) -> None:
         digest = d.digest()
         if time.time_ns() - st.st_mtime_ns > _SETTLED_NS:
             _DIGESTS[key] = digest
+    for used in _USED:
+        used.add(key)
     h.update(digest)
 
 

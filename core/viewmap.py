@@ -21,7 +21,8 @@ GEOMETRY_KEYS = ("position", "normal", "view", "uv", "face", "hit", "object", "e
 def write_view_map(path: Path, geometry: dict[str, np.ndarray], visibility: dict[str, np.ndarray],
                    clipped: np.ndarray, grazing: np.ndarray, valid: np.ndarray, downscale: float, *,
                    stride: int, size: tuple[int, int]) -> Path:
-    """maps/<view>.npz, compressed and atomically: `geometry`'s GEOMETRY_KEYS, the `visibility`
+    """maps/<view>.npz, atomically and uncompressed (zlib took more of gather's time than
+    tracing, for a file a few % of the size of its linear photo): `geometry`'s GEOMETRY_KEYS, the `visibility`
     keys (vis_dirs, visibility, vis_index; none when gather casts no map visibility), the
     masks, all on the grid of every `stride`-th pixel of the linear photo of `size` (H, W),
     and the linear photo's downscale factor."""
@@ -29,7 +30,7 @@ def write_view_map(path: Path, geometry: dict[str, np.ndarray], visibility: dict
     if geometry["object"].shape != (h, w):
         raise ValueError(f"{path}: a map of {geometry['object'].shape} is not the stride-{stride} grid of {size}")
     with atomic_path(path) as tmp:
-        np.savez_compressed(tmp, **{k: geometry[k] for k in GEOMETRY_KEYS}, **visibility,
+        np.savez(tmp, **{k: geometry[k] for k in GEOMETRY_KEYS}, **visibility,
                             clipped=clipped, grazing=grazing, valid=valid, downscale=np.float64(downscale),
                             stride=np.int64(stride), size=np.asarray(size, np.int64))
     return Path(path)

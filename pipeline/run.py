@@ -47,7 +47,7 @@ from . import __version__
 from core.capture import Capture, check_options, load_capture
 from core.errors import CaptureError, StageError
 from core.files import read_json, write_json
-from core.stage import StageResult, fingerprint, up_to_date, write_record
+from core.stage import StageResult, fingerprint, remembered_digests, up_to_date, write_record
 from core.validate import validate_capture
 
 log = logging.getLogger("pipeline.run")
@@ -573,7 +573,7 @@ def run_stage(name: str, capture: Capture, out_dir: Path, capture_options: Mappi
         # OpenBLAS divides some sums among its threads, one per core, so on more than one
         # the last bits of a stage's results follow the machine's core count; the stages
         # run their own threads where those pay.
-        with threadpool_limits(limits=1, user_api="blas"):
+        with threadpool_limits(limits=1, user_api="blas"), remembered_digests(out_dir):
             return module.run(conf, capture, Path(out_dir), force=force)
 
     return _measured(name, runlog, work)

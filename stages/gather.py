@@ -100,12 +100,13 @@ import numpy as np
 from core.camera import Camera, intrinsic_matrix, load_cameras, unproject
 from core.capture import Capture
 from core.errors import CaptureError, StageError
+from core.copies import read_reduced, reduced_path
 from core.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
 from core.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
 from core.samplefile import write_samples
 from core.viewmap import write_view_map
 from core.stage import StageResult, fingerprint, log, progress, up_to_date, write_record
-from core.linear import LinearImage, read_linear, read_rgb
+from core.linear import LinearImage, linear_header, read_linear, read_rgb
 
 STAGE = "gather"
 
@@ -559,11 +560,12 @@ def _view_masks(tr: dict[str, np.ndarray], lin: LinearImage, min_cos_view: float
     return {"clipped": clipped, "grazing": grazing, "valid": valid, "backfacing": obj & ~tr["front"]}
 
 
-def _on_grid(lin: LinearImage, t: int) -> LinearImage:
-    """The photo at the traced grid's nodes (every t-th pixel; views, not copies)."""
+def _on_grid(rows: LinearImage, t: int) -> LinearImage:
+    """The photo at the traced grid's nodes (every t-th pixel; views, not copies) from its
+    rows 0, t, 2t, ... (read_linear's row_step)."""
     if t == 1:
-        return lin
-    return dataclasses.replace(lin, rgb=lin.rgb[::t, ::t], mask=lin.mask[::t, ::t], variance=lin.variance[::t, ::t])
+        return rows
+    return dataclasses.replace(rows, rgb=rows.rgb[:, ::t], mask=rows.mask[:, ::t], variance=rows.variance[:, ::t])
 
 
 def _add_view(reservoir: SampleReservoir, photo: int, tr: dict[str, np.ndarray], lin: LinearImage,
@@ -616,7 +618,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         if not path.is_file():  # linearize skips photos it cannot trust, and says why in its record
             warnings.append(f"{path}: missing (see linear/linearize.json); view {name} not gathered")
     pairs, linear_paths = zip(*[(pair, path) for pair, path in zip(pairs, linear_paths) if path.is_file()])
-    fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths])
+    copies = [reduced_path(path) for path in linear_paths if reduced_path(path).is_file()]
+    fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths, *copies])
     record = gather_dir / f"{STAGE}.json"
     if not force:
         done = up_to_date(record, fp, out_dir)
@@ -637,12 +640,12 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     offset = conf.shadow_offset * scene.mesh.diagonal
     map_vis_seconds = 0.0
     for p, ((name, cam), path) in enumerate(progress(zip(pairs, linear_paths), "gather", len(pairs), "view")):
-        lin = read_linear(path)
-        view_cam = cam if lin.downscale == 1 else cam.scaled(lin.downscale)
-        if (view_cam.height, view_cam.width) != lin.rgb.shape[:2]:
+        width, height, downscale = linear_header(path)
+        view_cam = cam if downscale == 1 else cam.scaled(downscale)
+        if (view_cam.height, view_cam.width) != (height, width):
             raise CaptureError(
-                f"{path}: image is {lin.rgb.shape[1]}x{lin.rgb.shape[0]} but cameras.json gives "
-                f"{cam.width}x{cam.height} for {cam.photo} (downscale {lin.downscale:g} -> "
+                f"{path}: image is {width}x{height} but cameras.json gives "
+                f"{cam.width}x{cam.height} for {cam.photo} (downscale {downscale:g} -> "
                 f"{view_cam.width}x{view_cam.height}); re-run linearize or fix cameras.json")
         t0 = time.perf_counter()
         t = view_stride(view_cam, scene, conf, len(pairs))
@@ -651,12 +654,13 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
             ray_grids = {intrinsics: camera_ray_grid(view_cam, t)}  # keep one: photos are usually sorted by camera
         tr = trace_view(view_cam, scene, conf, t, ray_grids[intrinsics])
         trace_seconds += time.perf_counter() - t0
-        grid_lin = _on_grid(lin, t)
+        # Only the traced grid's rows are read: a t-th of the photo.
+        grid_lin = _on_grid(read_linear(path, row_step=t), t)
         masks = _view_masks(tr, grid_lin, conf.min_cos_view)
         n_candidates = _add_view(reservoir, p, tr, grid_lin, masks["valid"], -(-conf.stride // t), nbins,
                                  conf.ray_chunk)
-        downscale, size = lin.downscale, lin.rgb.shape[:2]
-        del lin, grid_lin  # before the maps are compressed: the peak holds one photo, not two
+        size = (height, width)
+        del grid_lin  # before the maps are compressed
         vis_keys = {}
         if conf.map_visibility_stride > 0:
             t0 = time.perf_counter()
@@ -751,7 +755,10 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
                                np.concatenate([hits.geometry[ctx], sub["geometry"][sub_ctx]]))
         tol = conf.near_tolerance * scene.mesh.diagonal
         for (name, cam), path in progress(zip(pairs, linear_paths), "gather: near field", len(pairs), "view"):
-            rgb, mask, downscale = read_rgb(path)
+            # A pixel of linearize's reduced copy, where there is one: the near field is a mean
+            # over a cell many pixels wide, and the copy is a fraction of the photo to read.
+            copy = reduced_path(path)
+            rgb, mask, downscale = read_reduced(copy) if copy.is_file() else read_rgb(path)
             view_cam = cam if downscale == 1 else cam.scaled(downscale)
             meas.add_view(scene, view_cam, rgb, mask, tol, conf.ray_chunk)
             del rgb, mask

@@ -26,6 +26,7 @@ from core.capture import Capture
 from core.develop import (BadFile, BadView, DevelopConf, Shot, check_consistent,
                           check_develop_conf, inspect_file, linearize_view)
 from core.develop.decode import JPEG_SUFFIXES
+from core.copies import reduction_factor, write_reduced
 from core.errors import CaptureError
 from core.files import EXR_COMPRESSIONS, read_json
 from core.linear import write_linear
@@ -50,12 +51,20 @@ class Conf(DevelopConf):
     Noisy float32 photos shrink little while zip costs more than all of linearize's
     arithmetic (bench/README.md, "scale", measures both)."""
 
+    reduced_size: int = 2000
+    """Long side, at most, of each photo's reduced copy, linear/reduced/<view>.exr, written
+    while the photo is in memory (core.copies; the smallest integer factor that fits; none
+    when the photo fits already, or 0). pose uses the copies when its max_image_size gives
+    the same factor (its default does), gather's near field always."""
+
     def __post_init__(self):
         _check_conf(self)
 
 
 def _check_conf(conf: Conf) -> None:
     check_develop_conf(conf)
+    if conf.reduced_size < 0:
+        raise CaptureError(f"linearize reduced_size: {conf.reduced_size} must be >= 0 (0: no reduced copies)")
     if conf.compression not in EXR_COMPRESSIONS:
         raise CaptureError(f"linearize compression: {conf.compression!r} is not one of "
                            f"{', '.join(EXR_COMPRESSIONS)}")
@@ -247,6 +256,11 @@ def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flat
             skipped.extend({"file": str(f), "reason": str(exc)} for f in files)
             return None
     write_linear(staging / f"{name}.exr", image, conf.compression)
+    factor = reduction_factor(*image.rgb.shape[:2], conf.reduced_size)
+    if factor > 1:
+        (staging / "reduced").mkdir(exist_ok=True)
+        write_reduced(staging / "reduced" / f"{name}.exr", image.rgb,
+                      image.mask & np.isfinite(image.rgb).all(axis=-1), image.downscale, factor)
     seconds = time.perf_counter() - start
     meta = image.meta
     w, h = meta["pipeline:sensor_size"]
@@ -258,6 +272,7 @@ def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flat
         "colour_matrix": meta["pipeline:colour_matrix"], "colour_source": meta["pipeline:colour_source"],
         "neutral": meta["pipeline:neutral"], "noise_profile": meta["pipeline:noise_profile"],
         "downscale": meta["pipeline:downscale"], "size": [image.rgb.shape[1], image.rgb.shape[0]],
+        "reduction": factor,
         "dynamic_range_stops": meta["pipeline:dynamic_range_stops"],
         "valid_fraction": round(meta["pipeline:valid_fraction"], 6),
         "clipped_fraction": round(meta["pipeline:clipped_fraction"], 6),
@@ -322,6 +337,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         views = [(name, files) for name, files in views if name in summaries]
         for name, _ in views:
             os.replace(staging / f"{name}.exr", lin_dir / f"{name}.exr")
+        # A previous run's copies go with it: they may be of other photos or another size.
+        shutil.rmtree(lin_dir / "reduced", ignore_errors=True)
+        if (staging / "reduced").is_dir():
+            os.replace(staging / "reduced", lin_dir / "reduced")
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     wall = time.perf_counter() - start
@@ -329,6 +348,8 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     result.warnings.extend(f"view {name} dropped: none of its photos is usable" for name in dropped)
     for name, _ in views:
         result.outputs[name] = f"linear/{name}.exr"
+        if summaries[name]["reduction"] > 1:
+            result.outputs[f"reduced/{name}"] = f"linear/reduced/{name}.exr"
         result.warnings.extend(f"{name}: {w}" for w in summaries[name]["warnings"])
     result.warnings.extend(f"skipped {s['file']}: {s['reason']}" for s in skipped)
     mpix = sum(s["mpixels"] for s in summaries.values())

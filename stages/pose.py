@@ -8,7 +8,9 @@ every photo and SIFT's matches do not depend on exposure. Photos whose long side
 exceeds `Conf.max_image_size` are first reduced by the smallest integer factor f that
 brings them under it (means of f x f blocks of linear luminance, COLMAP's own
 `max_image_size` practice: SIFT's features and the poses they give need no more), one
-photo at a time, so only the reduced copies are held. Then: SIFT extraction, matching
+photo at a time, so only the reduced copies are held; linearize writes such copies
+(linear/reduced/<view>.exr, core.copies) while it holds each photo, and pose reads those
+instead of the photos when their factor is the one max_image_size asks. Then: SIFT extraction, matching
 (exhaustive up to `exhaustive_max` photos, ranked beyond: see below), incremental mapping.
 The camera is one shared camera: from OUT/calib/intrinsics.json, else capture.toml
 [camera], held fixed unless [camera] refine = true; otherwise self-calibrated by COLMAP.
@@ -61,7 +63,8 @@ import numpy as np
 from core.camera import Camera, check_model
 from core.capture import Capture, View
 from core.errors import CaptureError, StageError
-from core.copies import reduce_view, reduction_factor, rescale_reconstruction
+from core.copies import (read_reduced, reduce_view, reduced_header, reduced_path, reduction_factor,
+                         rescale_reconstruction)
 from core.files import read_json, write_exr
 from core.linear import luminance, read_luminance
 from core.stage import StageResult, fingerprint, progress, up_to_date, write_record
@@ -259,8 +262,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     pose_dir = out_dir / "pose"
     linear = {v.name: out_dir / "linear" / f"{v.name}.exr" for v in capture.views}
     have_linear = all(p.is_file() for p in linear.values())
+    copies = _linearize_copies(linear, conf.max_image_size) if have_linear else None
     source, model, params, refine, calib_size = camera_source(capture, out_dir)
-    inputs = list(linear.values()) if have_linear else [f for v in capture.views for f in v.files]
+    inputs = ([c[0] for c in copies.values()] if copies else list(linear.values()) if have_linear
+              else [f for v in capture.views for f in v.files])
     if source == "calib":
         inputs.append(out_dir / "calib" / "intrinsics.json")
     fp = fingerprint(conf, inputs, extra={"camera": [source, model, params, refine],
@@ -278,12 +283,19 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     lums, masks, scales, sizes = [], [], [], set()
     factor = None
     for view in progress(capture.views, "pose: reading", unit="photo"):
-        lum, mask, ds = read_luminance(linear[view.name]) if have_linear else read_raw_view(view)
-        sizes.add(lum.shape)
-        if factor is None:
-            factor = reduction_factor(*lum.shape, conf.max_image_size)
-        small, small_mask = reduce_view(lum, mask, factor)
-        del lum, mask
+        if copies:
+            # linearize's copy: the same block means of the same luminance (up to rounding).
+            path, factor, (w, h) = copies[view.name]
+            rgb, small_mask, ds = read_reduced(path)
+            small, ds = luminance(rgb).astype(np.float32), ds / factor
+            sizes.add((h, w))
+        else:
+            lum, mask, ds = read_luminance(linear[view.name]) if have_linear else read_raw_view(view)
+            sizes.add(lum.shape)
+            if factor is None:
+                factor = reduction_factor(*lum.shape, conf.max_image_size)
+            small, small_mask = reduce_view(lum, mask, factor)
+            del lum, mask
         lums.append(small), masks.append(small_mask), scales.append(ds)
     if len(sizes) != 1 or len(set(scales)) != 1:
         raise CaptureError(f"{out_dir / 'linear'}: the photos differ in size or downscale ({sorted(sizes)}); "
@@ -375,6 +387,25 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     write_record(record, fp, stage, views=views, camera=camera, tone_map={"curve": conf.tone_curve, "lo": lo, "hi": hi},
                  matcher=_matcher(conf, n_all))
     return stage
+
+
+def _linearize_copies(linear: dict[str, Path], max_image_size: int
+                      ) -> dict[str, tuple[Path, int, tuple[int, int]]] | None:
+    """Per view its linear photo's reduced copy (core.copies), the copy's factor and the
+    photo's (width, height), when linearize wrote a copy of every photo at the factor
+    `max_image_size` asks of it; else None (pose reduces the photos itself)."""
+    paths = {name: reduced_path(path) for name, path in linear.items()}
+    if not all(path.is_file() for path in paths.values()):
+        return None
+    copies = {}
+    for name, path in paths.items():
+        factor, (width, height) = reduced_header(path)
+        if factor != reduction_factor(height, width, max_image_size):
+            log.info("pose: %s is reduced %dx, max_image_size %d asks another factor: the photos are read",
+                     path, factor, max_image_size)
+            return None
+        copies[name] = (path, factor, (width, height))
+    return copies
 
 
 def _matcher(conf: Conf, n: int) -> str:

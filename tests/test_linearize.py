@@ -567,6 +567,44 @@ def test_run_writes_outputs_and_skips(tmp_path):
     assert not lin.run(lin.Conf(), capture, out, force=True).skipped
 
 
+def test_run_writes_reduced_copies_of_large_photos(tmp_path):
+    # Photos longer than reduced_size get a copy of f x f block means beside them
+    # (core.copies), exactly what pose would make of the photo; a run that makes none
+    # (reduced_size 0) removes the last run's, which would no longer be of these photos.
+    from core.copies import read_reduced, reduce_view, reduced_header
+    from core.linear import read_rgb
+
+    root = make_capture(tmp_path / "cap", {"photos/a.dng": (scene(), Exposure(), SENSOR)})
+    out = tmp_path / "out"
+    result = lin.run(lin.Conf(reduced_size=16), load_capture(root), out)
+    assert result.outputs == {"a": "linear/a.exr", "reduced/a": "linear/reduced/a.exr"}
+    copy = out / "linear" / "reduced" / "a.exr"
+    assert reduced_header(copy) == (3, (40, 32))
+    rgb, mask, downscale = read_rgb(out / "linear" / "a.exr")
+    want_rgb, want_mask = reduce_view(rgb, mask & np.isfinite(rgb).all(-1), 3)
+    got_rgb, got_mask, got_downscale = read_reduced(copy)
+    assert got_rgb.shape == (10, 13, 3) and got_downscale == 3 * downscale
+    np.testing.assert_array_equal(got_rgb, want_rgb)
+    np.testing.assert_array_equal(got_mask, want_mask)
+    np.testing.assert_allclose(got_rgb[1, 2], rgb[3:6, 6:9].reshape(-1, 3).mean(axis=0), rtol=1e-6)
+    assert json.loads((out / "linear" / "linearize.json").read_text())["views"]["a"]["reduction"] == 3
+    lin.run(lin.Conf(reduced_size=0), load_capture(root), out)
+    assert not (out / "linear" / "reduced").exists()
+
+
+def test_read_exr_every_kth_row(tmp_path):
+    from core.files import read_exr, write_exr
+
+    image = np.random.default_rng(3).normal(size=(23, 7, 5)).astype(np.float32)
+    names = ["R", "G", "B", "mask", "var.R"]
+    for compression in ("none", "zip"):
+        path = write_exr(tmp_path / f"{compression}.exr", image, channels=names, compression=compression)
+        for step in (1, 2, 5, 23, 30):
+            rows, got, _ = read_exr(path, channels=("G", "mask"), row_step=step)
+            assert got == ["G", "B", "mask"]
+            np.testing.assert_array_equal(rows, image[::step, :, 1:4])
+
+
 def bad_capture(tmp_path, case):
     good = (scene(), Exposure(), SENSOR)
     root = make_capture(tmp_path / case, {"photos/a.dng": good, "photos/b.dng": good})
@@ -655,6 +693,7 @@ def test_dng_colour_matrix_prefers_d65():
     ({"demosaic": "vng"}, "not one of bilinear, malvar"),
     ({"clip_fraction": 1.5}, "clip_fraction"),
     ({"max_size": -1}, "max_size"),
+    ({"reduced_size": -1}, "reduced_size"),
     ({"default_gain_e_per_dn": 0.0}, "default_gain_e_per_dn"),
 ])
 def test_bad_conf(kwargs, match):

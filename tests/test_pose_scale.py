@@ -149,6 +149,42 @@ def test_reduced_copies_give_the_same_poses(runs):
     assert rms["reduced"] <= rms["full"] + SCALED_NOT_WORSE_DEG, rms
 
 
+def test_pose_reads_linearizes_copies_instead_of_the_photos(runs, tmp_path):
+    # linearize writes each photo's 2x2 block means (core.copies.write_reduced, as it does
+    # for photos larger than its reduced_size); pose, asked for that factor, reads those and
+    # not the photos (emptied here), and hands COLMAP the same grey copies as when it
+    # reduces the photos itself: luminance of block means against block means of luminance,
+    # equal up to float rounding, so at most one grey level apart on a few pixels.
+    import cv2
+
+    from core.copies import reduced_header, reduced_path, write_reduced
+
+    _, big, _ = runs
+    out = tmp_path / "copies"
+    (out / "linear" / "reduced").mkdir(parents=True)
+    for p in sorted((big / "linear").glob("*.exr")):
+        image = read_linear(p)
+        write_reduced(reduced_path(out / "linear" / p.name), image.rgb, image.mask, image.downscale, 2)
+        (out / "linear" / p.name).write_bytes(b"")
+    assert reduced_header(out / "linear" / "reduced" / "v00.exr") == (2, (640, 480))
+    result = pose.run(pose.Conf(max_image_size=320), load_capture(big.parent / "cap2"), out)
+    assert result.counts["registered"] == 12 and result.counts["colmap_scale"] == 2
+    made, read = (json.loads((d / "pose" / "pose.json").read_text())["camera"] for d in (big, out))
+    assert made == read
+    for name in ("v00", "v05", "v11"):
+        a, b = (cv2.imread(str(d / "pose" / "images" / f"{name}.png"), cv2.IMREAD_GRAYSCALE).astype(int)
+                for d in (big, out))
+        assert np.abs(a - b).max() <= 1 and np.mean(a != b) < 0.01
+    truth = {Path(c["photo"]).stem: np.array(c["R"]) for c in json.loads(TRUTH.read_text())["cameras"]}
+    e_made, e_read = rotation_errors(_rotations(big), truth), rotation_errors(_rotations(out), truth)
+    assert max(e_read.values()) < SFM_MAX_DEG
+    rms = [float(np.sqrt(np.mean(np.square(list(e.values()))))) for e in (e_made, e_read)]
+    assert rms[1] <= rms[0] + SCALED_NOT_WORSE_DEG, rms
+    # With another factor asked the copies do not fit: pose reads the photos (empty here).
+    with pytest.raises(Exception, match="v00.exr"):
+        pose.run(pose.Conf(max_image_size=200), load_capture(big.parent / "cap2"), out)
+
+
 def test_largest_features_keeps_the_largest_scales():
     rng = np.random.default_rng(1)
     a = rng.normal(size=(50, 2, 2))

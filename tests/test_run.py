@@ -613,3 +613,35 @@ def test_fingerprint_follows_file_contents(tmp_path):
     fresh.write_bytes(b"d" * 64)
     os.utime(fresh, ns=(mtime, mtime))
     assert fingerprint({}, [fresh]) != before
+
+
+def test_digests_are_kept_across_processes_in_the_run_directory(tmp_path, monkeypatch):
+    # A stage run on its own (one process per command) finds the digests the last one kept
+    # in OUT/.cache/digests.json and does not hash those files again; a file changed since
+    # has another key and is hashed; entries of files gone are dropped.
+    from core import stage
+
+    out, photo, other = tmp_path / "out", tmp_path / "a.exr", tmp_path / "b.exr"
+    out.mkdir()
+    old = time.time_ns() - 10 * 10 ** 9
+    for path, data in ((photo, b"a" * 64), (other, b"b" * 64)):
+        path.write_bytes(data)
+        os.utime(path, ns=(old, old))
+    monkeypatch.setattr(stage, "_DIGESTS", {})
+    with stage.remembered_digests(out):
+        first = fingerprint({}, [photo, other])
+    kept = json.loads((out / stage.DIGESTS_FILE).read_text())
+    assert sorted(Path(k[0]).name for k in kept) == ["a.exr", "b.exr"]
+    monkeypatch.setattr(stage, "_DIGESTS", {})  # a new process
+    hashed = []
+    real = stage.hashlib.blake2b
+    monkeypatch.setattr(stage.hashlib, "blake2b", lambda **kw: hashed.append(1) or real(**kw))
+    other.unlink()
+    with stage.remembered_digests(out):
+        assert fingerprint({}, [photo]) == fingerprint({}, [photo])
+        assert len(hashed) == 2  # each fingerprint's own hash, none of the file
+        photo.write_bytes(b"c" * 64)
+        os.utime(photo, ns=(old + 10 ** 9, old + 10 ** 9))
+        assert fingerprint({}, [photo, other]) != first
+        assert len(hashed) == 4  # the fingerprint's and the changed file's
+    assert [Path(k[0]).name for k in json.loads((out / stage.DIGESTS_FILE).read_text())] == ["a.exr"]
