@@ -10,7 +10,8 @@ noise). They have a real capture's size, exposure and noise but not its detail (
 scene is blurred at 600 x 400), which flatters SIFT's feature count and nothing else
 timed here. The 12- and 25-photo captures are the first photos of the 50.
 
-Each stage runs as its own `python -m pipeline <stage> --force -q` child process; the
+Each stage runs as its own `python -m pipeline <stage> --force -q` child process (the
+report as `python -m pipeline report OUT`, what `pipeline run` writes last); the
 peak memory is the largest sum of resident memory over that process and its children
 (linearize's worker processes), sampled every 0.2 s. A stage that fails or passes its
 timeout ends the row (the later stages need its outputs): the row says so.
@@ -48,7 +49,8 @@ SIZES = {"6MP": 5, "24MP": 10}
 COUNTS = (12, 25, 50)
 QUICK_SIZES = {"0.24MP": 1, "0.96MP": 2}
 QUICK_COUNTS = (6, 12)
-STAGES = ("linearize", "pose", "register", "gather", "estimate")
+STAGES = ("linearize", "pose", "register", "gather", "estimate", "report")
+"""In `pipeline run`'s order; report is the HTML report that run writes last."""
 RECORDS = {"linearize": "linear/linearize.json", "pose": "pose/pose.json", "register": "register/register.json",
            "gather": "gather/gather.json", "estimate": "estimate/estimate.json"}
 
@@ -114,7 +116,8 @@ def run_stage(stage: str, cap: Path, out: Path, timeout_s: float, options: list[
     status (ran, failed: <last stderr line>, timeout) and the stage's record counts."""
     import psutil
 
-    cmd = [sys.executable, "-m", "pipeline", stage, str(cap), "--out", str(out), "--force", "-q", *options]
+    cmd = ([sys.executable, "-m", "pipeline", "report", str(out), "-q"] if stage == "report" else
+           [sys.executable, "-m", "pipeline", stage, str(cap), "--out", str(out), "--force", "-q", *options])
     log = out / f"bench_{stage}.log"
     out.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as err:

@@ -31,8 +31,9 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from core.errors import CaptureError
-from core.files import atomic_path, read_exr, read_json
+from core.files import atomic_path, read_exr, read_exr_header, read_json
 from core.linear import LUMA_709
+from stages.estimate.render import RENDER_STRIDE
 
 
 @dataclass(frozen=True)
@@ -135,13 +136,16 @@ def _channels(image: np.ndarray, names: Sequence[str], wanted: Sequence[str]) ->
     return image[..., idx] if len(idx) == len(wanted) else None
 
 
-def read_rgb_mask(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """An EXR's R, G, B channels (H, W, 3) and its mask channel (any of mask, A) as bool, or None.
+def read_rgb_mask(path: Path, step: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
+    """An EXR's R, G, B channels (H, W, 3) and its mask channel (any of mask, A) as bool, or None;
+    with `step` s > 1 every s-th pixel in rows and columns from 0 (a re-render's grid).
     Only the channels from R to the mask are read (a linear photo's variances are not)."""
-    image, names, _ = read_exr(path, channels=("R", "G", "B", "mask", "A"))
+    image, names, _ = read_exr(path, channels=("R", "G", "B", "mask", "A"), row_step=step)
+    if not {"R", "G", "B"} <= set(names):
+        image, names, _ = read_exr(path, row_step=step)
+    image = image[:, ::step]
     rgb = _channels(image, names, ("R", "G", "B"))
     if rgb is None:
-        image, names, _ = read_exr(path)
         rgb = image[..., :3] if image.shape[2] >= 3 else np.repeat(image[..., :1], 3, axis=2)
     mask = None
     for name in ("mask", "A"):
@@ -222,13 +226,15 @@ def _stride_sample(values: np.ndarray, max_count: int) -> np.ndarray:
 
 
 def _digest_view(out_dir: Path, name: str, conf: ReportConf) -> _ViewDigest:
-    rgb, pmask = read_rgb_mask(out_dir / "linear" / f"{name}.exr")
+    path = out_dir / "estimate" / "render" / f"{name}.exr"
+    # The photo on the re-render's grid: a large photo is re-rendered on every t-th pixel.
+    step = int(read_exr_header(path)[2].get(RENDER_STRIDE, 1)) if path.is_file() else 1
+    rgb, pmask = read_rgb_mask(out_dir / "linear" / f"{name}.exr", step)
     finite = np.all(np.isfinite(rgb), axis=-1)
     pvalid = finite if pmask is None else (pmask & finite)
     y = rgb.astype(np.float64) @ LUMA_709
     digest = _ViewDigest(photo=shrink(rgb, conf.max_width),
                          luminance_sample=_stride_sample(y[pvalid], conf.max_samples_per_view))
-    path = out_dir / "estimate" / "render" / f"{name}.exr"
     if not path.is_file():
         digest.problem = f"no re-rendering (estimate/render/{name}.exr)"
         return digest

@@ -174,6 +174,27 @@ def test_report_residual_numbers(tmp_path):
     assert f"{rel:.4g}" in text
 
 
+def test_report_reads_the_photo_on_the_renders_grid(tmp_path):
+    """A re-render of every 3rd pixel (estimate's, for a photo gather traced on a stride,
+    metadata pipeline:stride) is held against the photo's pixels on that grid: the residual
+    table is the grid's, computed here independently."""
+    from core.files import read_exr
+
+    run = make_run(tmp_path / "run", names=("v",), size=(25, 32))
+    img, _, _ = read_exr(run / "linear" / "v.exr")
+    grid = img[::3, ::3, :3]
+    render = np.zeros_like(grid)
+    half = grid.shape[1] // 2
+    render[:, :half] = 0.8 * grid[:, :half]
+    write_exr(run / "estimate" / "render" / "v.exr", render, metadata={"pipeline:stride": 3})
+    y = grid.astype(np.float64) @ LUMA_709
+    rms = float(np.sqrt(np.mean((0.2 * y[:, :half]) ** 2)))
+    text = build_report(run)
+    assert f"{rms:.4g}" in text and "is 11x9" not in text
+    write_exr(run / "estimate" / "render" / "v.exr", render)  # no stride: not the photo's size
+    assert "re-rendering of v is 11x9, the photo 32x25" in build_report(run)
+
+
 def test_inline_photo_pixels_exact(tmp_path):
     """A decoded inline photo equals tonemap(shrink(photo)) exactly (lossless PNG)."""
     run = make_run(tmp_path / "run", names=("v",))

@@ -33,7 +33,8 @@ Outputs: OUT/material.json, OUT/lighting.json, OUT/lighting.exr (CAPTURE.md),
 OUT/kd.exr for textured objects, OUT/estimate/estimate.json (record, selection
 evidence, covariance, condition numbers, residuals, timings) and
 OUT/estimate/render/<view>.exr, each view re-rendered from gather/maps/<view>.npz
-through the fit's forward model, occluded by the maps' per-pixel visibility (vis_index,
+(on the map's grid: every t-th pixel of the photo where gather traced a stride, its
+metadata pipeline:stride = t) through the fit's forward model, occluded by the maps' per-pixel visibility (vis_index,
 visibility over vis_dirs) when gather wrote it, else unoccluded (with a warning).
 """
 

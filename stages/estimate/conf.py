@@ -170,11 +170,11 @@ class Conf:
     """Samples (every k-th of the fit's) of the dense-quadrature check."""
     render_lobe: tuple[int, int] = (4, 6)
     """Lobe nodes (radial, azimuth) for the re-renders (cheaper than the fit's)."""
-    render_max_pixels: int = 1_000_000
-    """A view larger than this is re-rendered on every s-th pixel in rows and columns (s the
-    smallest making it fit), each value held over its s x s block in the full-size EXR: the
-    report shows views at most 360 px wide, and a full-size view rendered pixel by pixel takes
-    longer than its fit (bench/README.md, "stages", full size, measures it)."""
+    render_max_pixels: int = 250_000
+    """A view's map grid larger than this is re-rendered on every s-th node in rows and columns
+    (s the smallest making it fit), each value held over its s x s block: the report shows
+    views at most 360 px wide (this is 600 x 400 at 3:2), and a view rendered node by node
+    takes longer than its fit (bench/README.md, "stages", full size, measures it)."""
     render_threads: int = 2
     """Views re-rendered at a time (threads: numpy releases the GIL in its loops); the pixels do
     not depend on it (bench/README.md, "estimate", "The report's re-renders", measures the time)."""

@@ -1,5 +1,6 @@
 """Every view re-rendered through the fit's forward model from gather's maps, with the
-near field the photos measured, for the report's residual images."""
+near field the photos measured, for the report's residual images: estimate/render/<view>.exr
+on the map's grid (every t-th pixel of the photo, metadata RENDER_STRIDE)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,13 @@ from core.files import write_exr
 from core.inverse import forward, texture
 from core.samplefile import read_positions
 from core.stage import progress
-from core.viewmap import map_stride, object_mask, photo_size, read_view_map, to_photo, view_maps
+from core.viewmap import map_stride, object_mask, photo_size, read_view_map, view_maps
 
 from .conf import Conf
+
+RENDER_STRIDE = "pipeline:stride"
+"""Metadata of estimate/render/<view>.exr: it is the re-render of every s-th pixel of the
+photo (gather's map grid), in rows and columns from 0; absent: every pixel."""
 
 
 @dataclass
@@ -117,9 +122,12 @@ def render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warni
             # Each rendered pixel over its block, on the object only (a block whose corner pixel
             # is off the object stays 0: an edge band under `stride` pixels wide).
             img = np.repeat(np.repeat(img[::stride, ::stride], stride, 0), stride, 1)[:h, :w] * mask[..., None]
-        img = to_photo(img, map_stride(m), photo_size(m))  # the map's grid over the photo's pixels
+        # On the map's grid (every t-th pixel of the photo), as the report reads the photo: a
+        # full-size EXR would spread each node over t x t pixels, to be read back and averaged.
+        t = map_stride(m)
         out = out_dir / "estimate" / "render" / f"{path.stem}.exr"
-        write_exr(out, np.ascontiguousarray(img, dtype=np.float32))
+        write_exr(out, np.ascontiguousarray(img, dtype=np.float32),
+                  metadata=grid_metadata(t, photo_size(m)) if t > 1 else None)
         return f"render/{path.stem}", str(out.relative_to(out_dir))
 
     # The views are independent and mostly numpy, which releases the GIL in its loops.
@@ -136,6 +144,12 @@ def render_views(conf: Conf, out_dir: Path, env, material: dict, kd_image, warni
         warnings.append(f"{maps_dir}: no per-pixel visibility in the maps of {', '.join(sorted(unoccluded))} "
                         f"(gather map_visibility_stride = 0, or an older gather); those re-renders ignore occlusion")
     return outputs
+
+
+def grid_metadata(stride: int, size: tuple[int, int]) -> dict:
+    """A re-render's metadata when it holds every `stride`-th pixel of a photo of `size` (H, W)
+    in rows and columns from 0 (RENDER_STRIDE, and the photo's [width, height])."""
+    return {RENDER_STRIDE: int(stride), "pipeline:photo_size": [int(size[1]), int(size[0])]}
 
 
 def map_visibility(path: Path, m, idx: np.ndarray, env, tables: dict) -> tuple:
