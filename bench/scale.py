@@ -181,8 +181,8 @@ def measure_row(size: str, factor: int, count: int, timeout_s: float = 3600.0,
 
             scored = score(out, source_capture()[1])
             r["material_errors"] = scored.get("material")
-        record = out / RECORDS[stage]
-        if record.is_file():
+        record = out / RECORDS[stage] if stage in RECORDS else None  # the report keeps no record
+        if record is not None and record.is_file():
             result = json.loads(record.read_text()).get("result", {})
             r["counts"] = result.get("counts", {})
             r["seconds"] = {k: round(v, 2) for k, v in result.get("metrics", {}).items()

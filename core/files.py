@@ -146,16 +146,17 @@ def read_exr_header(path: str | os.PathLike) -> tuple[int, int, dict[str, Any]]:
         inp.close()
 
 
-def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None, row_step: int = 1
-             ) -> tuple[np.ndarray, list[str], dict[str, Any]]:
+def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None,
+             rows: slice | Sequence[int] | None = None) -> tuple[np.ndarray, list[str], dict[str, Any]]:
     """Read a float image with OpenImageIO: (H, W, C) float32, channel names, metadata.
 
     With `channels`, only the file's contiguous run of channels from the first of them it
     has to the last is read (C and the names are that run's; every channel when it has
     none of them), so a reader that needs a few of many channels does not decode the rest;
-    the caller checks that what it needs came. With `row_step` s > 1 only rows 0, s, 2s, ...
-    are read (ceil(H / s) of them): an uncompressed scanline file reads each alone, a
-    fraction of the file. A missing or unreadable file is a `CaptureError` naming it.
+    the caller checks that what it needs came. With `rows` (a slice of the image's rows, or
+    their indices, increasing) only those rows are read, in that order (an uncompressed
+    scanline file reads each run of rows alone: a fraction of the file). A missing or
+    unreadable file is a `CaptureError` naming it.
     """
     import OpenImageIO as oiio
 
@@ -172,12 +173,19 @@ def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None, r
         idx = [names.index(c) for c in channels or () if c in names]
         if idx:
             begin, end = min(idx), max(idx) + 1
-        if row_step > 1:
-            rows = [inp.read_scanlines(0, 0, y, y + 1, 0, begin, end, oiio.FLOAT)
-                    for y in range(spec.y, spec.y + spec.height, row_step)]
-            pixels = None if any(r is None for r in rows) else np.concatenate(rows, axis=0)
-        else:
+        if rows is None:
             pixels = inp.read_image(0, 0, begin, end, oiio.FLOAT)
+        else:
+            wanted = np.arange(spec.height)[rows] if isinstance(rows, slice) else np.asarray(rows, np.int64)
+            if len(wanted) and (wanted.min() < 0 or wanted.max() >= spec.height or np.any(np.diff(wanted) <= 0)):
+                raise ValueError(f"{path}: rows must increase within 0..{spec.height - 1}")
+            # One read per run of consecutive rows.
+            starts = np.flatnonzero(np.diff(wanted, prepend=-2) != 1)
+            ends = np.append(starts[1:], len(wanted))
+            runs = [inp.read_scanlines(0, 0, spec.y + int(wanted[a]), spec.y + int(wanted[b - 1]) + 1, 0, begin, end,
+                                       oiio.FLOAT) for a, b in zip(starts, ends)]
+            pixels = (None if any(r is None for r in runs) else
+                      np.concatenate(runs, axis=0) if runs else np.zeros((0, spec.width, end - begin), np.float32))
         if pixels is None:
             raise CaptureError(f"{path}: truncated or corrupt image ({inp.geterror()})")
         image = np.asarray(pixels, dtype=np.float32).reshape(-1, spec.width, end - begin)

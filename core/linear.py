@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -62,11 +63,11 @@ def write_linear(path: str | os.PathLike, image: LinearImage, compression: str) 
     return write_exr(path, data, channels=LINEAR_CHANNELS, metadata=image.meta, compression=compression)
 
 
-def read_linear(path: str | os.PathLike, row_step: int = 1) -> LinearImage:
-    """Read a linear/<view>.exr written by write_linear (with `row_step` s > 1 its rows 0, s,
-    2s, ... only: core.files.read_exr); a CaptureError naming the file when it was not
-    (channels missing) or its downscale is not a positive number."""
-    image, channels, meta, _ = _read_linear_channels(path, LINEAR_CHANNELS, row_step)
+def read_linear(path: str | os.PathLike, rows: slice | Sequence[int] | None = None) -> LinearImage:
+    """Read a linear/<view>.exr written by write_linear (only `rows` of it: core.files.read_exr);
+    a CaptureError naming the file when it was not (channels missing) or its downscale is not
+    a positive number."""
+    image, channels, meta, _ = _read_linear_channels(path, LINEAR_CHANNELS, rows)
     decoded = {}
     for k, v in meta.items():
         if isinstance(v, str) and k.startswith("pipeline:") and v[:1] in "[{":
@@ -91,12 +92,12 @@ def linear_header(path: str | os.PathLike) -> tuple[int, int, float]:
     return width, height, _downscale(path, meta)
 
 
-def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...], row_step: int = 1
-                          ) -> tuple[np.ndarray, list[str], dict, float]:
+def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...],
+                          rows: slice | Sequence[int] | None = None) -> tuple[np.ndarray, list[str], dict, float]:
     """`read_exr` of the `wanted` channels of a linear/<view>.exr, and its downscale,
     checked: a CaptureError naming the file when a channel is missing (not written by
     linearize) or the downscale is not a positive number."""
-    image, channels, meta = read_exr(path, channels=wanted, row_step=row_step)
+    image, channels, meta = read_exr(path, channels=wanted, rows=rows)
     missing = [c for c in wanted if c not in channels]
     if missing:
         raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
@@ -117,11 +118,13 @@ def _downscale(path: str | os.PathLike, meta: dict) -> float:
     return downscale
 
 
-def read_rgb(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float]:
+def read_rgb(path: str | os.PathLike, rows: slice | Sequence[int] | None = None
+             ) -> tuple[np.ndarray, np.ndarray, float]:
     """A linear/<view>.exr's R, G, B (H, W, 3) float32, its mask (H, W) and its downscale,
-    without the variances (about half of the file): for readers of the radiance alone."""
+    without the variances (about half of the file): for readers of the radiance alone
+    (only `rows` of it: core.files.read_exr)."""
     wanted = LINEAR_CHANNELS[:4]
-    image, channels, _, downscale = _read_linear_channels(path, wanted)
+    image, channels, _, downscale = _read_linear_channels(path, wanted, rows)
     rgb = np.ascontiguousarray(image[:, :, [channels.index(c) for c in wanted[:3]]])
     return rgb, image[:, :, channels.index("mask")] > 0.5, downscale
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, unproject
 from .raycast import Scene, cast_rays, surface_attributes
 
 
@@ -121,6 +121,7 @@ class ContextRadiance:
         self.sum = np.zeros((len(points), 3))
         self.sum_sq = np.zeros((len(points), 3))
         self.count = np.zeros(len(points), np.int64)
+        self._rays: dict[tuple, np.ndarray] = {}
 
     def add_view(self, scene: Scene, camera: Camera, rgb: np.ndarray, mask: np.ndarray,
                  tolerance: float, chunk_rays: int = 1 << 20) -> int:
@@ -151,7 +152,7 @@ class ContextRadiance:
             r, c = row[idx], col[idx]
             # The pixel must show the point's surface at its centre too: next to an outline (a
             # card's edge, the object's silhouette) the pixel holding a point can show another.
-            _, rays = camera.pixel_rays(np.stack([c + 0.5, r + 0.5], axis=-1).astype(np.float64))
+            rays = np.einsum("ji,...j->...i", camera.rotation, self._centre_rays(camera, h, w)[r, c])
             centre_hits = cast_rays(scene, centre[None], rays)
             same = ((centre_hits["geometry"] == self.geometry[s + idx])
                     & (np.abs(centre_hits["t"] - dist) < self.depth_jump * dist + tolerance))
@@ -159,11 +160,21 @@ class ContextRadiance:
             good = mask[r, c] & np.all(np.isfinite(rgb[r, c]), axis=1)
             idx, r, c = idx[good], r[good], c[good]
             val = rgb[r, c].astype(np.float64)
-            np.add.at(self.sum, s + idx, val)
-            np.add.at(self.sum_sq, s + idx, val * val)
-            np.add.at(self.count, s + idx, 1)
+            # A photo sees a point once: the indices are distinct, so plain indexing adds.
+            self.sum[s + idx] += val
+            self.sum_sq[s + idx] += val * val
+            self.count[s + idx] += 1
             seen_total += len(idx)
         return seen_total
+
+    def _centre_rays(self, camera: Camera, h: int, w: int) -> np.ndarray:
+        """(h, w, 3) float64 camera-frame unit rays through the centres of an image's pixels,
+        kept for the next photo of the same intrinsics (undistortion is a ray's costly part)."""
+        key = (camera.model, tuple(camera.params), h, w)
+        if key not in self._rays:
+            u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+            self._rays = {key: unproject(camera.model, camera.params, np.stack([u, v], axis=-1))}
+        return self._rays[key]
 
     def mean(self) -> np.ndarray:
         """(K, 3) mean radiance; NaN where no photo saw the point."""

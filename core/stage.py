@@ -109,7 +109,9 @@ def _hash_file(h: "hashlib._Hash", path: Path) -> None:
     key = (str(path.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
     digest = _DIGESTS.get(key)
     if digest is None:
-        d = hashlib.blake2b(digest_size=16)
+        # SHA-256: the CPU's SHA extensions hash it about three times as fast as BLAKE2b here
+        # (bench/README.md, "scale", measures both on a 24 MP linear photo).
+        d = hashlib.sha256()
         with open(path, "rb") as f:
             while chunk := f.read(1 << 22):
                 d.update(chunk)

@@ -562,7 +562,7 @@ def _view_masks(tr: dict[str, np.ndarray], lin: LinearImage, min_cos_view: float
 
 def _on_grid(rows: LinearImage, t: int) -> LinearImage:
     """The photo at the traced grid's nodes (every t-th pixel; views, not copies) from its
-    rows 0, t, 2t, ... (read_linear's row_step)."""
+    rows 0, t, 2t, ... (read_linear's rows)."""
     if t == 1:
         return rows
     return dataclasses.replace(rows, rgb=rows.rgb[:, ::t], mask=rows.mask[:, ::t], variance=rows.variance[:, ::t])
@@ -655,7 +655,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         tr = trace_view(view_cam, scene, conf, t, ray_grids[intrinsics])
         trace_seconds += time.perf_counter() - t0
         # Only the traced grid's rows are read: a t-th of the photo.
-        grid_lin = _on_grid(read_linear(path, row_step=t), t)
+        grid_lin = _on_grid(read_linear(path, rows=slice(None, None, t)), t)
         masks = _view_masks(tr, grid_lin, conf.min_cos_view)
         n_candidates = _add_view(reservoir, p, tr, grid_lin, masks["valid"], -(-conf.stride // t), nbins,
                                  conf.ray_chunk)

@@ -35,7 +35,7 @@ def test_shifts_recovered_from_residuals():
     n = 3000
     pixel = np.stack([rng.integers(8, 72, n), rng.integers(8, 92, n)], axis=1)
     photo = rng.integers(0, 2, n)
-    patches = align.Patches.read(pixel, photo, lambda p: (photos[p], np.ones(photos[p].shape[:2], bool)))
+    patches = align.Patches.read(pixel, photo, lambda p, rows=None: (photos[p], np.ones(photos[p].shape[:2], bool)))
     model = smooth_image()[pixel[:, 0], pixel[:, 1]]
     base = patches.value(np.zeros((n, 2)))
     data = base.astype(np.float64)
@@ -65,14 +65,27 @@ def test_resample_matches_patch_reads():
     shift = np.array([[0.37, -0.61]])
     usable = np.ones(img.shape[:2], bool)
     usable[40, 50] = False  # a clipped pixel: samples beside it keep their radiance
-    patches = align.Patches.read(pixel, photo, lambda p: (img, usable))
+    patches = align.Patches.read(pixel, photo, lambda p, rows=None: (img, usable))
     near = np.max(np.abs(pixel - [40, 50]), axis=1) <= 1
     assert near.any() and np.array_equal(~patches.ok, near)
     base = patches.value(np.zeros((n, 2))).astype(np.float64)
     a = align.shifted(s, patches, base, shift).radiance
-    b = align.resample(s, shift, lambda p: (img, usable)).radiance
+    b = align.resample(s, shift, lambda p, rows=None: (img, usable)).radiance
     assert np.allclose(a, b, rtol=1e-5, atol=1e-6)  # float32 reads
     assert np.array_equal(a[near], s.radiance[near]) and not np.allclose(a[~near], s.radiance[~near])
+    # A loader that reads only the rows asked (the others 0 and unusable, as linear_loader's)
+    # gives the same patches and the same resampled radiance, at a shift over a pixel too.
+
+    def rows_only(p, rows):
+        part, part_usable = np.zeros_like(img), np.zeros_like(usable)
+        part[rows], part_usable[rows] = img[rows], usable[rows]
+        return part, part_usable
+
+    again = align.Patches.read(pixel, photo, rows_only)
+    assert np.array_equal(again.values, patches.values) and np.array_equal(again.ok, patches.ok)
+    for d in (shift, np.array([[-2.4, 1.3]])):
+        np.testing.assert_array_equal(align.resample(s, d, rows_only).radiance,
+                                      align.resample(s, d, lambda p, rows=None: (img, usable)).radiance)
 
 
 def test_shift_nuisance_widens_error_bars():

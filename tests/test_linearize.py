@@ -592,7 +592,7 @@ def test_run_writes_reduced_copies_of_large_photos(tmp_path):
     assert not (out / "linear" / "reduced").exists()
 
 
-def test_read_exr_every_kth_row(tmp_path):
+def test_read_exr_rows(tmp_path):
     from core.files import read_exr, write_exr
 
     image = np.random.default_rng(3).normal(size=(23, 7, 5)).astype(np.float32)
@@ -600,9 +600,15 @@ def test_read_exr_every_kth_row(tmp_path):
     for compression in ("none", "zip"):
         path = write_exr(tmp_path / f"{compression}.exr", image, channels=names, compression=compression)
         for step in (1, 2, 5, 23, 30):
-            rows, got, _ = read_exr(path, channels=("G", "mask"), row_step=step)
+            rows, got, _ = read_exr(path, channels=("G", "mask"), rows=slice(None, None, step))
             assert got == ["G", "B", "mask"]
             np.testing.assert_array_equal(rows, image[::step, :, 1:4])
+        some = [0, 1, 2, 7, 9, 10, 22]  # runs of consecutive rows, and single ones
+        np.testing.assert_array_equal(read_exr(path, rows=some)[0], image[some])
+        assert read_exr(path, rows=[])[0].shape == (0, 7, 5)
+        for bad in ([3, 2], [5, 5], [23], [-1]):
+            with pytest.raises(ValueError, match="rows must increase"):
+                read_exr(path, rows=bad)
 
 
 def bad_capture(tmp_path, case):

@@ -634,14 +634,14 @@ def test_digests_are_kept_across_processes_in_the_run_directory(tmp_path, monkey
     assert sorted(Path(k[0]).name for k in kept) == ["a.exr", "b.exr"]
     monkeypatch.setattr(stage, "_DIGESTS", {})  # a new process
     hashed = []
-    real = stage.hashlib.blake2b
-    monkeypatch.setattr(stage.hashlib, "blake2b", lambda **kw: hashed.append(1) or real(**kw))
+    real = stage.hashlib.sha256  # a file's digest (the fingerprint itself is BLAKE2b)
+    monkeypatch.setattr(stage.hashlib, "sha256", lambda *a: hashed.append(1) or real(*a))
     other.unlink()
     with stage.remembered_digests(out):
         assert fingerprint({}, [photo]) == fingerprint({}, [photo])
-        assert len(hashed) == 2  # each fingerprint's own hash, none of the file
+        assert len(hashed) == 0  # the file's digest was kept
         photo.write_bytes(b"c" * 64)
         os.utime(photo, ns=(old + 10 ** 9, old + 10 ** 9))
         assert fingerprint({}, [photo, other]) != first
-        assert len(hashed) == 4  # the fingerprint's and the changed file's
+        assert len(hashed) == 1  # the changed file's
     assert [Path(k[0]).name for k in json.loads((out / stage.DIGESTS_FILE).read_text())] == ["a.exr"]

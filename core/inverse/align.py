@@ -60,16 +60,17 @@ class Patches:
 
     @classmethod
     def read(cls, pixel: np.ndarray, photo: np.ndarray,
-             load: Callable[[int], tuple[np.ndarray, np.ndarray]]) -> "Patches":
-        """pixel (N, 2) int (row, col), photo (N,) int; load(p) -> ((H, W, 3) linear image of
-        photo p, (H, W) bool usable pixels)."""
+             load: Callable[..., tuple[np.ndarray, np.ndarray]]) -> "Patches":
+        """pixel (N, 2) int (row, col), photo (N,) int; load(p, rows) -> ((H, W, 3) linear image
+        of photo p, (H, W) bool usable pixels), read at least on `rows` (the patches' rows and
+        the one beyond each, which `alignable` looks at)."""
         k = 2 * PATCH + 1
         out = np.zeros((len(pixel), k, k, 3), np.float32)
         ok = np.zeros(len(pixel), bool)
         off = np.arange(-PATCH, PATCH + 1)
         for p in np.unique(photo):
             m = np.flatnonzero(photo == p)
-            img, usable = load(int(p))
+            img, usable = load(int(p), _rows_around(pixel[m, 0], PATCH + 1))
             img = np.asarray(img, dtype=np.float32)
             h, w = img.shape[:2]
             rows = np.clip(pixel[m, 0, None] + off[None], 0, h - 1)
@@ -207,19 +208,27 @@ def shifted(samples, patches: Patches, base: np.ndarray, shift: np.ndarray):
     return replace(samples, radiance=samples.radiance + (patches.value(d).astype(np.float64) - base))
 
 
-def resample(samples, shift: np.ndarray, load: Callable[[int], tuple[np.ndarray, np.ndarray]]):
+def _rows_around(rows: np.ndarray, k: int) -> np.ndarray:
+    """The sorted rows within k of any of `rows` (negative ones too: the loader clips)."""
+    return np.unique((np.asarray(rows, np.int64)[:, None] + np.arange(-k, k + 1)[None]).ravel())
+
+
+def resample(samples, shift: np.ndarray, load: Callable[..., tuple[np.ndarray, np.ndarray]]):
     """All of `samples` (with pixel) read again at pixel - shift[photo], bilinearly, one photo
     at a time (the radiance moves by the difference of the two reads, as `shifted`); samples
-    whose neighbourhood is not `alignable` keep their radiance."""
+    whose neighbourhood is not `alignable` keep their radiance. load(p, rows) as Patches.read's."""
     import cv2
 
     rad = samples.radiance.copy()
     for p in np.unique(samples.photo):
         if not np.any(shift[p]):
             continue
-        img, usable = load(int(p))
-        img = np.ascontiguousarray(img, dtype=np.float32)
         m = np.flatnonzero(samples.photo == p)
+        # The bilinear read's two rows at pixel - shift (and one more each side: remap rounds
+        # in float32), and the 3 x 3 of `alignable`.
+        at = np.floor(samples.pixel[m, 0] - shift[p, 0]).astype(np.int64)
+        img, usable = load(int(p), np.union1d(_rows_around(samples.pixel[m, 0], 1), _rows_around(at, 2)))
+        img = np.ascontiguousarray(img, dtype=np.float32)
         m = m[alignable(usable)[samples.pixel[m, 0], samples.pixel[m, 1]]]
         rows, cols = samples.pixel[m, 0], samples.pixel[m, 1]
         r = (rows - shift[p, 0]).astype(np.float32)[:, None]

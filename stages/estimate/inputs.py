@@ -79,13 +79,21 @@ def noise_model(conf: Conf, samples) -> NoiseModel | None:
 
 
 def linear_loader(linear_dir: Path, names: list[str], maps_dir: Path | None = None):
-    """load(p) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W) bool
-    usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has them
-    (a map of this photo's size), on the object and not clipped, each pixel as its grid node)."""
-    from core.linear import read_rgb
+    """load(p, rows=None) -> ((H, W, 3) linear image of photo index p (linear/<name>.exr), (H, W)
+    bool usable pixels: the linear photo's valid mask, and where gather's maps/<name>.npz has
+    them (a map of this photo's size), on the object and not clipped, each pixel as its grid
+    node). With `rows` (row indices) only those rows are read: the others are 0 and unusable."""
+    from core.linear import linear_header, read_rgb
 
-    def load(p: int):
-        rgb, usable, _ = read_rgb(Path(linear_dir) / f"{names[p]}.exr")
+    def load(p: int, rows: np.ndarray | None = None):
+        path = Path(linear_dir) / f"{names[p]}.exr"
+        if rows is None:
+            rgb, usable, _ = read_rgb(path)
+        else:
+            width, height, _ = linear_header(path)
+            rows = np.unique(np.clip(rows, 0, height - 1))
+            rgb, usable = np.zeros((height, width, 3), np.float32), np.zeros((height, width), bool)
+            rgb[rows], usable[rows], _ = read_rgb(path, rows=rows)
         path = None if maps_dir is None else Path(maps_dir) / f"{names[p]}.npz"
         if path is not None and path.is_file():
             with read_view_map(path) as m:
