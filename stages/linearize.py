@@ -259,8 +259,8 @@ def _linearize_one(name: str, files: list[Path], conf: Conf, colour_matrix, flat
     factor = reduction_factor(*image.rgb.shape[:2], conf.reduced_size)
     if factor > 1:
         (staging / "reduced").mkdir(exist_ok=True)
-        write_reduced(staging / "reduced" / f"{name}.exr", image.rgb,
-                      image.mask & np.isfinite(image.rgb).all(axis=-1), image.downscale, factor)
+        # linearize_view's mask holds only finite pixels already.
+        write_reduced(staging / "reduced" / f"{name}.exr", image.rgb, image.mask, image.downscale, factor)
     seconds = time.perf_counter() - start
     meta = image.meta
     w, h = meta["pipeline:sensor_size"]
