@@ -129,8 +129,10 @@ def write_exr(
     return path
 
 
-def read_exr_header(path: str | os.PathLike) -> tuple[int, int, dict[str, Any]]:
-    """An EXR's width, height and metadata (as read_exr gives it), without its pixels."""
+@contextlib.contextmanager
+def _open_exr(path: str | os.PathLike):
+    """An OpenImageIO ImageInput of `path`, closed after the block; a CaptureError naming the
+    file when it is missing or not an image."""
     import OpenImageIO as oiio
 
     path = Path(path)
@@ -140,10 +142,16 @@ def read_exr_header(path: str | os.PathLike) -> tuple[int, int, dict[str, Any]]:
     if inp is None:
         raise CaptureError(f"{path}: cannot read as an image ({oiio.geterror()}); is it a valid EXR/TIFF?")
     try:
-        spec = inp.spec()
-        return spec.width, spec.height, {a.name: a.value for a in spec.extra_attribs}
+        yield inp
     finally:
         inp.close()
+
+
+def read_exr_header(path: str | os.PathLike) -> tuple[int, int, dict[str, Any]]:
+    """An EXR's width, height and metadata (as read_exr gives it), without its pixels."""
+    with _open_exr(path) as inp:
+        spec = inp.spec()
+        return spec.width, spec.height, {a.name: a.value for a in spec.extra_attribs}
 
 
 def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None,
@@ -160,13 +168,7 @@ def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None,
     """
     import OpenImageIO as oiio
 
-    path = Path(path)
-    if not path.is_file():
-        raise CaptureError(f"{path}: file not found")
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise CaptureError(f"{path}: cannot read as an image ({oiio.geterror()}); is it a valid EXR/TIFF?")
-    try:
+    with _open_exr(path) as inp:
         spec = inp.spec()
         names = list(spec.channelnames)
         begin, end = 0, spec.nchannels
@@ -176,20 +178,27 @@ def read_exr(path: str | os.PathLike, channels: tuple[str, ...] | None = None,
         if rows is None:
             pixels = inp.read_image(0, 0, begin, end, oiio.FLOAT)
         else:
-            wanted = np.arange(spec.height)[rows] if isinstance(rows, slice) else np.asarray(rows, np.int64)
-            if len(wanted) and (wanted.min() < 0 or wanted.max() >= spec.height or np.any(np.diff(wanted) <= 0)):
-                raise ValueError(f"{path}: rows must increase within 0..{spec.height - 1}")
-            # One read per run of consecutive rows.
-            starts = np.flatnonzero(np.diff(wanted, prepend=-2) != 1)
-            ends = np.append(starts[1:], len(wanted))
-            runs = [inp.read_scanlines(0, 0, spec.y + int(wanted[a]), spec.y + int(wanted[b - 1]) + 1, 0, begin, end,
-                                       oiio.FLOAT) for a, b in zip(starts, ends)]
-            pixels = (None if any(r is None for r in runs) else
-                      np.concatenate(runs, axis=0) if runs else np.zeros((0, spec.width, end - begin), np.float32))
+            pixels = _read_rows(inp, rows, begin, end, path)
         if pixels is None:
             raise CaptureError(f"{path}: truncated or corrupt image ({inp.geterror()})")
         image = np.asarray(pixels, dtype=np.float32).reshape(-1, spec.width, end - begin)
         meta = {a.name: a.value for a in spec.extra_attribs}
         return image, names[begin:end], meta
-    finally:
-        inp.close()
+
+
+def _read_rows(inp, rows: slice | Sequence[int], begin: int, end: int, path) -> np.ndarray | None:
+    """Channels [begin, end) of `rows` (read_exr's) of an open image, one read per run of
+    consecutive rows; None when a read fails."""
+    import OpenImageIO as oiio
+
+    spec = inp.spec()
+    wanted = np.arange(spec.height)[rows] if isinstance(rows, slice) else np.asarray(rows, np.int64)
+    if len(wanted) and (wanted.min() < 0 or wanted.max() >= spec.height or np.any(np.diff(wanted) <= 0)):
+        raise ValueError(f"{path}: rows must increase within 0..{spec.height - 1}")
+    starts = np.flatnonzero(np.diff(wanted, prepend=-2) != 1)
+    ends = np.append(starts[1:], len(wanted))
+    runs = [inp.read_scanlines(0, 0, spec.y + int(wanted[a]), spec.y + int(wanted[b - 1]) + 1, 0, begin, end,
+                               oiio.FLOAT) for a, b in zip(starts, ends)]
+    if any(r is None for r in runs):
+        return None
+    return np.concatenate(runs, axis=0) if runs else np.zeros((0, spec.width, end - begin), np.float32)

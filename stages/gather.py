@@ -61,13 +61,14 @@ hit triangle's plane, one entry per (sample, direction), grouped by sample (K en
     near_dir       (K,) int16       index into vis_dirs
     near_object    (K,) bool        the direction hits the object itself (else context)
     near_radiance  (K, 3)           context: the radiance the photos measure over the cell (mean of
-                                    near_rays_per_cell rays)
+                                    near_rays_per_cell rays; on linearize's reduced copies,
+                                    linear/reduced/, where it wrote them)
                                     (diffuse assumption, core.nearfield); object: NaN
     near_obj_position (K_o, 3)      the object hits (near_object order): position,
     near_obj_normal   (K_o, 3)      shading normal,
     near_obj_visibility (K_o, ceil(D/8)) uint8  and their own visibility, packed as above
 
-OUT/gather/maps/<view>.npz (core.viewmap writes and reads it): per-pixel geometry of the
+OUT/gather/maps/<view>.npz (uncompressed; core.viewmap writes and reads it): per-pixel geometry of the
 view on its traced grid (h, w), every t-th row and column of the linear photo (H, W) from 0
 (`Conf.trace_max_pixels`, `Conf.trace_oversample`); stride () int64 t, size (2,) int64 (H, W);
 on the grid: position, normal (h, w, 3) float32, NaN off the object; view (h, w, 3) float32,
@@ -660,7 +661,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         n_candidates = _add_view(reservoir, p, tr, grid_lin, masks["valid"], -(-conf.stride // t), nbins,
                                  conf.ray_chunk)
         size = (height, width)
-        del grid_lin  # before the maps are compressed
+        del grid_lin
         vis_keys = {}
         if conf.map_visibility_stride > 0:
             t0 = time.perf_counter()
