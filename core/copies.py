@@ -87,6 +87,16 @@ def reduced_path(linear_path: str | os.PathLike) -> Path:
     return linear_path.parent / "reduced" / linear_path.name
 
 
+def current_copy(linear_path: str | os.PathLike) -> Path | None:
+    """The photo's reduced copy when there is one written since the photo (linearize writes
+    the photo, then its copy), else None: a photo replaced after linearize has none."""
+    copy = reduced_path(linear_path)
+    try:
+        return copy if copy.stat().st_mtime_ns >= Path(linear_path).stat().st_mtime_ns else None
+    except OSError:
+        return None
+
+
 def write_reduced(path: str | os.PathLike, rgb: np.ndarray, valid: np.ndarray, downscale: float,
                   factor: int) -> Path:
     """Write a linear photo's copy reduced by `factor` (>1): `rgb` (H, W, 3), `valid` (H, W)

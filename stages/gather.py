@@ -101,7 +101,7 @@ import numpy as np
 from core.camera import Camera, intrinsic_matrix, load_cameras, unproject
 from core.capture import Capture
 from core.errors import CaptureError, StageError
-from core.copies import read_reduced, reduced_path
+from core.copies import current_copy, read_reduced
 from core.nearfield import ContextRadiance, cell_rays, object_hit_attributes, trace_occluded
 from core.raycast import Scene, cast_rays, fibonacci_sphere, load_scene, surface_attributes, visibility
 from core.samplefile import write_samples
@@ -619,7 +619,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         if not path.is_file():  # linearize skips photos it cannot trust, and says why in its record
             warnings.append(f"{path}: missing (see linear/linearize.json); view {name} not gathered")
     pairs, linear_paths = zip(*[(pair, path) for pair, path in zip(pairs, linear_paths) if path.is_file()])
-    copies = [reduced_path(path) for path in linear_paths if reduced_path(path).is_file()]
+    copies = [copy for copy in map(current_copy, linear_paths) if copy is not None]
     fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths, *copies])
     record = gather_dir / f"{STAGE}.json"
     if not force:
@@ -758,8 +758,8 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
         for (name, cam), path in progress(zip(pairs, linear_paths), "gather: near field", len(pairs), "view"):
             # A pixel of linearize's reduced copy, where there is one: the near field is a mean
             # over a cell many pixels wide, and the copy is a fraction of the photo to read.
-            copy = reduced_path(path)
-            rgb, mask, downscale = read_reduced(copy) if copy.is_file() else read_rgb(path)
+            copy = current_copy(path)
+            rgb, mask, downscale = read_reduced(copy) if copy is not None else read_rgb(path)
             view_cam = cam if downscale == 1 else cam.scaled(downscale)
             meas.add_view(scene, view_cam, rgb, mask, tol, conf.ray_chunk)
             del rgb, mask

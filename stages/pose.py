@@ -63,7 +63,7 @@ import numpy as np
 from core.camera import Camera, check_model
 from core.capture import Capture, View
 from core.errors import CaptureError, StageError
-from core.copies import (read_reduced, reduce_view, reduced_header, reduced_path, reduction_factor,
+from core.copies import (current_copy, read_reduced, reduce_view, reduced_header, reduction_factor,
                          rescale_reconstruction)
 from core.files import read_json, write_exr
 from core.linear import luminance, read_luminance
@@ -392,10 +392,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
 def _linearize_copies(linear: dict[str, Path], max_image_size: int
                       ) -> dict[str, tuple[Path, int, tuple[int, int]]] | None:
     """Per view its linear photo's reduced copy (core.copies), the copy's factor and the
-    photo's (width, height), when linearize wrote a copy of every photo at the factor
+    photo's (width, height), when linearize wrote a current copy of every photo at the factor
     `max_image_size` asks of it; else None (pose reduces the photos itself)."""
-    paths = {name: reduced_path(path) for name, path in linear.items()}
-    if not all(path.is_file() for path in paths.values()):
+    paths = {name: current_copy(path) for name, path in linear.items()}
+    if not all(paths.values()):
         return None
     copies = {}
     for name, path in paths.items():

@@ -571,7 +571,7 @@ def test_run_writes_reduced_copies_of_large_photos(tmp_path):
     # Photos longer than reduced_size get a copy of f x f block means beside them
     # (core.copies), exactly what pose would make of the photo; a run that makes none
     # (reduced_size 0) removes the last run's, which would no longer be of these photos.
-    from core.copies import read_reduced, reduce_view, reduced_header
+    from core.copies import current_copy, read_reduced, reduce_view, reduced_header
     from core.linear import read_rgb
 
     root = make_capture(tmp_path / "cap", {"photos/a.dng": (scene(), Exposure(), SENSOR)})
@@ -579,7 +579,7 @@ def test_run_writes_reduced_copies_of_large_photos(tmp_path):
     result = lin.run(lin.Conf(reduced_size=16), load_capture(root), out)
     assert result.outputs == {"a": "linear/a.exr", "reduced/a": "linear/reduced/a.exr"}
     copy = out / "linear" / "reduced" / "a.exr"
-    assert reduced_header(copy) == (3, (40, 32))
+    assert reduced_header(copy) == (3, (40, 32)) and current_copy(out / "linear" / "a.exr") == copy
     rgb, mask, downscale = read_rgb(out / "linear" / "a.exr")
     want_rgb, want_mask = reduce_view(rgb, mask & np.isfinite(rgb).all(-1), 3)
     got_rgb, got_mask, got_downscale = read_reduced(copy)

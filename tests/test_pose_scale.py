@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -164,8 +165,8 @@ def test_pose_reads_linearizes_copies_instead_of_the_photos(runs, tmp_path):
     (out / "linear" / "reduced").mkdir(parents=True)
     for p in sorted((big / "linear").glob("*.exr")):
         image = read_linear(p)
+        (out / "linear" / p.name).write_bytes(b"")  # the photo first, then its copy, as linearize
         write_reduced(reduced_path(out / "linear" / p.name), image.rgb, image.mask, image.downscale, 2)
-        (out / "linear" / p.name).write_bytes(b"")
     assert reduced_header(out / "linear" / "reduced" / "v00.exr") == (2, (640, 480))
     result = pose.run(pose.Conf(max_image_size=320), load_capture(big.parent / "cap2"), out)
     assert result.counts["registered"] == 12 and result.counts["colmap_scale"] == 2
@@ -180,9 +181,14 @@ def test_pose_reads_linearizes_copies_instead_of_the_photos(runs, tmp_path):
     assert max(e_read.values()) < SFM_MAX_DEG
     rms = [float(np.sqrt(np.mean(np.square(list(e.values()))))) for e in (e_made, e_read)]
     assert rms[1] <= rms[0] + SCALED_NOT_WORSE_DEG, rms
-    # With another factor asked the copies do not fit: pose reads the photos (empty here).
+    # With another factor asked the copies do not fit, and a photo written after its copy (not
+    # by linearize) has none: pose reads the photos (empty here).
     with pytest.raises(Exception, match="v00.exr"):
         pose.run(pose.Conf(max_image_size=200), load_capture(big.parent / "cap2"), out)
+    later = (out / "linear" / "v07.exr").stat().st_mtime_ns + 10 ** 9
+    os.utime(out / "linear" / "v07.exr", ns=(later, later))
+    with pytest.raises(Exception, match="v00.exr"):
+        pose.run(pose.Conf(max_image_size=320), load_capture(big.parent / "cap2"), out, force=True)
 
 
 def test_largest_features_keeps_the_largest_scales():
