@@ -140,9 +140,9 @@ def read_rgb_mask(path: Path, step: int = 1) -> tuple[np.ndarray, np.ndarray | N
     """An EXR's R, G, B channels (H, W, 3) and its mask channel (any of mask, A) as bool, or None;
     with `step` s > 1 every s-th pixel in rows and columns from 0 (a re-render's grid).
     Only the channels from R to the mask are read (a linear photo's variances are not)."""
-    image, names, _ = read_exr(path, channels=("R", "G", "B", "mask", "A"), row_step=step)
+    image, names, _ = read_exr(path, channels=("R", "G", "B", "mask", "A"), rows=slice(None, None, step))
     if not {"R", "G", "B"} <= set(names):
-        image, names, _ = read_exr(path, row_step=step)
+        image, names, _ = read_exr(path, rows=slice(None, None, step))
     image = image[:, ::step]
     rgb = _channels(image, names, ("R", "G", "B"))
     if rgb is None:
