@@ -22,6 +22,7 @@ import numpy as np
 
 from core.errors import CaptureError, StageError
 from core.files import read_exr, read_exr_header, write_exr
+from core.linear import checked_downscale
 
 REDUCED_CHANNELS = ("R", "G", "B", "mask")
 """Channels of linear/reduced/<view>.exr: the f x f block means of the linear photo's R, G, B
@@ -131,7 +132,7 @@ def read_reduced(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, float
     if list(channels) != list(REDUCED_CHANNELS):
         raise CaptureError(f"{path}: channels {', '.join(channels)}, not {', '.join(REDUCED_CHANNELS)}; "
                            f"re-run `python -m pipeline linearize --force`")
-    return np.ascontiguousarray(image[:, :, :3]), image[:, :, 3] > 0.5, float(meta["pipeline:downscale"])
+    return np.ascontiguousarray(image[:, :, :3]), image[:, :, 3] > 0.5, checked_downscale(path, meta)
 
 
 def _json_list(value) -> list:

@@ -89,7 +89,7 @@ def linear_header(path: str | os.PathLike) -> tuple[int, int, float]:
     """A linear/<view>.exr's width, height and downscale, from its header alone (checked as
     read_linear checks them)."""
     width, height, meta = read_exr_header(path)
-    return width, height, _downscale(path, meta)
+    return width, height, checked_downscale(path, meta)
 
 
 def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...],
@@ -102,11 +102,12 @@ def _read_linear_channels(path: str | os.PathLike, wanted: tuple[str, ...],
     if missing:
         raise CaptureError(f"{path}: channels {', '.join(missing)} missing (has {', '.join(channels)}); "
                            f"it was not written by linearize: re-run `python -m pipeline linearize`")
-    return image, channels, meta, _downscale(path, meta)
+    return image, channels, meta, checked_downscale(path, meta)
 
 
-def _downscale(path: str | os.PathLike, meta: dict) -> float:
-    """A linear photo's metadata pipeline:downscale (1 when absent), checked."""
+def checked_downscale(path: str | os.PathLike, meta: dict) -> float:
+    """A linear photo's (or its reduced copy's) metadata pipeline:downscale (1 when absent),
+    checked: a CaptureError naming the file when it is not a positive number."""
     value = meta.get("pipeline:downscale", 1)
     try:
         downscale = float(value)

@@ -31,8 +31,8 @@ def write_view_map(path: Path, geometry: dict[str, np.ndarray], visibility: dict
         raise ValueError(f"{path}: a map of {geometry['object'].shape} is not the stride-{stride} grid of {size}")
     with atomic_path(path) as tmp:
         np.savez(tmp, **{k: geometry[k] for k in GEOMETRY_KEYS}, **visibility,
-                            clipped=clipped, grazing=grazing, valid=valid, downscale=np.float64(downscale),
-                            stride=np.int64(stride), size=np.asarray(size, np.int64))
+                 clipped=clipped, grazing=grazing, valid=valid, downscale=np.float64(downscale),
+                 stride=np.int64(stride), size=np.asarray(size, np.int64))
     return Path(path)
 
 

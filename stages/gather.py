@@ -619,8 +619,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
         if not path.is_file():  # linearize skips photos it cannot trust, and says why in its record
             warnings.append(f"{path}: missing (see linear/linearize.json); view {name} not gathered")
     pairs, linear_paths = zip(*[(pair, path) for pair, path in zip(pairs, linear_paths) if path.is_file()])
-    copies = [copy for copy in map(current_copy, linear_paths) if copy is not None]
-    fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths, *copies])
+    # Decided once: the near field reads the very copies the fingerprint hashed.
+    copies = [current_copy(path) for path in linear_paths]
+    fp = fingerprint(conf, [cameras_path, capture.mesh, *capture.context, *linear_paths,
+                            *(copy for copy in copies if copy is not None)])
     record = gather_dir / f"{STAGE}.json"
     if not force:
         done = up_to_date(record, fp, out_dir)
@@ -697,7 +699,7 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
     if conf.near_field:
         t0 = time.perf_counter()
         near_keys, near_metrics = _near_field(conf, scene, samples["position"].astype(np.float64), geometric,
-                                              dirs, offset, vis, pairs, linear_paths, warnings)
+                                              dirs, offset, vis, pairs, linear_paths, copies, warnings)
         near_metrics["near_field_seconds"] = time.perf_counter() - t0
     samples_path = gather_dir / "samples.npz"
     write_samples(samples_path, {k: samples[k] for k in _SAMPLE_KEYS}, vis_dirs=dirs.astype(np.float32),
@@ -732,8 +734,10 @@ def run(conf: Conf, capture: Capture, out_dir: Path, force: bool = False) -> Sta
 
 
 def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndarray, dirs: np.ndarray,
-                offset: float, vis: np.ndarray, pairs, linear_paths, warnings: list[str]) -> tuple[dict, dict]:
-    """samples.npz's near_* keys (module docstring) and gather.json's near-field metrics."""
+                offset: float, vis: np.ndarray, pairs, linear_paths, copies, warnings: list[str]
+                ) -> tuple[dict, dict]:
+    """samples.npz's near_* keys (module docstring) and gather.json's near-field metrics;
+    `copies` per photo its reduced copy to read instead of it, or None."""
     hits = trace_occluded(scene, points, geometric, dirs, offset, vis, conf.ray_chunk)
     k = len(hits.dirs)
     radiance = np.full((k, 3), np.nan, np.float32)
@@ -755,10 +759,10 @@ def _near_field(conf: Conf, scene: Scene, points: np.ndarray, geometric: np.ndar
         meas = ContextRadiance(np.concatenate([hits.position[ctx], sub_pos]),
                                np.concatenate([hits.geometry[ctx], sub["geometry"][sub_ctx]]))
         tol = conf.near_tolerance * scene.mesh.diagonal
-        for (name, cam), path in progress(zip(pairs, linear_paths), "gather: near field", len(pairs), "view"):
+        for (name, cam), path, copy in progress(zip(pairs, linear_paths, copies), "gather: near field", len(pairs),
+                                                "view"):
             # A pixel of linearize's reduced copy, where there is one: the near field is a mean
             # over a cell many pixels wide, and the copy is a fraction of the photo to read.
-            copy = current_copy(path)
             rgb, mask, downscale = read_reduced(copy) if copy is not None else read_rgb(path)
             view_cam = cam if downscale == 1 else cam.scaled(downscale)
             meas.add_view(scene, view_cam, rgb, mask, tol, conf.ray_chunk)

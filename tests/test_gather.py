@@ -606,6 +606,37 @@ def test_stage_samples_schema_radiance_and_masks(tmp_path):
     assert run(conf, capture, out).skipped and not run(conf, capture, out, force=True).skipped
 
 
+def test_near_field_reads_linearizes_copies_and_the_samples_the_photos(tmp_path):
+    # Photos of one constant radiance, and reduced copies (core.copies, as linearize writes
+    # them) of twice it: the near field measures the copies' value, every other key of
+    # samples.npz is the photos' own, and the copies are part of gather's fingerprint.
+    from core.copies import reduced_path, write_reduced
+
+    cams = four_cameras(width=320, height=240, focal=400.0)
+    capture, out, _ = write_capture(tmp_path, cams)
+    for path in sorted((out / "linear").glob("*.exr")):
+        image, names, meta = read_exr(path)
+        image[..., :3] = 0.5
+        write_exr(path, image, names, meta)
+    conf = Conf(visibility_dirs=60, budget=10**5, normal_bands=8)
+    run(conf, capture, out)
+    with np.load(out / "gather" / "samples.npz") as z:
+        photos = {k: z[k] for k in z.files}
+    for path in sorted((out / "linear").glob("*.exr")):
+        image, names, _ = read_exr(path)
+        write_reduced(reduced_path(path), np.ones_like(image[..., :3]), image[..., names.index("mask")] > 0.5,
+                      1.0, 2)
+    assert not run(conf, capture, out).skipped
+    with np.load(out / "gather" / "samples.npz") as z:
+        copies = {k: z[k] for k in z.files}
+    context = ~photos["near_object"]
+    assert context.sum() > 1000
+    np.testing.assert_array_equal(photos["near_radiance"][context], 0.5)
+    np.testing.assert_array_equal(copies["near_radiance"][context], 1.0)
+    for key in set(photos) - {"near_radiance"}:
+        np.testing.assert_array_equal(copies[key], photos[key], err_msg=key)
+
+
 def test_stage_stratifies_to_budget(tmp_path):
     capture, out, _ = write_capture(tmp_path, four_cameras(), clip_fraction=0.0)
     full = run(Conf(visibility_dirs=8, budget=10**6, normal_bands=6), capture, out)
